@@ -1,0 +1,366 @@
+//! Hyperparameters: method presets, size profiles and benchmark defaults as TOML files under
+//! `core/presets/`, layered as preset < profile < benchmark < `--set key=value`.
+//!
+//! Keys are the reference implementation's argument names. Every key has a default in
+//! `common.toml`; a layer may only override keys that exist there, with a value of the same type.
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use toml::{Table, Value};
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ConfigError {
+    #[error("unknown method preset `{0}` (known: {known})", known = METHOD_PRESETS.join(", "))]
+    UnknownPreset(String),
+    #[error("unknown size profile `{0}` (known: paper, cpu)")]
+    UnknownProfile(String),
+    #[error("unknown benchmark `{0}` (known: native, metaworld:ML1/<task>, metaworld:ML10, metaworld:ML45)")]
+    UnknownBenchmark(String),
+    #[error("unknown configuration key `{key}` in {source_name}")]
+    UnknownKey { key: String, source_name: String },
+    #[error("`{key}` in {source_name}: expected {expected}, got `{value}`")]
+    WrongType { key: String, source_name: String, expected: String, value: String },
+    #[error("`policy_num_steps` is derived (= max_episode_steps x max_rollouts_per_task, one meta-episode per process per iteration); set max_episode_steps or max_rollouts_per_task instead")]
+    DerivedKey,
+    #[error("malformed override `{0}`: expected key=value")]
+    MalformedOverride(String),
+    #[error("`{key}`: {reason}")]
+    Invalid { key: String, reason: String },
+    #[error("preset file {file}: {reason}")]
+    PresetFile { file: String, reason: String },
+}
+
+pub const METHOD_PRESETS: [&str; 7] = ["sdvt", "sdvt-lw", "sd", "sd-lw", "ldm", "varibad", "rl2"];
+pub const SIZE_PROFILES: [&str; 2] = ["paper", "cpu"];
+
+const COMMON: &str = include_str!("../presets/common.toml");
+
+fn method_file(name: &str) -> Option<&'static str> {
+    Some(match name {
+        "sdvt" => include_str!("../presets/methods/sdvt.toml"),
+        "sdvt-lw" => include_str!("../presets/methods/sdvt-lw.toml"),
+        "sd" => include_str!("../presets/methods/sd.toml"),
+        "sd-lw" => include_str!("../presets/methods/sd-lw.toml"),
+        "ldm" => include_str!("../presets/methods/ldm.toml"),
+        "varibad" => include_str!("../presets/methods/varibad.toml"),
+        "rl2" => include_str!("../presets/methods/rl2.toml"),
+        _ => return None,
+    })
+}
+
+fn profile_file(name: &str) -> Option<&'static str> {
+    Some(match name {
+        "paper" => include_str!("../presets/profiles/paper.toml"),
+        "cpu" => include_str!("../presets/profiles/cpu.toml"),
+        _ => return None,
+    })
+}
+
+/// A benchmark as the configuration sees it: its name and the facts its defaults depend on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BenchmarkSpec {
+    /// `native`, `metaworld:ML10`, `metaworld:ML45` or `metaworld:ML1/<task>`.
+    pub name: String,
+    /// N_train, which K takes for SDVT and SD.
+    pub num_train_tasks: usize,
+}
+
+impl BenchmarkSpec {
+    fn file(&self) -> Result<(&'static str, &'static str), ConfigError> {
+        let name = self.name.as_str();
+        Ok(match name {
+            "native" => ("benchmarks/native.toml", include_str!("../presets/benchmarks/native.toml")),
+            "metaworld:ML10" => (
+                "benchmarks/metaworld-ml10.toml",
+                include_str!("../presets/benchmarks/metaworld-ml10.toml"),
+            ),
+            "metaworld:ML45" => (
+                "benchmarks/metaworld-ml45.toml",
+                include_str!("../presets/benchmarks/metaworld-ml45.toml"),
+            ),
+            _ if name.strip_prefix("metaworld:ML1/").is_some_and(|t| !t.is_empty()) => (
+                "benchmarks/metaworld-ml1.toml",
+                include_str!("../presets/benchmarks/metaworld-ml1.toml"),
+            ),
+            _ => return Err(ConfigError::UnknownBenchmark(self.name.clone())),
+        })
+    }
+
+    /// The size profile used when the user names none (native -> cpu, Meta-World -> paper).
+    pub fn default_profile(&self) -> Result<String, ConfigError> {
+        let (file, text) = self.file()?;
+        let table = parse_table(file, text)?;
+        table
+            .get("benchmark")
+            .and_then(|b| b.get("default_profile"))
+            .and_then(Value::as_str)
+            .map(str::to_owned)
+            .ok_or_else(|| ConfigError::PresetFile {
+                file: file.into(),
+                reason: "missing [benchmark].default_profile".into(),
+            })
+    }
+}
+
+/// Every hyperparameter, under the reference's argument name. See `presets/common.toml` for
+/// the meaning and the paper's symbol of each key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub seed: u64,
+    pub max_episode_steps: usize,
+    pub max_rollouts_per_task: usize,
+    pub policy_gamma: f64,
+    pub num_processes: usize,
+    pub num_frames: u64,
+    pub eval_interval: usize,
+    pub save_interval: usize,
+    pub log_interval: usize,
+
+    pub vae_mixture: bool,
+    pub vae_extrapolate: bool,
+    pub disable_decoder: bool,
+    pub rlloss_through_encoder: bool,
+    pub pass_prob_to_policy: bool,
+
+    pub lr_vae: f64,
+    pub vae_subsample_elbos: usize,
+    pub vae_subsample_decodes: usize,
+    pub size_vae_buffer: usize,
+    pub vae_batch_num_trajs: usize,
+    pub cat_loss_coeff: f64,
+    pub gauss_loss_coeff: f64,
+    pub rew_loss_coeff: f64,
+    pub state_loss_coeff: f64,
+    pub occ_loss_coeff: f64,
+    pub ext_loss_coeff: f64,
+    pub kl_weight: f64,
+    pub gumbel_temperature: f64,
+    pub num_vae_updates: usize,
+    pub vae_mixture_num: usize,
+    pub latent_dim: usize,
+    pub dropout_rate: f64,
+    pub tbptt_stepsize: usize,
+    pub precollect_len: u64,
+
+    pub encoder_gru_hidden_size: usize,
+    pub action_embedding_size: usize,
+    pub state_embedding_size: usize,
+    pub reward_embedding_size: usize,
+    pub encoder_mixture_layers: Vec<usize>,
+    pub dispersion_layers: Vec<usize>,
+    pub reward_decoder_layers: Vec<usize>,
+    pub state_decoder_layers: Vec<usize>,
+    pub policy_state_embedding_dim: usize,
+    pub policy_latent_embedding_dim: usize,
+    pub policy_prob_embedding_dim: usize,
+    pub policy_layers: Vec<usize>,
+
+    pub lr_policy: f64,
+    pub policy_eps: f64,
+    pub ppo_num_epochs: usize,
+    pub ppo_num_minibatch: usize,
+    pub ppo_clip_param: f64,
+    pub policy_tau: f64,
+    pub policy_init_std: f64,
+    pub policy_min_std: f64,
+    pub policy_max_std: f64,
+    pub policy_entropy_coef: f64,
+    pub policy_value_loss_coef: f64,
+    pub policy_max_grad_norm: f64,
+    pub norm_rew_for_policy: bool,
+
+    pub virtual_ratio: f64,
+    pub virtual_ratio_increment: f64,
+    pub virtual_dist: String,
+    pub scale_virtual_ratio_to_run: bool,
+}
+
+/// Where a resolved configuration came from, recorded in checkpoints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ConfigSource {
+    pub preset: String,
+    pub profile: String,
+    pub benchmark: String,
+    pub overrides: Vec<String>,
+}
+
+impl Config {
+    /// Resolve `preset < profile < benchmark < overrides`. `profile = None` takes the
+    /// benchmark's default profile. Overrides are `key=value` strings.
+    pub fn resolve(
+        preset: &str,
+        profile: Option<&str>,
+        benchmark: &BenchmarkSpec,
+        overrides: &[String],
+    ) -> Result<(Config, ConfigSource), ConfigError> {
+        let method_text = method_file(preset).ok_or_else(|| ConfigError::UnknownPreset(preset.into()))?;
+        let profile = match profile {
+            Some(p) => p.to_owned(),
+            None => benchmark.default_profile()?,
+        };
+        let profile_text =
+            profile_file(&profile).ok_or_else(|| ConfigError::UnknownProfile(profile.clone()))?;
+        let (bench_file, bench_text) = benchmark.file()?;
+
+        let mut table = parse_table("common.toml", COMMON)?;
+        let method_name = format!("methods/{preset}.toml");
+        overlay(&mut table, &parse_table(&method_name, method_text)?, &method_name)?;
+        let profile_name = format!("profiles/{profile}.toml");
+        overlay(&mut table, &parse_table(&profile_name, profile_text)?, &profile_name)?;
+
+        let bench = parse_table(bench_file, bench_text)?;
+        let mut bench_layer = bench.get("values").and_then(Value::as_table).cloned().unwrap_or_default();
+        if let Some(per_preset) = bench.get("preset").and_then(|p| p.get(preset)).and_then(Value::as_table) {
+            bench_layer.extend(per_preset.clone());
+        }
+        for (_, value) in bench_layer.iter_mut() {
+            if value.as_str() == Some("num_train_tasks") {
+                *value = Value::Integer(benchmark.num_train_tasks as i64);
+            }
+        }
+        overlay(&mut table, &bench_layer, bench_file)?;
+
+        for item in overrides {
+            let (key, raw) =
+                item.split_once('=').ok_or_else(|| ConfigError::MalformedOverride(item.clone()))?;
+            let key = key.trim();
+            if key == "policy_num_steps" {
+                return Err(ConfigError::DerivedKey);
+            }
+            let existing = table.get(key).ok_or_else(|| ConfigError::UnknownKey {
+                key: key.into(),
+                source_name: "--set".into(),
+            })?;
+            let value = parse_override_value(raw.trim(), existing);
+            let mut layer = Table::new();
+            layer.insert(key.to_owned(), value);
+            overlay(&mut table, &layer, "--set")?;
+        }
+
+        let config: Config = Value::Table(table).try_into().map_err(|e: toml::de::Error| {
+            ConfigError::PresetFile { file: "resolved configuration".into(), reason: e.to_string() }
+        })?;
+        config.validate()?;
+        let source = ConfigSource {
+            preset: preset.into(),
+            profile,
+            benchmark: benchmark.name.clone(),
+            overrides: overrides.to_vec(),
+        };
+        Ok((config, source))
+    }
+
+    /// Steps per process per iteration: one meta-episode (H x n_roll).
+    pub fn policy_num_steps(&self) -> usize {
+        self.max_episode_steps * self.max_rollouts_per_task
+    }
+
+    /// Every key and its value, for logs and manifests.
+    pub fn to_table(&self) -> BTreeMap<String, serde_json::Value> {
+        match serde_json::to_value(self) {
+            Ok(serde_json::Value::Object(map)) => map.into_iter().collect(),
+            _ => BTreeMap::new(),
+        }
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        let invalid = |key: &str, reason: &str| Err(ConfigError::Invalid { key: key.into(), reason: reason.into() });
+        if self.vae_mixture_num == 0 {
+            return invalid("vae_mixture_num", "must be at least 1");
+        }
+        if !self.vae_mixture && self.vae_mixture_num != 1 {
+            return invalid("vae_mixture_num", "must be 1 without a GMVAE (vae_mixture = false)");
+        }
+        if self.vae_extrapolate && !self.vae_mixture {
+            return invalid("vae_extrapolate", "the dispersion MLP needs the GMVAE (vae_mixture = true)");
+        }
+        if self.latent_dim == 0 {
+            return invalid("latent_dim", "must be at least 1");
+        }
+        if !(0.0..1.0).contains(&self.dropout_rate) {
+            return invalid("dropout_rate", "must be in [0, 1)");
+        }
+        if self.gumbel_temperature <= 0.0 {
+            return invalid("gumbel_temperature", "must be positive");
+        }
+        if !(self.policy_min_std > 0.0 && self.policy_min_std < self.policy_max_std) {
+            return invalid("policy_min_std", "must be positive and below policy_max_std");
+        }
+        if self.policy_layers.is_empty() {
+            return invalid("policy_layers", "needs at least one hidden layer");
+        }
+        if self.max_episode_steps == 0 || self.max_rollouts_per_task == 0 {
+            return invalid("max_episode_steps", "H and n_roll must be positive");
+        }
+        if !["rms", "ldm", "none"].contains(&self.virtual_dist.as_str()) {
+            return invalid("virtual_dist", "must be one of rms, ldm, none");
+        }
+        if self.tbptt_stepsize == 0 {
+            return invalid("tbptt_stepsize", "must be positive");
+        }
+        Ok(())
+    }
+}
+
+fn parse_table(file: &str, text: &str) -> Result<Table, ConfigError> {
+    text.parse::<Table>().map_err(|e| ConfigError::PresetFile { file: file.into(), reason: e.to_string() })
+}
+
+/// A `--set` value is read as TOML, except for string keys, which take the text as it is.
+fn parse_override_value(raw: &str, existing: &Value) -> Value {
+    match format!("v = {raw}").parse::<Table>() {
+        Ok(mut t) if !existing.is_str() => t.remove("v").unwrap_or(Value::String(raw.into())),
+        // Unparsable (or a string key): keep the text; `overlay` rejects it for a non-string key.
+        _ => Value::String(raw.trim_matches('"').into()),
+    }
+}
+
+/// Write `layer` over `base`; every key must already exist and keep its type (integers are
+/// accepted where a float is expected).
+fn overlay(base: &mut Table, layer: &Table, source_name: &str) -> Result<(), ConfigError> {
+    for (key, value) in layer {
+        if key == "policy_num_steps" {
+            return Err(ConfigError::DerivedKey);
+        }
+        let existing = base
+            .get(key)
+            .ok_or_else(|| ConfigError::UnknownKey { key: key.clone(), source_name: source_name.into() })?;
+        let value = coerce(existing, value).ok_or_else(|| ConfigError::WrongType {
+            key: key.clone(),
+            source_name: source_name.into(),
+            expected: type_name(existing).into(),
+            value: value.to_string(),
+        })?;
+        base.insert(key.clone(), value);
+    }
+    Ok(())
+}
+
+fn coerce(existing: &Value, value: &Value) -> Option<Value> {
+    match (existing, value) {
+        (Value::Float(_), Value::Integer(i)) => Some(Value::Float(*i as f64)),
+        (Value::Integer(_), Value::Integer(i)) if *i >= 0 => Some(value.clone()),
+        (Value::Integer(_), Value::Float(f)) if f.fract() == 0.0 && *f >= 0.0 && *f < 9.0e15 => {
+            Some(Value::Integer(*f as i64))
+        }
+        (Value::Array(_), Value::Array(items)) if items.iter().all(|v| v.as_integer().is_some_and(|i| i > 0)) => {
+            Some(value.clone())
+        }
+        (Value::Float(_), Value::Float(_)) | (Value::Boolean(_), Value::Boolean(_)) | (Value::String(_), Value::String(_)) => {
+            Some(value.clone())
+        }
+        _ => None,
+    }
+}
+
+fn type_name(value: &Value) -> &'static str {
+    match value {
+        Value::Integer(_) => "a non-negative integer",
+        Value::Float(_) => "a number",
+        Value::Boolean(_) => "true or false",
+        Value::String(_) => "a string",
+        Value::Array(_) => "a list of positive integers such as [64, 64]",
+        _ => "a value",
+    }
+}

@@ -1,0 +1,149 @@
+//! Generative networks (spec section 3): the state (transition) decoder, the reward decoder
+//! with the optional latent context dispersion MLP, and the learned prior p(z | y).
+//!
+//! Inputs are embedded (Linear + ReLU) and dropout goes on those embeddings. The decoders are
+//! never in eval mode in the reference, so callers choose the dropout explicitly.
+
+use crate::config::Config;
+use crate::nets::{linear, Activation, Embedding, Mlp};
+use tch::nn::{self, Module};
+use tch::Tensor;
+
+/// How dropout is applied to the decoder input embeddings.
+#[derive(Debug, Clone, Copy)]
+pub enum Dropout<'a> {
+    /// No dropout (evaluation of the decoders only).
+    Off,
+    /// Inverted dropout with this rate, masks drawn from libtorch's generator (seeded by the
+    /// caller from a project stream); used for the large VAE batches.
+    Sampled(f64),
+    /// Given keep-masks (already scaled by 1 / (1 - p)), one per embedding in input order;
+    /// used where each row's noise must come from its own stream.
+    Masks(&'a [Tensor]),
+}
+
+impl Dropout<'_> {
+    fn apply(&self, x: Tensor, index: usize) -> Tensor {
+        match self {
+            Dropout::Off => x,
+            Dropout::Sampled(rate) if *rate > 0.0 => x.dropout(*rate, true),
+            Dropout::Sampled(_) => x,
+            Dropout::Masks(masks) => x * &masks[index],
+        }
+    }
+}
+
+/// p_theta_T(s_{t+1} | z, s_t, a_t): [z, emb(s_t), emb(a_t)] -> MLP -> s_{t+1} (absolute).
+#[derive(Debug)]
+pub struct StateDecoder {
+    state_embedding: Embedding,
+    action_embedding: Embedding,
+    trunk: Mlp,
+    output: nn::Linear,
+}
+
+impl StateDecoder {
+    pub fn new(path: nn::Path, config: &Config, state_dim: usize, action_dim: usize) -> Self {
+        let input = config.latent_dim + config.state_embedding_size + config.action_embedding_size;
+        let trunk = Mlp::new(&path / "fc", input, &config.state_decoder_layers, Activation::Relu);
+        let width = trunk.output_width(input);
+        Self {
+            state_embedding: Embedding::new(&path / "state_embedding", state_dim, config.state_embedding_size, Activation::Relu),
+            action_embedding: Embedding::new(&path / "action_embedding", action_dim, config.action_embedding_size, Activation::Relu),
+            trunk,
+            output: linear(&path / "output", width, state_dim),
+        }
+    }
+
+    /// Dropout masks (if given) in the order [state embedding, action embedding].
+    pub fn forward(&self, latent: &Tensor, state: &Tensor, action: &Tensor, dropout: Dropout) -> Tensor {
+        let s = dropout.apply(self.state_embedding.forward(state), 0);
+        let a = dropout.apply(self.action_embedding.forward(action), 1);
+        let latent = latent.expand_as_leading(&s);
+        self.output.forward(&self.trunk.forward(&Tensor::cat(&[latent, s, a], -1)))
+    }
+}
+
+/// p_theta_R(r_{t+1} | c, s_{t+1}, a_t, s_t) where the context c is the dispersed h_hat = D(z)
+/// (SDVT, SDVT-LW) or z itself. Holds the learned prior p(z | y) of the GMVAE.
+#[derive(Debug)]
+pub struct RewardDecoder {
+    state_embedding: Embedding,
+    action_embedding: Embedding,
+    dispersion: Option<(Mlp, nn::Linear)>,
+    prior: Option<(nn::Linear, nn::Linear)>,
+    trunk: Mlp,
+    output: nn::Linear,
+}
+
+impl RewardDecoder {
+    pub fn new(path: nn::Path, config: &Config, state_dim: usize, action_dim: usize) -> Self {
+        let (k, l, hd) = (config.vae_mixture_num, config.latent_dim, config.encoder_gru_hidden_size);
+        let dispersion = config.vae_extrapolate.then(|| {
+            let mlp = Mlp::new(&path / "dispersion", l, &config.dispersion_layers, Activation::Relu);
+            let width = mlp.output_width(l);
+            (mlp, linear(&path / "dispersion_output", width, hd))
+        });
+        let prior = config
+            .vae_mixture
+            .then(|| (linear(&path / "pzy_mu", k, l), linear(&path / "pzy_var", k, l)));
+        let context = if dispersion.is_some() { hd } else { l };
+        let input = context + 2 * config.state_embedding_size + config.action_embedding_size;
+        let trunk = Mlp::new(&path / "fc", input, &config.reward_decoder_layers, Activation::Relu);
+        let width = trunk.output_width(input);
+        Self {
+            state_embedding: Embedding::new(&path / "state_embedding", state_dim, config.state_embedding_size, Activation::Relu),
+            action_embedding: Embedding::new(&path / "action_embedding", action_dim, config.action_embedding_size, Activation::Relu),
+            dispersion,
+            prior,
+            trunk,
+            output: linear(&path / "output", width, 1),
+        }
+    }
+
+    pub fn has_dispersion(&self) -> bool {
+        self.dispersion.is_some()
+    }
+
+    /// The decoding context: h_hat = D(z) with the dispersion MLP, else z.
+    pub fn context(&self, latent: &Tensor) -> Tensor {
+        match &self.dispersion {
+            Some((mlp, out)) => out.forward(&mlp.forward(latent)),
+            None => latent.shallow_clone(),
+        }
+    }
+
+    /// Predicted raw reward [.., 1]. Dropout masks in the order
+    /// [emb(s_{t+1}), emb(a_t), emb(s_t)]; the context is broadcast over extra leading axes.
+    pub fn forward(&self, context: &Tensor, next_state: &Tensor, prev_state: &Tensor, action: &Tensor, dropout: Dropout) -> Tensor {
+        let sn = dropout.apply(self.state_embedding.forward(next_state), 0);
+        let a = dropout.apply(self.action_embedding.forward(action), 1);
+        let sp = dropout.apply(self.state_embedding.forward(prev_state), 2);
+        let context = context.expand_as_leading(&sn);
+        self.output.forward(&self.trunk.forward(&Tensor::cat(&[context, sn, a, sp], -1)))
+    }
+
+    /// The learned prior p(z | y) = N(mu_p(y), softplus(.)): (mu_p, var_p). GMVAE only.
+    pub fn prior(&self, y: &Tensor) -> Option<(Tensor, Tensor)> {
+        self.prior.as_ref().map(|(mu, var)| (mu.forward(y), var.forward(y).softplus()))
+    }
+}
+
+trait ExpandLeading {
+    /// Broadcast self [.., C] to the leading shape of `like`, keeping the last axis. Self's
+    /// leading shape must be broadcastable (e.g. [Ne, 1, B, L] against [Ne, Nd, B, .]).
+    fn expand_as_leading(&self, like: &Tensor) -> Tensor;
+}
+
+impl ExpandLeading for Tensor {
+    fn expand_as_leading(&self, like: &Tensor) -> Tensor {
+        let target = like.size();
+        let mine = self.size();
+        if mine[..mine.len() - 1] == target[..target.len() - 1] {
+            return self.shallow_clone();
+        }
+        let mut shape = target.clone();
+        *shape.last_mut().expect("feature axis") = *mine.last().expect("feature axis");
+        self.expand(shape.as_slice(), false)
+    }
+}

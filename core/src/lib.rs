@@ -1,0 +1,24 @@
+//! sdvt-core: the SDVT model written once and shared by the trainer and the server.
+//!
+//! * [`config`]: presets, size profiles, benchmark defaults and `--set` overrides;
+//! * [`encoder`], [`decoder`], [`policy`] and [`model`]: the networks;
+//! * [`losses`]: every ELBO term and the combined VAE loss;
+//! * [`protocol`]: the step protocol (batched single-step API) used for acting;
+//! * [`noise`]: the seeded random streams and the session-seed function;
+//! * [`checkpoint`]: the self-describing, verified checkpoint format.
+
+pub mod checkpoint;
+pub mod config;
+pub mod decoder;
+pub mod encoder;
+pub mod losses;
+pub mod model;
+pub mod nets;
+pub mod noise;
+pub mod normaliser;
+pub mod policy;
+pub mod protocol;
+pub mod test_hooks;
+
+pub use config::{BenchmarkSpec, Config, ConfigError, ConfigSource};
+pub use model::{Dims, ParamGroup, SdvtModel};

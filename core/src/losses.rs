@@ -1,0 +1,213 @@
+//! The VAE objective (spec section 4): every ELBO term as its own function, and `vae_loss`,
+//! which subsamples ELBO and decode indices and combines the terms with the preset's
+//! coefficients. All reductions are means, as in the reference, except VariBAD's KL, which is
+//! averaged over ELBOs and summed over trajectories (4.8).
+
+use crate::config::Config;
+use crate::decoder::Dropout;
+use crate::model::SdvtModel;
+use tch::{Device, Kind, Tensor};
+
+const LOG_2PI: f64 = 1.837_877_066_409_345_3;
+
+/// log N(x; mu, var) summed over the last axis.
+pub fn log_normal(x: &Tensor, mu: &Tensor, var: &Tensor) -> Tensor {
+    ((x - mu).square() / var + var.log() + LOG_2PI).sum_dim_intlist(-1, false, None) * -0.5
+}
+
+/// Single-sample Monte Carlo KL(q(z|h,y) || p(z|y)) at the encoder's z sample:
+/// mean over rows of [log N(z; mu, var + 1e-8) - log N(z; mu_p, var_p + 1e-8)].
+pub fn gaussian_kl_to_prior(z: &Tensor, mu: &Tensor, var: &Tensor, prior_mu: &Tensor, prior_var: &Tensor) -> Tensor {
+    (log_normal(z, mu, &(var + 1e-8)) - log_normal(z, prior_mu, &(prior_var + 1e-8))).mean(Kind::Float)
+}
+
+/// Analytic KL(q(y|h) || Uniform(K)) = sum_k omega_k log omega_k + log K, mean over rows.
+pub fn categorical_kl_to_uniform(logits: &Tensor) -> Tensor {
+    let k = *logits.size().last().expect("logits have a K axis") as f64;
+    let log_omega = logits.log_softmax(-1, Kind::Float);
+    ((log_omega.exp() * &log_omega).sum_dim_intlist(-1, false, None) + k.ln()).mean(Kind::Float)
+}
+
+/// Occupancy weights w_k = log K * exp(k - K), k = 1..K (paper Eq. 7, 'exp' type).
+pub fn occupancy_weights(k: usize, device: Device) -> Tensor {
+    let log_k = (k as f64).ln();
+    let weights: Vec<f32> = (1..=k).map(|i| (log_k * (i as f64 - k as f64).exp()) as f32).collect();
+    Tensor::from_slice(&weights).to(device)
+}
+
+/// Occupancy regularisation on the soft Gumbel samples y: mean over rows of sum_k w_k y_k.
+pub fn occupancy_loss(y: &Tensor) -> Tensor {
+    let k = *y.size().last().expect("y has a K axis") as usize;
+    (y * occupancy_weights(k, y.device())).sum_dim_intlist(-1, false, None).mean(Kind::Float)
+}
+
+/// Latent context dispersion: mean of (h_hat - stopgrad(h))^2 over rows and dims.
+pub fn dispersion_loss(dispersed: &Tensor, hidden: &Tensor) -> Tensor {
+    (dispersed - hidden.detach()).square().mean(Kind::Float)
+}
+
+/// Reward reconstruction: mean squared error.
+pub fn reward_reconstruction_loss(predicted: &Tensor, target: &Tensor) -> Tensor {
+    (predicted - target).square().mean(Kind::Float)
+}
+
+/// State reconstruction: MSE averaged over the state dims, then over rows.
+pub fn state_reconstruction_loss(predicted: &Tensor, target: &Tensor) -> Tensor {
+    (predicted - target).square().mean_dim(-1, false, Kind::Float).mean(Kind::Float)
+}
+
+/// KL(q_t || q_{t-1}) between consecutive diagonal Gaussian posteriors along axis 0, with
+/// q_{-1} = N(0, I). Inputs [T+1, B, L] -> [T+1, B].
+pub fn kl_to_previous_posterior(mu: &Tensor, logvar: &Tensor) -> Tensor {
+    let zeros = mu.narrow(0, 0, 1).zeros_like();
+    let last = mu.size()[0] - 1;
+    let prev_mu = Tensor::cat(&[&zeros, &mu.narrow(0, 0, last)], 0);
+    let prev_logvar = Tensor::cat(&[&zeros, &logvar.narrow(0, 0, last)], 0);
+    let l = *mu.size().last().expect("latent axis") as f64;
+    let ratio = (logvar - &prev_logvar).exp();
+    let mahalanobis = (&prev_mu - mu).square() / prev_logvar.exp();
+    ((&prev_logvar - logvar).sum_dim_intlist(-1, false, None) - l
+        + ratio.sum_dim_intlist(-1, false, None)
+        + mahalanobis.sum_dim_intlist(-1, false, None))
+        * 0.5
+}
+
+/// A batch of real meta-episodes from the VAE buffer, time-major: [T, B, .].
+#[derive(Debug)]
+pub struct VaeBatch {
+    pub prev_states: Tensor,
+    pub actions: Tensor,
+    pub next_states: Tensor,
+    /// Raw rewards r_{t+1}, [T, B, 1].
+    pub rewards: Tensor,
+}
+
+/// The randomness of one VAE update, drawn up front as tensors.
+#[derive(Debug)]
+pub struct VaeNoise {
+    /// Gumbel noise of the encoder's y samples, [T+1, B, K].
+    pub gumbel: Tensor,
+    /// N(0, 1) of the encoder's z samples (used by the KL term), [T+1, B, L].
+    pub latent: Tensor,
+    /// N(0, 1) of the independent reconstruction sample z_hat, [T+1, B, L].
+    pub reconstruction: Tensor,
+    /// ELBO indices j in {0..T} (prior included), [N_e, B].
+    pub elbo_index: Tensor,
+    /// Decode time indices t in {0..T-1}, [N_e, N_d, B].
+    pub decode_index: Tensor,
+}
+
+impl VaeNoise {
+    /// Draw from libtorch's generator; callers seed it from a project stream first
+    /// (`tch::manual_seed(stream.next_u64())`) so updates are reproducible.
+    pub fn draw(config: &Config, steps: i64, batch: i64, device: Device) -> Self {
+        let (k, l) = (config.vae_mixture_num as i64, config.latent_dim as i64);
+        let (ne, nd) = (config.vae_subsample_elbos as i64, config.vae_subsample_decodes as i64);
+        let float = (Kind::Float, device);
+        let u = Tensor::rand([steps + 1, batch, k], float);
+        Self {
+            gumbel: -(-(u + 1e-20).log() + 1e-20).log(),
+            latent: Tensor::randn([steps + 1, batch, l], float),
+            reconstruction: Tensor::randn([steps + 1, batch, l], float),
+            elbo_index: Tensor::randint(steps + 1, [ne, batch], (Kind::Int64, device)),
+            decode_index: Tensor::randint(steps, [ne, nd, batch], (Kind::Int64, device)),
+        }
+    }
+}
+
+/// Every term of one VAE loss evaluation (unweighted; None where the preset has no such term)
+/// and the weighted total.
+#[derive(Debug)]
+pub struct VaeLossTerms {
+    pub reward: Tensor,
+    pub state: Tensor,
+    pub gaussian_kl: Option<Tensor>,
+    pub categorical_kl: Option<Tensor>,
+    pub occupancy: Option<Tensor>,
+    pub dispersion: Option<Tensor>,
+    pub kl_previous: Option<Tensor>,
+    pub total: Tensor,
+}
+
+impl VaeLossTerms {
+    /// (name, value) of every term present, for logs.
+    pub fn scalars(&self) -> Vec<(&'static str, f64)> {
+        let mut out = vec![("vae/reward", self.reward.double_value(&[])), ("vae/state", self.state.double_value(&[]))];
+        for (name, term) in [
+            ("vae/gaussian_kl", &self.gaussian_kl),
+            ("vae/categorical_kl", &self.categorical_kl),
+            ("vae/occupancy", &self.occupancy),
+            ("vae/dispersion", &self.dispersion),
+            ("vae/kl_previous", &self.kl_previous),
+        ] {
+            if let Some(t) = term {
+                out.push((name, t.double_value(&[])));
+            }
+        }
+        out.push(("vae/total", self.total.double_value(&[])));
+        out
+    }
+}
+
+/// Rows of `x` [T', B, D] at time indices `index` [.., B] -> [.., B, D].
+fn gather_time(x: &Tensor, index: &Tensor) -> Tensor {
+    let d = *x.size().last().expect("feature axis");
+    let shape = index.size();
+    let flat = index.reshape([-1, *shape.last().expect("batch axis")]);
+    let gathered = x.gather(0, &flat.unsqueeze(-1).expand([flat.size()[0], flat.size()[1], d], false), false);
+    let mut out_shape = shape.clone();
+    out_shape.push(d);
+    gathered.reshape(out_shape.as_slice())
+}
+
+/// The VAE loss of one batch (spec 4.2 to 4.5 and 4.8). Needs the decoders (not RL2).
+pub fn vae_loss(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, dropout: Dropout) -> VaeLossTerms {
+    let config = &model.config;
+    let reward_decoder = model.reward_decoder.as_ref().expect("vae_loss needs the decoders (not RL2)");
+    let state_decoder = model.state_decoder.as_ref().expect("vae_loss needs the decoders (not RL2)");
+    let tbptt = Some(config.tbptt_stepsize);
+    let post = model.encoder.encode_sequence(&batch.actions, &batch.next_states, &batch.rewards, &noise.gumbel, &noise.latent, tbptt);
+    let mixture = model.encoder.is_mixture();
+
+    // The GMVAE decodes an independent sample z_hat; VariBAD/LDM decode the encoder's z.
+    let decoded_latent = if mixture { &post.mu + (&post.logvar * 0.5).exp() * &noise.reconstruction } else { post.z.shallow_clone() };
+    let at_elbo = |x: &Tensor| gather_time(x, &noise.elbo_index);
+    let z_hat = at_elbo(&decoded_latent);
+    let at_decode = |x: &Tensor| gather_time(x, &noise.decode_index);
+    let (prev, action, next, reward) =
+        (at_decode(&batch.prev_states), at_decode(&batch.actions), at_decode(&batch.next_states), at_decode(&batch.rewards));
+
+    let context = reward_decoder.context(&z_hat);
+    let predicted_reward = reward_decoder.forward(&context.unsqueeze(1), &next, &prev, &action, dropout);
+    let reward_loss = reward_reconstruction_loss(&predicted_reward, &reward);
+    let predicted_state = state_decoder.forward(&z_hat.unsqueeze(1), &prev, &action, dropout);
+    let state_loss = state_reconstruction_loss(&predicted_state, &next);
+    let mut total = &reward_loss * config.rew_loss_coeff + &state_loss * config.state_loss_coeff;
+
+    let (mut gaussian_kl, mut categorical_kl, mut occupancy, mut dispersion, mut kl_previous) = (None, None, None, None, None);
+    if mixture {
+        let y = at_elbo(&post.y);
+        let (prior_mu, prior_var) = reward_decoder.prior(&y).expect("the GMVAE has a learned prior");
+        let g = gaussian_kl_to_prior(&at_elbo(&post.z), &at_elbo(&post.mu), &at_elbo(&post.var), &prior_mu, &prior_var);
+        let c = categorical_kl_to_uniform(&at_elbo(&post.logits));
+        total = total + &g * config.gauss_loss_coeff + &c * config.cat_loss_coeff;
+        if config.occ_loss_coeff != 0.0 {
+            let o = occupancy_loss(&y);
+            total = total + &o * config.occ_loss_coeff;
+            occupancy = Some(o);
+        }
+        if reward_decoder.has_dispersion() {
+            let d = dispersion_loss(&context, &at_elbo(&post.hidden));
+            total = total + &d * config.ext_loss_coeff;
+            dispersion = Some(d);
+        }
+        gaussian_kl = Some(g);
+        categorical_kl = Some(c);
+    } else {
+        let kl = kl_to_previous_posterior(&post.mu, &post.logvar).unsqueeze(-1);
+        let k = at_elbo(&kl).squeeze_dim(-1).mean_dim(0, false, Kind::Float).sum(Kind::Float);
+        total = total + &k * config.kl_weight;
+        kl_previous = Some(k);
+    }
+    VaeLossTerms { reward: reward_loss, state: state_loss, gaussian_kl, categorical_kl, occupancy, dispersion, kl_previous, total }
+}

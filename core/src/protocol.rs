@@ -1,0 +1,386 @@
+//! The step protocol (ARCHITECTURE.md), one definition used by the trainer and the server.
+//!
+//! One call per environment step, no wasted action:
+//! 1. First: `obs = s_0, episode_start`: nothing is encoded; act on the prior belief at [s_0, 0].
+//! 2. Ordinary: `obs = s_t, reward = r_t`: encode (a_{t-1}, [s_t, 0], r_t), act on [s_t, 0].
+//! 3. Rollout end: `obs = s'_0, reward = r_H, terminal_obs = s_H, episode_start`: encode
+//!    (a_{H-1}, [s_H, 1], r_H), keep the hidden state, act on [s'_0, 0].
+//! 4. Final: `reward = r_H, terminal_obs = s_H, final`: encode the last transition, return the
+//!    final belief and no action.
+//!
+//! Every step consumes the same amount of noise from the agent's own stream (K Gumbel, L and A
+//! normals), so a row's result never depends on the rest of its batch.
+
+use crate::model::SdvtModel;
+use crate::noise::{NoiseStream, StepNoise};
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Tensor};
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ProtocolError {
+    #[error("`{field}` is required on {kind} steps")]
+    MissingField { field: &'static str, kind: &'static str },
+    #[error("`{field}` must not be set on {kind} steps")]
+    UnexpectedField { field: &'static str, kind: &'static str },
+    #[error("`{field}` has {got} values, the model expects {expected}")]
+    WrongLength { field: &'static str, expected: usize, got: usize },
+    #[error("`{field}` contains NaN or infinity")]
+    NonFinite { field: &'static str },
+    #[error("the meta-episode already ended with a final step")]
+    Finished,
+}
+
+impl ProtocolError {
+    /// The request field the error is about (REST error bodies name it).
+    pub fn field(&self) -> Option<&'static str> {
+        match self {
+            ProtocolError::MissingField { field, .. }
+            | ProtocolError::UnexpectedField { field, .. }
+            | ProtocolError::WrongLength { field, .. }
+            | ProtocolError::NonFinite { field } => Some(field),
+            ProtocolError::Finished => None,
+        }
+    }
+}
+
+/// One stored or posted step (MCAP files, `POST /v1/compositions`): what the client sent and
+/// the raw action it took.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StepRecord {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obs: Option<Vec<f32>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reward: Option<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub terminal_obs: Option<Vec<f32>>,
+    #[serde(default)]
+    pub episode_start: bool,
+    #[serde(default, rename = "final")]
+    pub final_step: bool,
+    /// The unclipped action taken after this step (absent on the final step).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action: Option<Vec<f32>>,
+}
+
+/// A validated step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StepRequest<'a> {
+    First { obs: &'a [f32] },
+    Ordinary { obs: &'a [f32], reward: f32 },
+    RolloutEnd { obs: &'a [f32], reward: f32, terminal_obs: &'a [f32] },
+    Final { reward: f32, terminal_obs: &'a [f32] },
+}
+
+impl<'a> StepRequest<'a> {
+    /// Classify and validate the fields of a step for an agent that has (or has not yet) started.
+    pub fn from_fields(
+        obs: Option<&'a [f32]>,
+        reward: Option<f32>,
+        terminal_obs: Option<&'a [f32]>,
+        episode_start: bool,
+        final_step: bool,
+        started: bool,
+        obs_dim: usize,
+    ) -> Result<Self, ProtocolError> {
+        let kind = match (started, final_step, episode_start) {
+            (false, _, _) => "first",
+            (true, true, _) => "final",
+            (true, false, true) => "rollout-end",
+            (true, false, false) => "ordinary",
+        };
+        let require = |present: bool, field| if present { Ok(()) } else { Err(ProtocolError::MissingField { field, kind }) };
+        let forbid = |present: bool, field| if present { Err(ProtocolError::UnexpectedField { field, kind }) } else { Ok(()) };
+        match kind {
+            "first" => {
+                require(episode_start, "episode_start")?;
+                forbid(final_step, "final")?;
+                forbid(reward.is_some(), "reward")?;
+                forbid(terminal_obs.is_some(), "terminal_obs")?;
+            }
+            "final" => {
+                forbid(episode_start, "episode_start")?;
+                forbid(obs.is_some(), "obs")?;
+                require(reward.is_some(), "reward")?;
+                require(terminal_obs.is_some(), "terminal_obs")?;
+            }
+            "rollout-end" => {
+                require(reward.is_some(), "reward")?;
+                require(terminal_obs.is_some(), "terminal_obs")?;
+            }
+            _ => {
+                require(reward.is_some(), "reward")?;
+                forbid(terminal_obs.is_some(), "terminal_obs")?;
+            }
+        }
+        if kind != "final" {
+            require(obs.is_some(), "obs")?;
+        }
+        for (field, values) in [("obs", obs), ("terminal_obs", terminal_obs)] {
+            if let Some(values) = values {
+                check_vector(field, values, obs_dim)?;
+            }
+        }
+        if reward.is_some_and(|r| !r.is_finite()) {
+            return Err(ProtocolError::NonFinite { field: "reward" });
+        }
+        let (reward, obs_or_empty, terminal) = (reward.unwrap_or(0.0), obs.unwrap_or(&[]), terminal_obs.unwrap_or(&[]));
+        Ok(match kind {
+            "first" => StepRequest::First { obs: obs_or_empty },
+            "final" => StepRequest::Final { reward, terminal_obs: terminal },
+            "rollout-end" => StepRequest::RolloutEnd { obs: obs_or_empty, reward, terminal_obs: terminal },
+            _ => StepRequest::Ordinary { obs: obs_or_empty, reward },
+        })
+    }
+
+    pub fn from_record(record: &'a StepRecord, started: bool, obs_dim: usize) -> Result<Self, ProtocolError> {
+        Self::from_fields(
+            record.obs.as_deref(),
+            record.reward,
+            record.terminal_obs.as_deref(),
+            record.episode_start,
+            record.final_step,
+            started,
+            obs_dim,
+        )
+    }
+
+    /// The transition this step encodes: (observation, rollout-end flag, reward), if any.
+    fn encoded(&self) -> Option<(&'a [f32], f32, f32)> {
+        match *self {
+            StepRequest::First { .. } => None,
+            StepRequest::Ordinary { obs, reward } => Some((obs, 0.0, reward)),
+            StepRequest::RolloutEnd { reward, terminal_obs, .. } | StepRequest::Final { reward, terminal_obs } => {
+                Some((terminal_obs, 1.0, reward))
+            }
+        }
+    }
+
+    /// The observation the policy acts on, if it acts.
+    fn acted_on(&self) -> Option<&'a [f32]> {
+        match *self {
+            StepRequest::First { obs } | StepRequest::Ordinary { obs, .. } | StepRequest::RolloutEnd { obs, .. } => Some(obs),
+            StepRequest::Final { .. } => None,
+        }
+    }
+}
+
+/// Check a vector's length and that it is finite.
+pub fn check_vector(field: &'static str, values: &[f32], expected: usize) -> Result<(), ProtocolError> {
+    if values.len() != expected {
+        return Err(ProtocolError::WrongLength { field, expected, got: values.len() });
+    }
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(ProtocolError::NonFinite { field });
+    }
+    Ok(())
+}
+
+/// The belief handed to the policy and to clients: omega (K), mu (L), logvar (L).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Belief {
+    pub omega: Vec<f32>,
+    pub mu: Vec<f32>,
+    pub logvar: Vec<f32>,
+}
+
+/// Everything one agent (a session, or an environment slot of the trainer) carries between steps.
+#[derive(Debug, Clone)]
+pub struct AgentState {
+    pub hidden: Vec<f32>,
+    /// The last raw (unclipped) action, encoded with the next transition.
+    pub last_action: Vec<f32>,
+    /// The cached belief of the last step (recomputing it would draw new noise).
+    pub belief: Option<Belief>,
+    /// Transitions encoded so far.
+    pub steps: u64,
+    /// Rollout ends seen so far (rollout-end and final steps).
+    pub rollouts: u64,
+    pub started: bool,
+    pub finished: bool,
+    /// Act with the policy mean instead of sampling (the belief still uses the stream).
+    pub deterministic: bool,
+    pub noise: NoiseStream,
+}
+
+impl AgentState {
+    pub fn new(model: &SdvtModel, seed: u64, deterministic: bool) -> Self {
+        Self {
+            hidden: vec![0.0; model.encoder.hidden_size],
+            last_action: vec![0.0; model.dims.action_dim],
+            belief: None,
+            steps: 0,
+            rollouts: 0,
+            started: false,
+            finished: false,
+            deterministic,
+            noise: NoiseStream::new(seed),
+        }
+    }
+
+    /// Validate a step for this agent without changing it.
+    pub fn check(&self, request: &StepRequest) -> Result<(), ProtocolError> {
+        if self.finished {
+            return Err(ProtocolError::Finished);
+        }
+        let first = matches!(request, StepRequest::First { .. });
+        match (self.started, first) {
+            (false, false) => Err(ProtocolError::MissingField { field: "episode_start", kind: "first" }),
+            (true, true) => Err(ProtocolError::MissingField { field: "terminal_obs", kind: "rollout-end" }),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// What one step returns to its caller.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOutcome {
+    /// The raw action a_t (None on the final step).
+    pub action: Option<Vec<f32>>,
+    /// The action clipped to [-1, 1], to send to the environment.
+    pub action_clipped: Option<Vec<f32>>,
+    pub belief: Belief,
+    /// V(s_t, b_t), when asked for.
+    pub value: Option<f32>,
+    /// The noise this step consumed (replays and tests).
+    pub noise: StepNoise,
+}
+
+fn rows(t: &Tensor) -> Vec<Vec<f32>> {
+    let t = t.to_kind(Kind::Float).to_device(tch::Device::Cpu).contiguous();
+    let width = t.size()[1] as usize;
+    let flat = Vec::<f32>::try_from(t.flatten(0, -1)).unwrap_or_default();
+    flat.chunks(width.max(1)).map(<[f32]>::to_vec).collect()
+}
+
+/// Stack `n` rows of `width` floats into a [n, width] tensor.
+fn stack<'a>(n: usize, width: usize, device: tch::Device, row: impl Fn(usize) -> &'a [f32]) -> Tensor {
+    let flat: Vec<f32> = (0..n).flat_map(|i| row(i).iter().copied()).collect();
+    Tensor::from_slice(&flat).reshape([n as i64, width as i64]).to(device)
+}
+
+/// Run one protocol step for a batch of agents in one forward pass. All requests are checked
+/// first; on an error nothing changes. `with_value` also computes V(s_t, b_t) (training).
+pub fn step(
+    model: &SdvtModel,
+    agents: &mut [&mut AgentState],
+    requests: &[StepRequest],
+    with_value: bool,
+) -> Result<Vec<StepOutcome>, (usize, ProtocolError)> {
+    assert_eq!(agents.len(), requests.len(), "one request per agent");
+    for (i, (agent, request)) in agents.iter().zip(requests).enumerate() {
+        agent.check(request).map_err(|e| (i, e))?;
+    }
+    if agents.is_empty() {
+        return Ok(Vec::new());
+    }
+    let device = model.device();
+    let (obs_dim, action_dim) = (model.dims.obs_dim, model.dims.action_dim);
+    let (k, l, hd) = (model.encoder.num_subtasks, model.encoder.latent_dim, model.encoder.hidden_size);
+    let zero_obs = vec![0.0f32; obs_dim + 1];
+
+    let noise: Vec<StepNoise> = agents.iter_mut().map(|a| a.noise.step_noise(k, l, action_dim)).collect();
+    let with_flag = |obs: &[f32], flag: f32| {
+        let mut s = obs.to_vec();
+        s.push(flag);
+        s
+    };
+    let encoded_states: Vec<Vec<f32>> = requests
+        .iter()
+        .map(|r| r.encoded().map_or_else(|| zero_obs.clone(), |(obs, flag, _)| with_flag(obs, flag)))
+        .collect();
+    let acted_states: Vec<Vec<f32>> = requests
+        .iter()
+        .map(|r| r.acted_on().map_or_else(|| zero_obs.clone(), |obs| with_flag(obs, 0.0)))
+        .collect();
+    let rewards: Vec<f32> = requests.iter().map(|r| r.encoded().map_or(0.0, |e| e.2)).collect();
+    let encodes: Vec<bool> = requests.iter().map(|r| r.encoded().is_some()).collect();
+    let deterministic: Vec<bool> = agents.iter().map(|a| a.deterministic).collect();
+
+    let n = agents.len();
+    let (outputs, value) = tch::no_grad(|| {
+        let hidden = stack(n, hd, device, |i| agents[i].hidden.as_slice());
+        let last_action = stack(n, action_dim, device, |i| agents[i].last_action.as_slice());
+        let next_state = stack(n, obs_dim + 1, device, |i| encoded_states[i].as_slice());
+        let reward = Tensor::from_slice(&rewards).reshape([-1, 1]).to(device);
+        let encode_mask = Tensor::from_slice(&encodes).reshape([-1, 1]).to(device);
+        let gumbel = stack(n, k, device, |i| noise[i].gumbel.as_slice());
+        let latent_noise = stack(n, l, device, |i| noise[i].latent.as_slice());
+        let action_noise = stack(n, action_dim, device, |i| noise[i].action.as_slice());
+        let act_state = stack(n, obs_dim + 1, device, |i| acted_states[i].as_slice());
+        let deterministic_mask = Tensor::from_slice(&deterministic).reshape([-1, 1]).to(device);
+
+        let encoded = model.encoder.gru_step(&hidden, &last_action, &next_state, &reward);
+        let hidden = encoded.where_self(&encode_mask, &hidden);
+        let posterior = model.encoder.heads(&hidden, &gumbel, &latent_noise);
+        let latent = Tensor::cat(&[&posterior.mu, &posterior.logvar], -1);
+        let input = crate::policy::PolicyInput { state: &act_state, latent: &latent, omega: &posterior.omega };
+        let (mean, value) = if with_value {
+            let (mean, value) = model.policy.forward(&input);
+            (mean, Some(value))
+        } else {
+            (model.policy.action_mean(&input), None)
+        };
+        let sampled = &mean + model.policy.std() * &action_noise;
+        let action = mean.where_self(&deterministic_mask, &sampled);
+        let outputs = [hidden, posterior.omega, posterior.mu, posterior.logvar, action.shallow_clone(), action.clamp(-1.0, 1.0)]
+            .map(|t| rows(&t));
+        (outputs, value.map(|v| rows(&v)))
+    });
+    let [hidden, omega, mu, logvar, action, clipped] = outputs;
+
+    let mut results = Vec::with_capacity(agents.len());
+    for (i, (agent, request)) in agents.iter_mut().zip(requests).enumerate() {
+        let belief = Belief { omega: omega[i].clone(), mu: mu[i].clone(), logvar: logvar[i].clone() };
+        let acts = request.acted_on().is_some();
+        agent.hidden.clone_from(&hidden[i]);
+        agent.belief = Some(belief.clone());
+        agent.started = true;
+        if request.encoded().is_some() {
+            agent.steps += 1;
+        }
+        if matches!(request, StepRequest::RolloutEnd { .. } | StepRequest::Final { .. }) {
+            agent.rollouts += 1;
+        }
+        if acts {
+            agent.last_action.clone_from(&action[i]);
+        } else {
+            agent.finished = true;
+        }
+        results.push(StepOutcome {
+            action: acts.then(|| action[i].clone()),
+            action_clipped: acts.then(|| clipped[i].clone()),
+            belief,
+            value: value.as_ref().map(|v| v[i][0]),
+            noise: noise[i].clone(),
+        });
+    }
+    Ok(results)
+}
+
+/// Recompute the beliefs of a recorded trajectory (one meta-episode), with the recorded raw
+/// actions in place of the policy's own. Returns one belief per record.
+pub fn replay(
+    model: &SdvtModel,
+    records: &[StepRecord],
+    seed: u64,
+) -> Result<Vec<Belief>, (usize, ProtocolError)> {
+    let mut agent = AgentState::new(model, seed, true);
+    let mut beliefs = Vec::with_capacity(records.len());
+    for (i, record) in records.iter().enumerate() {
+        let request = StepRequest::from_record(record, agent.started, model.dims.obs_dim).map_err(|e| (i, e))?;
+        let acts = request.acted_on().is_some();
+        match (&record.action, acts) {
+            (Some(action), true) => check_vector("action", action, model.dims.action_dim).map_err(|e| (i, e))?,
+            (None, true) => return Err((i, ProtocolError::MissingField { field: "action", kind: "recorded" })),
+            (Some(_), false) => return Err((i, ProtocolError::UnexpectedField { field: "action", kind: "final" })),
+            (None, false) => {}
+        }
+        let outcome = step(model, &mut [&mut agent], &[request], false).map_err(|(_, e)| (i, e))?;
+        if let Some(action) = &record.action {
+            agent.last_action.clone_from(action);
+        }
+        beliefs.extend(outcome.into_iter().map(|o| o.belief));
+    }
+    Ok(beliefs)
+}
