@@ -32,6 +32,11 @@ pub struct Posterior {
     pub z: Tensor,
 }
 
+/// The soft Gumbel-softmax sample y = softmax((logits + g) / tau), g ~ Gumbel(0, 1).
+pub fn gumbel_softmax(logits: &Tensor, gumbel: &Tensor, temperature: f64) -> Tensor {
+    ((logits + gumbel) / temperature).softmax(-1, Kind::Float)
+}
+
 #[derive(Debug)]
 enum LatentHead {
     Mixture { qy: Mlp, logits: nn::Linear, qz: Mlp, mu: nn::Linear, var: nn::Linear, temperature: f64 },
@@ -155,7 +160,7 @@ impl Encoder {
             LatentHead::Mixture { qy, logits, temperature, .. } => {
                 let logits = logits.forward(&qy.forward(hidden));
                 let omega = logits.softmax(-1, Kind::Float);
-                let y = ((&logits + gumbel) / *temperature).softmax(-1, Kind::Float);
+                let y = gumbel_softmax(&logits, gumbel, *temperature);
                 let (mu, var, z) = self.gaussian_given_y(hidden, &y, latent_noise);
                 let logvar = (&var + 1e-20).log();
                 Posterior { hidden: hidden.shallow_clone(), logits, omega, y, mu, var, logvar, z }

@@ -1,0 +1,220 @@
+//! Every loss term against an independent computation on small fixed tensors.
+mod common;
+use common::{model, METAWORLD_DIMS};
+use sdvt_core::decoder::Dropout;
+use sdvt_core::encoder::gumbel_softmax;
+use sdvt_core::losses::*;
+use sdvt_core::noise::NoiseStream;
+use sdvt_core::policy::PolicyInput;
+use sdvt_core::ParamGroup;
+use tch::{Device, Kind, Tensor};
+
+fn t(rows: &[&[f32]]) -> Tensor {
+    let flat: Vec<f32> = rows.iter().flat_map(|r| r.iter().copied()).collect();
+    Tensor::from_slice(&flat).reshape([rows.len() as i64, rows[0].len() as i64])
+}
+
+fn scalar(x: &Tensor) -> f64 {
+    x.double_value(&[])
+}
+
+fn log_normal_by_hand(x: &[f64], mu: &[f64], var: &[f64]) -> f64 {
+    x.iter()
+        .zip(mu)
+        .zip(var)
+        .map(|((x, m), v)| -0.5 * ((2.0 * std::f64::consts::PI).ln() + v.ln() + (x - m).powi(2) / v))
+        .sum()
+}
+
+#[test]
+fn gaussian_kl_to_prior_is_the_single_sample_estimate() {
+    let z = [[0.3, -1.2], [2.0, 0.1]];
+    let mu = [[0.1, -1.0], [1.5, 0.0]];
+    let var = [[0.5, 2.0], [0.2, 1.0]];
+    let pmu = [[0.0, 0.5], [-0.3, 0.2]];
+    let pvar = [[1.0, 0.7], [3.0, 0.4]];
+    let mut expected = 0.0;
+    for r in 0..2 {
+        let v: Vec<f64> = var[r].iter().map(|v| v + 1e-8).collect();
+        let pv: Vec<f64> = pvar[r].iter().map(|v| v + 1e-8).collect();
+        expected += log_normal_by_hand(&z[r], &mu[r], &v) - log_normal_by_hand(&z[r], &pmu[r], &pv);
+    }
+    expected /= 2.0;
+    let f = |a: [[f64; 2]; 2]| t(&[&[a[0][0] as f32, a[0][1] as f32], &[a[1][0] as f32, a[1][1] as f32]]);
+    let got = scalar(&gaussian_kl_to_prior(&f(z), &f(mu), &f(var), &f(pmu), &f(pvar)));
+    assert!((got - expected).abs() < 1e-5, "{got} vs {expected}");
+}
+
+#[test]
+fn categorical_kl_is_zero_for_uniform_and_log_k_for_one_hot() {
+    let k = 5usize;
+    // Equal logits: q = uniform, KL = 0.
+    assert!(scalar(&categorical_kl_to_uniform(&t(&[&[0.3; 5]]))).abs() < 1e-6);
+    // A near one-hot approaches log K.
+    let one_hot = scalar(&categorical_kl_to_uniform(&t(&[&[40.0, 0.0, 0.0, 0.0, 0.0]])));
+    assert!(((k as f64).ln() - one_hot).abs() < 1e-5, "{one_hot}");
+    // Arbitrary logits by hand.
+    let logits = [1.0f64, -0.5, 2.0, 0.0, 0.3];
+    let norm: f64 = logits.iter().map(|l| l.exp()).sum();
+    let expected: f64 = logits.iter().map(|l| l.exp() / norm).map(|p| p * p.ln()).sum::<f64>() + (k as f64).ln();
+    let row: Vec<f32> = logits.iter().map(|&l| l as f32).collect();
+    let got = scalar(&categorical_kl_to_uniform(&t(&[&row])));
+    assert!((got - expected).abs() < 1e-6, "{got} vs {expected}");
+    assert!(got >= 0.0);
+}
+
+#[test]
+fn occupancy_weights_and_loss() {
+    let w = Vec::<f32>::try_from(occupancy_weights(5, Device::Cpu)).unwrap();
+    let log5 = 5f64.ln();
+    for (i, wk) in w.iter().enumerate() {
+        let expected = log5 * ((i as f64 + 1.0) - 5.0).exp();
+        assert!((*wk as f64 - expected).abs() < 1e-6);
+    }
+    assert!((w[4] as f64 - log5).abs() < 1e-6);
+    let y = t(&[&[0.1, 0.2, 0.3, 0.2, 0.2], &[0.0, 0.0, 0.0, 0.0, 1.0]]);
+    let expected = (0.1 * w[0] + 0.2 * w[1] + 0.3 * w[2] + 0.2 * w[3] + 0.2 * w[4] + w[4]) as f64 / 2.0;
+    assert!((scalar(&occupancy_loss(&y)) - expected).abs() < 1e-6);
+}
+
+#[test]
+fn dispersion_target_is_detached() {
+    let dispersed = t(&[&[0.5, -1.0, 2.0]]).set_requires_grad(true);
+    let hidden = t(&[&[0.0, 1.0, 1.5]]).set_requires_grad(true);
+    let loss = dispersion_loss(&dispersed, &hidden);
+    let expected = (0.25 + 4.0 + 0.25) / 3.0;
+    assert!((scalar(&loss) - expected).abs() < 1e-6);
+    loss.backward();
+    assert!(dispersed.grad().defined());
+    let hidden_grad = hidden.grad();
+    assert!(!hidden_grad.defined() || scalar(&hidden_grad.abs().sum(Kind::Float)) == 0.0);
+}
+
+#[test]
+fn reconstruction_losses_are_means() {
+    let pred = t(&[&[1.0, 2.0], &[0.0, 0.0]]);
+    let target = t(&[&[0.0, 0.0], &[1.0, 3.0]]);
+    assert!((scalar(&reward_reconstruction_loss(&pred, &target)) - 15.0 / 4.0).abs() < 1e-6);
+    // Per row: mean over dims (2.5 and 5.0), then mean over rows.
+    assert!((scalar(&state_reconstruction_loss(&pred, &target)) - 3.75).abs() < 1e-6);
+}
+
+#[test]
+fn kl_to_previous_posterior_by_hand() {
+    // T+1 = 2 indices, one trajectory, L = 2.
+    let mu = [[0.5f64, -0.2], [0.1, 0.4]];
+    let logvar = [[-0.3f64, 0.2], [0.5, -1.0]];
+    let kl = |m1: &[f64], lv1: &[f64], m0: &[f64], lv0: &[f64]| -> f64 {
+        (0..2)
+            .map(|i| 0.5 * (lv0[i] - lv1[i] - 1.0 + (lv1[i] - lv0[i]).exp() + (m0[i] - m1[i]).powi(2) / lv0[i].exp()))
+            .sum()
+    };
+    let expected = [kl(&mu[0], &logvar[0], &[0.0, 0.0], &[0.0, 0.0]), kl(&mu[1], &logvar[1], &mu[0], &logvar[0])];
+    let to_t = |a: [[f64; 2]; 2]| {
+        Tensor::from_slice(&a.iter().flatten().map(|&v| v as f32).collect::<Vec<_>>()).reshape([2, 1, 2])
+    };
+    let got = Vec::<f32>::try_from(kl_to_previous_posterior(&to_t(mu), &to_t(logvar)).flatten(0, -1)).unwrap();
+    for (g, e) in got.iter().zip(expected) {
+        assert!((*g as f64 - e).abs() < 1e-5, "{g} vs {e}");
+    }
+}
+
+#[test]
+fn gumbel_softmax_rows_sum_to_one_and_argmax_follows_softmax() {
+    let logits_row = [1.5f32, 0.0, -1.0, 0.5];
+    let n = 40_000usize;
+    let mut stream = NoiseStream::new(11);
+    let gumbel: Vec<f32> = (0..n * 4).map(|_| stream.gumbel()).collect();
+    let gumbel = Tensor::from_slice(&gumbel).reshape([n as i64, 4]);
+    let logits = Tensor::from_slice(&logits_row).reshape([1, 4]).expand([n as i64, 4], false);
+    let y = gumbel_softmax(&logits, &gumbel, 1.0);
+    let sums = y.sum_dim_intlist(-1, false, Kind::Float);
+    assert!(scalar(&(sums - 1.0).abs().max()) < 1e-5);
+    let argmax = Vec::<i64>::try_from(y.argmax(-1, false)).unwrap();
+    let probs = Vec::<f32>::try_from(Tensor::from_slice(&logits_row).softmax(-1, Kind::Float)).unwrap();
+    for (k, p) in probs.iter().enumerate() {
+        let freq = argmax.iter().filter(|&&a| a == k as i64).count() as f64 / n as f64;
+        // Three standard errors of a binomial proportion.
+        let tol = 3.0 * (*p as f64 * (1.0 - *p as f64) / n as f64).sqrt();
+        assert!((freq - *p as f64).abs() < tol, "class {k}: frequency {freq}, softmax {p}");
+    }
+}
+
+fn tiny_batch(steps: i64, batch: i64) -> VaeBatch {
+    let s = METAWORLD_DIMS.state_dim() as i64;
+    let a = METAWORLD_DIMS.action_dim as i64;
+    tch::manual_seed(3);
+    VaeBatch {
+        prev_states: Tensor::randn([steps, batch, s], (Kind::Float, Device::Cpu)),
+        actions: Tensor::randn([steps, batch, a], (Kind::Float, Device::Cpu)),
+        next_states: Tensor::randn([steps, batch, s], (Kind::Float, Device::Cpu)),
+        rewards: Tensor::rand([steps, batch, 1], (Kind::Float, Device::Cpu)) * 10.0,
+    }
+}
+
+#[test]
+fn vae_loss_has_each_presets_terms_and_weights() {
+    let small = ["vae_subsample_elbos=7", "vae_subsample_decodes=5", "tbptt_stepsize=4"];
+    for preset in ["sdvt", "sdvt-lw", "sd", "sd-lw", "varibad", "ldm"] {
+        let m = model(preset, "cpu", &small);
+        let batch = tiny_batch(9, 3);
+        tch::manual_seed(5);
+        let noise = VaeNoise::draw(&m.config, 9, 3, Device::Cpu);
+        let terms = vae_loss(&m, &batch, &noise, Dropout::Sampled(m.config.dropout_rate));
+        let c = &m.config;
+        let mixture = c.vae_mixture;
+        assert_eq!(terms.gaussian_kl.is_some(), mixture, "{preset}");
+        assert_eq!(terms.categorical_kl.is_some(), mixture, "{preset}");
+        assert_eq!(terms.occupancy.is_some(), c.occ_loss_coeff != 0.0, "{preset}");
+        assert_eq!(terms.dispersion.is_some(), c.vae_extrapolate, "{preset}");
+        assert_eq!(terms.kl_previous.is_some(), !mixture, "{preset}");
+        let opt = |x: &Option<Tensor>| x.as_ref().map_or(0.0, scalar);
+        let expected = c.rew_loss_coeff * scalar(&terms.reward)
+            + c.state_loss_coeff * scalar(&terms.state)
+            + c.gauss_loss_coeff * opt(&terms.gaussian_kl)
+            + c.cat_loss_coeff * opt(&terms.categorical_kl)
+            + c.occ_loss_coeff * opt(&terms.occupancy)
+            + c.ext_loss_coeff * opt(&terms.dispersion)
+            + c.kl_weight * opt(&terms.kl_previous);
+        let total = scalar(&terms.total);
+        assert!(total.is_finite());
+        assert!((total - expected).abs() < 1e-3 * expected.abs().max(1.0), "{preset}: {total} vs {expected}");
+        // The VAE loss trains the encoder and both decoders, never the policy.
+        terms.total.backward();
+        for group in [ParamGroup::Encoder, ParamGroup::RewardDecoder, ParamGroup::StateDecoder] {
+            let grad: f64 = m.variables(group).iter().map(|(_, v)| grad_norm(v)).sum();
+            assert!(grad > 0.0, "{preset}: no VAE gradient in {group:?}");
+        }
+        let policy_grad: f64 = m.variables(ParamGroup::Policy).iter().map(|(_, v)| grad_norm(v)).sum();
+        assert_eq!(policy_grad, 0.0, "{preset}");
+    }
+}
+
+fn grad_norm(v: &Tensor) -> f64 {
+    let g = v.grad();
+    if g.defined() { scalar(&g.abs().sum(Kind::Float)) } else { 0.0 }
+}
+
+#[test]
+fn policy_loss_never_reaches_the_encoder_except_for_rl2() {
+    for preset in ["sdvt", "sdvt-lw", "sd", "sd-lw", "varibad", "ldm", "rl2"] {
+        let m = model(preset, "cpu", &[]);
+        let batch = tiny_batch(6, 2);
+        let noise = VaeNoise::draw(&m.config, 6, 2, Device::Cpu);
+        let post = m.encoder.encode_sequence(&batch.actions, &batch.next_states, &batch.rewards, &noise.gumbel, &noise.latent, None);
+        let states = Tensor::cat(&[batch.prev_states.narrow(0, 0, 1), batch.next_states], 0);
+        let latent = Tensor::cat(&[&post.mu, &post.logvar], -1);
+        let input = PolicyInput { state: &states, latent: &latent, omega: &post.omega };
+        let (mean, value) = m.policy.forward(&input);
+        let loss = m.policy.log_prob(&mean, &Tensor::zeros_like(&mean)).mean(Kind::Float) + value.mean(Kind::Float);
+        loss.backward();
+        let encoder_grad: f64 = m.variables(ParamGroup::Encoder).iter().map(|(_, v)| grad_norm(v)).sum();
+        let policy_grad: f64 = m.variables(ParamGroup::Policy).iter().map(|(_, v)| grad_norm(v)).sum();
+        assert!(policy_grad > 0.0, "{preset}");
+        if preset == "rl2" {
+            assert!(encoder_grad > 0.0, "RL2 trains its encoder with the policy loss");
+        } else {
+            assert_eq!(encoder_grad, 0.0, "{preset}: the policy loss reached the encoder");
+        }
+    }
+}

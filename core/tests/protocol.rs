@@ -1,0 +1,225 @@
+//! The step protocol: the batched single-step API agrees with the sequence API, rows do not
+//! depend on their batch, bad steps are refused without changing the agent.
+mod common;
+use common::{max_abs_diff, model, METAWORLD_DIMS};
+use sdvt_core::noise::{session_seed, NoiseStream};
+use sdvt_core::protocol::{replay, step, AgentState, ProtocolError, StepRecord, StepRequest};
+use tch::Tensor;
+
+const OBS: usize = METAWORLD_DIMS.obs_dim;
+
+fn random_obs(stream: &mut NoiseStream) -> Vec<f32> {
+    (0..OBS).map(|_| stream.normal()).collect()
+}
+
+/// Drive one agent through `n_roll` rollouts of `horizon` steps on random observations and
+/// rewards, returning the step records (with the raw actions taken) and the outcomes.
+fn run_meta_episode(
+    m: &sdvt_core::SdvtModel,
+    agent: &mut AgentState,
+    env: &mut NoiseStream,
+    horizon: usize,
+    n_roll: usize,
+) -> (Vec<StepRecord>, Vec<sdvt_core::protocol::StepOutcome>) {
+    let mut records = Vec::new();
+    let mut outcomes = Vec::new();
+    let mut push = |record: StepRecord, agent: &mut AgentState, records: &mut Vec<StepRecord>| {
+        let request = StepRequest::from_record(&record, agent.started, OBS).expect("valid step");
+        let out = step(m, &mut [agent], &[request], false).expect("step").remove(0);
+        records.push(StepRecord { action: out.action.clone(), ..record });
+        outcomes.push(out);
+    };
+    push(StepRecord { obs: Some(random_obs(env)), episode_start: true, ..Default::default() }, agent, &mut records);
+    for rollout in 0..n_roll {
+        for t in 0..horizon {
+            let reward = Some(env.uniform() * 10.0);
+            let last_step = t + 1 == horizon;
+            let record = if !last_step {
+                StepRecord { obs: Some(random_obs(env)), reward, ..Default::default() }
+            } else if rollout + 1 < n_roll {
+                StepRecord { obs: Some(random_obs(env)), reward, terminal_obs: Some(random_obs(env)), episode_start: true, ..Default::default() }
+            } else {
+                StepRecord { reward, terminal_obs: Some(random_obs(env)), final_step: true, ..Default::default() }
+            };
+            push(record, agent, &mut records);
+        }
+    }
+    (records, outcomes)
+}
+
+#[test]
+fn single_steps_reproduce_the_sequence_api() {
+    for preset in ["sdvt-lw", "sdvt", "varibad", "rl2"] {
+        let m = model(preset, "paper", &[]);
+        let mut agent = AgentState::new(&m, 42, false);
+        let (horizon, n_roll) = (4, 3);
+        let (records, outcomes) = run_meta_episode(&m, &mut agent, &mut NoiseStream::new(9), horizon, n_roll);
+        assert!(agent.finished);
+        assert_eq!(agent.steps as usize, horizon * n_roll);
+        assert_eq!(agent.rollouts as usize, n_roll);
+
+        // The same meta-episode as sequences: transition j encodes (a_{j-1}, s_j with flag, r_j).
+        let t_len = records.len() - 1;
+        let (mut actions, mut next_states, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
+        for j in 1..records.len() {
+            actions.extend(records[j - 1].action.clone().unwrap());
+            let r = &records[j];
+            let (obs, flag) = match &r.terminal_obs { Some(o) => (o.clone(), 1.0), None => (r.obs.clone().unwrap(), 0.0) };
+            next_states.extend(obs);
+            next_states.push(flag);
+            rewards.push(r.reward.unwrap());
+        }
+        let seq = |v: &[f32], d: usize| Tensor::from_slice(v).reshape([t_len as i64, 1, d as i64]);
+        let noise = |f: &dyn Fn(&sdvt_core::noise::StepNoise) -> Vec<f32>, d: usize| {
+            let flat: Vec<f32> = outcomes.iter().flat_map(|o| f(&o.noise)).collect();
+            Tensor::from_slice(&flat).reshape([t_len as i64 + 1, 1, d as i64])
+        };
+        let (k, l) = (m.encoder.num_subtasks, m.encoder.latent_dim);
+        let post = tch::no_grad(|| {
+            m.encoder.encode_sequence(
+                &seq(&actions, 4),
+                &seq(&next_states, OBS + 1),
+                &seq(&rewards, 1),
+                &noise(&|n| n.gumbel.clone(), k),
+                &noise(&|n| n.latent.clone(), l),
+                Some(3),
+            )
+        });
+        for (j, out) in outcomes.iter().enumerate() {
+            let at = |x: &Tensor| Vec::<f32>::try_from(x.get(j as i64).flatten(0, -1)).unwrap();
+            assert!(max_abs_diff(&at(&post.omega), &out.belief.omega) < 1e-5, "{preset} omega at {j}");
+            assert!(max_abs_diff(&at(&post.mu), &out.belief.mu) < 1e-5, "{preset} mu at {j}");
+            assert!(max_abs_diff(&at(&post.logvar), &out.belief.logvar) < 1e-4, "{preset} logvar at {j}");
+        }
+        // Replaying the recorded trajectory with the same seed recomputes the same beliefs.
+        let replayed = replay(&m, &records, 42).expect("replay");
+        for (b, out) in replayed.iter().zip(&outcomes) {
+            assert!(max_abs_diff(&b.mu, &out.belief.mu) < 1e-6);
+            assert!(max_abs_diff(&b.omega, &out.belief.omega) < 1e-6);
+        }
+    }
+}
+
+#[test]
+fn a_row_alone_equals_the_row_inside_a_batch_of_256() {
+    let m = model("sdvt-lw", "paper", &[]);
+    let n = 256;
+    let mut env = NoiseStream::new(1);
+    let observations: Vec<Vec<Vec<f32>>> = (0..3).map(|_| (0..n).map(|_| random_obs(&mut env)).collect()).collect();
+    let rewards: Vec<Vec<f32>> = (0..3).map(|_| (0..n).map(|_| env.uniform()).collect()).collect();
+    let requests = |t: usize| -> Vec<StepRequest> {
+        (0..n)
+            .map(|i| match t {
+                0 => StepRequest::First { obs: &observations[0][i] },
+                _ => StepRequest::Ordinary { obs: &observations[t][i], reward: rewards[t][i] },
+            })
+            .collect()
+    };
+    let mut batched: Vec<AgentState> = (0..n).map(|i| AgentState::new(&m, i as u64, i % 2 == 0)).collect();
+    let mut alone = batched.clone();
+    for t in 0..3 {
+        let reqs = requests(t);
+        let mut refs: Vec<&mut AgentState> = batched.iter_mut().collect();
+        let out_batch = step(&m, &mut refs, &reqs, true).unwrap();
+        for i in [0usize, 1, 77, 255] {
+            let out = step(&m, &mut [&mut alone[i]], &reqs[i..i + 1], true).unwrap().remove(0);
+            let b = &out_batch[i];
+            assert!(max_abs_diff(out.action.as_ref().unwrap(), b.action.as_ref().unwrap()) < 1e-5, "action row {i} step {t}");
+            assert!(max_abs_diff(&out.belief.mu, &b.belief.mu) < 1e-5);
+            assert!(max_abs_diff(&out.belief.logvar, &b.belief.logvar) < 1e-5);
+            assert!(max_abs_diff(&out.belief.omega, &b.belief.omega) < 1e-5);
+            assert!((out.value.unwrap() - b.value.unwrap()).abs() < 1e-5);
+            assert!(max_abs_diff(&alone[i].hidden, &batched[i].hidden) < 1e-5);
+        }
+    }
+}
+
+#[test]
+fn clipped_action_and_deterministic_mode() {
+    let m = model("sdvt-lw", "paper", &[]);
+    let obs = vec![0.1f32; OBS];
+    let mut agent = AgentState::new(&m, 5, false);
+    let out = step(&m, &mut [&mut agent], &[StepRequest::First { obs: &obs }], false).unwrap().remove(0);
+    let raw = out.action.unwrap();
+    let clipped = out.action_clipped.unwrap();
+    for (r, c) in raw.iter().zip(&clipped) {
+        assert_eq!(*c, r.clamp(-1.0, 1.0));
+    }
+    assert_eq!(agent.last_action, raw, "the raw action is what gets encoded next");
+    // Deterministic: the action is the policy mean, whatever the action noise.
+    let mut a = AgentState::new(&m, 5, true);
+    let mut b = AgentState::new(&m, 5, true);
+    b.noise = NoiseStream::new(5);
+    let oa = step(&m, &mut [&mut a], &[StepRequest::First { obs: &obs }], false).unwrap().remove(0);
+    let ob = step(&m, &mut [&mut b], &[StepRequest::First { obs: &obs }], false).unwrap().remove(0);
+    assert_eq!(oa.action, ob.action);
+    assert_ne!(oa.action, Some(raw), "stochastic and deterministic actions differ");
+}
+
+#[test]
+fn invalid_steps_are_refused_and_change_nothing() {
+    let m = model("sdvt-lw", "paper", &[]);
+    let obs = vec![0.0f32; OBS];
+    let short = vec![0.0f32; OBS - 1];
+    let mut nan = obs.clone();
+    nan[3] = f32::NAN;
+    fn fields<'a>(
+        o: Option<&'a [f32]>,
+        r: Option<f32>,
+        term: Option<&'a [f32]>,
+        start: bool,
+        fin: bool,
+        started: bool,
+    ) -> Result<StepRequest<'a>, ProtocolError> {
+        StepRequest::from_fields(o, r, term, start, fin, started, OBS)
+    }
+    assert_eq!(fields(Some(&obs), None, None, false, false, false), Err(ProtocolError::MissingField { field: "episode_start", kind: "first" }));
+    assert_eq!(fields(Some(&obs), Some(1.0), None, true, false, false), Err(ProtocolError::UnexpectedField { field: "reward", kind: "first" }));
+    assert_eq!(fields(Some(&short), None, None, true, false, false), Err(ProtocolError::WrongLength { field: "obs", expected: OBS, got: OBS - 1 }));
+    assert_eq!(fields(Some(&nan), None, None, true, false, false), Err(ProtocolError::NonFinite { field: "obs" }));
+    assert_eq!(fields(Some(&obs), None, None, false, false, true), Err(ProtocolError::MissingField { field: "reward", kind: "ordinary" }));
+    assert_eq!(fields(Some(&obs), Some(1.0), Some(&obs), false, false, true), Err(ProtocolError::UnexpectedField { field: "terminal_obs", kind: "ordinary" }));
+    assert_eq!(fields(Some(&obs), Some(1.0), None, true, false, true), Err(ProtocolError::MissingField { field: "terminal_obs", kind: "rollout-end" }));
+    assert_eq!(fields(Some(&obs), Some(1.0), Some(&obs), false, true, true), Err(ProtocolError::UnexpectedField { field: "obs", kind: "final" }));
+    assert_eq!(fields(None, Some(f32::INFINITY), Some(&obs), false, true, true), Err(ProtocolError::NonFinite { field: "reward" }));
+
+    // A batch with one bad row is refused as a whole, and no agent changes.
+    let mut good = AgentState::new(&m, 1, false);
+    let mut fresh = AgentState::new(&m, 2, false);
+    let before = (good.noise.position(), fresh.noise.position());
+    let err = step(&m, &mut [&mut good, &mut fresh], &[StepRequest::First { obs: &obs }, StepRequest::Ordinary { obs: &obs, reward: 0.0 }], false)
+        .unwrap_err();
+    assert_eq!(err.0, 1);
+    assert_eq!((good.noise.position(), fresh.noise.position()), before);
+    assert!(!good.started && !fresh.started);
+
+    // After the final step the agent refuses further steps.
+    step(&m, &mut [&mut good], &[StepRequest::First { obs: &obs }], false).unwrap();
+    let out = step(&m, &mut [&mut good], &[StepRequest::Final { reward: 1.0, terminal_obs: &obs }], false).unwrap().remove(0);
+    assert!(out.action.is_none() && out.action_clipped.is_none());
+    let err = step(&m, &mut [&mut good], &[StepRequest::Ordinary { obs: &obs, reward: 0.0 }], false).unwrap_err();
+    assert_eq!(err.1, ProtocolError::Finished);
+}
+
+#[test]
+fn session_seed_is_a_fixed_function() {
+    // Golden value: the Python client reimplements this function and checks the same number.
+    assert_eq!(session_seed(0, "reach", 0, 0), session_seed(0, "reach", 0, 0));
+    let golden = session_seed(7, "pick-place", 3, 2);
+    // Computed independently with Python: hashlib.sha256(...) as documented on `session_seed`.
+    assert_eq!(golden, 4_505_362_016_042_228_034);
+    let distinct = [session_seed(7, "pick-place", 3, 3), session_seed(7, "pick-place", 4, 2), session_seed(8, "pick-place", 3, 2), session_seed(7, "reach", 3, 2)];
+    assert!(distinct.iter().all(|&s| s != golden));
+}
+
+#[test]
+fn stream_positions_restore_exactly() {
+    let mut a = NoiseStream::new(123);
+    for _ in 0..17 {
+        a.normal();
+    }
+    let mut b = NoiseStream::from_position(a.position());
+    let xs: Vec<f32> = (0..10).map(|_| a.gumbel()).collect();
+    let ys: Vec<f32> = (0..10).map(|_| b.gumbel()).collect();
+    assert_eq!(xs, ys);
+}
