@@ -1,0 +1,96 @@
+//! Presets, profiles and overrides: precedence, typed values, and errors that name the key.
+use sdvt_core::config::{BenchmarkSpec, Config, ConfigError, METHOD_PRESETS};
+
+fn bench(name: &str, n_train: usize) -> BenchmarkSpec {
+    BenchmarkSpec { name: name.into(), num_train_tasks: n_train }
+}
+
+fn resolve(preset: &str, profile: Option<&str>, benchmark: &str, sets: &[&str]) -> Result<Config, ConfigError> {
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    Config::resolve(preset, profile, &bench(benchmark, 10), &sets).map(|(c, _)| c)
+}
+
+#[test]
+fn every_preset_resolves_on_every_benchmark_and_profile() {
+    for preset in METHOD_PRESETS {
+        for benchmark in ["native", "metaworld:ML10", "metaworld:ML45", "metaworld:ML1/reach"] {
+            for profile in [None, Some("paper"), Some("cpu")] {
+                resolve(preset, profile, benchmark, &[]).unwrap_or_else(|e| panic!("{preset} {benchmark} {profile:?}: {e}"));
+            }
+        }
+    }
+}
+
+#[test]
+fn presets_carry_table_3_and_section_4_7_values() {
+    let c = resolve("sdvt", None, "metaworld:ML10", &[]).unwrap();
+    assert_eq!((c.vae_mixture_num, c.cat_loss_coeff, c.occ_loss_coeff, c.ext_loss_coeff, c.dropout_rate), (10, 1.0, 1.0, 10.0, 0.7));
+    assert_eq!((c.max_episode_steps, c.max_rollouts_per_task, c.policy_num_steps()), (500, 10, 5000));
+    assert_eq!((c.lr_policy, c.policy_eps, c.ppo_clip_param, c.policy_tau, c.lr_vae), (7e-4, 1e-8, 0.1, 0.9, 1e-3));
+    assert_eq!((c.num_frames, c.num_processes, c.virtual_ratio_increment), (250_000_000, 10, 0.05));
+    let lw = resolve("sdvt-lw", None, "metaworld:ML10", &[]).unwrap();
+    assert_eq!((lw.vae_mixture_num, lw.cat_loss_coeff, lw.occ_loss_coeff), (5, 0.5, 0.0));
+    let sd = resolve("sd", None, "metaworld:ML10", &[]).unwrap();
+    assert_eq!((sd.vae_extrapolate, sd.ext_loss_coeff, sd.virtual_ratio, sd.virtual_ratio_increment, sd.dropout_rate), (false, 0.0, 0.0, 0.0, 0.7));
+    let vb = resolve("varibad", None, "metaworld:ML10", &[]).unwrap();
+    assert_eq!((vb.vae_mixture, vb.vae_mixture_num, vb.kl_weight, vb.dropout_rate), (false, 1, 0.1, 0.0));
+    assert_eq!(vb.policy_num_steps(), 5000, "VariBAD uses SDVT's policy_num_steps (fairness)");
+    let ldm = resolve("ldm", None, "metaworld:ML10", &[]).unwrap();
+    assert_eq!((ldm.dropout_rate, ldm.virtual_ratio, ldm.virtual_dist.as_str()), (0.7, 0.1, "ldm"));
+    let rl2 = resolve("rl2", None, "metaworld:ML10", &[]).unwrap();
+    assert!(rl2.disable_decoder && rl2.rlloss_through_encoder);
+}
+
+#[test]
+fn precedence_is_preset_then_profile_then_benchmark_then_set() {
+    // ML45 sets K = N_train for SDVT (benchmark over preset) and latent_dim 10 (benchmark over profile).
+    let c = Config::resolve("sdvt", Some("cpu"), &bench("metaworld:ML45", 45), &[]).unwrap().0;
+    assert_eq!((c.vae_mixture_num, c.latent_dim, c.num_vae_updates, c.virtual_ratio_increment), (45, 10, 20, 0.025));
+    // ... but not for the -LW variant, whose K stays 5.
+    let lw = Config::resolve("sdvt-lw", Some("paper"), &bench("metaworld:ML45", 45), &[]).unwrap().0;
+    assert_eq!(lw.vae_mixture_num, 5);
+    // The native benchmark's K for SDVT is its number of training tasks; its default profile is cpu.
+    let (n, source) = Config::resolve("sdvt", None, &bench("native", 7), &[]).unwrap();
+    assert_eq!((n.vae_mixture_num, n.max_episode_steps, n.max_rollouts_per_task), (7, 100, 4));
+    assert_eq!(source.profile, "cpu");
+    // The profile overrides the preset's defaults; --set overrides everything.
+    let c = resolve("sdvt", Some("cpu"), "metaworld:ML10", &["latent_dim=3", "max_episode_steps=20", "encoder_mixture_layers=[32, 16]", "virtual_dist=none", "lr_vae=1"]).unwrap();
+    assert_eq!((c.latent_dim, c.max_episode_steps, c.policy_num_steps()), (3, 20, 200));
+    assert_eq!(c.encoder_mixture_layers, vec![32, 16]);
+    assert_eq!(c.virtual_dist, "none");
+    assert_eq!(c.lr_vae, 1.0);
+    assert_eq!(c.encoder_gru_hidden_size, 128, "from the cpu profile");
+}
+
+#[test]
+fn errors_name_the_key() {
+    let err = resolve("sdvt", None, "native", &["no_such_key=1"]).unwrap_err();
+    assert!(err.to_string().contains("`no_such_key`"), "{err}");
+    let err = resolve("sdvt", None, "native", &["latent_dim=five"]).unwrap_err();
+    assert!(matches!(&err, ConfigError::WrongType { key, .. } if key == "latent_dim"), "{err}");
+    assert!(err.to_string().contains("`latent_dim`"));
+    let err = resolve("sdvt", None, "native", &["num_vae_updates=-3"]).unwrap_err();
+    assert!(err.to_string().contains("`num_vae_updates`"), "{err}");
+    let err = resolve("sdvt", None, "native", &["vae_extrapolate=1"]).unwrap_err();
+    assert!(err.to_string().contains("`vae_extrapolate`"), "{err}");
+    let err = resolve("sdvt", None, "native", &["policy_num_steps=500"]).unwrap_err();
+    assert_eq!(err, ConfigError::DerivedKey);
+    let text = err.to_string();
+    assert!(text.contains("policy_num_steps") && text.contains("max_episode_steps") && text.contains("max_rollouts_per_task"), "{text}");
+    let err = resolve("sdvt", None, "native", &["latent_dim"]).unwrap_err();
+    assert!(matches!(err, ConfigError::MalformedOverride(_)));
+    let err = resolve("sdvt", None, "native", &["dropout_rate=1.5"]).unwrap_err();
+    assert!(err.to_string().contains("`dropout_rate`"), "{err}");
+    assert_eq!(resolve("sdvtt", None, "native", &[]).unwrap_err(), ConfigError::UnknownPreset("sdvtt".into()));
+    assert_eq!(resolve("sdvt", Some("gpu"), "native", &[]).unwrap_err(), ConfigError::UnknownProfile("gpu".into()));
+    assert!(matches!(resolve("sdvt", None, "mujoco", &[]).unwrap_err(), ConfigError::UnknownBenchmark(_)));
+}
+
+#[test]
+fn preset_files_only_use_known_keys_and_document_each_key() {
+    // Every key of common.toml has a comment beside it (the paper's symbol and meaning).
+    let common = include_str!("../presets/common.toml");
+    for line in common.lines().filter(|l| !l.trim_start().starts_with('#') && l.contains('=')) {
+        assert!(line.contains('#'), "undocumented key: {line}");
+    }
+}
