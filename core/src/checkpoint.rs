@@ -169,9 +169,19 @@ pub fn save(model: &SdvtModel, info: &CheckpointInfo, dir: &Path) -> Result<Stri
     Ok(sha)
 }
 
+/// A checkpoint directory whose every file has been checked against the manifest.
+#[derive(Debug)]
+pub struct Verified {
+    pub manifest: Manifest,
+    /// sha256 of manifest.json.
+    pub sha256: String,
+    /// The verified contents of every file the manifest lists.
+    pub contents: HashMap<String, Vec<u8>>,
+}
+
 /// Read and verify manifest.sha256 and manifest.json, and the hash and size of every file the
-/// manifest lists. Returns the manifest, its sha256 and the verified file contents.
-pub fn verify(dir: &Path) -> Result<(Manifest, String, HashMap<String, Vec<u8>>), CheckpointError> {
+/// manifest lists.
+pub fn verify(dir: &Path) -> Result<Verified, CheckpointError> {
     let hash_path = dir.join(MANIFEST_HASH_FILE);
     let manifest_path = dir.join(MANIFEST_FILE);
     let read = |path: &Path| -> Result<Vec<u8>, CheckpointError> {
@@ -205,7 +215,11 @@ pub fn verify(dir: &Path) -> Result<(Manifest, String, HashMap<String, Vec<u8>>)
         let path = dir.join(name);
         let bytes = read(&path)?;
         if bytes.len() as u64 != record.bytes {
-            return Err(CheckpointError::SizeMismatch { file: path, expected: record.bytes, actual: bytes.len() as u64 });
+            return Err(CheckpointError::SizeMismatch {
+                file: path,
+                expected: record.bytes,
+                actual: bytes.len() as u64,
+            });
         }
         let actual = sha256_hex(&bytes);
         if actual != record.sha256 {
@@ -213,12 +227,12 @@ pub fn verify(dir: &Path) -> Result<(Manifest, String, HashMap<String, Vec<u8>>)
         }
         contents.insert(name.clone(), bytes);
     }
-    Ok((manifest, actual, contents))
+    Ok(Verified { manifest, sha256: expected.to_owned(), contents })
 }
 
 /// Load and verify a checkpoint onto `device`.
 pub fn load(dir: &Path, device: Device) -> Result<Checkpoint, CheckpointError> {
-    let (manifest, sha256, contents) = verify(dir)?;
+    let Verified { manifest, sha256, contents } = verify(dir)?;
     let weights_path = dir.join(WEIGHTS_FILE);
     let weights = contents.get(WEIGHTS_FILE).ok_or_else(|| CheckpointError::Missing { file: weights_path.clone() })?;
     let malformed = |reason: String| CheckpointError::Malformed { file: weights_path.clone(), reason };

@@ -70,18 +70,15 @@ impl BenchmarkSpec {
         let name = self.name.as_str();
         Ok(match name {
             "native" => ("benchmarks/native.toml", include_str!("../presets/benchmarks/native.toml")),
-            "metaworld:ML10" => (
-                "benchmarks/metaworld-ml10.toml",
-                include_str!("../presets/benchmarks/metaworld-ml10.toml"),
-            ),
-            "metaworld:ML45" => (
-                "benchmarks/metaworld-ml45.toml",
-                include_str!("../presets/benchmarks/metaworld-ml45.toml"),
-            ),
-            _ if name.strip_prefix("metaworld:ML1/").is_some_and(|t| !t.is_empty()) => (
-                "benchmarks/metaworld-ml1.toml",
-                include_str!("../presets/benchmarks/metaworld-ml1.toml"),
-            ),
+            "metaworld:ML10" => {
+                ("benchmarks/metaworld-ml10.toml", include_str!("../presets/benchmarks/metaworld-ml10.toml"))
+            }
+            "metaworld:ML45" => {
+                ("benchmarks/metaworld-ml45.toml", include_str!("../presets/benchmarks/metaworld-ml45.toml"))
+            }
+            _ if name.strip_prefix("metaworld:ML1/").is_some_and(|t| !t.is_empty()) => {
+                ("benchmarks/metaworld-ml1.toml", include_str!("../presets/benchmarks/metaworld-ml1.toml"))
+            }
             _ => return Err(ConfigError::UnknownBenchmark(self.name.clone())),
         })
     }
@@ -199,8 +196,7 @@ impl Config {
             Some(p) => p.to_owned(),
             None => benchmark.default_profile()?,
         };
-        let profile_text =
-            profile_file(&profile).ok_or_else(|| ConfigError::UnknownProfile(profile.clone()))?;
+        let profile_text = profile_file(&profile).ok_or_else(|| ConfigError::UnknownProfile(profile.clone()))?;
         let (bench_file, bench_text) = benchmark.file()?;
 
         let mut table = parse_table("common.toml", COMMON)?;
@@ -222,24 +218,23 @@ impl Config {
         overlay(&mut table, &bench_layer, bench_file)?;
 
         for item in overrides {
-            let (key, raw) =
-                item.split_once('=').ok_or_else(|| ConfigError::MalformedOverride(item.clone()))?;
+            let (key, raw) = item.split_once('=').ok_or_else(|| ConfigError::MalformedOverride(item.clone()))?;
             let key = key.trim();
             if key == "policy_num_steps" {
                 return Err(ConfigError::DerivedKey);
             }
-            let existing = table.get(key).ok_or_else(|| ConfigError::UnknownKey {
-                key: key.into(),
-                source_name: "--set".into(),
-            })?;
+            let existing = table
+                .get(key)
+                .ok_or_else(|| ConfigError::UnknownKey { key: key.into(), source_name: "--set".into() })?;
             let value = parse_override_value(raw.trim(), existing);
             let mut layer = Table::new();
             layer.insert(key.to_owned(), value);
             overlay(&mut table, &layer, "--set")?;
         }
 
-        let config: Config = Value::Table(table).try_into().map_err(|e: toml::de::Error| {
-            ConfigError::PresetFile { file: "resolved configuration".into(), reason: e.to_string() }
+        let config: Config = Value::Table(table).try_into().map_err(|e: toml::de::Error| ConfigError::PresetFile {
+            file: "resolved configuration".into(),
+            reason: e.to_string(),
         })?;
         config.validate()?;
         let source = ConfigSource {
@@ -347,9 +342,9 @@ fn coerce(existing: &Value, value: &Value) -> Option<Value> {
         (Value::Array(_), Value::Array(items)) if items.iter().all(|v| v.as_integer().is_some_and(|i| i > 0)) => {
             Some(value.clone())
         }
-        (Value::Float(_), Value::Float(_)) | (Value::Boolean(_), Value::Boolean(_)) | (Value::String(_), Value::String(_)) => {
-            Some(value.clone())
-        }
+        (Value::Float(_), Value::Float(_))
+        | (Value::Boolean(_), Value::Boolean(_))
+        | (Value::String(_), Value::String(_)) => Some(value.clone()),
         _ => None,
     }
 }

@@ -48,8 +48,18 @@ impl StateDecoder {
         let trunk = Mlp::new(&path / "fc", input, &config.state_decoder_layers, Activation::Relu);
         let width = trunk.output_width(input);
         Self {
-            state_embedding: Embedding::new(&path / "state_embedding", state_dim, config.state_embedding_size, Activation::Relu),
-            action_embedding: Embedding::new(&path / "action_embedding", action_dim, config.action_embedding_size, Activation::Relu),
+            state_embedding: Embedding::new(
+                &path / "state_embedding",
+                state_dim,
+                config.state_embedding_size,
+                Activation::Relu,
+            ),
+            action_embedding: Embedding::new(
+                &path / "action_embedding",
+                action_dim,
+                config.action_embedding_size,
+                Activation::Relu,
+            ),
             trunk,
             output: linear(&path / "output", width, state_dim),
         }
@@ -84,16 +94,24 @@ impl RewardDecoder {
             let width = mlp.output_width(l);
             (mlp, linear(&path / "dispersion_output", width, hd))
         });
-        let prior = config
-            .vae_mixture
-            .then(|| (linear(&path / "pzy_mu", k, l), linear(&path / "pzy_var", k, l)));
+        let prior = config.vae_mixture.then(|| (linear(&path / "pzy_mu", k, l), linear(&path / "pzy_var", k, l)));
         let context = if dispersion.is_some() { hd } else { l };
         let input = context + 2 * config.state_embedding_size + config.action_embedding_size;
         let trunk = Mlp::new(&path / "fc", input, &config.reward_decoder_layers, Activation::Relu);
         let width = trunk.output_width(input);
         Self {
-            state_embedding: Embedding::new(&path / "state_embedding", state_dim, config.state_embedding_size, Activation::Relu),
-            action_embedding: Embedding::new(&path / "action_embedding", action_dim, config.action_embedding_size, Activation::Relu),
+            state_embedding: Embedding::new(
+                &path / "state_embedding",
+                state_dim,
+                config.state_embedding_size,
+                Activation::Relu,
+            ),
+            action_embedding: Embedding::new(
+                &path / "action_embedding",
+                action_dim,
+                config.action_embedding_size,
+                Activation::Relu,
+            ),
             dispersion,
             prior,
             trunk,
@@ -115,7 +133,14 @@ impl RewardDecoder {
 
     /// Predicted raw reward [.., 1]. Dropout masks in the order
     /// [emb(s_{t+1}), emb(a_t), emb(s_t)]; the context is broadcast over extra leading axes.
-    pub fn forward(&self, context: &Tensor, next_state: &Tensor, prev_state: &Tensor, action: &Tensor, dropout: Dropout) -> Tensor {
+    pub fn forward(
+        &self,
+        context: &Tensor,
+        next_state: &Tensor,
+        prev_state: &Tensor,
+        action: &Tensor,
+        dropout: Dropout,
+    ) -> Tensor {
         let sn = dropout.apply(self.state_embedding.forward(next_state), 0);
         let a = dropout.apply(self.action_embedding.forward(action), 1);
         let sp = dropout.apply(self.state_embedding.forward(prev_state), 2);

@@ -87,9 +87,24 @@ impl Encoder {
             LatentHead::Gaussian { mu: linear(&path / "fc_mu", hd, l), logvar: linear(&path / "fc_logvar", hd, l) }
         };
         Self {
-            action_embedding: Embedding::new(&path / "action_embedding", action_dim, config.action_embedding_size, Activation::Relu),
-            state_embedding: Embedding::new(&path / "state_embedding", state_dim, config.state_embedding_size, Activation::Relu),
-            reward_embedding: Embedding::new(&path / "reward_embedding", 1, config.reward_embedding_size, Activation::Relu),
+            action_embedding: Embedding::new(
+                &path / "action_embedding",
+                action_dim,
+                config.action_embedding_size,
+                Activation::Relu,
+            ),
+            state_embedding: Embedding::new(
+                &path / "state_embedding",
+                state_dim,
+                config.state_embedding_size,
+                Activation::Relu,
+            ),
+            reward_embedding: Embedding::new(
+                &path / "reward_embedding",
+                1,
+                config.reward_embedding_size,
+                Activation::Relu,
+            ),
             weight_ih,
             weight_hh,
             bias_ih,

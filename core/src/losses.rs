@@ -166,16 +166,28 @@ pub fn vae_loss(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, dropout: 
     let reward_decoder = model.reward_decoder.as_ref().expect("vae_loss needs the decoders (not RL2)");
     let state_decoder = model.state_decoder.as_ref().expect("vae_loss needs the decoders (not RL2)");
     let tbptt = Some(config.tbptt_stepsize);
-    let post = model.encoder.encode_sequence(&batch.actions, &batch.next_states, &batch.rewards, &noise.gumbel, &noise.latent, tbptt);
+    let post = model.encoder.encode_sequence(
+        &batch.actions,
+        &batch.next_states,
+        &batch.rewards,
+        &noise.gumbel,
+        &noise.latent,
+        tbptt,
+    );
     let mixture = model.encoder.is_mixture();
 
     // The GMVAE decodes an independent sample z_hat; VariBAD/LDM decode the encoder's z.
-    let decoded_latent = if mixture { &post.mu + (&post.logvar * 0.5).exp() * &noise.reconstruction } else { post.z.shallow_clone() };
+    let decoded_latent =
+        if mixture { &post.mu + (&post.logvar * 0.5).exp() * &noise.reconstruction } else { post.z.shallow_clone() };
     let at_elbo = |x: &Tensor| gather_time(x, &noise.elbo_index);
     let z_hat = at_elbo(&decoded_latent);
     let at_decode = |x: &Tensor| gather_time(x, &noise.decode_index);
-    let (prev, action, next, reward) =
-        (at_decode(&batch.prev_states), at_decode(&batch.actions), at_decode(&batch.next_states), at_decode(&batch.rewards));
+    let (prev, action, next, reward) = (
+        at_decode(&batch.prev_states),
+        at_decode(&batch.actions),
+        at_decode(&batch.next_states),
+        at_decode(&batch.rewards),
+    );
 
     let context = reward_decoder.context(&z_hat);
     let predicted_reward = reward_decoder.forward(&context.unsqueeze(1), &next, &prev, &action, dropout);
@@ -184,21 +196,22 @@ pub fn vae_loss(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, dropout: 
     let state_loss = state_reconstruction_loss(&predicted_state, &next);
     let mut total = &reward_loss * config.rew_loss_coeff + &state_loss * config.state_loss_coeff;
 
-    let (mut gaussian_kl, mut categorical_kl, mut occupancy, mut dispersion, mut kl_previous) = (None, None, None, None, None);
+    let (mut gaussian_kl, mut categorical_kl, mut occupancy, mut dispersion, mut kl_previous) =
+        (None, None, None, None, None);
     if mixture {
         let y = at_elbo(&post.y);
         let (prior_mu, prior_var) = reward_decoder.prior(&y).expect("the GMVAE has a learned prior");
         let g = gaussian_kl_to_prior(&at_elbo(&post.z), &at_elbo(&post.mu), &at_elbo(&post.var), &prior_mu, &prior_var);
         let c = categorical_kl_to_uniform(&at_elbo(&post.logits));
-        total = total + &g * config.gauss_loss_coeff + &c * config.cat_loss_coeff;
+        total += &g * config.gauss_loss_coeff + &c * config.cat_loss_coeff;
         if config.occ_loss_coeff != 0.0 {
             let o = occupancy_loss(&y);
-            total = total + &o * config.occ_loss_coeff;
+            total += &o * config.occ_loss_coeff;
             occupancy = Some(o);
         }
         if reward_decoder.has_dispersion() {
             let d = dispersion_loss(&context, &at_elbo(&post.hidden));
-            total = total + &d * config.ext_loss_coeff;
+            total += &d * config.ext_loss_coeff;
             dispersion = Some(d);
         }
         gaussian_kl = Some(g);
@@ -206,8 +219,17 @@ pub fn vae_loss(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, dropout: 
     } else {
         let kl = kl_to_previous_posterior(&post.mu, &post.logvar).unsqueeze(-1);
         let k = at_elbo(&kl).squeeze_dim(-1).mean_dim(0, false, Kind::Float).sum(Kind::Float);
-        total = total + &k * config.kl_weight;
+        total += &k * config.kl_weight;
         kl_previous = Some(k);
     }
-    VaeLossTerms { reward: reward_loss, state: state_loss, gaussian_kl, categorical_kl, occupancy, dispersion, kl_previous, total }
+    VaeLossTerms {
+        reward: reward_loss,
+        state: state_loss,
+        gaussian_kl,
+        categorical_kl,
+        occupancy,
+        dispersion,
+        kl_previous,
+        total,
+    }
 }

@@ -26,7 +26,9 @@ impl RunningMeanStd {
         let total = self.count + batch_count;
         for i in 0..self.mean.len() {
             let delta = batch_mean[i] - self.mean[i];
-            let m2 = self.var[i] * self.count + batch_var[i] * batch_count + delta * delta * self.count * batch_count / total;
+            let m2 = self.var[i] * self.count
+                + batch_var[i] * batch_count
+                + delta * delta * self.count * batch_count / total;
             self.mean[i] += delta * batch_count / total;
             self.var[i] = m2 / total;
         }

@@ -61,8 +61,10 @@ impl Policy {
     pub fn new(path: nn::Path, config: &Config, state_dim: usize, action_dim: usize) -> Self {
         let (k, l) = (config.vae_mixture_num, config.latent_dim);
         let sees_prob = config.pass_prob_to_policy && config.vae_mixture && k > 1;
-        let state_features = Embedding::new(&path / "state_features", state_dim, config.policy_state_embedding_dim, Activation::Tanh);
-        let latent_features = Embedding::new(&path / "latent_features", 2 * l, config.policy_latent_embedding_dim, Activation::Tanh);
+        let state_features =
+            Embedding::new(&path / "state_features", state_dim, config.policy_state_embedding_dim, Activation::Tanh);
+        let latent_features =
+            Embedding::new(&path / "latent_features", 2 * l, config.policy_latent_embedding_dim, Activation::Tanh);
         let prob_features = sees_prob
             .then(|| Embedding::new(&path / "prob_features", k, config.policy_prob_embedding_dim, Activation::Tanh));
         let input = config.policy_state_embedding_dim

@@ -89,8 +89,10 @@ impl<'a> StepRequest<'a> {
             (true, false, true) => "rollout-end",
             (true, false, false) => "ordinary",
         };
-        let require = |present: bool, field| if present { Ok(()) } else { Err(ProtocolError::MissingField { field, kind }) };
-        let forbid = |present: bool, field| if present { Err(ProtocolError::UnexpectedField { field, kind }) } else { Ok(()) };
+        let require =
+            |present: bool, field| if present { Ok(()) } else { Err(ProtocolError::MissingField { field, kind }) };
+        let forbid =
+            |present: bool, field| if present { Err(ProtocolError::UnexpectedField { field, kind }) } else { Ok(()) };
         match kind {
             "first" => {
                 require(episode_start, "episode_start")?;
@@ -159,7 +161,9 @@ impl<'a> StepRequest<'a> {
     /// The observation the policy acts on, if it acts.
     fn acted_on(&self) -> Option<&'a [f32]> {
         match *self {
-            StepRequest::First { obs } | StepRequest::Ordinary { obs, .. } | StepRequest::RolloutEnd { obs, .. } => Some(obs),
+            StepRequest::First { obs } | StepRequest::Ordinary { obs, .. } | StepRequest::RolloutEnd { obs, .. } => {
+                Some(obs)
+            }
             StepRequest::Final { .. } => None,
         }
     }
@@ -289,10 +293,8 @@ pub fn step(
         .iter()
         .map(|r| r.encoded().map_or_else(|| zero_obs.clone(), |(obs, flag, _)| with_flag(obs, flag)))
         .collect();
-    let acted_states: Vec<Vec<f32>> = requests
-        .iter()
-        .map(|r| r.acted_on().map_or_else(|| zero_obs.clone(), |obs| with_flag(obs, 0.0)))
-        .collect();
+    let acted_states: Vec<Vec<f32>> =
+        requests.iter().map(|r| r.acted_on().map_or_else(|| zero_obs.clone(), |obs| with_flag(obs, 0.0))).collect();
     let rewards: Vec<f32> = requests.iter().map(|r| r.encoded().map_or(0.0, |e| e.2)).collect();
     let encodes: Vec<bool> = requests.iter().map(|r| r.encoded().is_some()).collect();
     let deterministic: Vec<bool> = agents.iter().map(|a| a.deterministic).collect();
@@ -323,8 +325,9 @@ pub fn step(
         };
         let sampled = &mean + model.policy.std() * &action_noise;
         let action = mean.where_self(&deterministic_mask, &sampled);
-        let outputs = [hidden, posterior.omega, posterior.mu, posterior.logvar, action.shallow_clone(), action.clamp(-1.0, 1.0)]
-            .map(|t| rows(&t));
+        let outputs =
+            [hidden, posterior.omega, posterior.mu, posterior.logvar, action.shallow_clone(), action.clamp(-1.0, 1.0)]
+                .map(|t| rows(&t));
         (outputs, value.map(|v| rows(&v)))
     });
     let [hidden, omega, mu, logvar, action, clipped] = outputs;
@@ -360,11 +363,7 @@ pub fn step(
 
 /// Recompute the beliefs of a recorded trajectory (one meta-episode), with the recorded raw
 /// actions in place of the policy's own. Returns one belief per record.
-pub fn replay(
-    model: &SdvtModel,
-    records: &[StepRecord],
-    seed: u64,
-) -> Result<Vec<Belief>, (usize, ProtocolError)> {
+pub fn replay(model: &SdvtModel, records: &[StepRecord], seed: u64) -> Result<Vec<Belief>, (usize, ProtocolError)> {
     let mut agent = AgentState::new(model, seed, true);
     let mut beliefs = Vec::with_capacity(records.len());
     for (i, record) in records.iter().enumerate() {

@@ -61,7 +61,9 @@ fn gru_is_orthogonal_with_zero_biases() {
 fn policy_normc_init_and_soft_clipped_std() {
     let m = model("sdvt-lw", "paper", &[]);
     let vars = m.variables(ParamGroup::Policy);
-    for (name, w) in vars.iter().filter(|(n, _)| (n.contains("actor") || n.contains("critic.")) && n.ends_with("weight")) {
+    for (name, w) in
+        vars.iter().filter(|(n, _)| (n.contains("actor") || n.contains("critic.")) && n.ends_with("weight"))
+    {
         let norms = w.square().sum_dim_intlist(1, false, Kind::Float).sqrt();
         let err = (norms - 5.0 / 3.0).abs().max().double_value(&[]);
         assert!(err < 1e-5, "{name}: row norms differ from 5/3 by {err}");
@@ -76,8 +78,8 @@ fn policy_normc_init_and_soft_clipped_std() {
     // softclip keeps the std inside (0.5, 1.5) whatever logstd is.
     let logstd = &vars.iter().find(|(n, _)| n == "policy.logstd").unwrap().1;
     for value in [-50.0, -1.0, 0.7, 50.0] {
-        tch::no_grad(|| logstd.shallow_clone().fill_(value));
+        let _ = tch::no_grad(|| logstd.shallow_clone().fill_(value));
         let s = Vec::<f32>::try_from(m.policy.std()).unwrap();
-        assert!(s.iter().all(|&x| x >= 0.5 && x <= 1.5), "std {s:?} for logstd {value}");
+        assert!(s.iter().all(|x| (0.5..=1.5).contains(x)), "std {s:?} for logstd {value}");
     }
 }

@@ -1,7 +1,9 @@
 //! Checkpoints round-trip bit-identically and refuse corrupt, truncated or mismatched files.
 mod common;
 use common::{ml10, model};
-use sdvt_core::checkpoint::{self, BenchmarkRecord, CheckpointError, CheckpointInfo, MANIFEST_FILE, MANIFEST_HASH_FILE, WEIGHTS_FILE};
+use sdvt_core::checkpoint::{
+    self, BenchmarkRecord, CheckpointError, CheckpointInfo, MANIFEST_FILE, MANIFEST_HASH_FILE, WEIGHTS_FILE,
+};
 use sdvt_core::policy::PolicyInput;
 use sdvt_core::{ConfigSource, ParamGroup};
 use std::fs;
@@ -10,7 +12,12 @@ use tch::{Device, Kind, Tensor};
 
 fn info() -> CheckpointInfo {
     CheckpointInfo {
-        source: ConfigSource { preset: "sdvt-lw".into(), profile: "paper".into(), benchmark: ml10().name, overrides: vec![] },
+        source: ConfigSource {
+            preset: "sdvt-lw".into(),
+            profile: "paper".into(),
+            benchmark: ml10().name,
+            overrides: vec![],
+        },
         benchmark: BenchmarkRecord {
             name: "metaworld:ML10".into(),
             seed: 20,
@@ -88,7 +95,11 @@ fn any_flipped_byte_or_truncation_is_refused_naming_the_file() {
             fs::write(bad.join(file), &bytes).unwrap();
             let err = checkpoint::load(&bad, Device::Cpu).expect_err("corrupt checkpoint loads").to_string();
             // A flipped byte in manifest.json or in its hash file fails the manifest hash check.
-            let named = if file == WEIGHTS_FILE { err.contains(WEIGHTS_FILE) } else { err.contains(MANIFEST_FILE) || err.contains(MANIFEST_HASH_FILE) };
+            let named = if file == WEIGHTS_FILE {
+                err.contains(WEIGHTS_FILE)
+            } else {
+                err.contains(MANIFEST_FILE) || err.contains(MANIFEST_HASH_FILE)
+            };
             assert!(named, "flip in {file} at {position}: {err}");
         }
         let truncated = dir.path().join(format!("trunc-{file}"));
@@ -117,13 +128,16 @@ fn weights_that_do_not_match_the_manifest_are_refused() {
     copy_dir(&lw, &mixed);
     fs::copy(full.join(WEIGHTS_FILE), mixed.join(WEIGHTS_FILE)).unwrap();
     // Re-seal the manifest so that only the shapes disagree.
-    let mut manifest: serde_json::Value = serde_json::from_slice(&fs::read(mixed.join(MANIFEST_FILE)).unwrap()).unwrap();
+    let mut manifest: serde_json::Value =
+        serde_json::from_slice(&fs::read(mixed.join(MANIFEST_FILE)).unwrap()).unwrap();
     let bytes = fs::read(mixed.join(WEIGHTS_FILE)).unwrap();
     use sha2::Digest;
-    manifest["files"][WEIGHTS_FILE] = serde_json::json!({"sha256": hex::encode(sha2::Sha256::digest(&bytes)), "bytes": bytes.len()});
+    manifest["files"][WEIGHTS_FILE] =
+        serde_json::json!({"sha256": hex::encode(sha2::Sha256::digest(&bytes)), "bytes": bytes.len()});
     let text = serde_json::to_vec_pretty(&manifest).unwrap();
     fs::write(mixed.join(MANIFEST_FILE), &text).unwrap();
-    fs::write(mixed.join(MANIFEST_HASH_FILE), format!("{}  manifest.json\n", hex::encode(sha2::Sha256::digest(&text)))).unwrap();
+    fs::write(mixed.join(MANIFEST_HASH_FILE), format!("{}  manifest.json\n", hex::encode(sha2::Sha256::digest(&text))))
+        .unwrap();
     let err = checkpoint::load(&mixed, Device::Cpu).unwrap_err().to_string();
     assert!(err.contains(WEIGHTS_FILE) && err.contains("shape"), "{err}");
 }

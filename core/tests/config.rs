@@ -15,7 +15,8 @@ fn every_preset_resolves_on_every_benchmark_and_profile() {
     for preset in METHOD_PRESETS {
         for benchmark in ["native", "metaworld:ML10", "metaworld:ML45", "metaworld:ML1/reach"] {
             for profile in [None, Some("paper"), Some("cpu")] {
-                resolve(preset, profile, benchmark, &[]).unwrap_or_else(|e| panic!("{preset} {benchmark} {profile:?}: {e}"));
+                resolve(preset, profile, benchmark, &[])
+                    .unwrap_or_else(|e| panic!("{preset} {benchmark} {profile:?}: {e}"));
             }
         }
     }
@@ -24,14 +25,20 @@ fn every_preset_resolves_on_every_benchmark_and_profile() {
 #[test]
 fn presets_carry_table_3_and_section_4_7_values() {
     let c = resolve("sdvt", None, "metaworld:ML10", &[]).unwrap();
-    assert_eq!((c.vae_mixture_num, c.cat_loss_coeff, c.occ_loss_coeff, c.ext_loss_coeff, c.dropout_rate), (10, 1.0, 1.0, 10.0, 0.7));
+    assert_eq!(
+        (c.vae_mixture_num, c.cat_loss_coeff, c.occ_loss_coeff, c.ext_loss_coeff, c.dropout_rate),
+        (10, 1.0, 1.0, 10.0, 0.7)
+    );
     assert_eq!((c.max_episode_steps, c.max_rollouts_per_task, c.policy_num_steps()), (500, 10, 5000));
     assert_eq!((c.lr_policy, c.policy_eps, c.ppo_clip_param, c.policy_tau, c.lr_vae), (7e-4, 1e-8, 0.1, 0.9, 1e-3));
     assert_eq!((c.num_frames, c.num_processes, c.virtual_ratio_increment), (250_000_000, 10, 0.05));
     let lw = resolve("sdvt-lw", None, "metaworld:ML10", &[]).unwrap();
     assert_eq!((lw.vae_mixture_num, lw.cat_loss_coeff, lw.occ_loss_coeff), (5, 0.5, 0.0));
     let sd = resolve("sd", None, "metaworld:ML10", &[]).unwrap();
-    assert_eq!((sd.vae_extrapolate, sd.ext_loss_coeff, sd.virtual_ratio, sd.virtual_ratio_increment, sd.dropout_rate), (false, 0.0, 0.0, 0.0, 0.7));
+    assert_eq!(
+        (sd.vae_extrapolate, sd.ext_loss_coeff, sd.virtual_ratio, sd.virtual_ratio_increment, sd.dropout_rate),
+        (false, 0.0, 0.0, 0.0, 0.7)
+    );
     let vb = resolve("varibad", None, "metaworld:ML10", &[]).unwrap();
     assert_eq!((vb.vae_mixture, vb.vae_mixture_num, vb.kl_weight, vb.dropout_rate), (false, 1, 0.1, 0.0));
     assert_eq!(vb.policy_num_steps(), 5000, "VariBAD uses SDVT's policy_num_steps (fairness)");
@@ -54,7 +61,13 @@ fn precedence_is_preset_then_profile_then_benchmark_then_set() {
     assert_eq!((n.vae_mixture_num, n.max_episode_steps, n.max_rollouts_per_task), (7, 100, 4));
     assert_eq!(source.profile, "cpu");
     // The profile overrides the preset's defaults; --set overrides everything.
-    let c = resolve("sdvt", Some("cpu"), "metaworld:ML10", &["latent_dim=3", "max_episode_steps=20", "encoder_mixture_layers=[32, 16]", "virtual_dist=none", "lr_vae=1"]).unwrap();
+    let c = resolve(
+        "sdvt",
+        Some("cpu"),
+        "metaworld:ML10",
+        &["latent_dim=3", "max_episode_steps=20", "encoder_mixture_layers=[32, 16]", "virtual_dist=none", "lr_vae=1"],
+    )
+    .unwrap();
     assert_eq!((c.latent_dim, c.max_episode_steps, c.policy_num_steps()), (3, 20, 200));
     assert_eq!(c.encoder_mixture_layers, vec![32, 16]);
     assert_eq!(c.virtual_dist, "none");
@@ -76,7 +89,12 @@ fn errors_name_the_key() {
     let err = resolve("sdvt", None, "native", &["policy_num_steps=500"]).unwrap_err();
     assert_eq!(err, ConfigError::DerivedKey);
     let text = err.to_string();
-    assert!(text.contains("policy_num_steps") && text.contains("max_episode_steps") && text.contains("max_rollouts_per_task"), "{text}");
+    assert!(
+        text.contains("policy_num_steps")
+            && text.contains("max_episode_steps")
+            && text.contains("max_rollouts_per_task"),
+        "{text}"
+    );
     let err = resolve("sdvt", None, "native", &["latent_dim"]).unwrap_err();
     assert!(matches!(err, ConfigError::MalformedOverride(_)));
     let err = resolve("sdvt", None, "native", &["dropout_rate=1.5"]).unwrap_err();

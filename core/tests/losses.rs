@@ -192,7 +192,11 @@ fn vae_loss_has_each_presets_terms_and_weights() {
 
 fn grad_norm(v: &Tensor) -> f64 {
     let g = v.grad();
-    if g.defined() { scalar(&g.abs().sum(Kind::Float)) } else { 0.0 }
+    if g.defined() {
+        scalar(&g.abs().sum(Kind::Float))
+    } else {
+        0.0
+    }
 }
 
 #[test]
@@ -201,7 +205,14 @@ fn policy_loss_never_reaches_the_encoder_except_for_rl2() {
         let m = model(preset, "cpu", &[]);
         let batch = tiny_batch(6, 2);
         let noise = VaeNoise::draw(&m.config, 6, 2, Device::Cpu);
-        let post = m.encoder.encode_sequence(&batch.actions, &batch.next_states, &batch.rewards, &noise.gumbel, &noise.latent, None);
+        let post = m.encoder.encode_sequence(
+            &batch.actions,
+            &batch.next_states,
+            &batch.rewards,
+            &noise.gumbel,
+            &noise.latent,
+            None,
+        );
         let states = Tensor::cat(&[batch.prev_states.narrow(0, 0, 1), batch.next_states], 0);
         let latent = Tensor::cat(&[&post.mu, &post.logvar], -1);
         let input = PolicyInput { state: &states, latent: &latent, omega: &post.omega };

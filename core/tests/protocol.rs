@@ -37,7 +37,13 @@ fn run_meta_episode(
             let record = if !last_step {
                 StepRecord { obs: Some(random_obs(env)), reward, ..Default::default() }
             } else if rollout + 1 < n_roll {
-                StepRecord { obs: Some(random_obs(env)), reward, terminal_obs: Some(random_obs(env)), episode_start: true, ..Default::default() }
+                StepRecord {
+                    obs: Some(random_obs(env)),
+                    reward,
+                    terminal_obs: Some(random_obs(env)),
+                    episode_start: true,
+                    ..Default::default()
+                }
             } else {
                 StepRecord { reward, terminal_obs: Some(random_obs(env)), final_step: true, ..Default::default() }
             };
@@ -64,7 +70,10 @@ fn single_steps_reproduce_the_sequence_api() {
         for j in 1..records.len() {
             actions.extend(records[j - 1].action.clone().unwrap());
             let r = &records[j];
-            let (obs, flag) = match &r.terminal_obs { Some(o) => (o.clone(), 1.0), None => (r.obs.clone().unwrap(), 0.0) };
+            let (obs, flag) = match &r.terminal_obs {
+                Some(o) => (o.clone(), 1.0),
+                None => (r.obs.clone().unwrap(), 0.0),
+            };
             next_states.extend(obs);
             next_states.push(flag);
             rewards.push(r.reward.unwrap());
@@ -124,7 +133,10 @@ fn a_row_alone_equals_the_row_inside_a_batch_of_256() {
         for i in [0usize, 1, 77, 255] {
             let out = step(&m, &mut [&mut alone[i]], &reqs[i..i + 1], true).unwrap().remove(0);
             let b = &out_batch[i];
-            assert!(max_abs_diff(out.action.as_ref().unwrap(), b.action.as_ref().unwrap()) < 1e-5, "action row {i} step {t}");
+            assert!(
+                max_abs_diff(out.action.as_ref().unwrap(), b.action.as_ref().unwrap()) < 1e-5,
+                "action row {i} step {t}"
+            );
             assert!(max_abs_diff(&out.belief.mu, &b.belief.mu) < 1e-5);
             assert!(max_abs_diff(&out.belief.logvar, &b.belief.logvar) < 1e-5);
             assert!(max_abs_diff(&out.belief.omega, &b.belief.omega) < 1e-5);
@@ -173,29 +185,59 @@ fn invalid_steps_are_refused_and_change_nothing() {
     ) -> Result<StepRequest<'a>, ProtocolError> {
         StepRequest::from_fields(o, r, term, start, fin, started, OBS)
     }
-    assert_eq!(fields(Some(&obs), None, None, false, false, false), Err(ProtocolError::MissingField { field: "episode_start", kind: "first" }));
-    assert_eq!(fields(Some(&obs), Some(1.0), None, true, false, false), Err(ProtocolError::UnexpectedField { field: "reward", kind: "first" }));
-    assert_eq!(fields(Some(&short), None, None, true, false, false), Err(ProtocolError::WrongLength { field: "obs", expected: OBS, got: OBS - 1 }));
+    assert_eq!(
+        fields(Some(&obs), None, None, false, false, false),
+        Err(ProtocolError::MissingField { field: "episode_start", kind: "first" })
+    );
+    assert_eq!(
+        fields(Some(&obs), Some(1.0), None, true, false, false),
+        Err(ProtocolError::UnexpectedField { field: "reward", kind: "first" })
+    );
+    assert_eq!(
+        fields(Some(&short), None, None, true, false, false),
+        Err(ProtocolError::WrongLength { field: "obs", expected: OBS, got: OBS - 1 })
+    );
     assert_eq!(fields(Some(&nan), None, None, true, false, false), Err(ProtocolError::NonFinite { field: "obs" }));
-    assert_eq!(fields(Some(&obs), None, None, false, false, true), Err(ProtocolError::MissingField { field: "reward", kind: "ordinary" }));
-    assert_eq!(fields(Some(&obs), Some(1.0), Some(&obs), false, false, true), Err(ProtocolError::UnexpectedField { field: "terminal_obs", kind: "ordinary" }));
-    assert_eq!(fields(Some(&obs), Some(1.0), None, true, false, true), Err(ProtocolError::MissingField { field: "terminal_obs", kind: "rollout-end" }));
-    assert_eq!(fields(Some(&obs), Some(1.0), Some(&obs), false, true, true), Err(ProtocolError::UnexpectedField { field: "obs", kind: "final" }));
-    assert_eq!(fields(None, Some(f32::INFINITY), Some(&obs), false, true, true), Err(ProtocolError::NonFinite { field: "reward" }));
+    assert_eq!(
+        fields(Some(&obs), None, None, false, false, true),
+        Err(ProtocolError::MissingField { field: "reward", kind: "ordinary" })
+    );
+    assert_eq!(
+        fields(Some(&obs), Some(1.0), Some(&obs), false, false, true),
+        Err(ProtocolError::UnexpectedField { field: "terminal_obs", kind: "ordinary" })
+    );
+    assert_eq!(
+        fields(Some(&obs), Some(1.0), None, true, false, true),
+        Err(ProtocolError::MissingField { field: "terminal_obs", kind: "rollout-end" })
+    );
+    assert_eq!(
+        fields(Some(&obs), Some(1.0), Some(&obs), false, true, true),
+        Err(ProtocolError::UnexpectedField { field: "obs", kind: "final" })
+    );
+    assert_eq!(
+        fields(None, Some(f32::INFINITY), Some(&obs), false, true, true),
+        Err(ProtocolError::NonFinite { field: "reward" })
+    );
 
     // A batch with one bad row is refused as a whole, and no agent changes.
     let mut good = AgentState::new(&m, 1, false);
     let mut fresh = AgentState::new(&m, 2, false);
     let before = (good.noise.position(), fresh.noise.position());
-    let err = step(&m, &mut [&mut good, &mut fresh], &[StepRequest::First { obs: &obs }, StepRequest::Ordinary { obs: &obs, reward: 0.0 }], false)
-        .unwrap_err();
+    let err = step(
+        &m,
+        &mut [&mut good, &mut fresh],
+        &[StepRequest::First { obs: &obs }, StepRequest::Ordinary { obs: &obs, reward: 0.0 }],
+        false,
+    )
+    .unwrap_err();
     assert_eq!(err.0, 1);
     assert_eq!((good.noise.position(), fresh.noise.position()), before);
     assert!(!good.started && !fresh.started);
 
     // After the final step the agent refuses further steps.
     step(&m, &mut [&mut good], &[StepRequest::First { obs: &obs }], false).unwrap();
-    let out = step(&m, &mut [&mut good], &[StepRequest::Final { reward: 1.0, terminal_obs: &obs }], false).unwrap().remove(0);
+    let out =
+        step(&m, &mut [&mut good], &[StepRequest::Final { reward: 1.0, terminal_obs: &obs }], false).unwrap().remove(0);
     assert!(out.action.is_none() && out.action_clipped.is_none());
     let err = step(&m, &mut [&mut good], &[StepRequest::Ordinary { obs: &obs, reward: 0.0 }], false).unwrap_err();
     assert_eq!(err.1, ProtocolError::Finished);
@@ -208,7 +250,12 @@ fn session_seed_is_a_fixed_function() {
     let golden = session_seed(7, "pick-place", 3, 2);
     // Computed independently with Python: hashlib.sha256(...) as documented on `session_seed`.
     assert_eq!(golden, 4_505_362_016_042_228_034);
-    let distinct = [session_seed(7, "pick-place", 3, 3), session_seed(7, "pick-place", 4, 2), session_seed(8, "pick-place", 3, 2), session_seed(7, "reach", 3, 2)];
+    let distinct = [
+        session_seed(7, "pick-place", 3, 3),
+        session_seed(7, "pick-place", 4, 2),
+        session_seed(8, "pick-place", 3, 2),
+        session_seed(7, "reach", 3, 2),
+    ];
     assert!(distinct.iter().all(|&s| s != golden));
 }
 

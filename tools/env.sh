@@ -1,0 +1,26 @@
+# Sourced by the setup and test commands: makes sure the cached Python venv exists (pinned
+# packages from tools/requirements.txt, keyed by its sha256) and exports the environment the
+# build needs. The venv and the cargo target directory live outside the checkout, under
+# $SDVT_CACHE (default ~/.cache/sdvt), so fresh clones reuse them.
+
+SDVT_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+SDVT_CACHE="${SDVT_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/sdvt}"
+SDVT_VENV="$SDVT_CACHE/venv-$(sha256sum "$SDVT_ROOT/tools/requirements.txt" | cut -c1-16)"
+mkdir -p "$SDVT_CACHE"
+
+if [ ! -f "$SDVT_VENV/.sdvt-complete" ]; then
+  echo "setup: creating the Python venv $SDVT_VENV (torch, metaworld: about 5 GB, a few minutes)" >&2
+  rm -rf "$SDVT_VENV"
+  python3 -m venv "$SDVT_VENV"
+  "$SDVT_VENV/bin/python" -m pip install --quiet --upgrade pip
+  "$SDVT_VENV/bin/python" -m pip install --quiet -r "$SDVT_ROOT/tools/requirements.txt"
+  touch "$SDVT_VENV/.sdvt-complete"
+fi
+
+# libtorch comes from the venv's PyTorch wheel: torch-sys asks that python for its paths and ABI,
+# and the crates' build script records torch/lib as an rpath (no LD_LIBRARY_PATH needed).
+export VIRTUAL_ENV="$SDVT_VENV"
+export PATH="$SDVT_VENV/bin:$PATH"
+export LIBTORCH_USE_PYTORCH=1
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$SDVT_CACHE/target}"
+export SDVT_ROOT SDVT_CACHE SDVT_VENV

@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# The test command (README): setup, then formatting, lints and every test on real libtorch.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+bash tools/setup.sh
+. tools/env.sh
+start=$(date +%s)
+cargo fmt --all --check
+cargo clippy --release --workspace --all-targets --locked -- -D warnings
+cargo test --release --workspace --locked
+echo "test: all checks passed in $(( $(date +%s) - start )) s after setup" >&2
