@@ -85,6 +85,16 @@ impl NoiseStream {
         -(-(u + 1e-20).ln() + 1e-20).ln()
     }
 
+    /// A draw from any `rand` distribution (Gamma for Dirichlet samples, ...).
+    pub fn sample<T, D: rand::distr::Distribution<T>>(&mut self, distribution: D) -> T {
+        self.rng.sample(distribution)
+    }
+
+    /// Uniform integer in [0, n).
+    pub fn below(&mut self, n: usize) -> usize {
+        self.rng.random_range(0..n)
+    }
+
     pub fn next_u64(&mut self) -> u64 {
         self.rng.next_u64()
     }

@@ -1,0 +1,221 @@
+//! Evaluation under the paper's protocol (spec section 7): every task of a split x its
+//! variants, one meta-episode of n_roll rollouts of H steps each from the prior belief, no early
+//! termination, stochastic actions unless `deterministic`. Per task, averaged over variants:
+//! SF (success of the last rollout, what the paper reports), S (mean rollout success), R (mean
+//! rollout return), RF (last rollout's return), and the terminal omega (composition heatmap).
+//! Agents are seeded with `session_seed(benchmark seed, task, variant, seed)`, as the server and
+//! the Python client do, so the same checkpoint and seed give the same episodes everywhere.
+
+use crate::env::{EnvPool, TaskInstance};
+use crate::rollout::{run_meta_episodes, Observer, Transition};
+use sdvt_core::noise::session_seed;
+use sdvt_core::protocol::{AgentState, StepOutcome};
+use sdvt_core::SdvtModel;
+use serde::{Deserialize, Serialize};
+use std::fmt::Write as _;
+
+pub const PAPER_PROTOCOL: &str = "paper (SDVT spec section 7: all variants, n_roll x H steps, no early termination, final-rollout success)";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    pub variant: u32,
+    pub rollout_returns: Vec<f64>,
+    pub rollout_success: Vec<bool>,
+    /// omega after the last transition.
+    pub final_omega: Vec<f32>,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Scores {
+    /// Success of the final rollout (the paper's SF).
+    pub final_success: f64,
+    /// Mean success over rollouts (S).
+    pub mean_success: f64,
+    /// Mean return per rollout (R).
+    pub mean_return: f64,
+    /// Return of the final rollout (RF).
+    pub final_return: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskResult {
+    pub task: String,
+    pub split: String,
+    pub scores: Scores,
+    /// Terminal omega averaged over variants.
+    pub composition: Vec<f64>,
+    pub episodes: Vec<EpisodeResult>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub protocol: String,
+    pub benchmark: String,
+    pub benchmark_seed: u64,
+    pub versions: std::collections::BTreeMap<String, String>,
+    pub preset: String,
+    pub frames: u64,
+    pub deterministic: bool,
+    pub seed: u64,
+    pub max_episode_steps: usize,
+    pub max_rollouts_per_task: usize,
+    pub tasks: Vec<TaskResult>,
+    /// Means over the tasks of each split.
+    pub split_means: Vec<(String, Scores)>,
+}
+
+pub struct EvalOptions<'a> {
+    pub splits: &'a [&'a str],
+    pub variants: u32,
+    pub deterministic: bool,
+    pub seed: u64,
+    pub preset: String,
+    pub frames: u64,
+}
+
+#[derive(Default)]
+struct EvalObserver {
+    returns: Vec<Vec<f64>>,
+    success: Vec<Vec<bool>>,
+    current_return: Vec<f64>,
+    current_success: Vec<bool>,
+    final_omega: Vec<Vec<f32>>,
+}
+
+impl Observer for EvalObserver {
+    fn start(&mut self, _model: &SdvtModel, agents: &[AgentState], _states: &[f32], _outcomes: &[StepOutcome]) {
+        let n = agents.len();
+        *self = Self {
+            returns: vec![Vec::new(); n],
+            success: vec![Vec::new(); n],
+            current_return: vec![0.0; n],
+            current_success: vec![false; n],
+            final_omega: vec![Vec::new(); n],
+        };
+    }
+
+    fn transition(&mut self, _model: &SdvtModel, tr: &Transition, _encoded_rewards: &mut [f32]) {
+        for i in 0..tr.env_rewards.len() {
+            self.current_return[i] += tr.env_rewards[i] as f64;
+            self.current_success[i] |= tr.success[i];
+            if tr.rollout_end {
+                self.returns[i].push(std::mem::take(&mut self.current_return[i]));
+                self.success[i].push(std::mem::take(&mut self.current_success[i]));
+            }
+        }
+    }
+
+    fn stepped(&mut self, _model: &SdvtModel, tr: &Transition, _agents: &[AgentState], _acted: &[f32], outcomes: &[StepOutcome]) {
+        if tr.last {
+            self.final_omega = outcomes.iter().map(|o| o.belief.omega.clone()).collect();
+        }
+    }
+}
+
+fn mean(values: impl Iterator<Item = f64>) -> f64 {
+    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    if n == 0 { 0.0 } else { sum / n as f64 }
+}
+
+fn scores(episodes: &[EpisodeResult]) -> Scores {
+    let flag = |b: bool| if b { 1.0 } else { 0.0 };
+    Scores {
+        final_success: mean(episodes.iter().map(|e| flag(*e.rollout_success.last().unwrap_or(&false)))),
+        mean_success: mean(episodes.iter().map(|e| mean(e.rollout_success.iter().map(|&s| flag(s))))),
+        mean_return: mean(episodes.iter().map(|e| mean(e.rollout_returns.iter().copied()))),
+        final_return: mean(episodes.iter().map(|e| *e.rollout_returns.last().unwrap_or(&0.0))),
+    }
+}
+
+/// Evaluate `model` on the splits; `make_pool(slots)` builds an environment pool with one slot
+/// per variant. `on_task` is called after each task (progress).
+pub fn evaluate(
+    model: &SdvtModel,
+    make_pool: &dyn Fn(usize) -> anyhow::Result<Box<dyn EnvPool>>,
+    options: &EvalOptions,
+    on_task: &mut dyn FnMut(&TaskResult),
+) -> anyhow::Result<EvalReport> {
+    let mut pool = make_pool(options.variants as usize)?;
+    let benchmark = pool.benchmark().clone();
+    anyhow::ensure!(options.variants >= 1 && options.variants <= benchmark.num_variants, "--variants must be in 1..={}", benchmark.num_variants);
+    let names = benchmark.task_names();
+    let c = &model.config;
+    let mut tasks = Vec::new();
+    let mut split_means = Vec::new();
+    for &split in options.splits {
+        let range = benchmark.split_indices(split)?;
+        let first = tasks.len();
+        for task in range {
+            let mut agents = Vec::new();
+            for variant in 0..options.variants {
+                pool.set_task(variant as usize, TaskInstance { task, variant })?;
+                let seed = session_seed(benchmark.record.seed, &names[task], variant, options.seed);
+                agents.push(AgentState::new(model, seed, options.deterministic));
+            }
+            let mut observer = EvalObserver::default();
+            run_meta_episodes(model, pool.as_mut(), &mut agents, c.max_episode_steps, c.max_rollouts_per_task, false, &mut observer)?;
+            let episodes: Vec<EpisodeResult> = (0..options.variants as usize)
+                .map(|i| EpisodeResult {
+                    variant: i as u32,
+                    rollout_returns: observer.returns[i].clone(),
+                    rollout_success: observer.success[i].clone(),
+                    final_omega: observer.final_omega[i].clone(),
+                })
+                .collect();
+            let k = model.encoder.num_subtasks;
+            let composition = (0..k).map(|j| mean(episodes.iter().map(|e| e.final_omega[j] as f64))).collect();
+            let result = TaskResult { task: names[task].clone(), split: split.into(), scores: scores(&episodes), composition, episodes };
+            on_task(&result);
+            tasks.push(result);
+        }
+        let split_tasks = &tasks[first..];
+        let avg = |f: fn(&Scores) -> f64| mean(split_tasks.iter().map(|t| f(&t.scores)));
+        split_means.push((
+            split.to_string(),
+            Scores {
+                final_success: avg(|s| s.final_success),
+                mean_success: avg(|s| s.mean_success),
+                mean_return: avg(|s| s.mean_return),
+                final_return: avg(|s| s.final_return),
+            },
+        ));
+    }
+    Ok(EvalReport {
+        protocol: PAPER_PROTOCOL.into(),
+        benchmark: benchmark.record.name.clone(),
+        benchmark_seed: benchmark.record.seed,
+        versions: benchmark.record.versions.clone(),
+        preset: options.preset.clone(),
+        frames: options.frames,
+        deterministic: options.deterministic,
+        seed: options.seed,
+        max_episode_steps: c.max_episode_steps,
+        max_rollouts_per_task: c.max_rollouts_per_task,
+        tasks,
+        split_means,
+    })
+}
+
+impl EvalReport {
+    /// The results as a markdown table (per task SF, S, R, RF; split means), with a header that
+    /// says which protocol, benchmark and frame budget produced them.
+    pub fn markdown(&self) -> String {
+        let mut out = String::new();
+        let _ = writeln!(out, "Evaluation of a {} agent after {} frames on {} (seed {}).", self.preset, self.frames, self.benchmark, self.benchmark_seed);
+        let _ = writeln!(out, "Protocol: {}; {} rollouts x {} steps; {} actions; session seed index {}.", self.protocol, self.max_rollouts_per_task, self.max_episode_steps, if self.deterministic { "deterministic" } else { "stochastic" }, self.seed);
+        if !self.versions.is_empty() {
+            let versions: Vec<String> = self.versions.iter().map(|(k, v)| format!("{k} {v}")).collect();
+            let _ = writeln!(out, "Versions: {}.", versions.join(", "));
+        }
+        let _ = writeln!(out, "\n| task | split | SF (final success) | S (mean success) | R (mean return) | RF (final return) |");
+        let _ = writeln!(out, "|---|---|---|---|---|---|");
+        for t in &self.tasks {
+            let s = &t.scores;
+            let _ = writeln!(out, "| {} | {} | {:.2} | {:.2} | {:.1} | {:.1} |", t.task, t.split, s.final_success, s.mean_success, s.mean_return, s.final_return);
+        }
+        for (split, s) in &self.split_means {
+            let _ = writeln!(out, "| **{split} mean** | | **{:.2}** | {:.2} | {:.1} | {:.1} |", s.final_success, s.mean_success, s.mean_return, s.final_return);
+        }
+        out
+    }
+}

@@ -1,0 +1,17 @@
+//! The trainer: environments, rollout collection, PPO, the VAE updates, virtual training,
+//! evaluation, logging and checkpointing. `sdvt-train` (src/main.rs) is its command line.
+
+pub mod adam;
+pub mod env;
+pub mod eval;
+pub mod logging;
+pub mod native;
+pub mod plots;
+pub mod ppo;
+pub mod rollout;
+pub mod run;
+pub mod run_dir;
+pub mod storage;
+pub mod train;
+pub mod vae_buffer;
+pub mod virtual_training;

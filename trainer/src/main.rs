@@ -1,0 +1,257 @@
+//! `sdvt-train`: meta-train an SDVT agent (or a baseline), resume a run, evaluate a
+//! checkpoint, or write an untrained checkpoint of any shape.
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use sdvt_core::checkpoint::{self, BenchmarkRecord, CheckpointInfo};
+use sdvt_core::config::{BenchmarkSpec, Config, METHOD_PRESETS};
+use sdvt_core::{Dims, SdvtModel};
+use sdvt_trainer::env::{pool_for, EnvPool, NativePool};
+use sdvt_trainer::eval::{evaluate, EvalOptions};
+use sdvt_trainer::logging::Progress;
+use sdvt_trainer::run::{run_training, write_eval, RunOptions};
+use sdvt_trainer::run_dir::{RunDir, RunInfo};
+use sdvt_trainer::train::Trainer;
+use std::path::PathBuf;
+use tch::Device;
+
+#[derive(Parser)]
+#[command(
+    name = "sdvt-train",
+    about = "Meta-train SDVT agents and their baselines (SD, SDVT-LW, SD-LW, LDM, VariBAD, RL2)",
+    long_about = "Meta-train SDVT agents and their baselines.\n\n\
+        Without a subcommand, trains: `sdvt-train --preset sdvt-lw --benchmark native --out runs/NAME`.\n\
+        Configuration layers: method preset < size profile < benchmark < --set key=value.\n\
+        Keys are the reference implementation's argument names; see core/presets/common.toml.",
+    args_conflicts_with_subcommands = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    train: TrainArgs,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Method preset: sdvt, sdvt-lw, sd, sd-lw, ldm, varibad, rl2.
+    #[arg(long, default_value = "sdvt-lw")]
+    preset: String,
+    /// Benchmark: native (more arrive with the Meta-World backend).
+    #[arg(long, default_value = "native")]
+    benchmark: String,
+    /// Size profile: paper or cpu (default: cpu for native, paper for Meta-World).
+    #[arg(long)]
+    profile: Option<String>,
+    /// Override a configuration key (repeatable): --set latent_dim=10.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+    /// The new run directory.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[command(flatten)]
+    run: RunFlags,
+}
+
+#[derive(Args, Clone)]
+struct RunFlags {
+    /// libtorch intra-op threads.
+    #[arg(long, default_value_t = 1)]
+    threads: i32,
+    /// Device: cpu, or cuda / cuda:N.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// No progress bar.
+    #[arg(long)]
+    no_progress: bool,
+    /// Stop after this many iterations (the run can be resumed).
+    #[arg(long)]
+    max_iterations: Option<u64>,
+    /// Variants per task in the periodic evaluations during training.
+    #[arg(long, default_value_t = 10)]
+    interim_eval_variants: u32,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Continue a run exactly from its newest complete checkpoint.
+    Resume {
+        run_dir: PathBuf,
+        #[command(flatten)]
+        run: RunFlags,
+    },
+    /// Evaluate a checkpoint under the paper's protocol; writes JSON, markdown and a heatmap.
+    Eval {
+        checkpoint: PathBuf,
+        /// train, test or all.
+        #[arg(long, default_value = "all")]
+        split: String,
+        /// Act with the policy mean (the belief still uses the seeded streams).
+        #[arg(long)]
+        deterministic: bool,
+        /// Meta-episode index in the session seed (session_seed(benchmark seed, task, variant, N)).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Variants per task (default: all of the benchmark's).
+        #[arg(long)]
+        variants: Option<u32>,
+        /// Output directory (default: <checkpoint>/../../eval).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long, default_value_t = 1)]
+        threads: i32,
+    },
+    /// Write an untrained checkpoint of any shape (serving tests and benchmarks).
+    Init {
+        #[arg(long)]
+        obs_dim: usize,
+        #[arg(long)]
+        action_dim: usize,
+        #[arg(long, default_value = "sdvt-lw")]
+        preset: String,
+        #[arg(long, default_value = "paper")]
+        profile: String,
+        /// Benchmark whose defaults apply (K for SDVT/SD, H, n_roll).
+        #[arg(long, default_value = "metaworld:ML10")]
+        benchmark: String,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+        /// The checkpoint directory to create.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn device(name: &str) -> anyhow::Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => Ok(Device::Cuda(0)),
+        _ => name
+            .strip_prefix("cuda:")
+            .and_then(|n| n.parse().ok())
+            .map(Device::Cuda)
+            .ok_or_else(|| anyhow::anyhow!("unknown device `{name}` (cpu, cuda or cuda:N)")),
+    }
+}
+
+fn run_options(flags: &RunFlags) -> RunOptions {
+    RunOptions {
+        progress: !flags.no_progress,
+        interim_eval_variants: flags.interim_eval_variants,
+        max_iterations: flags.max_iterations,
+        final_eval: true,
+    }
+}
+
+fn native_spec(name: &str) -> anyhow::Result<(BenchmarkSpec, Box<dyn Fn(u64, usize) -> anyhow::Result<NativePool>>)> {
+    anyhow::ensure!(name == "native", "benchmark `{name}` is not available in this build (available: native)");
+    let split = sdvt_trainer::native::Split::default_split()?;
+    let spec = BenchmarkSpec { name: name.into(), num_train_tasks: split.train.len() };
+    Ok((spec, Box::new(NativePool::default_benchmark)))
+}
+
+fn build_trainer(info: &RunInfo, flags: &RunFlags) -> anyhow::Result<Trainer> {
+    tch::set_num_threads(flags.threads);
+    let pool = pool_for(&info.benchmark, info.config.num_processes)?;
+    let model = SdvtModel::new(&info.config, info.dims, device(&flags.device)?, info.config.seed);
+    Ok(Trainer::new(model, pool))
+}
+
+fn print_outcome(run: &RunDir, report: Option<sdvt_trainer::eval::EvalReport>) {
+    if let Some(report) = report {
+        println!("{}", report.markdown());
+        println!("evaluation:  {}", run.root.join("eval").join("final.md").display());
+        println!("heatmap:     {}", run.root.join("eval").join("final-composition.png").display());
+    }
+    if let Some(last) = run.complete_iterations().last() {
+        println!("checkpoint:  {}", run.checkpoint_dir(*last).display());
+    }
+    println!("logs:        {} (metrics.jsonl, TensorBoard events)", run.root.display());
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        None => {
+            let args = cli.train;
+            let out = args.out.context("--out RUN_DIR is required to train")?;
+            anyhow::ensure!(METHOD_PRESETS.contains(&args.preset.as_str()), "unknown preset `{}` (known: {})", args.preset, METHOD_PRESETS.join(", "));
+            let (spec, make_pool) = native_spec(&args.benchmark)?;
+            let (config, source) = Config::resolve(&args.preset, args.profile.as_deref(), &spec, &args.overrides)?;
+            let pool = make_pool(config.seed, config.num_processes)?;
+            let benchmark = pool.benchmark().clone();
+            let info = RunInfo {
+                config,
+                source,
+                benchmark: benchmark.record.clone(),
+                dims: Dims { obs_dim: benchmark.obs_dim, action_dim: benchmark.action_dim },
+            };
+            let run = RunDir::create(&out, &info)?;
+            let mut trainer = build_trainer(&info, &args.run)?;
+            eprintln!(
+                "training {} on {} ({} profile): {} iterations of {} frames into {}",
+                info.source.preset,
+                info.source.benchmark,
+                info.source.profile,
+                trainer.total_iterations(),
+                trainer.frames_per_iteration(),
+                out.display()
+            );
+            let report = run_training(&mut trainer, &run, &info, &run_options(&args.run))?;
+            print_outcome(&run, report);
+        }
+        Some(Command::Resume { run_dir, run: flags }) => {
+            let (run, info) = RunDir::open(&run_dir)?;
+            let mut trainer = build_trainer(&info, &flags)?;
+            let iteration = run.restore(&mut trainer)?;
+            eprintln!("resuming {} at iteration {iteration} ({} frames)", run_dir.display(), trainer.state.frames);
+            let report = run_training(&mut trainer, &run, &info, &run_options(&flags))?;
+            print_outcome(&run, report);
+        }
+        Some(Command::Eval { checkpoint, split, deterministic, seed, variants, out, threads }) => {
+            tch::set_num_threads(threads);
+            let loaded = checkpoint::load(&checkpoint, Device::Cpu)?;
+            let benchmark = loaded.manifest.info.benchmark.clone();
+            let splits: Vec<&str> = match split.as_str() {
+                "all" => vec!["train", "test"],
+                "train" => vec!["train"],
+                "test" => vec!["test"],
+                other => anyhow::bail!("unknown split `{other}` (train, test or all)"),
+            };
+            let num_variants = pool_for(&benchmark, 1)?.benchmark().num_variants;
+            let variants = variants.unwrap_or(num_variants);
+            let task_count: usize = splits.iter().map(|s| if *s == "train" { benchmark.train_tasks.len() } else { benchmark.test_tasks.len() }).sum();
+            let progress = Progress::counter(task_count as u64, "evaluating tasks");
+            let report = evaluate(
+                &loaded.model,
+                &|slots| pool_for(&benchmark, slots),
+                &EvalOptions { splits: &splits, variants, deterministic, seed, preset: loaded.manifest.info.source.preset.clone(), frames: loaded.manifest.info.frames },
+                &mut |_| progress.inc(1),
+            )?;
+            progress.finish();
+            let out = out.unwrap_or_else(|| checkpoint.parent().and_then(|p| p.parent()).unwrap_or(&checkpoint).join("eval"));
+            let stem = format!("eval-{}-{}-seed{seed}", split, if deterministic { "deterministic" } else { "stochastic" });
+            let files = write_eval(&report, &out, &stem)?;
+            println!("{}", report.markdown());
+            for f in files {
+                println!("wrote {}", f.display());
+            }
+        }
+        Some(Command::Init { obs_dim, action_dim, preset, profile, benchmark, overrides, out }) => {
+            let spec = BenchmarkSpec { name: benchmark.clone(), num_train_tasks: if benchmark == "metaworld:ML45" { 45 } else { 10 } };
+            let (config, source) = Config::resolve(&preset, Some(&profile), &spec, &overrides)?;
+            anyhow::ensure!(obs_dim > 0 && action_dim > 0, "--obs-dim and --action-dim must be positive");
+            let model = SdvtModel::new(&config, Dims { obs_dim, action_dim }, Device::Cpu, config.seed);
+            let info = CheckpointInfo {
+                source,
+                benchmark: BenchmarkRecord { name: benchmark, seed: config.seed, ..Default::default() },
+                frames: 0,
+                wall_time_s: 0.0,
+                git_commit: sdvt_trainer::run_dir::git_commit(),
+            };
+            let sha = checkpoint::save(&model, &info, &out)?;
+            println!("wrote untrained {preset} ({profile}) checkpoint {} (sha256 {sha})", out.display());
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,138 @@
+//! The training run around the iteration: progress bar, scalars (TensorBoard and
+//! metrics.jsonl), periodic checkpoints and evaluations, and the final evaluation.
+
+use crate::env::pool_for;
+use crate::eval::{evaluate, EvalOptions, EvalReport};
+use crate::logging::{EventWriter, MetricsLog, Progress};
+use crate::run_dir::{RunDir, RunInfo};
+use crate::train::{IterationStats, Trainer};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+pub struct RunOptions {
+    pub progress: bool,
+    /// Variants per task in the periodic evaluations (the final one uses all).
+    pub interim_eval_variants: u32,
+    /// Stop after this many iterations in this invocation (tests, budgets); None = to the end.
+    pub max_iterations: Option<u64>,
+    /// Evaluate at the end (train and test splits, all variants).
+    pub final_eval: bool,
+}
+
+fn iteration_scalars(stats: &IterationStats) -> Vec<(String, f64)> {
+    let mut out = vec![
+        ("train/mean_return".to_string(), stats.mean_return),
+        ("train/final_success".to_string(), stats.final_success),
+        ("train/virtual".to_string(), if stats.is_virtual { 1.0 } else { 0.0 }),
+        ("train/virtual_ratio".to_string(), stats.virtual_ratio),
+    ];
+    if stats.updated {
+        out.push(("policy/value_loss".into(), stats.ppo.value_loss));
+        out.push(("policy/action_loss".into(), stats.ppo.action_loss));
+        out.push(("policy/entropy".into(), stats.ppo.entropy));
+        out.push(("policy/clip_fraction".into(), stats.ppo.clip_fraction));
+        out.extend(stats.vae.iter().map(|(k, v)| (k.clone(), *v)));
+    }
+    out
+}
+
+fn eval_scalars(report: &EvalReport) -> Vec<(String, f64)> {
+    let mut out = Vec::new();
+    for (split, s) in &report.split_means {
+        out.push((format!("eval/{split}_final_success"), s.final_success));
+        out.push((format!("eval/{split}_mean_success"), s.mean_success));
+        out.push((format!("eval/{split}_mean_return"), s.mean_return));
+    }
+    out
+}
+
+/// Write an evaluation's JSON, markdown table and composition heatmap into `dir`.
+pub fn write_eval(report: &EvalReport, dir: &Path, stem: &str) -> anyhow::Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(dir)?;
+    let json = dir.join(format!("{stem}.json"));
+    let md = dir.join(format!("{stem}.md"));
+    let png = dir.join(format!("{stem}-composition.png"));
+    std::fs::write(&json, serde_json::to_vec_pretty(report)?)?;
+    std::fs::write(&md, report.markdown())?;
+    let names: Vec<String> = report.tasks.iter().map(|t| format!("{} ({})", t.task, t.split)).collect();
+    let values: Vec<Vec<f64>> = report.tasks.iter().map(|t| t.composition.clone()).collect();
+    let train_count = report.tasks.iter().filter(|t| t.split == "train").count();
+    let title = format!("terminal omega per task, {} after {} frames", report.preset, report.frames);
+    crate::plots::composition_heatmap(&png, &title, &names, &values, train_count)?;
+    Ok(vec![json, md, png])
+}
+
+pub fn run_training(trainer: &mut Trainer, run: &RunDir, info: &RunInfo, options: &RunOptions) -> anyhow::Result<Option<EvalReport>> {
+    let c = trainer.model.config.clone();
+    let total = trainer.total_iterations();
+    let mut events = EventWriter::create(&run.root)?;
+    let mut metrics = MetricsLog::open(&run.root)?;
+    let progress = Progress::new(total * trainer.frames_per_iteration(), trainer.state.frames, options.progress);
+    let started = Instant::now();
+    let wall_before = trainer.state.wall_time_s;
+    let mut done_here = 0;
+    while trainer.state.iteration < total && options.max_iterations.is_none_or(|m| done_here < m) {
+        let stats = trainer.iteration()?;
+        done_here += 1;
+        trainer.state.wall_time_s = wall_before + started.elapsed().as_secs_f64();
+        let step = trainer.state.frames as i64;
+        let mut scalars = iteration_scalars(&stats);
+        let iteration = trainer.state.iteration;
+        let finished = iteration == total;
+        if c.eval_interval > 0 && (iteration % c.eval_interval as u64 == 0) && !finished {
+            let report = evaluate(
+                &trainer.model,
+                &|slots| pool_for(&info.benchmark, slots),
+                &EvalOptions {
+                    splits: &["train", "test"],
+                    variants: options.interim_eval_variants,
+                    deterministic: false,
+                    seed: 0,
+                    preset: info.source.preset.clone(),
+                    frames: trainer.state.frames,
+                },
+                &mut |_| {},
+            )?;
+            scalars.extend(eval_scalars(&report));
+        }
+        let pairs: Vec<(&str, f64)> = scalars.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+        events.scalars(step, &pairs)?;
+        let mut record = serde_json::Map::new();
+        record.insert("iteration".into(), iteration.into());
+        record.insert("frames".into(), trainer.state.frames.into());
+        record.insert("wall_time_s".into(), trainer.state.wall_time_s.into());
+        for (k, v) in &scalars {
+            record.insert(k.clone(), (*v).into());
+        }
+        metrics.append(&serde_json::Value::Object(record))?;
+        progress.update(trainer.state.frames, Some(stats.mean_return), Some(stats.final_success));
+        if finished || (c.save_interval > 0 && iteration % c.save_interval as u64 == 0) {
+            run.save(trainer, info)?;
+        }
+    }
+    progress.finish();
+    if trainer.state.iteration < total || !options.final_eval {
+        return Ok(None);
+    }
+    let eval_progress = Progress::counter(
+        (info.benchmark.train_tasks.len() + info.benchmark.test_tasks.len()) as u64,
+        "final evaluation (tasks)",
+    );
+    let report = evaluate(
+        &trainer.model,
+        &|slots| pool_for(&info.benchmark, slots),
+        &EvalOptions {
+            splits: &["train", "test"],
+            variants: crate::native::NUM_VARIANTS,
+            deterministic: false,
+            seed: 0,
+            preset: info.source.preset.clone(),
+            frames: trainer.state.frames,
+        },
+        &mut |_| eval_progress.inc(1),
+    )?;
+    eval_progress.finish();
+    events.scalars(trainer.state.frames as i64, &eval_scalars(&report).iter().map(|(k, v)| (k.as_str(), *v)).collect::<Vec<_>>())?;
+    write_eval(&report, &run.root.join("eval"), "final")?;
+    Ok(Some(report))
+}

@@ -1,0 +1,70 @@
+//! What one iteration collects: the policy's rollout storage (spec 6.2) and GAE with the
+//! reference's "proper time limits" masks (6.3).
+
+use tch::Tensor;
+
+/// Returns of one iteration by GAE, time-major over `slots` columns:
+/// delta_t = r_t + gamma V_{t+1} m_{t+1} - V_t; G = delta_t + gamma lambda m_{t+1} G;
+/// G = G * bm_{t+1}; return_t = G + V_t. `m` = 1 - meta-episode end, `bm` = 0 at every rollout
+/// end, so the advantage chain is cut there and a rollout's last step returns its own value.
+/// Shapes: rewards [T * slots], values, masks, bad_masks [(T + 1) * slots].
+pub fn gae_returns(
+    rewards: &[f32],
+    values: &[f32],
+    masks: &[f32],
+    bad_masks: &[f32],
+    slots: usize,
+    gamma: f64,
+    lambda: f64,
+) -> Vec<f32> {
+    let steps = rewards.len() / slots;
+    let mut returns = vec![0.0f32; rewards.len()];
+    for slot in 0..slots {
+        let mut gae = 0.0f64;
+        for t in (0..steps).rev() {
+            let (now, next) = (t * slots + slot, (t + 1) * slots + slot);
+            let (m, bm) = (masks[next] as f64, bad_masks[next] as f64);
+            let delta = rewards[now] as f64 + gamma * values[next] as f64 * m - values[now] as f64;
+            gae = (delta + gamma * lambda * m * gae) * bm;
+            returns[now] = (gae + values[now] as f64) as f32;
+        }
+    }
+    returns
+}
+
+/// The policy storage of one iteration, time-major [T, P, .], filled step by step.
+#[derive(Debug, Default)]
+pub struct RolloutStorage {
+    pub slots: usize,
+    /// The states the policy acted on (rollout-end flag 0), [T, P, S].
+    pub states: Vec<f32>,
+    /// Beliefs [mu, logvar] at acting time, [T, P, 2L].
+    pub latents: Vec<f32>,
+    /// omega at acting time, [T, P, K].
+    pub omegas: Vec<f32>,
+    /// Raw (unclipped) actions, [T, P, A].
+    pub actions: Vec<f32>,
+    /// V(s_t, b_t), [T + 1, P] (the last row is the masked bootstrap).
+    pub values: Vec<f32>,
+    /// Rewards the policy trains on (imaginary in virtual iterations), raw and normalised, [T, P].
+    pub rewards_raw: Vec<f32>,
+    pub rewards_normalised: Vec<f32>,
+    /// m_{t} and bm_{t} for t = 0..T (row 0 is unused and 1), [T + 1, P].
+    pub masks: Vec<f32>,
+    pub bad_masks: Vec<f32>,
+}
+
+impl RolloutStorage {
+    pub fn new(slots: usize) -> Self {
+        Self { slots, masks: vec![1.0; slots], bad_masks: vec![1.0; slots], ..Default::default() }
+    }
+
+    pub fn steps(&self) -> usize {
+        self.rewards_raw.len() / self.slots
+    }
+
+    /// Rows of a flat buffer as a [N, width] tensor.
+    pub fn tensor(values: &[f32], width: usize) -> Tensor {
+        Tensor::from_slice(values).reshape([-1, width as i64])
+    }
+}

@@ -1,0 +1,398 @@
+//! One meta-training iteration (spec 6.5, paper Algorithm 1), top to bottom in
+//! [`Trainer::iteration`]:
+//! 1. draw whether the iteration is virtual (all P meta-episodes together, probability p_v);
+//! 2. give every slot a task instance and a fresh agent (prior belief, h = 0);
+//! 3. collect one meta-episode per slot (H x n_roll steps) through the step protocol, with the
+//!    hidden state carried across rollouts; real transitions are recorded for the VAE, and in a
+//!    virtual iteration the encoder and the policy see rewards imagined by the decoder;
+//! 4. put the real meta-episodes into the VAE buffer;
+//! 5. from iteration 1 on: returns by GAE, the PPO update, then num_vae_updates VAE steps;
+//! 6. advance the virtual-ratio schedule.
+
+use crate::adam::Adam;
+use crate::env::{EnvPool, TaskInstance};
+use crate::ppo::{ppo_update, EncoderSequences, PpoBatch, PpoStats};
+use crate::rollout::{run_meta_episodes, Observer, Transition};
+use crate::storage::{gae_returns, RolloutStorage};
+use crate::vae_buffer::VaeBuffer;
+use crate::virtual_training::VirtualTasks;
+use sdvt_core::decoder::Dropout;
+use sdvt_core::losses::{vae_loss, VaeNoise};
+use sdvt_core::noise::NoiseStream;
+use sdvt_core::normaliser::RunningMeanStd;
+use sdvt_core::protocol::{AgentState, StepOutcome};
+use sdvt_core::{ParamGroup, SdvtModel};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use tch::Tensor;
+
+/// The reference's VecNormalize for rewards: a running discounted return per slot (reset at
+/// meta-episode ends) whose variance (population, f64) scales the rewards the policy sees.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReturnNormaliser {
+    pub stats: RunningMeanStd,
+    #[serde(skip)]
+    returns: Vec<f64>,
+}
+
+impl ReturnNormaliser {
+    pub fn new() -> Self {
+        Self { stats: RunningMeanStd::new(1), returns: Vec::new() }
+    }
+
+    /// Update with the real rewards of one step of every slot.
+    pub fn observe(&mut self, rewards: &[f32], gamma: f64, meta_episode_end: bool) {
+        self.returns.resize(rewards.len(), 0.0);
+        for (ret, r) in self.returns.iter_mut().zip(rewards) {
+            *ret = *ret * gamma + *r as f64;
+        }
+        let n = self.returns.len() as f64;
+        let mean = self.returns.iter().sum::<f64>() / n;
+        let var = self.returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n;
+        self.stats.update_from_moments(&[mean], &[var], n);
+        if meta_episode_end {
+            self.returns.iter_mut().for_each(|r| *r = 0.0);
+        }
+    }
+
+    /// clip(r / sqrt(var + 1e-8), -10, 10): the mean is not subtracted.
+    pub fn normalise(&self, reward: f32) -> f32 {
+        (reward as f64 / (self.stats.var[0] + 1e-8).sqrt()).clamp(-10.0, 10.0) as f32
+    }
+}
+
+impl Default for ReturnNormaliser {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// Everything besides weights, normalisers and optimisers that resume must restore.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainState {
+    pub iteration: u64,
+    pub frames: u64,
+    /// p_v: the probability that an iteration is virtual.
+    pub virtual_ratio: f64,
+    pub rng: sdvt_core::noise::StreamPosition,
+    pub return_normaliser: ReturnNormaliser,
+    /// LDM: final latent samples of the last real iteration, [P * L].
+    pub ldm_latents: Option<Vec<f32>>,
+    pub wall_time_s: f64,
+}
+
+/// Per-iteration figures for logs.
+#[derive(Debug, Clone, Default)]
+pub struct IterationStats {
+    pub iteration: u64,
+    pub frames: u64,
+    pub is_virtual: bool,
+    pub updated: bool,
+    /// Mean raw return per rollout and final-rollout success of the real environment.
+    pub mean_return: f64,
+    pub final_success: f64,
+    pub ppo: PpoStats,
+    pub vae: BTreeMap<String, f64>,
+    pub virtual_ratio: f64,
+}
+
+pub struct Trainer {
+    pub model: SdvtModel,
+    pub envs: Box<dyn EnvPool>,
+    pub state: TrainState,
+    pub rng: NoiseStream,
+    pub policy_optimiser: Adam,
+    pub vae_optimiser: Option<Adam>,
+    pub vae_buffer: VaeBuffer,
+}
+
+fn flat_variables(model: &SdvtModel, groups: &[ParamGroup]) -> Vec<(String, Tensor)> {
+    groups.iter().flat_map(|&g| model.variables(g)).collect()
+}
+
+impl Trainer {
+    pub fn new(model: SdvtModel, envs: Box<dyn EnvPool>) -> Self {
+        let c = model.config.clone();
+        let policy_groups: &[ParamGroup] =
+            if c.rlloss_through_encoder { &[ParamGroup::Policy, ParamGroup::Encoder] } else { &[ParamGroup::Policy] };
+        let policy_optimiser = Adam::new(flat_variables(&model, policy_groups), c.lr_policy, c.policy_eps);
+        let vae_optimiser = (!c.disable_decoder).then(|| {
+            let groups = [ParamGroup::Encoder, ParamGroup::RewardDecoder, ParamGroup::StateDecoder];
+            Adam::new(flat_variables(&model, &groups), c.lr_vae, 1e-8)
+        });
+        let vae_buffer = VaeBuffer::new(c.size_vae_buffer, model.dims.state_dim(), model.dims.action_dim);
+        let rng = NoiseStream::new(c.seed ^ 0x5d17_7a11_0000_0001);
+        let state = TrainState {
+            iteration: 0,
+            frames: 0,
+            virtual_ratio: c.virtual_ratio,
+            rng: rng.position(),
+            return_normaliser: ReturnNormaliser::new(),
+            ldm_latents: None,
+            wall_time_s: 0.0,
+        };
+        Self { model, envs, state, rng, policy_optimiser, vae_optimiser, vae_buffer }
+    }
+
+    pub fn frames_per_iteration(&self) -> u64 {
+        (self.envs.num_slots() * self.model.config.policy_num_steps()) as u64
+    }
+
+    pub fn total_iterations(&self) -> u64 {
+        (self.model.config.num_frames / self.frames_per_iteration()).max(1)
+    }
+
+    /// The virtual-ratio increment per frame. The reference adds `virtual_ratio_increment`
+    /// per 1e8 frames; the `cpu` profile scales it so p_v reaches the value the paper's run
+    /// reaches at 2.5e8 frames at this run's last frame.
+    fn virtual_ratio_per_frame(&self) -> f64 {
+        let c = &self.model.config;
+        if c.scale_virtual_ratio_to_run {
+            c.virtual_ratio_increment * 2.5 / c.num_frames as f64
+        } else {
+            c.virtual_ratio_increment / 1e8
+        }
+    }
+
+    /// One meta-training iteration; see the module documentation for the steps.
+    pub fn iteration(&mut self) -> anyhow::Result<IterationStats> {
+        let c = self.model.config.clone();
+        let slots = self.envs.num_slots();
+        let n_train = self.envs.benchmark().record.train_tasks.len();
+        let variants = self.envs.benchmark().num_variants as usize;
+
+        // 1. Virtual or real: one draw for the whole iteration (the reference's flag).
+        let wants_virtual = c.virtual_dist != "none" && self.rng.uniform() < self.state.virtual_ratio as f32;
+        let virtual_tasks = match (wants_virtual, c.virtual_dist.as_str(), &self.state.ldm_latents) {
+            (true, "rms", _) => {
+                let seeds: Vec<u64> = (0..slots).map(|_| self.rng.next_u64()).collect();
+                let composition_mean = self.composition_mean();
+                Some(VirtualTasks::compositions(&self.model, &composition_mean, &seeds))
+            }
+            (true, "ldm", Some(latents)) => {
+                let seeds: Vec<u64> = (0..slots).map(|_| self.rng.next_u64()).collect();
+                let earlier = Tensor::from_slice(latents).reshape([-1, c.latent_dim as i64]);
+                Some(VirtualTasks::mixtures(&earlier, &seeds))
+            }
+            _ => None,
+        };
+
+        // 2. A train task instance and a fresh agent per slot.
+        let mut agents = Vec::with_capacity(slots);
+        for slot in 0..slots {
+            let instance = TaskInstance { task: self.rng.below(n_train), variant: self.rng.below(variants) as u32 };
+            self.envs.set_task(slot, instance)?;
+            agents.push(AgentState::new(&self.model, self.rng.next_u64(), false));
+        }
+
+        // 3. Collect one meta-episode per slot.
+        let mut collector = Collector {
+            storage: RolloutStorage::new(slots),
+            vae_rows: vec![Vec::new(); slots],
+            normaliser: std::mem::take(&mut self.state.return_normaliser),
+            gamma: c.policy_gamma,
+            normalise_rewards: c.norm_rew_for_policy,
+            virtual_tasks,
+            rollout_returns: vec![0.0; slots],
+            rollout_success: vec![false; slots],
+            returns: Vec::new(),
+            final_success: Vec::new(),
+        };
+        let (h, n_roll) = (c.max_episode_steps, c.max_rollouts_per_task);
+        let collected = run_meta_episodes(&self.model, self.envs.as_mut(), &mut agents, h, n_roll, true, &mut collector);
+        let Collector { storage, vae_rows, normaliser, virtual_tasks, returns: rollout_returns, final_success, .. } = collector;
+        self.state.return_normaliser = normaliser;
+        collected?;
+        let is_virtual = virtual_tasks.is_some();
+        let steps = storage.steps();
+        let (state_dim, action_dim) = (self.model.dims.state_dim(), self.model.dims.action_dim);
+        let width = 2 * state_dim + action_dim + 1;
+        let episodes: Vec<Tensor> =
+            vae_rows.iter().map(|rows| Tensor::from_slice(rows).reshape([steps as i64, width as i64])).collect();
+
+        // 4. Real meta-episodes feed the VAE buffer (and LDM's pool of earlier latents).
+        if !is_virtual {
+            for episode in &episodes {
+                self.vae_buffer.insert(episode.shallow_clone());
+            }
+            if c.virtual_dist == "ldm" {
+                let latents: Vec<f32> = agents.iter().flat_map(|a| a.belief.as_ref().map(|b| b.mu.clone()).unwrap_or_default()).collect();
+                self.state.ldm_latents = Some(latents);
+            }
+        }
+
+        // 5. PPO, then the VAE steps, once there is something to learn from.
+        let frames_after = self.state.frames + self.frames_per_iteration();
+        let mut stats = IterationStats { iteration: self.state.iteration, is_virtual, ..Default::default() };
+        if self.state.iteration > 0 && frames_after >= c.precollect_len {
+            let rewards = if c.norm_rew_for_policy { &storage.rewards_normalised } else { &storage.rewards_raw };
+            let returns =
+                gae_returns(rewards, &storage.values, &storage.masks, &storage.bad_masks, slots, c.policy_gamma, c.policy_tau);
+            let (k, l) = (self.model.encoder.num_subtasks, self.model.encoder.latent_dim);
+            let sequences = c.rlloss_through_encoder.then(|| {
+                let rows = Tensor::stack(&episodes, 1);
+                EncoderSequences {
+                    actions: rows.narrow(-1, state_dim as i64, action_dim as i64),
+                    next_states: rows.narrow(-1, (state_dim + action_dim) as i64, state_dim as i64),
+                    rewards: rows.narrow(-1, (2 * state_dim + action_dim) as i64, 1),
+                }
+            });
+            let batch = PpoBatch {
+                states: RolloutStorage::tensor(&storage.states, state_dim),
+                latents: RolloutStorage::tensor(&storage.latents, 2 * l),
+                omegas: RolloutStorage::tensor(&storage.omegas, k),
+                actions: RolloutStorage::tensor(&storage.actions, action_dim),
+                values: RolloutStorage::tensor(&storage.values[..steps * slots], 1),
+                returns: RolloutStorage::tensor(&returns, 1),
+                slots,
+                sequences,
+            };
+            stats.ppo = ppo_update(&mut self.model, &mut self.policy_optimiser, &batch, &mut self.rng);
+            stats.vae = self.vae_updates();
+            stats.updated = true;
+        }
+        stats.mean_return = mean(&rollout_returns);
+        stats.final_success = mean(&final_success);
+
+        // 6. Frames (virtual ones count) and the virtual-ratio schedule.
+        self.state.frames = frames_after;
+        self.state.iteration += 1;
+        self.state.virtual_ratio += self.virtual_ratio_per_frame() * self.frames_per_iteration() as f64;
+        self.state.rng = self.rng.position();
+        stats.frames = self.state.frames;
+        stats.virtual_ratio = self.state.virtual_ratio;
+        Ok(stats)
+    }
+
+    /// y_bar: the running mean of omega kept by the policy's input normaliser (all zero before
+    /// the first update, so the first imaginary composition is uniform).
+    pub fn composition_mean(&self) -> Vec<f64> {
+        let k = self.model.encoder.num_subtasks;
+        match &self.model.policy.normalisers().prob {
+            Some(p) if p.count > 1.0 => p.mean.clone(),
+            _ => vec![0.0; k],
+        }
+    }
+
+    /// num_vae_updates steps on batches of real meta-episodes; returns the mean of each term.
+    fn vae_updates(&mut self) -> BTreeMap<String, f64> {
+        let mut sums: BTreeMap<String, f64> = BTreeMap::new();
+        let Some(optimiser) = self.vae_optimiser.as_mut() else { return sums };
+        let c = self.model.config.clone();
+        if self.vae_buffer.is_empty() || c.num_vae_updates == 0 {
+            return sums;
+        }
+        for _ in 0..c.num_vae_updates {
+            let batch = self.vae_buffer.sample(c.vae_batch_num_trajs, &mut self.rng);
+            let (steps, count) = (batch.actions.size()[0], batch.actions.size()[1]);
+            // The update's noise (Gumbel, z samples, subsampling indices, dropout) comes from
+            // libtorch's generator, seeded from the trainer's stream.
+            tch::manual_seed(self.rng.next_u64() as i64);
+            let noise = VaeNoise::draw(&c, steps, count, self.model.device());
+            let terms = vae_loss(&self.model, &batch, &noise, Dropout::Sampled(c.dropout_rate));
+            optimiser.zero_grad();
+            terms.total.backward();
+            for group in [ParamGroup::Encoder, ParamGroup::RewardDecoder, ParamGroup::StateDecoder] {
+                optimiser.clip_grad_norm(&format!("{}.", group.prefix()), 1.0);
+            }
+            optimiser.step();
+            for (name, value) in terms.scalars() {
+                *sums.entry(name.to_string()).or_default() += value / c.num_vae_updates as f64;
+            }
+        }
+        sums
+    }
+}
+
+fn mean(values: &[f64]) -> f64 {
+    if values.is_empty() { 0.0 } else { values.iter().sum::<f64>() / values.len() as f64 }
+}
+
+/// The training observer of one iteration: policy storage, VAE rows, reward normalisation,
+/// imaginary rewards, and episode statistics.
+struct Collector {
+    storage: RolloutStorage,
+    /// Per slot, rows (s_t, a_t, s_{t+1}, r_{t+1}) of real transitions.
+    vae_rows: Vec<Vec<f32>>,
+    normaliser: ReturnNormaliser,
+    gamma: f64,
+    normalise_rewards: bool,
+    virtual_tasks: Option<VirtualTasks>,
+    rollout_returns: Vec<f64>,
+    rollout_success: Vec<bool>,
+    returns: Vec<f64>,
+    final_success: Vec<f64>,
+}
+
+impl Collector {
+    fn record_policy_inputs(&mut self, states: &[f32], outcomes: &[StepOutcome]) {
+        self.storage.states.extend_from_slice(states);
+        for o in outcomes {
+            self.storage.latents.extend(o.belief.mu.iter().chain(&o.belief.logvar));
+            self.storage.omegas.extend_from_slice(&o.belief.omega);
+            self.storage.actions.extend(o.action.as_deref().unwrap_or_default());
+            self.storage.values.push(o.value.unwrap_or(0.0));
+        }
+    }
+}
+
+fn rows_tensor(values: &[f32], rows: usize) -> Tensor {
+    Tensor::from_slice(values).reshape([rows as i64, (values.len() / rows.max(1)) as i64])
+}
+
+impl Observer for Collector {
+    fn start(&mut self, _model: &SdvtModel, _agents: &[AgentState], states: &[f32], outcomes: &[StepOutcome]) {
+        self.record_policy_inputs(states, outcomes);
+    }
+
+    fn transition(&mut self, model: &SdvtModel, tr: &Transition, encoded_rewards: &mut [f32]) {
+        let slots = tr.env_rewards.len();
+        if let Some(tasks) = self.virtual_tasks.as_mut() {
+            let imagined = tasks.rewards(
+                model,
+                &rows_tensor(tr.prev_states, slots),
+                &rows_tensor(tr.actions, slots),
+                &rows_tensor(tr.next_states, slots),
+            );
+            encoded_rewards.copy_from_slice(&imagined);
+        }
+        // The return statistics follow the real rewards, also in virtual iterations.
+        self.normaliser.observe(tr.env_rewards, self.gamma, tr.last);
+        for &r in encoded_rewards.iter() {
+            self.storage.rewards_raw.push(r);
+            self.storage.rewards_normalised.push(if self.normalise_rewards { self.normaliser.normalise(r) } else { r });
+        }
+        self.storage.masks.extend(std::iter::repeat_n(if tr.last { 0.0 } else { 1.0 }, slots));
+        self.storage.bad_masks.extend(std::iter::repeat_n(if tr.rollout_end { 0.0 } else { 1.0 }, slots));
+        let (s, a) = (tr.prev_states.len() / slots, tr.actions.len() / slots);
+        for slot in 0..slots {
+            let rows = &mut self.vae_rows[slot];
+            rows.extend_from_slice(&tr.prev_states[slot * s..(slot + 1) * s]);
+            rows.extend_from_slice(&tr.actions[slot * a..(slot + 1) * a]);
+            rows.extend_from_slice(&tr.next_states[slot * s..(slot + 1) * s]);
+            rows.push(tr.env_rewards[slot]);
+            self.rollout_returns[slot] += tr.env_rewards[slot] as f64;
+            self.rollout_success[slot] |= tr.success[slot];
+        }
+        if tr.rollout_end {
+            self.returns.extend(self.rollout_returns.iter().copied());
+            if tr.last {
+                self.final_success.extend(self.rollout_success.iter().map(|&s| if s { 1.0 } else { 0.0 }));
+            }
+            self.rollout_returns.iter_mut().for_each(|r| *r = 0.0);
+            self.rollout_success.iter_mut().for_each(|s| *s = false);
+        }
+    }
+
+    fn stepped(&mut self, model: &SdvtModel, tr: &Transition, agents: &[AgentState], acted: &[f32], outcomes: &[StepOutcome]) {
+        if let Some(tasks) = self.virtual_tasks.as_mut() {
+            let hidden: Vec<f32> = agents.iter().flat_map(|a| a.hidden.iter().copied()).collect();
+            tasks.advance(model, &rows_tensor(&hidden, agents.len()));
+        }
+        if tr.last {
+            self.storage.values.extend(std::iter::repeat_n(0.0, agents.len()));
+        } else {
+            self.record_policy_inputs(acted, outcomes);
+        }
+    }
+}
