@@ -12,13 +12,10 @@ use tch::Tensor;
 /// How dropout is applied to the decoder input embeddings.
 #[derive(Debug, Clone, Copy)]
 pub enum Dropout<'a> {
-    /// No dropout (evaluation of the decoders only).
+    /// No dropout (evaluation of the decoders, or a dropout rate of 0).
     Off,
-    /// Inverted dropout with this rate, masks drawn from libtorch's generator (seeded by the
-    /// caller from a project stream); used for the large VAE batches.
-    Sampled(f64),
-    /// Given keep-masks (already scaled by 1 / (1 - p)), one per embedding in input order;
-    /// used where each row's noise must come from its own stream.
+    /// Given keep-masks (already scaled by 1 / (1 - p)), one per embedding in input order,
+    /// drawn from the project's streams.
     Masks(&'a [Tensor]),
 }
 
@@ -26,8 +23,6 @@ impl Dropout<'_> {
     fn apply(&self, x: Tensor, index: usize) -> Tensor {
         match self {
             Dropout::Off => x,
-            Dropout::Sampled(rate) if *rate > 0.0 => x.dropout(*rate, true),
-            Dropout::Sampled(_) => x,
             Dropout::Masks(masks) => x * &masks[index],
         }
     }

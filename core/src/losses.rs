@@ -6,6 +6,7 @@
 use crate::config::Config;
 use crate::decoder::Dropout;
 use crate::model::SdvtModel;
+use crate::noise::NoiseStream;
 use tch::{Device, Kind, Tensor};
 
 const LOG_2PI: f64 = 1.837_877_066_409_345_3;
@@ -95,22 +96,44 @@ pub struct VaeNoise {
     pub elbo_index: Tensor,
     /// Decode time indices t in {0..T-1}, [N_e, N_d, B].
     pub decode_index: Tensor,
+    /// Dropout keep-masks of the reward decoder's embeddings [emb(s'), emb(a), emb(s)] and of
+    /// the state decoder's [emb(s), emb(a)], each [N_e, N_d, B, width]; empty without dropout.
+    pub reward_masks: Vec<Tensor>,
+    pub state_masks: Vec<Tensor>,
 }
 
 impl VaeNoise {
-    /// Draw from libtorch's generator; callers seed it from a project stream first
-    /// (`tch::manual_seed(stream.next_u64())`) so updates are reproducible.
-    pub fn draw(config: &Config, steps: i64, batch: i64, device: Device) -> Self {
+    /// Draw everything from a project stream, so an update is reproducible and independent
+    /// of anything else running in the process.
+    pub fn draw(config: &Config, steps: i64, batch: i64, device: Device, stream: &mut NoiseStream) -> Self {
         let (k, l) = (config.vae_mixture_num as i64, config.latent_dim as i64);
         let (ne, nd) = (config.vae_subsample_elbos as i64, config.vae_subsample_decodes as i64);
-        let float = (Kind::Float, device);
-        let u = Tensor::rand([steps + 1, batch, k], float);
+        let (s_emb, a_emb) = (config.state_embedding_size as i64, config.action_embedding_size as i64);
+        let rate = config.dropout_rate;
+        let mut masks = |widths: &[i64]| -> Vec<Tensor> {
+            if rate == 0.0 {
+                return Vec::new();
+            }
+            widths.iter().map(|&w| stream.dropout_tensor(&[ne, nd, batch, w], rate).to(device)).collect()
+        };
+        let reward_masks = masks(&[s_emb, a_emb, s_emb]);
+        let state_masks = masks(&[s_emb, a_emb]);
         Self {
-            gumbel: -(-(u + 1e-20).log() + 1e-20).log(),
-            latent: Tensor::randn([steps + 1, batch, l], float),
-            reconstruction: Tensor::randn([steps + 1, batch, l], float),
-            elbo_index: Tensor::randint(steps + 1, [ne, batch], (Kind::Int64, device)),
-            decode_index: Tensor::randint(steps, [ne, nd, batch], (Kind::Int64, device)),
+            gumbel: stream.gumbel_tensor(&[steps + 1, batch, k]).to(device),
+            latent: stream.normal_tensor(&[steps + 1, batch, l]).to(device),
+            reconstruction: stream.normal_tensor(&[steps + 1, batch, l]).to(device),
+            elbo_index: stream.index_tensor(steps as usize + 1, &[ne, batch]).to(device),
+            decode_index: stream.index_tensor(steps as usize, &[ne, nd, batch]).to(device),
+            reward_masks,
+            state_masks,
+        }
+    }
+
+    fn dropout<'a>(masks: &'a [Tensor]) -> Dropout<'a> {
+        if masks.is_empty() {
+            Dropout::Off
+        } else {
+            Dropout::Masks(masks)
         }
     }
 }
@@ -161,7 +184,7 @@ fn gather_time(x: &Tensor, index: &Tensor) -> Tensor {
 }
 
 /// The VAE loss of one batch (spec 4.2 to 4.5 and 4.8). Needs the decoders (not RL2).
-pub fn vae_loss(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, dropout: Dropout) -> VaeLossTerms {
+pub fn vae_loss(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise) -> VaeLossTerms {
     let config = &model.config;
     let reward_decoder = model.reward_decoder.as_ref().expect("vae_loss needs the decoders (not RL2)");
     let state_decoder = model.state_decoder.as_ref().expect("vae_loss needs the decoders (not RL2)");
@@ -190,9 +213,11 @@ pub fn vae_loss(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, dropout: 
     );
 
     let context = reward_decoder.context(&z_hat);
-    let predicted_reward = reward_decoder.forward(&context.unsqueeze(1), &next, &prev, &action, dropout);
+    let predicted_reward =
+        reward_decoder.forward(&context.unsqueeze(1), &next, &prev, &action, VaeNoise::dropout(&noise.reward_masks));
     let reward_loss = reward_reconstruction_loss(&predicted_reward, &reward);
-    let predicted_state = state_decoder.forward(&z_hat.unsqueeze(1), &prev, &action, dropout);
+    let predicted_state =
+        state_decoder.forward(&z_hat.unsqueeze(1), &prev, &action, VaeNoise::dropout(&noise.state_masks));
     let state_loss = state_reconstruction_loss(&predicted_state, &next);
     let mut total = &reward_loss * config.rew_loss_coeff + &state_loss * config.state_loss_coeff;
 

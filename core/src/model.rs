@@ -58,7 +58,11 @@ pub struct SdvtModel {
 
 impl SdvtModel {
     /// A freshly initialised model; `init_seed` seeds libtorch's generator for the weights.
+    /// The generator is global, so construction holds a lock: models built concurrently get
+    /// the same weights for the same seed.
     pub fn new(config: &Config, dims: Dims, device: Device, init_seed: u64) -> Self {
+        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _guard = INIT.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
         tch::manual_seed(init_seed as i64);
         let vs = nn::VarStore::new(device);
         let root = vs.root();

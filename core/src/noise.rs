@@ -109,6 +109,33 @@ impl NoiseStream {
         }
     }
 
+    /// `len` N(0, 1) draws as a tensor of `shape`.
+    pub fn normal_tensor(&mut self, shape: &[i64]) -> tch::Tensor {
+        let len = shape.iter().product::<i64>() as usize;
+        let values: Vec<f32> = (0..len).map(|_| self.normal()).collect();
+        tch::Tensor::from_slice(&values).reshape(shape)
+    }
+
+    /// Gumbel(0, 1) draws as a tensor of `shape`.
+    pub fn gumbel_tensor(&mut self, shape: &[i64]) -> tch::Tensor {
+        let len = shape.iter().product::<i64>() as usize;
+        let values: Vec<f32> = (0..len).map(|_| self.gumbel()).collect();
+        tch::Tensor::from_slice(&values).reshape(shape)
+    }
+
+    /// Uniform integers in [0, n) as an i64 tensor of `shape`.
+    pub fn index_tensor(&mut self, n: usize, shape: &[i64]) -> tch::Tensor {
+        let len = shape.iter().product::<i64>() as usize;
+        let values: Vec<i64> = (0..len).map(|_| self.below(n) as i64).collect();
+        tch::Tensor::from_slice(&values).reshape(shape)
+    }
+
+    /// Inverted-dropout keep-masks as a tensor of `shape`.
+    pub fn dropout_tensor(&mut self, shape: &[i64], rate: f64) -> tch::Tensor {
+        let len = shape.iter().product::<i64>() as usize;
+        tch::Tensor::from_slice(&self.dropout_mask(len, rate)).reshape(shape)
+    }
+
     /// A keep-mask for inverted dropout: 1/(1-p) with probability 1-p, else 0.
     pub fn dropout_mask(&mut self, len: usize, rate: f64) -> Vec<f32> {
         let scale = (1.0 / (1.0 - rate)) as f32;

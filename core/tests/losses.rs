@@ -1,7 +1,6 @@
 //! Every loss term against an independent computation on small fixed tensors.
 mod common;
 use common::{model, METAWORLD_DIMS};
-use sdvt_core::decoder::Dropout;
 use sdvt_core::encoder::gumbel_softmax;
 use sdvt_core::losses::*;
 use sdvt_core::noise::NoiseStream;
@@ -158,9 +157,9 @@ fn vae_loss_has_each_presets_terms_and_weights() {
     for preset in ["sdvt", "sdvt-lw", "sd", "sd-lw", "varibad", "ldm"] {
         let m = model(preset, "cpu", &small);
         let batch = tiny_batch(9, 3);
-        tch::manual_seed(5);
-        let noise = VaeNoise::draw(&m.config, 9, 3, Device::Cpu);
-        let terms = vae_loss(&m, &batch, &noise, Dropout::Sampled(m.config.dropout_rate));
+        let noise = VaeNoise::draw(&m.config, 9, 3, Device::Cpu, &mut NoiseStream::new(5));
+        assert_eq!(noise.reward_masks.is_empty(), m.config.dropout_rate == 0.0);
+        let terms = vae_loss(&m, &batch, &noise);
         let c = &m.config;
         let mixture = c.vae_mixture;
         assert_eq!(terms.gaussian_kl.is_some(), mixture, "{preset}");
@@ -204,7 +203,7 @@ fn policy_loss_never_reaches_the_encoder_except_for_rl2() {
     for preset in ["sdvt", "sdvt-lw", "sd", "sd-lw", "varibad", "ldm", "rl2"] {
         let m = model(preset, "cpu", &[]);
         let batch = tiny_batch(6, 2);
-        let noise = VaeNoise::draw(&m.config, 6, 2, Device::Cpu);
+        let noise = VaeNoise::draw(&m.config, 6, 2, Device::Cpu, &mut NoiseStream::new(6));
         let post = m.encoder.encode_sequence(
             &batch.actions,
             &batch.next_states,

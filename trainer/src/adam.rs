@@ -107,7 +107,10 @@ impl Adam {
             let name = &self.names[i];
             for (key, slot) in [("exp_avg", &mut self.exp_avg[i]), ("exp_avg_sq", &mut self.exp_avg_sq[i])] {
                 let saved = get(format!("{prefix}.{key}.{name}"))?;
-                anyhow::ensure!(saved.size() == slot.size(), "optimiser state `{prefix}.{key}.{name}` has the wrong shape");
+                anyhow::ensure!(
+                    saved.size() == slot.size(),
+                    "optimiser state `{prefix}.{key}.{name}` has the wrong shape"
+                );
                 tch::no_grad(|| slot.copy_(saved));
             }
         }

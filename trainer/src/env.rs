@@ -48,8 +48,13 @@ pub trait EnvPool {
     fn reset(&mut self, slot: usize, obs: &mut [f32]) -> anyhow::Result<()>;
     /// Step every slot with its (clipped) action: actions [slots * A] -> obs [slots * S],
     /// raw rewards and per-step success.
-    fn step(&mut self, actions: &[f32], obs: &mut [f32], rewards: &mut [f32], success: &mut [bool])
-        -> anyhow::Result<()>;
+    fn step(
+        &mut self,
+        actions: &[f32],
+        obs: &mut [f32],
+        rewards: &mut [f32],
+        success: &mut [bool],
+    ) -> anyhow::Result<()>;
 }
 
 /// The native benchmark of composed subtasks (pure Rust, in-process).
@@ -113,7 +118,13 @@ impl EnvPool for NativePool {
         Ok(())
     }
 
-    fn step(&mut self, actions: &[f32], obs: &mut [f32], rewards: &mut [f32], success: &mut [bool]) -> anyhow::Result<()> {
+    fn step(
+        &mut self,
+        actions: &[f32],
+        obs: &mut [f32],
+        rewards: &mut [f32],
+        success: &mut [bool],
+    ) -> anyhow::Result<()> {
         let (s, a) = (native::OBS_DIM, native::ACTION_DIM);
         for (i, env) in self.envs.iter_mut().enumerate() {
             let (r, ok) = env.step(&actions[i * a..(i + 1) * a], &mut obs[i * s..(i + 1) * s]);

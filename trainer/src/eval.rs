@@ -14,7 +14,8 @@ use sdvt_core::SdvtModel;
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 
-pub const PAPER_PROTOCOL: &str = "paper (SDVT spec section 7: all variants, n_roll x H steps, no early termination, final-rollout success)";
+pub const PAPER_PROTOCOL: &str =
+    "paper (SDVT spec section 7: all variants, n_roll x H steps, no early termination, final-rollout success)";
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeResult {
@@ -105,7 +106,14 @@ impl Observer for EvalObserver {
         }
     }
 
-    fn stepped(&mut self, _model: &SdvtModel, tr: &Transition, _agents: &[AgentState], _acted: &[f32], outcomes: &[StepOutcome]) {
+    fn stepped(
+        &mut self,
+        _model: &SdvtModel,
+        tr: &Transition,
+        _agents: &[AgentState],
+        _acted: &[f32],
+        outcomes: &[StepOutcome],
+    ) {
         if tr.last {
             self.final_omega = outcomes.iter().map(|o| o.belief.omega.clone()).collect();
         }
@@ -114,7 +122,11 @@ impl Observer for EvalObserver {
 
 fn mean(values: impl Iterator<Item = f64>) -> f64 {
     let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
-    if n == 0 { 0.0 } else { sum / n as f64 }
+    if n == 0 {
+        0.0
+    } else {
+        sum / n as f64
+    }
 }
 
 fn scores(episodes: &[EpisodeResult]) -> Scores {
@@ -137,7 +149,11 @@ pub fn evaluate(
 ) -> anyhow::Result<EvalReport> {
     let mut pool = make_pool(options.variants as usize)?;
     let benchmark = pool.benchmark().clone();
-    anyhow::ensure!(options.variants >= 1 && options.variants <= benchmark.num_variants, "--variants must be in 1..={}", benchmark.num_variants);
+    anyhow::ensure!(
+        options.variants >= 1 && options.variants <= benchmark.num_variants,
+        "--variants must be in 1..={}",
+        benchmark.num_variants
+    );
     let names = benchmark.task_names();
     let c = &model.config;
     let mut tasks = Vec::new();
@@ -153,7 +169,15 @@ pub fn evaluate(
                 agents.push(AgentState::new(model, seed, options.deterministic));
             }
             let mut observer = EvalObserver::default();
-            run_meta_episodes(model, pool.as_mut(), &mut agents, c.max_episode_steps, c.max_rollouts_per_task, false, &mut observer)?;
+            run_meta_episodes(
+                model,
+                pool.as_mut(),
+                &mut agents,
+                c.max_episode_steps,
+                c.max_rollouts_per_task,
+                false,
+                &mut observer,
+            )?;
             let episodes: Vec<EpisodeResult> = (0..options.variants as usize)
                 .map(|i| EpisodeResult {
                     variant: i as u32,
@@ -164,7 +188,13 @@ pub fn evaluate(
                 .collect();
             let k = model.encoder.num_subtasks;
             let composition = (0..k).map(|j| mean(episodes.iter().map(|e| e.final_omega[j] as f64))).collect();
-            let result = TaskResult { task: names[task].clone(), split: split.into(), scores: scores(&episodes), composition, episodes };
+            let result = TaskResult {
+                task: names[task].clone(),
+                split: split.into(),
+                scores: scores(&episodes),
+                composition,
+                episodes,
+            };
             on_task(&result);
             tasks.push(result);
         }
@@ -201,20 +231,43 @@ impl EvalReport {
     /// says which protocol, benchmark and frame budget produced them.
     pub fn markdown(&self) -> String {
         let mut out = String::new();
-        let _ = writeln!(out, "Evaluation of a {} agent after {} frames on {} (seed {}).", self.preset, self.frames, self.benchmark, self.benchmark_seed);
-        let _ = writeln!(out, "Protocol: {}; {} rollouts x {} steps; {} actions; session seed index {}.", self.protocol, self.max_rollouts_per_task, self.max_episode_steps, if self.deterministic { "deterministic" } else { "stochastic" }, self.seed);
+        let _ = writeln!(
+            out,
+            "Evaluation of a {} agent after {} frames on {} (seed {}).",
+            self.preset, self.frames, self.benchmark, self.benchmark_seed
+        );
+        let _ = writeln!(
+            out,
+            "Protocol: {}; {} rollouts x {} steps; {} actions; session seed index {}.",
+            self.protocol,
+            self.max_rollouts_per_task,
+            self.max_episode_steps,
+            if self.deterministic { "deterministic" } else { "stochastic" },
+            self.seed
+        );
         if !self.versions.is_empty() {
             let versions: Vec<String> = self.versions.iter().map(|(k, v)| format!("{k} {v}")).collect();
             let _ = writeln!(out, "Versions: {}.", versions.join(", "));
         }
-        let _ = writeln!(out, "\n| task | split | SF (final success) | S (mean success) | R (mean return) | RF (final return) |");
+        let _ = writeln!(
+            out,
+            "\n| task | split | SF (final success) | S (mean success) | R (mean return) | RF (final return) |"
+        );
         let _ = writeln!(out, "|---|---|---|---|---|---|");
         for t in &self.tasks {
             let s = &t.scores;
-            let _ = writeln!(out, "| {} | {} | {:.2} | {:.2} | {:.1} | {:.1} |", t.task, t.split, s.final_success, s.mean_success, s.mean_return, s.final_return);
+            let _ = writeln!(
+                out,
+                "| {} | {} | {:.2} | {:.2} | {:.1} | {:.1} |",
+                t.task, t.split, s.final_success, s.mean_success, s.mean_return, s.final_return
+            );
         }
         for (split, s) in &self.split_means {
-            let _ = writeln!(out, "| **{split} mean** | | **{:.2}** | {:.2} | {:.1} | {:.1} |", s.final_success, s.mean_success, s.mean_return, s.final_return);
+            let _ = writeln!(
+                out,
+                "| **{split} mean** | | **{:.2}** | {:.2} | {:.1} | {:.1} |",
+                s.final_success, s.mean_success, s.mean_return, s.final_return
+            );
         }
         out
     }

@@ -9,6 +9,7 @@ use sdvt_core::{Dims, SdvtModel};
 use sdvt_trainer::env::{pool_for, EnvPool, NativePool};
 use sdvt_trainer::eval::{evaluate, EvalOptions};
 use sdvt_trainer::logging::Progress;
+use sdvt_trainer::native::{Split, World};
 use sdvt_trainer::run::{run_training, write_eval, RunOptions};
 use sdvt_trainer::run_dir::{RunDir, RunInfo};
 use sdvt_trainer::train::Trainer;
@@ -143,13 +144,6 @@ fn run_options(flags: &RunFlags) -> RunOptions {
     }
 }
 
-fn native_spec(name: &str) -> anyhow::Result<(BenchmarkSpec, Box<dyn Fn(u64, usize) -> anyhow::Result<NativePool>>)> {
-    anyhow::ensure!(name == "native", "benchmark `{name}` is not available in this build (available: native)");
-    let split = sdvt_trainer::native::Split::default_split()?;
-    let spec = BenchmarkSpec { name: name.into(), num_train_tasks: split.train.len() };
-    Ok((spec, Box::new(NativePool::default_benchmark)))
-}
-
 fn build_trainer(info: &RunInfo, flags: &RunFlags) -> anyhow::Result<Trainer> {
     tch::set_num_threads(flags.threads);
     let pool = pool_for(&info.benchmark, info.config.num_processes)?;
@@ -175,10 +169,21 @@ fn main() -> anyhow::Result<()> {
         None => {
             let args = cli.train;
             let out = args.out.context("--out RUN_DIR is required to train")?;
-            anyhow::ensure!(METHOD_PRESETS.contains(&args.preset.as_str()), "unknown preset `{}` (known: {})", args.preset, METHOD_PRESETS.join(", "));
-            let (spec, make_pool) = native_spec(&args.benchmark)?;
+            anyhow::ensure!(
+                METHOD_PRESETS.contains(&args.preset.as_str()),
+                "unknown preset `{}` (known: {})",
+                args.preset,
+                METHOD_PRESETS.join(", ")
+            );
+            let benchmark_name = args.benchmark.as_str();
+            anyhow::ensure!(
+                benchmark_name == "native",
+                "benchmark `{benchmark_name}` is not available in this build (available: native)"
+            );
+            let split = Split::default_split()?;
+            let spec = BenchmarkSpec { name: benchmark_name.into(), num_train_tasks: split.train.len() };
             let (config, source) = Config::resolve(&args.preset, args.profile.as_deref(), &spec, &args.overrides)?;
-            let pool = make_pool(config.seed, config.num_processes)?;
+            let pool = NativePool::new(World::default_world()?, split, config.seed, 1)?;
             let benchmark = pool.benchmark().clone();
             let info = RunInfo {
                 config,
@@ -220,17 +225,29 @@ fn main() -> anyhow::Result<()> {
             };
             let num_variants = pool_for(&benchmark, 1)?.benchmark().num_variants;
             let variants = variants.unwrap_or(num_variants);
-            let task_count: usize = splits.iter().map(|s| if *s == "train" { benchmark.train_tasks.len() } else { benchmark.test_tasks.len() }).sum();
+            let task_count: usize = splits
+                .iter()
+                .map(|s| if *s == "train" { benchmark.train_tasks.len() } else { benchmark.test_tasks.len() })
+                .sum();
             let progress = Progress::counter(task_count as u64, "evaluating tasks");
             let report = evaluate(
                 &loaded.model,
                 &|slots| pool_for(&benchmark, slots),
-                &EvalOptions { splits: &splits, variants, deterministic, seed, preset: loaded.manifest.info.source.preset.clone(), frames: loaded.manifest.info.frames },
+                &EvalOptions {
+                    splits: &splits,
+                    variants,
+                    deterministic,
+                    seed,
+                    preset: loaded.manifest.info.source.preset.clone(),
+                    frames: loaded.manifest.info.frames,
+                },
                 &mut |_| progress.inc(1),
             )?;
             progress.finish();
-            let out = out.unwrap_or_else(|| checkpoint.parent().and_then(|p| p.parent()).unwrap_or(&checkpoint).join("eval"));
-            let stem = format!("eval-{}-{}-seed{seed}", split, if deterministic { "deterministic" } else { "stochastic" });
+            let out =
+                out.unwrap_or_else(|| checkpoint.parent().and_then(|p| p.parent()).unwrap_or(&checkpoint).join("eval"));
+            let stem =
+                format!("eval-{}-{}-seed{seed}", split, if deterministic { "deterministic" } else { "stochastic" });
             let files = write_eval(&report, &out, &stem)?;
             println!("{}", report.markdown());
             for f in files {
@@ -238,7 +255,10 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Some(Command::Init { obs_dim, action_dim, preset, profile, benchmark, overrides, out }) => {
-            let spec = BenchmarkSpec { name: benchmark.clone(), num_train_tasks: if benchmark == "metaworld:ML45" { 45 } else { 10 } };
+            let spec = BenchmarkSpec {
+                name: benchmark.clone(),
+                num_train_tasks: if benchmark == "metaworld:ML45" { 45 } else { 10 },
+            };
             let (config, source) = Config::resolve(&preset, Some(&profile), &spec, &overrides)?;
             anyhow::ensure!(obs_dim > 0 && action_dim > 0, "--obs-dim and --action-dim must be positive");
             let model = SdvtModel::new(&config, Dims { obs_dim, action_dim }, Device::Cpu, config.seed);

@@ -89,7 +89,8 @@ fn minibatches(batch: &PpoBatch, count: usize, rng: &mut NoiseStream) -> Vec<(Te
             .map(|group| {
                 let mut group = group.to_vec();
                 group.sort_unstable();
-                let idx: Vec<i64> = (0..steps).flat_map(|t| group.iter().map(move |&p| t * batch.slots as i64 + p)).collect();
+                let idx: Vec<i64> =
+                    (0..steps).flat_map(|t| group.iter().map(move |&p| t * batch.slots as i64 + p)).collect();
                 (Tensor::from_slice(&idx), group)
             })
             .collect()
@@ -103,7 +104,11 @@ fn minibatches(batch: &PpoBatch, count: usize, rng: &mut NoiseStream) -> Vec<(Te
 pub fn ppo_update(model: &mut SdvtModel, optimiser: &mut Adam, batch: &PpoBatch, rng: &mut NoiseStream) -> PpoStats {
     let config = model.config.clone();
     let advantages = normalised_advantages(batch);
-    model.policy.update_normalisers(&PolicyInput { state: &batch.states, latent: &batch.latents, omega: &batch.omegas });
+    model.policy.update_normalisers(&PolicyInput {
+        state: &batch.states,
+        latent: &batch.latents,
+        omega: &batch.omegas,
+    });
     // Old log-probs with the current weights and the new normaliser statistics (ratio 1 at first).
     let old_log_probs = tch::no_grad(|| {
         let input = PolicyInput { state: &batch.states, latent: &batch.latents, omega: &batch.omegas };
@@ -129,7 +134,8 @@ pub fn ppo_update(model: &mut SdvtModel, optimiser: &mut Adam, batch: &PpoBatch,
             let huber = |v: &Tensor| v.smooth_l1_loss(&target, Reduction::None, 1.0);
             let value_loss = huber(&value).max_other(&huber(&clipped_value)).mean(Kind::Float) * 0.5;
             let entropy = model.policy.entropy();
-            let loss = &value_loss * config.policy_value_loss_coef + &action_loss - &entropy * config.policy_entropy_coef;
+            let loss =
+                &value_loss * config.policy_value_loss_coef + &action_loss - &entropy * config.policy_entropy_coef;
             optimiser.zero_grad();
             loss.backward();
             optimiser.clip_grad_norm("", config.policy_max_grad_norm);
@@ -137,7 +143,9 @@ pub fn ppo_update(model: &mut SdvtModel, optimiser: &mut Adam, batch: &PpoBatch,
             stats.value_loss += value_loss.double_value(&[]);
             stats.action_loss += action_loss.double_value(&[]);
             stats.entropy += entropy.double_value(&[]);
-            stats.clip_fraction += tch::no_grad(|| ((ratio - 1.0).abs().gt(clip)).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]));
+            stats.clip_fraction += tch::no_grad(|| {
+                ((ratio - 1.0).abs().gt(clip)).to_kind(Kind::Float).mean(Kind::Float).double_value(&[])
+            });
             updates += 1.0;
         }
     }

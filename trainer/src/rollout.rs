@@ -80,7 +80,8 @@ pub fn run_meta_episodes(
     observer.start(model, agents, &acted, &outcomes);
 
     let total = horizon * rollouts;
-    let (mut next_obs, mut rewards, mut success) = (vec![0.0f32; slots * obs_dim], vec![0.0f32; slots], vec![false; slots]);
+    let (mut next_obs, mut rewards, mut success) =
+        (vec![0.0f32; slots * obs_dim], vec![0.0f32; slots], vec![false; slots]);
     let mut reset_obs = vec![0.0f32; slots * obs_dim];
     for t in 0..total {
         let actions = flat_actions(&outcomes, false);
@@ -120,7 +121,8 @@ pub fn run_meta_episodes(
             })
             .collect();
         outcomes = protocol(agents, &requests)?;
-        let new_acted = if rollout_end { with_flag(&reset_obs, obs_dim, 0.0) } else { with_flag(&next_obs, obs_dim, 0.0) };
+        let new_acted =
+            if rollout_end { with_flag(&reset_obs, obs_dim, 0.0) } else { with_flag(&next_obs, obs_dim, 0.0) };
         observer.stepped(model, &transition, agents, &new_acted, &outcomes);
         acted = new_acted;
     }

@@ -62,7 +62,12 @@ pub fn write_eval(report: &EvalReport, dir: &Path, stem: &str) -> anyhow::Result
     Ok(vec![json, md, png])
 }
 
-pub fn run_training(trainer: &mut Trainer, run: &RunDir, info: &RunInfo, options: &RunOptions) -> anyhow::Result<Option<EvalReport>> {
+pub fn run_training(
+    trainer: &mut Trainer,
+    run: &RunDir,
+    info: &RunInfo,
+    options: &RunOptions,
+) -> anyhow::Result<Option<EvalReport>> {
     let c = trainer.model.config.clone();
     let total = trainer.total_iterations();
     let mut events = EventWriter::create(&run.root)?;
@@ -79,7 +84,8 @@ pub fn run_training(trainer: &mut Trainer, run: &RunDir, info: &RunInfo, options
         let mut scalars = iteration_scalars(&stats);
         let iteration = trainer.state.iteration;
         let finished = iteration == total;
-        if c.eval_interval > 0 && (iteration % c.eval_interval as u64 == 0) && !finished {
+        // An interval of 0 never fires: iterations here start at 1.
+        if iteration.is_multiple_of(c.eval_interval as u64) && !finished {
             let report = evaluate(
                 &trainer.model,
                 &|slots| pool_for(&info.benchmark, slots),
@@ -106,7 +112,7 @@ pub fn run_training(trainer: &mut Trainer, run: &RunDir, info: &RunInfo, options
         }
         metrics.append(&serde_json::Value::Object(record))?;
         progress.update(trainer.state.frames, Some(stats.mean_return), Some(stats.final_success));
-        if finished || (c.save_interval > 0 && iteration % c.save_interval as u64 == 0) {
+        if finished || iteration.is_multiple_of(c.save_interval as u64) {
             run.save(trainer, info)?;
         }
     }
@@ -132,7 +138,10 @@ pub fn run_training(trainer: &mut Trainer, run: &RunDir, info: &RunInfo, options
         &mut |_| eval_progress.inc(1),
     )?;
     eval_progress.finish();
-    events.scalars(trainer.state.frames as i64, &eval_scalars(&report).iter().map(|(k, v)| (k.as_str(), *v)).collect::<Vec<_>>())?;
+    events.scalars(
+        trainer.state.frames as i64,
+        &eval_scalars(&report).iter().map(|(k, v)| (k.as_str(), *v)).collect::<Vec<_>>(),
+    )?;
     write_eval(&report, &run.root.join("eval"), "final")?;
     Ok(Some(report))
 }

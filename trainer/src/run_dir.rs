@@ -52,16 +52,24 @@ impl RunDir {
     /// Create a new run directory; refuses one that already holds a run.
     pub fn create(root: &Path, info: &RunInfo) -> anyhow::Result<Self> {
         let run_file = root.join("run.json");
-        anyhow::ensure!(!run_file.exists(), "{} already holds a run; use `sdvt-train resume {}`", root.display(), root.display());
+        anyhow::ensure!(
+            !run_file.exists(),
+            "{} already holds a run; use `sdvt-train resume {}`",
+            root.display(),
+            root.display()
+        );
         fs::create_dir_all(root).with_context(|| format!("cannot create {}", root.display()))?;
-        fs::write(&run_file, serde_json::to_vec_pretty(info)?).with_context(|| format!("cannot write {}", run_file.display()))?;
+        fs::write(&run_file, serde_json::to_vec_pretty(info)?)
+            .with_context(|| format!("cannot write {}", run_file.display()))?;
         Ok(Self { root: root.to_path_buf() })
     }
 
     pub fn open(root: &Path) -> anyhow::Result<(Self, RunInfo)> {
         let run_file = root.join("run.json");
-        let text = fs::read(&run_file).with_context(|| format!("{} is not a run directory (no readable run.json)", root.display()))?;
-        let info: RunInfo = serde_json::from_slice(&text).with_context(|| format!("{}: malformed", run_file.display()))?;
+        let text = fs::read(&run_file)
+            .with_context(|| format!("{} is not a run directory (no readable run.json)", root.display()))?;
+        let info: RunInfo =
+            serde_json::from_slice(&text).with_context(|| format!("{}: malformed", run_file.display()))?;
         Ok((Self { root: root.to_path_buf() }, info))
     }
 
@@ -124,14 +132,13 @@ impl RunDir {
         let parse = |dir: PathBuf| -> Vec<u64> {
             fs::read_dir(dir)
                 .map(|entries| {
-                    entries
-                        .filter_map(|e| e.ok()?.file_name().to_str()?.strip_prefix("iter-")?.parse().ok())
-                        .collect()
+                    entries.filter_map(|e| e.ok()?.file_name().to_str()?.strip_prefix("iter-")?.parse().ok()).collect()
                 })
                 .unwrap_or_default()
         };
         let resumable = parse(self.root.join("resume"));
-        let mut done: Vec<u64> = parse(self.root.join("checkpoints")).into_iter().filter(|i| resumable.contains(i)).collect();
+        let mut done: Vec<u64> =
+            parse(self.root.join("checkpoints")).into_iter().filter(|i| resumable.contains(i)).collect();
         done.sort_unstable();
         done
     }
@@ -145,8 +152,10 @@ impl RunDir {
         let loaded = checkpoint::load(&self.checkpoint_dir(iteration), trainer.model.device())?;
         let resume_dir = self.resume_dir(iteration);
         let state_path = resume_dir.join("state.json");
-        let resume: ResumeFile = serde_json::from_slice(&fs::read(&state_path).with_context(|| format!("cannot read {}", state_path.display()))?)
-            .with_context(|| format!("{}: malformed", state_path.display()))?;
+        let resume: ResumeFile = serde_json::from_slice(
+            &fs::read(&state_path).with_context(|| format!("cannot read {}", state_path.display()))?,
+        )
+        .with_context(|| format!("{}: malformed", state_path.display()))?;
         anyhow::ensure!(
             resume.checkpoint_sha256 == loaded.sha256,
             "{} belongs to another checkpoint than {}",
@@ -156,13 +165,17 @@ impl RunDir {
         tch::no_grad(|| -> anyhow::Result<()> {
             let target = trainer.model.vs.variables();
             for (name, var) in loaded.model.vs.variables() {
-                let mut dst = target.get(&name).ok_or_else(|| anyhow::anyhow!("checkpoint tensor {name} unknown"))?.shallow_clone();
+                let mut dst = target
+                    .get(&name)
+                    .ok_or_else(|| anyhow::anyhow!("checkpoint tensor {name} unknown"))?
+                    .shallow_clone();
                 dst.copy_(&var);
             }
             Ok(())
         })?;
         trainer.model.policy.set_normalisers(loaded.manifest.normalisers.clone());
-        let tensors: HashMap<String, Tensor> = Tensor::read_safetensors(resume_dir.join("tensors.safetensors"))?.into_iter().collect();
+        let tensors: HashMap<String, Tensor> =
+            Tensor::read_safetensors(resume_dir.join("tensors.safetensors"))?.into_iter().collect();
         trainer.policy_optimiser.load_state("policy_optimiser", &tensors)?;
         if let Some(vae) = trainer.vae_optimiser.as_mut() {
             vae.load_state("vae_optimiser", &tensors)?;

@@ -68,3 +68,46 @@ impl RolloutStorage {
         Tensor::from_slice(values).reshape([-1, width as i64])
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::gae_returns;
+
+    /// Two slots, T = 4, rollouts of H = 2 (rollout ends after steps 1 and 3; the meta-episode
+    /// ends after step 3), computed by hand from the recursion.
+    #[test]
+    fn gae_is_cut_at_rollout_ends() {
+        let (gamma, lambda) = (0.9, 0.5);
+        let rewards = [1.0, 0.0, 2.0, 1.0, 3.0, 0.5, 4.0, 2.0];
+        let values = [0.5, 1.0, 0.2, 0.4, 0.1, 0.3, 0.6, 0.7, 9.0, 9.0];
+        let masks = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0];
+        let bad_masks = [1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0];
+        let got = gae_returns(&rewards, &values, &masks, &bad_masks, 2, gamma, lambda);
+        // Slot 0: steps 3 and 1 end rollouts, so their G is cut to 0 and return = own value.
+        let r3 = 0.6; // bm_4 = 0
+        let d2 = 3.0 + gamma * 0.6 - 0.1;
+        let r2 = d2 + 0.1; // G_2 = d2 (G_3 cut), return = G + V
+        let r1 = 0.2; // bm_2 = 0
+        let d0 = 1.0 + gamma * 0.2 - 0.5;
+        let r0 = d0 + 0.5;
+        // Slot 1.
+        let s3 = 0.7;
+        let d2b = 0.5 + gamma * 0.7 - 0.3;
+        let s2 = d2b + 0.3;
+        let s1 = 0.4;
+        let d0b = 0.0 + gamma * 0.4 - 1.0;
+        let s0 = d0b + 1.0;
+        let expected = [r0, s0, r1, s1, r2, s2, r3, s3];
+        for (g, e) in got.iter().zip(expected) {
+            assert!((*g as f64 - e).abs() < 1e-6, "{got:?} vs {expected:?}");
+        }
+        // Without the rollout cuts the chain runs through: step 0 sees step 1's advantage.
+        let uncut = gae_returns(&rewards, &values, &masks, &[1.0; 10], 2, gamma, lambda);
+        let d1 = 2.0 + gamma * 0.1 - 0.2;
+        let d3 = 4.0 + gamma * 9.0 * 0.0 - 0.6;
+        let g2 = d2 + gamma * lambda * d3;
+        let g1 = d1 + gamma * lambda * g2;
+        let g0 = d0 + gamma * lambda * g1;
+        assert!((uncut[0] as f64 - (g0 + 0.5)).abs() < 1e-5);
+    }
+}

@@ -16,7 +16,6 @@ use crate::rollout::{run_meta_episodes, Observer, Transition};
 use crate::storage::{gae_returns, RolloutStorage};
 use crate::vae_buffer::VaeBuffer;
 use crate::virtual_training::VirtualTasks;
-use sdvt_core::decoder::Dropout;
 use sdvt_core::losses::{vae_loss, VaeNoise};
 use sdvt_core::noise::NoiseStream;
 use sdvt_core::normaliser::RunningMeanStd;
@@ -94,6 +93,10 @@ pub struct IterationStats {
     pub ppo: PpoStats,
     pub vae: BTreeMap<String, f64>,
     pub virtual_ratio: f64,
+    /// The raw rewards the policy trained on (imaginary in a virtual iteration) and the
+    /// environment's, step-major [T * P].
+    pub policy_rewards: Vec<f32>,
+    pub env_rewards: Vec<f32>,
 }
 
 pub struct Trainer {
@@ -197,10 +200,21 @@ impl Trainer {
             rollout_success: vec![false; slots],
             returns: Vec::new(),
             final_success: Vec::new(),
+            env_rewards: Vec::new(),
         };
         let (h, n_roll) = (c.max_episode_steps, c.max_rollouts_per_task);
-        let collected = run_meta_episodes(&self.model, self.envs.as_mut(), &mut agents, h, n_roll, true, &mut collector);
-        let Collector { storage, vae_rows, normaliser, virtual_tasks, returns: rollout_returns, final_success, .. } = collector;
+        let collected =
+            run_meta_episodes(&self.model, self.envs.as_mut(), &mut agents, h, n_roll, true, &mut collector);
+        let Collector {
+            storage,
+            vae_rows,
+            normaliser,
+            virtual_tasks,
+            returns: rollout_returns,
+            final_success,
+            env_rewards,
+            ..
+        } = collector;
         self.state.return_normaliser = normaliser;
         collected?;
         let is_virtual = virtual_tasks.is_some();
@@ -216,7 +230,8 @@ impl Trainer {
                 self.vae_buffer.insert(episode.shallow_clone());
             }
             if c.virtual_dist == "ldm" {
-                let latents: Vec<f32> = agents.iter().flat_map(|a| a.belief.as_ref().map(|b| b.mu.clone()).unwrap_or_default()).collect();
+                let latents: Vec<f32> =
+                    agents.iter().flat_map(|a| a.belief.as_ref().map(|b| b.mu.clone()).unwrap_or_default()).collect();
                 self.state.ldm_latents = Some(latents);
             }
         }
@@ -226,8 +241,15 @@ impl Trainer {
         let mut stats = IterationStats { iteration: self.state.iteration, is_virtual, ..Default::default() };
         if self.state.iteration > 0 && frames_after >= c.precollect_len {
             let rewards = if c.norm_rew_for_policy { &storage.rewards_normalised } else { &storage.rewards_raw };
-            let returns =
-                gae_returns(rewards, &storage.values, &storage.masks, &storage.bad_masks, slots, c.policy_gamma, c.policy_tau);
+            let returns = gae_returns(
+                rewards,
+                &storage.values,
+                &storage.masks,
+                &storage.bad_masks,
+                slots,
+                c.policy_gamma,
+                c.policy_tau,
+            );
             let (k, l) = (self.model.encoder.num_subtasks, self.model.encoder.latent_dim);
             let sequences = c.rlloss_through_encoder.then(|| {
                 let rows = Tensor::stack(&episodes, 1);
@@ -251,6 +273,8 @@ impl Trainer {
             stats.vae = self.vae_updates();
             stats.updated = true;
         }
+        stats.policy_rewards = storage.rewards_raw.clone();
+        stats.env_rewards = env_rewards;
         stats.mean_return = mean(&rollout_returns);
         stats.final_success = mean(&final_success);
 
@@ -285,11 +309,9 @@ impl Trainer {
         for _ in 0..c.num_vae_updates {
             let batch = self.vae_buffer.sample(c.vae_batch_num_trajs, &mut self.rng);
             let (steps, count) = (batch.actions.size()[0], batch.actions.size()[1]);
-            // The update's noise (Gumbel, z samples, subsampling indices, dropout) comes from
-            // libtorch's generator, seeded from the trainer's stream.
-            tch::manual_seed(self.rng.next_u64() as i64);
-            let noise = VaeNoise::draw(&c, steps, count, self.model.device());
-            let terms = vae_loss(&self.model, &batch, &noise, Dropout::Sampled(c.dropout_rate));
+            // Gumbel and z noise, subsampling indices and dropout masks, from the trainer's stream.
+            let noise = VaeNoise::draw(&c, steps, count, self.model.device(), &mut self.rng);
+            let terms = vae_loss(&self.model, &batch, &noise);
             optimiser.zero_grad();
             terms.total.backward();
             for group in [ParamGroup::Encoder, ParamGroup::RewardDecoder, ParamGroup::StateDecoder] {
@@ -305,7 +327,11 @@ impl Trainer {
 }
 
 fn mean(values: &[f64]) -> f64 {
-    if values.is_empty() { 0.0 } else { values.iter().sum::<f64>() / values.len() as f64 }
+    if values.is_empty() {
+        0.0
+    } else {
+        values.iter().sum::<f64>() / values.len() as f64
+    }
 }
 
 /// The training observer of one iteration: policy storage, VAE rows, reward normalisation,
@@ -322,6 +348,7 @@ struct Collector {
     rollout_success: Vec<bool>,
     returns: Vec<f64>,
     final_success: Vec<f64>,
+    env_rewards: Vec<f32>,
 }
 
 impl Collector {
@@ -356,6 +383,7 @@ impl Observer for Collector {
             );
             encoded_rewards.copy_from_slice(&imagined);
         }
+        self.env_rewards.extend_from_slice(tr.env_rewards);
         // The return statistics follow the real rewards, also in virtual iterations.
         self.normaliser.observe(tr.env_rewards, self.gamma, tr.last);
         for &r in encoded_rewards.iter() {
@@ -384,7 +412,14 @@ impl Observer for Collector {
         }
     }
 
-    fn stepped(&mut self, model: &SdvtModel, tr: &Transition, agents: &[AgentState], acted: &[f32], outcomes: &[StepOutcome]) {
+    fn stepped(
+        &mut self,
+        model: &SdvtModel,
+        tr: &Transition,
+        agents: &[AgentState],
+        acted: &[f32],
+        outcomes: &[StepOutcome],
+    ) {
         if let Some(tasks) = self.virtual_tasks.as_mut() {
             let hidden: Vec<f32> = agents.iter().flat_map(|a| a.hidden.iter().copied()).collect();
             tasks.advance(model, &rows_tensor(&hidden, agents.len()));

@@ -17,7 +17,13 @@ pub struct VaeBuffer {
 
 impl VaeBuffer {
     pub fn new(capacity: usize, state_dim: usize, action_dim: usize) -> Self {
-        Self { capacity: capacity.max(1), episodes: Vec::new(), next: 0, state_dim: state_dim as i64, action_dim: action_dim as i64 }
+        Self {
+            capacity: capacity.max(1),
+            episodes: Vec::new(),
+            next: 0,
+            state_dim: state_dim as i64,
+            action_dim: action_dim as i64,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -70,13 +76,17 @@ impl VaeBuffer {
     }
 
     pub fn load_state(&mut self, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
-        let next = tensors.get("vae_buffer.next").ok_or_else(|| anyhow::anyhow!("resume state lacks the VAE buffer"))?;
+        let next =
+            tensors.get("vae_buffer.next").ok_or_else(|| anyhow::anyhow!("resume state lacks the VAE buffer"))?;
         self.next = next.int64_value(&[0]) as usize;
         self.episodes.clear();
         while let Some(e) = tensors.get(&format!("vae_buffer.episode.{:06}", self.episodes.len())) {
             self.episodes.push(e.shallow_clone());
         }
-        anyhow::ensure!(self.episodes.len() <= self.capacity && self.next < self.capacity, "VAE buffer state does not fit its capacity");
+        anyhow::ensure!(
+            self.episodes.len() <= self.capacity && self.next < self.capacity,
+            "VAE buffer state does not fit its capacity"
+        );
         Ok(())
     }
 }

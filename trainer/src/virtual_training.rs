@@ -54,7 +54,8 @@ impl VirtualTasks {
         let k = composition_mean.len();
         let flat: Vec<f32> = streams.iter_mut().flat_map(|s| dirichlet(composition_mean, s)).collect();
         let y = Tensor::from_slice(&flat).reshape([seeds.len() as i64, k as i64]);
-        let hidden = Tensor::zeros([seeds.len() as i64, model.encoder.hidden_size as i64], (tch::Kind::Float, model.device()));
+        let hidden =
+            Tensor::zeros([seeds.len() as i64, model.encoder.hidden_size as i64], (tch::Kind::Float, model.device()));
         let mut tasks = Self { compositions: Some(y), latents: Tensor::new(), streams };
         tasks.advance(model, &hidden);
         tasks
@@ -78,7 +79,13 @@ impl VirtualTasks {
     }
 
     /// r~_{t+1} for every slot, raw scale, clamped to [0, 10]; inputs [P, S], [P, A], [P, S].
-    pub fn rewards(&mut self, model: &SdvtModel, prev_states: &Tensor, actions: &Tensor, next_states: &Tensor) -> Vec<f32> {
+    pub fn rewards(
+        &mut self,
+        model: &SdvtModel,
+        prev_states: &Tensor,
+        actions: &Tensor,
+        next_states: &Tensor,
+    ) -> Vec<f32> {
         let decoder = model.reward_decoder.as_ref().expect("virtual training needs the reward decoder");
         let c = &model.config;
         let widths = [c.state_embedding_size, c.action_embedding_size, c.state_embedding_size];

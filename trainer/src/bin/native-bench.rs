@@ -1,0 +1,163 @@
+//! `native-bench`: raw steps per second of the native benchmark on one core.
+//!
+//! Steps every train task of the default split with uniform random actions, as the trainer
+//! would: one environment per meta-episode (every variant of every task in turn), 4 rollouts
+//! of H = 100 steps each. Actions are drawn before timing so the figure is the
+//! environment's alone. A counting allocator checks that stepping allocates nothing.
+//!
+//! Usage: `cargo run --release -p sdvt-trainer --bin native-bench [-- --seconds S]`
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::hint::black_box;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use sdvt_trainer::native::{NativeEnv, Split, Task, World, ACTION_DIM, NUM_VARIANTS, OBS_DIM};
+
+/// The system allocator, counting allocations.
+struct Counting;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: forwarded unchanged; the caller upholds `GlobalAlloc::alloc`'s contract.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: `ptr` came from `System` through this allocator, with this layout.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: as for `dealloc`, and `new_size` is the caller's valid request.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+const H: usize = 100;
+const ROLLOUTS: usize = 4;
+/// Pre-drawn actions, cycled through (a power of two, so the index is a mask).
+const ACTION_POOL: usize = 1 << 16;
+
+struct Pass {
+    steps: u64,
+    elapsed: Duration,
+    successes: u64,
+    checksum: f64,
+}
+
+/// One meta-episode (ROLLOUTS rollouts of H steps) on every variant of `task`, creating
+/// the environment with `NativeEnv::new` each time.
+fn pass(world: &World, task: &Task, actions: &[f32], cursor: &mut usize) -> Pass {
+    let mut obs = [0.0f32; OBS_DIM];
+    let mut steps = 0u64;
+    let mut successes = 0u64;
+    let mut checksum = 0.0f64;
+    let start = Instant::now();
+    for variant in 0..NUM_VARIANTS {
+        let mut env = NativeEnv::new(world, task, variant, 0);
+        for _ in 0..ROLLOUTS {
+            env.reset(&mut obs);
+            for _ in 0..H {
+                let at = *cursor & (ACTION_POOL - 1);
+                *cursor = cursor.wrapping_add(1);
+                let action = &actions[at * ACTION_DIM..(at + 1) * ACTION_DIM];
+                let (reward, success) = env.step(black_box(action), &mut obs);
+                checksum += reward as f64 + obs[0] as f64;
+                successes += success as u64;
+            }
+            steps += H as u64;
+        }
+        black_box(&obs);
+    }
+    Pass { steps, elapsed: start.elapsed(), successes, checksum }
+}
+
+fn main() -> anyhow::Result<()> {
+    let mut seconds = 3.0f64;
+    let mut args = std::env::args().skip(1);
+    while let Some(arg) = args.next() {
+        match arg.as_str() {
+            "--seconds" => {
+                seconds = args.next().ok_or_else(|| anyhow::anyhow!("--seconds needs a value"))?.parse()?;
+            }
+            other => anyhow::bail!("unknown argument `{other}` (usage: native-bench [--seconds S])"),
+        }
+    }
+
+    let world = World::default_world()?;
+    let split = Split::default_split()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let actions: Vec<f32> = (0..ACTION_POOL * ACTION_DIM).map(|_| rng.random_range(-1.0f32..=1.0)).collect();
+    println!("native benchmark: world {}, split {} {}", &world.sha256()[..12], split.name, &split.sha256()[..12]);
+    println!(
+        "{} train tasks x {NUM_VARIANTS} variants x {ROLLOUTS} rollouts x H = {H}, random actions, one thread",
+        split.train.len()
+    );
+
+    let mut cursor = 0usize;
+    // Warm up caches and branch predictors.
+    for task in &split.train {
+        black_box(pass(&world, task, &actions, &mut cursor).checksum);
+    }
+
+    let mut per_task: Vec<(u64, Duration, u64)> = vec![(0, Duration::ZERO, 0); split.train.len()];
+    let mut checksum = 0.0;
+    let wall = Instant::now();
+    let allocations_before = ALLOCATIONS.load(Ordering::Relaxed);
+    while wall.elapsed().as_secs_f64() < seconds {
+        for (k, task) in split.train.iter().enumerate() {
+            let p = pass(&world, task, &actions, &mut cursor);
+            per_task[k].0 += p.steps;
+            per_task[k].1 += p.elapsed;
+            per_task[k].2 += p.successes;
+            checksum += p.checksum;
+        }
+    }
+    let allocations = ALLOCATIONS.load(Ordering::Relaxed) - allocations_before;
+    let total_steps: u64 = per_task.iter().map(|t| t.0).sum();
+    let total_time: f64 = per_task.iter().map(|t| t.1.as_secs_f64()).sum();
+
+    println!("{:<26} {:>14} {:>20}", "task", "steps/s", "success % of steps");
+    for (task, (steps, time, successes)) in split.train.iter().zip(&per_task) {
+        let rate = *steps as f64 / time.as_secs_f64();
+        let frac = *successes as f64 / *steps as f64;
+        println!("{:<26} {:>14.0} {:>19.3}%", task.name, rate, 100.0 * frac);
+    }
+    let meta_episodes = total_steps / (ROLLOUTS * H) as u64;
+    println!(
+        "allocations: {allocations} in {total_steps} steps and {meta_episodes} env creations \
+         ({:.3} per creation, the task's name and subtask list)",
+        allocations as f64 / meta_episodes as f64
+    );
+    println!("(checksum {checksum:.3})");
+    println!(
+        "all train tasks: {:.0} env steps/s on one core ({total_steps} steps in {total_time:.2} s)",
+        total_steps as f64 / total_time
+    );
+
+    // Stepping alone: one environment, no creations in the window, must allocate nothing.
+    let mut env = NativeEnv::new(&world, &split.train[0], 0, 0);
+    let mut obs = [0.0f32; OBS_DIM];
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    for rollout in 0..10_000usize {
+        env.reset(&mut obs);
+        for t in 0..H {
+            let at = (rollout * H + t) & (ACTION_POOL - 1);
+            black_box(env.step(&actions[at * ACTION_DIM..(at + 1) * ACTION_DIM], &mut obs));
+        }
+    }
+    let stepping_allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    println!("allocations in 1,000,000 steps and 10,000 resets: {stepping_allocations}");
+    anyhow::ensure!(stepping_allocations == 0, "stepping allocated");
+    Ok(())
+}

@@ -1,0 +1,545 @@
+//! Tests of the native benchmark: calibration (scripted and random policies), reward bounds
+//! and stage structure, determinism, the hidden goal, physics, and data-file errors.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::*;
+
+const H: usize = 100;
+const SEED: u64 = 0;
+
+fn world() -> World {
+    World::default_world().expect("the default world parses")
+}
+
+fn split() -> Split {
+    Split::default_split().expect("the default split parses")
+}
+
+/// Every task of the default split with its part ("train" or "test").
+fn all_tasks() -> Vec<(Task, &'static str)> {
+    let split = split();
+    let mut tasks: Vec<(Task, &'static str)> = split.train.into_iter().map(|t| (t, "train")).collect();
+    tasks.extend(split.test.into_iter().map(|t| (t, "test")));
+    tasks
+}
+
+/// One scripted rollout of H steps from reset, checking on the way that rewards lie in
+/// [0, 10], that the stage never decreases and that the reward never drops below the floor
+/// of the completed stages. Returns the first step (1-based) that succeeds.
+fn scripted_rollout(env: &mut NativeEnv) -> Option<usize> {
+    let mut obs = [0.0f32; OBS_DIM];
+    env.reset(&mut obs);
+    let n = env.task().subtasks().len() as f32;
+    let mut first = None;
+    let mut last_stage = 0;
+    for t in 1..=H {
+        let action = scripted_action(env);
+        let (reward, success) = env.step(&action, &mut obs);
+        assert!((0.0..=10.0).contains(&reward), "{}: reward {reward} out of [0, 10]", env.task());
+        assert!(env.stage() >= last_stage, "{}: stage went back", env.task());
+        last_stage = env.stage();
+        let floor = 10.0 * env.stage().min(env.task().subtasks().len() - 1) as f32 / n;
+        assert!(reward >= floor - 1e-4, "{}: reward {reward} below the floor {floor}", env.task());
+        if success {
+            assert!(env.stage() == env.task().subtasks().len(), "{}: success before the last stage", env.task());
+            assert!((reward - 10.0).abs() < 1e-4, "{}: success with reward {reward}", env.task());
+            first.get_or_insert(t);
+        }
+    }
+    first
+}
+
+fn random_action(rng: &mut ChaCha8Rng) -> [f32; 3] {
+    [rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0)]
+}
+
+/// Success rate of uniform random actions over `rollouts` rollouts of each variant.
+fn random_success_rate(world: &World, task: &Task, rollouts: usize, rng: &mut ChaCha8Rng) -> f64 {
+    let mut obs = [0.0f32; OBS_DIM];
+    let mut successes = 0;
+    for v in 0..NUM_VARIANTS {
+        let mut env = NativeEnv::new(world, task, v, SEED);
+        for _ in 0..rollouts {
+            env.reset(&mut obs);
+            let mut any = false;
+            for _ in 0..H {
+                any |= env.step(&random_action(rng), &mut obs).1;
+            }
+            successes += any as usize;
+        }
+    }
+    successes as f64 / (rollouts * NUM_VARIANTS as usize) as f64
+}
+
+#[test]
+fn scripted_policy_solves_every_task() {
+    let world = world();
+    println!("| task | split | scripted success | mean first-success step |");
+    for (task, part) in all_tasks() {
+        let mut steps = Vec::new();
+        for v in 0..NUM_VARIANTS {
+            let mut env = NativeEnv::new(&world, &task, v, SEED);
+            match scripted_rollout(&mut env) {
+                Some(t) => steps.push(t),
+                None => panic!("scripted policy fails {task} variant {v} within {H} steps"),
+            }
+        }
+        let mean = steps.iter().sum::<usize>() as f64 / steps.len() as f64;
+        let max = steps.iter().max().unwrap();
+        println!("| {task} | {part} | {:.0}% | {mean:.1} (max {max}) |", 100.0 * steps.len() as f64 / 50.0);
+        assert!(*max <= 75, "{task}: the scripted policy needs {max} of {H} steps, too tight a horizon");
+    }
+}
+
+#[test]
+fn scripted_policy_solves_every_task_for_other_seeds_too() {
+    let world = world();
+    for seed in 1..=20 {
+        for (task, _) in all_tasks() {
+            for v in 0..NUM_VARIANTS {
+                let mut env = NativeEnv::new(&world, &task, v, seed);
+                let first = scripted_rollout(&mut env);
+                assert!(first.is_some_and(|t| t <= 75), "seed {seed}: {task} variant {v}: first success {first:?}");
+            }
+        }
+    }
+}
+
+#[test]
+fn random_policy_rarely_succeeds() {
+    let world = world();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let mut total = 0.0;
+    let tasks = all_tasks();
+    for (task, part) in &tasks {
+        let rate = random_success_rate(&world, task, 4, &mut rng);
+        println!("| {task} | {part} | random success {:.1}% |", 100.0 * rate);
+        let bound = if task.subtasks().len() == 1 { 0.15 } else { 0.05 };
+        assert!(rate <= bound, "{task}: random actions succeed in {:.1}% of rollouts", 100.0 * rate);
+        total += rate;
+    }
+    let mean = total / tasks.len() as f64;
+    println!("mean random success {:.2}%", 100.0 * mean);
+    assert!(mean <= 0.05);
+}
+
+#[test]
+fn rewards_stay_in_range_for_any_actions() {
+    let world = world();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut obs = [0.0f32; OBS_DIM];
+    let odd = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 5.0, -7.0, 0.0, 1e30];
+    for (task, _) in all_tasks() {
+        for v in 0..NUM_VARIANTS {
+            let mut env = NativeEnv::new(&world, &task, v, SEED);
+            env.reset(&mut obs);
+            for t in 0..H {
+                let mut action = random_action(&mut rng);
+                if t % 7 == 6 {
+                    action[t % 3] = odd[rng.random_range(0..odd.len())];
+                }
+                if t % 3 == 2 {
+                    // Pick-ups and pushes happen more often with a policy biased to the puck.
+                    action = scripted_action(&env);
+                }
+                let (reward, _) = env.step(&action, &mut obs);
+                assert!((0.0..=10.0).contains(&reward), "{task} v{v}: reward {reward}");
+                let positions = [0, 1, 3, 4, 5, 6, 8, 9];
+                assert!(positions.iter().all(|&i| obs[i].abs() <= 0.6), "{task}: obs {obs:?}");
+                assert!(obs[2] == 0.0 || obs[2] == 1.0, "{task}: gripper flag {}", obs[2]);
+                assert!(obs[7] == 0.0 || obs[7] == 1.0, "{task}: button flag {}", obs[7]);
+            }
+        }
+    }
+}
+
+#[test]
+fn same_seed_task_variant_and_actions_give_identical_episodes() {
+    let world = world();
+    let task = Task::parse("press-grasp-place-home").unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let actions: Vec<[f32; 3]> = (0..H).map(|_| random_action(&mut rng)).collect();
+    let run = |env: &mut NativeEnv| -> Vec<u32> {
+        let mut obs = [0.0f32; OBS_DIM];
+        env.reset(&mut obs);
+        let mut trace: Vec<u32> = obs.iter().map(|x| x.to_bits()).collect();
+        for a in &actions {
+            let (r, s) = env.step(a, &mut obs);
+            trace.extend(obs.iter().map(|x| x.to_bits()));
+            trace.push(r.to_bits());
+            trace.push(s as u32);
+        }
+        trace
+    };
+    for v in [0, 17, 49] {
+        let mut a = NativeEnv::new(&world, &task, v, 42);
+        let mut b = NativeEnv::new(&world, &task, v, 42);
+        let first = run(&mut a);
+        assert_eq!(first, run(&mut b), "two envs of one variant differ");
+        assert_eq!(first, run(&mut a), "a second rollout after reset differs from the first");
+        let mut c = a.clone();
+        assert_eq!(first, run(&mut c), "a clone differs");
+    }
+}
+
+#[test]
+fn variants_seeds_and_tasks_change_the_layout() {
+    let world = world();
+    let task = Task::parse("reach").unwrap();
+    let initial = |task: &Task, v: u32, seed: u64| {
+        let mut env = NativeEnv::new(&world, task, v, seed);
+        let mut obs = [0.0f32; OBS_DIM];
+        env.reset(&mut obs);
+        (obs, env.goal())
+    };
+    let layouts: Vec<_> = (0..NUM_VARIANTS).map(|v| initial(&task, v, SEED)).collect();
+    for i in 0..layouts.len() {
+        for j in i + 1..layouts.len() {
+            assert_ne!(layouts[i].0, layouts[j].0, "variants {i} and {j} start alike");
+            assert_ne!(layouts[i].1, layouts[j].1, "variants {i} and {j} share a goal");
+        }
+    }
+    assert_ne!(initial(&task, 0, SEED), initial(&task, 0, SEED + 1), "the seed does not matter");
+    // "press" has the length of "reach", so only the name's bytes tell them apart.
+    let other = Task::parse("press").unwrap();
+    assert_ne!(initial(&task, 0, SEED), initial(&other, 0, SEED), "the task name does not matter");
+    // Every variant respects the spawn boxes and separations of the world file.
+    let p = world.params;
+    for (obs, goal) in &layouts {
+        let points = [[obs[0], obs[1]], [obs[3], obs[4]], [obs[5], obs[6]], [obs[8], obs[9]], *goal];
+        for (k, pt) in points.iter().enumerate() {
+            let b = p.spawn[k];
+            assert!(pt[0] >= b.x[0] && pt[0] <= b.x[1] && pt[1] >= b.y[0] && pt[1] <= b.y[1]);
+            for q in &points[k + 1..] {
+                assert!(env::dist(*pt, *q) >= p.min_separation);
+            }
+        }
+    }
+}
+
+#[test]
+#[should_panic(expected = "out of range")]
+fn variant_out_of_range_panics() {
+    NativeEnv::new(&world(), &Task::parse("reach").unwrap(), NUM_VARIANTS, SEED);
+}
+
+#[test]
+fn goal_is_not_in_the_observation() {
+    let world = world();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for name in ["reach", "push", "grasp-place", "press-reach"] {
+        let task = Task::parse(name).unwrap();
+        let mut a = NativeEnv::new(&world, &task, 3, SEED);
+        let mut b = a.clone();
+        let g = a.goal();
+        b.set_goal([-g[0], g[1] + 0.1]);
+        let (mut oa, mut ob) = ([0.0f32; OBS_DIM], [0.0f32; OBS_DIM]);
+        a.reset(&mut oa);
+        b.reset(&mut ob);
+        assert_eq!(oa, ob);
+        let mut rewards_differ = false;
+        for _ in 0..H {
+            // Drive with a's scripted policy so the gripper and puck move about.
+            let action = if rng.random_bool(0.5) { scripted_action(&a) } else { random_action(&mut rng) };
+            let (ra, _) = a.step(&action, &mut oa);
+            let (rb, _) = b.step(&action, &mut ob);
+            assert_eq!(oa, ob, "{name}: the observation depends on the goal");
+            rewards_differ |= ra != rb;
+        }
+        assert!(rewards_differ, "{name}: the reward does not depend on the goal");
+    }
+}
+
+#[test]
+fn success_needs_the_last_subtask_to_hold() {
+    let world = world();
+    let task = Task::parse("press-reach").unwrap();
+    let mut env = NativeEnv::new(&world, &task, 8, SEED);
+    let mut obs = [0.0f32; OBS_DIM];
+    env.reset(&mut obs);
+    let mut succeeded = false;
+    for _ in 0..H {
+        let action = scripted_action(&env);
+        if env.step(&action, &mut obs).1 {
+            succeeded = true;
+            break;
+        }
+    }
+    assert!(succeeded);
+    // Settle on the goal, then leave it: both stages stay completed, but from 0.1 away the
+    // step no longer succeeds and the reward falls towards the floor of 5.
+    for _ in 0..3 {
+        let action = scripted_action(&env);
+        assert!(env.step(&action, &mut obs).1);
+    }
+    assert_eq!([obs[0], obs[1]], env.goal());
+    let away = if env.goal()[0] > 0.0 { -1.0 } else { 1.0 };
+    env.step(&[away, 0.0, 1.0], &mut obs);
+    let (reward, success) = env.step(&[away, 0.0, 1.0], &mut obs);
+    let (reward2, success2) = env.step(&[away, 0.0, 1.0], &mut obs);
+    assert_eq!(env.stage(), 2);
+    assert!(!success && !success2);
+    assert!(reward < 10.0 && reward2 < reward && reward2 >= 5.0, "rewards {reward} {reward2}");
+}
+
+#[test]
+fn a_step_can_complete_several_stages() {
+    let world = world();
+    let mut env = NativeEnv::new(&world, &Task::parse("reach-press").unwrap(), 0, SEED);
+    let mut obs = [0.0f32; OBS_DIM];
+    env.reset(&mut obs);
+    // Press first (out of order): stage 0 (reach) is still pending.
+    let button = env.state().button;
+    env.state_mut().gripper = button;
+    let (_, success) = env.step(&[0.0, 0.0, 1.0], &mut obs);
+    assert!(!success && env.stage() == 0 && obs[7] == 1.0);
+    // Reaching the goal now completes reach and the latched press in the same step.
+    let goal = env.goal();
+    env.state_mut().gripper = goal;
+    let (reward, success) = env.step(&[0.0, 0.0, 1.0], &mut obs);
+    assert!(success && env.stage() == 2 && reward == 10.0);
+}
+
+#[test]
+fn grasp_needs_an_open_gripper_closing_near_the_puck() {
+    let world = world();
+    let p = world.params;
+    let mut env = NativeEnv::new(&world, &Task::parse("grasp").unwrap(), 1, SEED);
+    let mut obs = [0.0f32; OBS_DIM];
+    env.reset(&mut obs);
+    let puck = env.state().puck;
+    // Closed and then moved within range: no grasp (already closed).
+    env.step(&[0.0, 0.0, 1.0], &mut obs);
+    env.state_mut().gripper = [puck[0] + 0.5 * p.r_grasp, puck[1]];
+    let (_, success) = env.step(&[0.0, 0.0, 1.0], &mut obs);
+    assert!(!success && !env.state().held);
+    // Open, then close within range: grasped.
+    env.step(&[0.0, 0.0, -1.0], &mut obs);
+    assert!(!env.state().held);
+    let (reward, success) = env.step(&[0.0, 0.0, 1.0], &mut obs);
+    assert!(success && env.state().held && reward == 10.0);
+    // A held puck follows the gripper, and stays where it is released.
+    env.step(&[1.0, -1.0, 1.0], &mut obs);
+    assert_eq!([obs[3], obs[4]], [obs[0], obs[1]]);
+    let (_, success) = env.step(&[0.0, 0.0, -1.0], &mut obs);
+    assert!(!success && !env.state().held);
+    let released = [obs[3], obs[4]];
+    env.step(&[1.0, 0.0, -1.0], &mut obs);
+    assert_eq!([obs[3], obs[4]], released, "moving away from a released puck moved it");
+    // Closing out of range grasps nothing.
+    env.state_mut().gripper = [released[0] + 1.5 * p.r_grasp, released[1]];
+    env.step(&[0.0, 0.0, -1.0], &mut obs);
+    env.step(&[0.0, 0.0, 1.0], &mut obs);
+    assert!(!env.state().held);
+}
+
+#[test]
+fn open_gripper_pushes_and_closed_gripper_passes_over() {
+    let world = world();
+    let p = world.params;
+    let mut env = NativeEnv::new(&world, &Task::parse("push").unwrap(), 2, SEED);
+    let mut obs = [0.0f32; OBS_DIM];
+    env.reset(&mut obs);
+    env.state_mut().puck = [0.0, 0.0];
+    env.state_mut().gripper = [-0.2, 0.0];
+    // Open, moving +x: once in contact the puck moves ahead at the contact radius.
+    for _ in 0..6 {
+        env.step(&[1.0, 0.0, -1.0], &mut obs);
+    }
+    let (g, puck) = (env.state().gripper, env.state().puck);
+    assert!((g[0] - 0.1).abs() < 1e-5);
+    assert!((puck[0] - (g[0] + p.r_contact)).abs() < 1e-5 && puck[1] == 0.0, "puck {puck:?} gripper {g:?}");
+    // Closed (and the grip acts before the move, so no grasp from far): passes through.
+    env.state_mut().gripper = [puck[0] - 0.15, 0.0];
+    for _ in 0..6 {
+        env.step(&[1.0, 0.0, 1.0], &mut obs);
+    }
+    assert_eq!(env.state().puck, puck);
+    assert!(!env.state().held && env.state().gripper[0] > puck[0]);
+    // Pushing into a wall clamps the puck to the arena.
+    env.state_mut().puck = [0.55, 0.0];
+    env.state_mut().gripper = [0.4, 0.0];
+    for _ in 0..10 {
+        env.step(&[1.0, 0.0, -1.0], &mut obs);
+    }
+    assert!(env.state().puck[0] <= p.half_extent && env.state().gripper[0] <= p.half_extent);
+}
+
+#[test]
+fn button_press_latches_for_the_rollout() {
+    let world = world();
+    let task = Task::parse("press").unwrap();
+    let mut env = NativeEnv::new(&world, &task, 4, SEED);
+    let mut obs = [0.0f32; OBS_DIM];
+    env.reset(&mut obs);
+    assert_eq!(obs[7], 0.0);
+    let button = env.state().button;
+    env.state_mut().gripper = [button[0] + 0.04, button[1]];
+    env.step(&[0.0, 0.0, 1.0], &mut obs);
+    assert_eq!(obs[7], 1.0);
+    env.step(&[-1.0, -1.0, 1.0], &mut obs);
+    let (reward, success) = env.step(&[-1.0, -1.0, 1.0], &mut obs);
+    assert!(obs[7] == 1.0 && success && reward == 10.0);
+    env.reset(&mut obs);
+    assert_eq!(obs[7], 0.0, "reset keeps the press");
+}
+
+#[test]
+fn tasks_are_distinguishable_from_rewards() {
+    let world = world();
+    let tasks = all_tasks();
+    for v in 0..5 {
+        for (a, _) in &tasks {
+            let base = NativeEnv::new(&world, a, v, SEED);
+            for (b, _) in &tasks {
+                if a == b {
+                    continue;
+                }
+                // Same layout, same actions (a's scripted policy), different reward functions.
+                let mut ea = base.clone();
+                let mut eb = base.with_task(b);
+                let (mut oa, mut ob) = ([0.0f32; OBS_DIM], [0.0f32; OBS_DIM]);
+                ea.reset(&mut oa);
+                eb.reset(&mut ob);
+                let mut first_differ = None;
+                for t in 0..H {
+                    let action = scripted_action(&ea);
+                    let (ra, _) = ea.step(&action, &mut oa);
+                    let (rb, _) = eb.step(&action, &mut ob);
+                    if (ra - rb).abs() > 1e-3 {
+                        first_differ = Some(t);
+                        break;
+                    }
+                }
+                assert!(first_differ.is_some(), "{a} and {b} (variant {v}): identical rewards for {H} steps");
+            }
+        }
+    }
+}
+
+#[test]
+fn default_split_tests_unseen_compositions_of_trained_subtasks() {
+    let split = split();
+    assert_eq!(split.name, "default");
+    assert!(split.train.len() >= 6 && split.test.len() >= 3);
+    for t in &split.test {
+        assert!(!split.train.contains(t), "{t} is in both");
+        for s in t.subtasks() {
+            assert!(split.train.iter().any(|tr| tr.subtasks().contains(s)), "{t}: {s} not trained");
+        }
+    }
+    for s in Subtask::ALL {
+        assert!(split.train.iter().any(|t| t.subtasks().contains(&s)), "{s} never trained");
+    }
+    let names: Vec<&str> = split.train.iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "reach",
+            "push",
+            "grasp-place",
+            "press",
+            "press-reach",
+            "press-grasp-place",
+            "grasp-place-home",
+            "reach-press"
+        ]
+    );
+}
+
+#[test]
+fn new_compositions_run_from_data_alone() {
+    let text = r#"
+        train = ["home-press", "push-reach", "grasp-place"]
+        test = ["reach-grasp-place", "press-home-push"]
+    "#;
+    let split = Split::from_toml("custom", text).unwrap();
+    let world = world();
+    for task in split.train.iter().chain(&split.test) {
+        for v in 0..NUM_VARIANTS {
+            let mut env = NativeEnv::new(&world, task, v, 9);
+            assert!(scripted_rollout(&mut env).is_some(), "{task} variant {v} unsolved");
+        }
+    }
+    assert_eq!(split.test[1].subtasks(), [Subtask::Press, Subtask::Home, Subtask::Push]);
+}
+
+#[test]
+fn task_names_parse_strictly() {
+    let t = Task::parse("press-grasp-place").unwrap();
+    assert_eq!(t.name, "press-grasp-place");
+    assert_eq!(t.subtasks(), [Subtask::Press, Subtask::Grasp, Subtask::Place]);
+    for s in Subtask::ALL {
+        assert_eq!(Task::parse(s.name()).unwrap().subtasks(), [s]);
+    }
+    let err = Task::parse("press-jump-place").unwrap_err().to_string();
+    assert!(err.contains("`press-jump-place`") && err.contains("unknown subtask `jump`"), "{err}");
+    let err = Task::parse("Reach").unwrap_err().to_string();
+    assert!(err.contains("unknown subtask `Reach`"), "{err}");
+    for bad in ["", "reach--press", "-reach", "reach-"] {
+        let err = Task::parse(bad).unwrap_err().to_string();
+        assert!(err.contains(&format!("task `{bad}`")) && err.contains("empty"), "{bad}: {err}");
+    }
+    let long = ["reach"; MAX_SUBTASKS + 1].join("-");
+    assert!(Task::parse(&long).unwrap_err().to_string().contains("at most"));
+}
+
+#[test]
+fn malformed_split_files_are_rejected_with_the_reason() {
+    let cases: [(&str, &[&str]); 8] = [
+        ("train = [\"reach\"]\ntest = [\"reach-jump\"]", &["split `s`", "key `test`", "unknown subtask `jump`"]),
+        ("train = [\"reach\"]", &["split `s`", "missing field `test`"]),
+        ("train = [\"reach\", \"press\"]\ntest = [\"press\"]", &["key `test`", "`press` is also a train task"]),
+        ("train = [\"reach\"]\ntest = [\"reach-home\"]", &["key `test`", "`reach-home` uses subtask `home`"]),
+        ("train = [\"reach\", \"reach\"]\ntest = [\"reach-reach\"]", &["key `train`", "`reach` is listed twice"]),
+        ("train = []\ntest = [\"reach\"]", &["key `train`", "lists no tasks"]),
+        ("train = [\"reach\"]\ntest = [\"reach-reach\"]\nval = []", &["unknown field `val`"]),
+        ("train = [\"reach\"\ntest = ", &["split `s`", "not a valid split file"]),
+    ];
+    for (text, expected) in cases {
+        let err = Split::from_toml("s", text).unwrap_err().to_string();
+        for e in expected {
+            assert!(err.contains(e), "{text:?}: expected {e:?} in {err:?}");
+        }
+    }
+}
+
+#[test]
+fn malformed_world_files_are_rejected_with_the_key() {
+    let good = world().text().to_string();
+    assert!(World::from_toml(&good).is_ok());
+    let cases: [(&str, &str, &[&str]); 8] = [
+        ("contact = 0.08", "contact = 0.06", &["key `radii.contact`", "jump through the puck"]),
+        ("grasp = 0.10", "grasp = 0.07", &["key `radii.grasp`", "radii.contact"]),
+        ("max_step = 0.05", "max_step = -0.05", &["key `arena.max_step`"]),
+        ("min_separation = 0.2", "min_separation = 0.9", &["key `spawn.min_separation`", "too large"]),
+        ("min_separation = 0.2", "min_separation = 0.08", &["key `spawn.min_separation`", "no subtask is done"]),
+        ("puck = { x = [-0.45, 0.45]", "puck = { x = [-0.45, 0.75]", &["key `spawn.puck.x`", "leaves the arena"]),
+        ("place_hold = 0.5", "place_hold = 1.5", &["key `shaping.place_hold`", "[0, 1]"]),
+        ("home = 0.06", "home_radius = 0.06", &["world file", "home_radius"]),
+    ];
+    for (from, to, expected) in cases {
+        assert!(good.contains(from), "{from:?} not in the world file");
+        let err = World::from_toml(&good.replacen(from, to, 1)).unwrap_err().to_string();
+        for e in expected {
+            assert!(err.contains(e), "{to:?}: expected {e:?} in {err:?}");
+        }
+    }
+    let err = World::from_toml("[arena\nhalf_extent = 0.6").unwrap_err().to_string();
+    assert!(err.starts_with("world file"), "{err}");
+}
+
+#[test]
+fn hashes_follow_the_file_text() {
+    let w = world();
+    assert_eq!(w.sha256(), hex::encode(<sha2::Sha256 as sha2::Digest>::digest(w.text().as_bytes())));
+    assert_eq!(w.sha256().len(), 64);
+    let edited = World::from_toml(&format!("{}\n# edited\n", w.text())).unwrap();
+    assert_ne!(w.sha256(), edited.sha256());
+    let s = split();
+    let again = Split::from_toml("other-name", s.text()).unwrap();
+    assert_eq!(s.sha256(), again.sha256());
+    assert_ne!(s.sha256(), w.sha256());
+}

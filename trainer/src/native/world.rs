@@ -1,0 +1,303 @@
+//! The world file: arena, radii, spawn boxes and reward shaping constants, parsed from TOML
+//! into [`World`] and checked so that every variant it can produce is well posed.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+
+use super::NativeError;
+
+/// The world file compiled into the binary (`trainer/data/native/world.toml`).
+const DEFAULT_WORLD: &str = include_str!("../../data/native/world.toml");
+const DEFAULT_WORLD_LABEL: &str = "world file trainer/data/native/world.toml";
+
+/// Draws per variant before the sampler gives up on `min_separation` and keeps the last draw.
+/// [`World::from_toml`] rejects worlds where that could plausibly happen (see `check_spawn`).
+const MAX_SPAWN_TRIES: usize = 1000;
+
+/// Index of each object in [`Params::spawn`] and in a sampled layout.
+pub(crate) const GRIPPER: usize = 0;
+pub(crate) const PUCK: usize = 1;
+pub(crate) const BUTTON: usize = 2;
+pub(crate) const HOME: usize = 3;
+pub(crate) const GOAL: usize = 4;
+const OBJECT_KEYS: [&str; 5] = ["gripper", "puck", "button", "home", "goal"];
+
+/// A parsed and validated world file. Cheap to clone; environments copy its parameters.
+#[derive(Clone, Debug)]
+pub struct World {
+    text: String,
+    pub(crate) params: Params,
+}
+
+/// An axis-aligned box positions are drawn from: `x = [lo, hi]`, `y = [lo, hi]`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct SpawnBox {
+    pub x: [f32; 2],
+    pub y: [f32; 2],
+}
+
+/// The numbers the simulation uses, in `f32` and all `Copy`, so an environment holds its own.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Params {
+    pub half_extent: f32,
+    pub max_step: f32,
+    pub r_goal: f32,
+    pub r_grasp: f32,
+    pub r_contact: f32,
+    pub r_button: f32,
+    pub r_home: f32,
+    pub min_separation: f32,
+    /// Indexed by [`GRIPPER`], [`PUCK`], [`BUTTON`], [`HOME`], [`GOAL`].
+    pub spawn: [SpawnBox; 5],
+    pub distance_scale: f32,
+    pub grasp_approach: f32,
+    pub place_hold: f32,
+    pub push_approach: f32,
+    pub push_closed: f32,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawWorld {
+    arena: RawArena,
+    radii: RawRadii,
+    spawn: RawSpawn,
+    shaping: RawShaping,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawArena {
+    half_extent: f64,
+    max_step: f64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawRadii {
+    goal: f64,
+    grasp: f64,
+    contact: f64,
+    button: f64,
+    home: f64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSpawn {
+    min_separation: f64,
+    gripper: RawBox,
+    puck: RawBox,
+    button: RawBox,
+    home: RawBox,
+    goal: RawBox,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawBox {
+    x: [f64; 2],
+    y: [f64; 2],
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawShaping {
+    distance_scale: f64,
+    grasp_approach: f64,
+    place_hold: f64,
+    push_approach: f64,
+    push_closed: f64,
+}
+
+impl World {
+    /// The world compiled into the binary from `trainer/data/native/world.toml`.
+    pub fn default_world() -> Result<World, NativeError> {
+        World::parse_labeled(DEFAULT_WORLD, DEFAULT_WORLD_LABEL)
+    }
+
+    /// Parses and validates a world file's text.
+    pub fn from_toml(text: &str) -> Result<World, NativeError> {
+        World::parse_labeled(text, "world file")
+    }
+
+    /// Hex SHA-256 of the world file's text, to record with a study.
+    pub fn sha256(&self) -> String {
+        hex::encode(Sha256::digest(self.text.as_bytes()))
+    }
+
+    /// The world file's text, exactly as parsed.
+    pub fn text(&self) -> &str {
+        &self.text
+    }
+
+    fn parse_labeled(text: &str, label: &str) -> Result<World, NativeError> {
+        let raw: RawWorld =
+            toml::from_str(text).map_err(|e| NativeError::Toml { file: label.to_string(), message: e.to_string() })?;
+        let params = Params::from_raw(&raw, label)?;
+        Ok(World { text: text.to_string(), params })
+    }
+}
+
+fn bad(label: &str, key: &str, message: String) -> NativeError {
+    NativeError::WorldValue { file: label.to_string(), key: key.to_string(), message }
+}
+
+/// `value` as a finite `f32` strictly above `min`.
+fn above(label: &str, key: &str, value: f64, min: f64, what: &str) -> Result<f32, NativeError> {
+    if !value.is_finite() || value <= min {
+        return Err(bad(label, key, format!("must be a finite number greater than {what}, got {value}")));
+    }
+    Ok(value as f32)
+}
+
+/// `value` as a finite `f32` in [0, 1].
+fn unit(label: &str, key: &str, value: f64) -> Result<f32, NativeError> {
+    if !value.is_finite() || !(0.0..=1.0).contains(&value) {
+        return Err(bad(label, key, format!("must be in [0, 1], got {value}")));
+    }
+    Ok(value as f32)
+}
+
+impl Params {
+    fn from_raw(raw: &RawWorld, label: &str) -> Result<Params, NativeError> {
+        let half_extent = above(label, "arena.half_extent", raw.arena.half_extent, 0.0, "0")?;
+        let max_step = above(label, "arena.max_step", raw.arena.max_step, 0.0, "0")?;
+        if max_step >= half_extent {
+            return Err(bad(label, "arena.max_step", format!("must be below arena.half_extent ({half_extent})")));
+        }
+        let r = &raw.radii;
+        let r_goal = above(label, "radii.goal", r.goal, 0.0, "0")?;
+        let r_button = above(label, "radii.button", r.button, 0.0, "0")?;
+        let r_home = above(label, "radii.home", r.home, 0.0, "0")?;
+        // A diagonal step is max_step * sqrt 2 long; a contact radius above that means an open
+        // gripper approaching the puck always ends a step on the near side of its centre.
+        let diagonal = raw.arena.max_step * std::f64::consts::SQRT_2;
+        let r_contact = above(
+            label,
+            "radii.contact",
+            r.contact,
+            diagonal,
+            &format!("the largest step, arena.max_step * sqrt 2 = {diagonal:.4} (else the gripper can jump through the puck)"),
+        )?;
+        let r_grasp = above(
+            label,
+            "radii.grasp",
+            r.grasp,
+            r.contact,
+            &format!("radii.contact = {} (else an open gripper can never get close enough to grasp)", r.contact),
+        )?;
+
+        let s = &raw.spawn;
+        let largest_radius = [r.goal, r.grasp, r.button, r.home].into_iter().fold(0.0, f64::max);
+        let min_separation = above(
+            label,
+            "spawn.min_separation",
+            s.min_separation,
+            largest_radius,
+            &format!("every radius except contact (largest {largest_radius}), so that no subtask is done at reset"),
+        )?;
+        let boxes = [&s.gripper, &s.puck, &s.button, &s.home, &s.goal];
+        let mut spawn = [SpawnBox { x: [0.0; 2], y: [0.0; 2] }; 5];
+        for (k, raw_box) in boxes.iter().enumerate() {
+            for (axis, range) in [("x", raw_box.x), ("y", raw_box.y)] {
+                let key = format!("spawn.{}.{axis}", OBJECT_KEYS[k]);
+                let [lo, hi] = range;
+                if !lo.is_finite() || !hi.is_finite() || lo > hi {
+                    return Err(bad(label, &key, format!("must be [lo, hi] with finite lo <= hi, got [{lo}, {hi}]")));
+                }
+                let h = raw.arena.half_extent;
+                if lo < -h || hi > h {
+                    return Err(bad(label, &key, format!("[{lo}, {hi}] leaves the arena [-{h}, {h}]")));
+                }
+                let pair = [lo as f32, hi as f32];
+                if axis == "x" {
+                    spawn[k].x = pair;
+                } else {
+                    spawn[k].y = pair;
+                }
+            }
+        }
+
+        let sh = &raw.shaping;
+        let params = Params {
+            half_extent,
+            max_step,
+            r_goal,
+            r_grasp,
+            r_contact,
+            r_button,
+            r_home,
+            min_separation,
+            spawn,
+            distance_scale: above(label, "shaping.distance_scale", sh.distance_scale, 0.0, "0")?,
+            grasp_approach: unit(label, "shaping.grasp_approach", sh.grasp_approach)?,
+            place_hold: unit(label, "shaping.place_hold", sh.place_hold)?,
+            push_approach: unit(label, "shaping.push_approach", sh.push_approach)?,
+            push_closed: unit(label, "shaping.push_closed", sh.push_closed)?,
+        };
+        params.check_spawn(label)?;
+        Ok(params)
+    }
+
+    /// Rejects spawn boxes too small for `min_separation`: probes a fixed set of seeds and
+    /// requires each to find a separated layout well within the sampler's budget.
+    fn check_spawn(&self, label: &str) -> Result<(), NativeError> {
+        for probe in 0u8..32 {
+            let mut seed = [0u8; 32];
+            seed[0] = probe;
+            seed[31] = 0xA5;
+            if self.sample_layout_within(seed, MAX_SPAWN_TRIES / 10).is_none() {
+                return Err(bad(
+                    label,
+                    "spawn.min_separation",
+                    format!(
+                        "{} is too large for the spawn boxes: no layout with every pair of objects that far apart \
+                         was found in {} draws",
+                        self.min_separation,
+                        MAX_SPAWN_TRIES / 10
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The five initial positions of a variant, from its 32-byte seed: uniform in each spawn
+    /// box, redrawn until every pair is `min_separation` apart (after [`MAX_SPAWN_TRIES`]
+    /// draws the last one is kept; `check_spawn` makes that practically unreachable).
+    pub(crate) fn sample_layout(&self, seed: [u8; 32]) -> [[f32; 2]; 5] {
+        match self.sample_layout_within(seed, MAX_SPAWN_TRIES) {
+            Some(layout) => layout,
+            None => self.draw(&mut ChaCha8Rng::from_seed(seed)),
+        }
+    }
+
+    fn sample_layout_within(&self, seed: [u8; 32], tries: usize) -> Option<[[f32; 2]; 5]> {
+        let mut rng = ChaCha8Rng::from_seed(seed);
+        (0..tries).map(|_| self.draw(&mut rng)).find(|layout| separated(layout, self.min_separation))
+    }
+
+    fn draw(&self, rng: &mut ChaCha8Rng) -> [[f32; 2]; 5] {
+        let mut layout = [[0.0f32; 2]; 5];
+        for (point, b) in layout.iter_mut().zip(&self.spawn) {
+            let u: f32 = rng.random();
+            let v: f32 = rng.random();
+            *point = [b.x[0] + (b.x[1] - b.x[0]) * u, b.y[0] + (b.y[1] - b.y[0]) * v];
+        }
+        layout
+    }
+}
+
+fn separated(layout: &[[f32; 2]; 5], min_separation: f32) -> bool {
+    let min2 = min_separation * min_separation;
+    (0..5).all(|i| {
+        (i + 1..5).all(|j| {
+            let dx = layout[i][0] - layout[j][0];
+            let dy = layout[i][1] - layout[j][1];
+            dx * dx + dy * dy >= min2
+        })
+    })
+}

@@ -1,0 +1,162 @@
+//! Meta-training on the native benchmark with real libtorch: which parameters each phase
+//! changes, virtual iterations, and exact resume.
+use sdvt_core::config::{BenchmarkSpec, Config, METHOD_PRESETS};
+use sdvt_core::{Dims, ParamGroup, SdvtModel};
+use sdvt_trainer::env::{EnvPool, NativePool};
+use sdvt_trainer::run::{run_training, RunOptions};
+use sdvt_trainer::run_dir::{RunDir, RunInfo};
+use sdvt_trainer::train::Trainer;
+use std::collections::HashMap;
+use tch::{Device, Tensor};
+
+/// A tiny configuration: two slots, rollouts of 8 steps, small networks.
+pub const TINY: &[&str] = &[
+    "num_processes=2",
+    "max_episode_steps=8",
+    "max_rollouts_per_task=2",
+    "vae_subsample_elbos=4",
+    "vae_subsample_decodes=4",
+    "num_vae_updates=2",
+    "vae_batch_num_trajs=2",
+    "ppo_num_minibatch=2",
+    "ppo_num_epochs=2",
+    "encoder_gru_hidden_size=16",
+    "encoder_mixture_layers=[16]",
+    "dispersion_layers=[16]",
+    "policy_layers=[16]",
+    "reward_decoder_layers=[8]",
+    "state_decoder_layers=[8]",
+    "tbptt_stepsize=5",
+    "precollect_len=0",
+    "num_frames=160",
+    "eval_interval=0",
+    "save_interval=1",
+];
+
+fn info(preset: &str, extra: &[&str]) -> RunInfo {
+    let split = sdvt_trainer::native::Split::default_split().unwrap();
+    let spec = BenchmarkSpec { name: "native".into(), num_train_tasks: split.train.len() };
+    let sets: Vec<String> = TINY.iter().chain(extra).map(|s| s.to_string()).collect();
+    let (config, source) = Config::resolve(preset, Some("cpu"), &spec, &sets).unwrap();
+    let pool = NativePool::default_benchmark(config.seed, 1).unwrap();
+    let b = pool.benchmark().clone();
+    RunInfo { config, source, benchmark: b.record, dims: Dims { obs_dim: b.obs_dim, action_dim: b.action_dim } }
+}
+
+fn trainer(info: &RunInfo) -> Trainer {
+    tch::set_num_threads(1);
+    let pool = NativePool::default_benchmark(info.benchmark.seed, info.config.num_processes).unwrap();
+    let model = SdvtModel::new(&info.config, info.dims, Device::Cpu, info.config.seed);
+    Trainer::new(model, Box::new(pool))
+}
+
+fn snapshot(t: &Trainer) -> HashMap<ParamGroup, Vec<Tensor>> {
+    ParamGroup::ALL
+        .iter()
+        .map(|&g| (g, t.model.variables(g).into_iter().map(|(_, v)| v.detach().copy()).collect()))
+        .collect()
+}
+
+fn changed(before: &HashMap<ParamGroup, Vec<Tensor>>, t: &Trainer, group: ParamGroup) -> bool {
+    let now: Vec<Tensor> = t.model.variables(group).into_iter().map(|(_, v)| v).collect();
+    before[&group].iter().zip(&now).any(|(a, b)| !a.equal(b))
+}
+
+#[test]
+fn each_phase_trains_its_own_parameters_for_every_preset() {
+    for preset in METHOD_PRESETS {
+        for vae_updates in ["num_vae_updates=2", "num_vae_updates=0"] {
+            let info = info(preset, &[vae_updates, "virtual_ratio=0.0"]);
+            let mut t = trainer(&info);
+            let before = snapshot(&t);
+            let stats = t.iteration().unwrap();
+            assert!(!stats.updated, "{preset}: iteration 0 only collects");
+            for group in ParamGroup::ALL {
+                assert!(!changed(&before, &t, group), "{preset}: iteration 0 changed {group:?}");
+            }
+            let before = snapshot(&t);
+            let stats = t.iteration().unwrap();
+            assert!(stats.updated);
+            assert!(changed(&before, &t, ParamGroup::Policy), "{preset}: PPO did not change the policy");
+            let vae = vae_updates.ends_with('2') && preset != "rl2";
+            let rl2 = preset == "rl2";
+            assert_eq!(changed(&before, &t, ParamGroup::Encoder), vae || rl2, "{preset} {vae_updates}: encoder");
+            for decoder in [ParamGroup::RewardDecoder, ParamGroup::StateDecoder] {
+                assert_eq!(changed(&before, &t, decoder), vae, "{preset} {vae_updates}: {decoder:?}");
+            }
+            if vae {
+                assert!(
+                    stats.vae.contains_key("vae/total") && stats.vae.contains_key("vae/reward"),
+                    "{preset}: {:?}",
+                    stats.vae
+                );
+            }
+            assert!(stats.ppo.value_loss.is_finite() && stats.ppo.action_loss.is_finite());
+        }
+    }
+}
+
+#[test]
+fn a_virtual_iteration_adds_nothing_to_the_vae_buffer_and_trains_on_decoder_rewards() {
+    for preset in ["sdvt", "sdvt-lw", "ldm"] {
+        let info = info(preset, &["virtual_ratio=0.0"]);
+        let mut t = trainer(&info);
+        t.iteration().unwrap(); // real: fills the buffer (and LDM's latent pool)
+        assert_eq!(t.vae_buffer.len(), 2);
+        t.state.virtual_ratio = 1.0;
+        let stats = t.iteration().unwrap();
+        assert!(stats.is_virtual, "{preset}");
+        assert_eq!(t.vae_buffer.len(), 2, "{preset}: a virtual iteration entered the VAE buffer");
+        assert!(stats.updated);
+        // The policy trained on rewards that the decoder imagined, not on the environment's.
+        let (policy, env) = (stats.policy_rewards, stats.env_rewards);
+        assert_eq!(policy.len(), env.len());
+        assert!(policy.iter().all(|r| (0.0..=10.0).contains(r)), "{preset}: imaginary rewards are clamped to [0, 10]");
+        assert_ne!(policy, env, "{preset}");
+        // A real iteration trains on the environment's rewards.
+        t.state.virtual_ratio = 0.0;
+        let stats = t.iteration().unwrap();
+        assert!(!stats.is_virtual);
+        assert_eq!(stats.policy_rewards, stats.env_rewards);
+    }
+}
+
+fn all_weights(t: &Trainer) -> Vec<(String, Tensor)> {
+    let mut v: Vec<_> = t.model.vs.variables().into_iter().collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+#[test]
+fn resume_continues_exactly() {
+    for preset in ["sdvt", "rl2"] {
+        let dir = tempfile::tempdir().unwrap();
+        let info = info(preset, &["virtual_ratio=0.3"]);
+        let options =
+            |n| RunOptions { progress: false, interim_eval_variants: 2, max_iterations: n, final_eval: false };
+
+        let straight_dir = RunDir::create(&dir.path().join("straight"), &info).unwrap();
+        let mut straight = trainer(&info);
+        run_training(&mut straight, &straight_dir, &info, &options(Some(5))).unwrap();
+
+        let split_dir = RunDir::create(&dir.path().join("split"), &info).unwrap();
+        let mut first = trainer(&info);
+        run_training(&mut first, &split_dir, &info, &options(Some(3))).unwrap();
+        drop(first);
+        let (reopened, info2) = RunDir::open(&dir.path().join("split")).unwrap();
+        let mut resumed = trainer(&info2);
+        assert_eq!(reopened.restore(&mut resumed).unwrap(), 3);
+        run_training(&mut resumed, &reopened, &info2, &options(Some(2))).unwrap();
+
+        assert_eq!(straight.state.frames, resumed.state.frames);
+        assert_eq!(straight.state.iteration, resumed.state.iteration);
+        assert_eq!(straight.state.virtual_ratio, resumed.state.virtual_ratio);
+        assert_eq!(straight.vae_buffer.len(), resumed.vae_buffer.len());
+        assert_eq!(straight.model.policy.normalisers(), resumed.model.policy.normalisers());
+        for ((na, a), (nb, b)) in all_weights(&straight).iter().zip(&all_weights(&resumed)) {
+            assert_eq!(na, nb);
+            let diff = (a - b).abs().max().double_value(&[]);
+            assert!(diff <= 1e-6, "{preset}: {na} differs by {diff} after resume");
+        }
+    }
+}
