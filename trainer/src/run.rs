@@ -25,6 +25,9 @@ fn iteration_scalars(stats: &IterationStats) -> Vec<(String, f64)> {
         ("train/final_success".to_string(), stats.final_success),
         ("train/virtual".to_string(), if stats.is_virtual { 1.0 } else { 0.0 }),
         ("train/virtual_ratio".to_string(), stats.virtual_ratio),
+        ("time/collect_s".to_string(), stats.collect_s),
+        ("time/ppo_s".to_string(), stats.ppo_s),
+        ("time/vae_s".to_string(), stats.vae_s),
     ];
     if stats.updated {
         out.push(("policy/value_loss".into(), stats.ppo.value_loss));

@@ -97,6 +97,10 @@ pub struct IterationStats {
     /// environment's, step-major [T * P].
     pub policy_rewards: Vec<f32>,
     pub env_rewards: Vec<f32>,
+    /// Wall seconds spent collecting (env + rollout inference), in PPO and in the VAE steps.
+    pub collect_s: f64,
+    pub ppo_s: f64,
+    pub vae_s: f64,
 }
 
 pub struct Trainer {
@@ -189,6 +193,7 @@ impl Trainer {
         }
 
         // 3. Collect one meta-episode per slot.
+        let clock = std::time::Instant::now();
         let mut collector = Collector {
             storage: RolloutStorage::new(slots),
             vae_rows: vec![Vec::new(); slots],
@@ -217,6 +222,7 @@ impl Trainer {
         } = collector;
         self.state.return_normaliser = normaliser;
         collected?;
+        let collect_s = clock.elapsed().as_secs_f64();
         let is_virtual = virtual_tasks.is_some();
         let steps = storage.steps();
         let (state_dim, action_dim) = (self.model.dims.state_dim(), self.model.dims.action_dim);
@@ -269,10 +275,15 @@ impl Trainer {
                 slots,
                 sequences,
             };
+            let clock = std::time::Instant::now();
             stats.ppo = ppo_update(&mut self.model, &mut self.policy_optimiser, &batch, &mut self.rng);
+            stats.ppo_s = clock.elapsed().as_secs_f64();
+            let clock = std::time::Instant::now();
             stats.vae = self.vae_updates();
+            stats.vae_s = clock.elapsed().as_secs_f64();
             stats.updated = true;
         }
+        stats.collect_s = collect_s;
         stats.policy_rewards = storage.rewards_raw.clone();
         stats.env_rewards = env_rewards;
         stats.mean_return = mean(&rollout_returns);

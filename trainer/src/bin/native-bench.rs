@@ -5,7 +5,11 @@
 //! of H = 100 steps each. Actions are drawn before timing so the figure is the
 //! environment's alone. A counting allocator checks that stepping allocates nothing.
 //!
-//! Usage: `cargo run --release -p sdvt-trainer --bin native-bench [-- --seconds S]`
+//! Then the trainer end to end: SDVT-LW with the `cpu` profile on one libtorch thread, a few
+//! meta-training iterations (collection, PPO, VAE updates), in frames per second with the
+//! share of each part.
+//!
+//! Usage: `cargo run --release -p sdvt-trainer --bin native-bench [-- --seconds S] [--iterations N]`
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::hint::black_box;
@@ -84,13 +88,17 @@ fn pass(world: &World, task: &Task, actions: &[f32], cursor: &mut usize) -> Pass
 
 fn main() -> anyhow::Result<()> {
     let mut seconds = 3.0f64;
+    let mut iterations = 8u64;
     let mut args = std::env::args().skip(1);
     while let Some(arg) = args.next() {
         match arg.as_str() {
             "--seconds" => {
                 seconds = args.next().ok_or_else(|| anyhow::anyhow!("--seconds needs a value"))?.parse()?;
             }
-            other => anyhow::bail!("unknown argument `{other}` (usage: native-bench [--seconds S])"),
+            "--iterations" => {
+                iterations = args.next().ok_or_else(|| anyhow::anyhow!("--iterations needs a value"))?.parse()?;
+            }
+            other => anyhow::bail!("unknown argument `{other}` (usage: native-bench [--seconds S] [--iterations N])"),
         }
     }
 
@@ -159,5 +167,43 @@ fn main() -> anyhow::Result<()> {
     let stepping_allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
     println!("allocations in 1,000,000 steps and 10,000 resets: {stepping_allocations}");
     anyhow::ensure!(stepping_allocations == 0, "stepping allocated");
+    trainer_end_to_end(iterations)
+}
+
+/// Meta-training iterations of SDVT-LW (`cpu` profile) on one thread, after one warm-up
+/// iteration (which only collects).
+fn trainer_end_to_end(iterations: u64) -> anyhow::Result<()> {
+    use sdvt_core::config::{BenchmarkSpec, Config};
+    use sdvt_trainer::env::{EnvPool, NativePool};
+    tch::set_num_threads(1);
+    let split = Split::default_split()?;
+    let spec = BenchmarkSpec { name: "native".into(), num_train_tasks: split.train.len() };
+    let (config, _) = Config::resolve("sdvt-lw", Some("cpu"), &spec, &[])?;
+    let pool = NativePool::new(World::default_world()?, split, config.seed, config.num_processes)?;
+    let dims = sdvt_core::Dims { obs_dim: pool.benchmark().obs_dim, action_dim: pool.benchmark().action_dim };
+    let model = sdvt_core::SdvtModel::new(&config, dims, tch::Device::Cpu, config.seed);
+    let mut trainer = sdvt_trainer::train::Trainer::new(model, Box::new(pool));
+    trainer.iteration()?;
+    let (mut collect, mut ppo, mut vae) = (0.0, 0.0, 0.0);
+    let start = Instant::now();
+    for _ in 0..iterations {
+        let stats = trainer.iteration()?;
+        (collect, ppo, vae) = (collect + stats.collect_s, ppo + stats.ppo_s, vae + stats.vae_s);
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let frames = (iterations * trainer.frames_per_iteration()) as f64;
+    println!(
+        "trainer end to end (sdvt-lw, cpu profile, {} slots, one thread): {:.0} frames/s over {iterations} iterations",
+        config.num_processes,
+        frames / wall
+    );
+    println!(
+        "  per iteration: collection {:.3} s ({:.0} frames/s), PPO {:.3} s, VAE updates {:.3} s, other {:.3} s",
+        collect / iterations as f64,
+        frames / collect,
+        ppo / iterations as f64,
+        vae / iterations as f64,
+        (wall - collect - ppo - vae) / iterations as f64
+    );
     Ok(())
 }

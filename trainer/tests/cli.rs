@@ -1,0 +1,154 @@
+//! The `sdvt-train` binary: errors, `init`, `eval`, and a run killed while writing a
+//! checkpoint (held at a test-only pause point, so the kill cannot miss).
+use sdvt_core::checkpoint;
+use sdvt_core::ParamGroup;
+use std::path::Path;
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_sdvt-train"))
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("sdvt-train runs")
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+const TINY: &[&str] = &[
+    "--set",
+    "num_processes=2",
+    "--set",
+    "max_episode_steps=6",
+    "--set",
+    "max_rollouts_per_task=2",
+    "--set",
+    "vae_subsample_elbos=3",
+    "--set",
+    "vae_subsample_decodes=3",
+    "--set",
+    "num_vae_updates=1",
+    "--set",
+    "vae_batch_num_trajs=2",
+    "--set",
+    "ppo_num_minibatch=2",
+    "--set",
+    "ppo_num_epochs=1",
+    "--set",
+    "encoder_gru_hidden_size=8",
+    "--set",
+    "encoder_mixture_layers=[8]",
+    "--set",
+    "dispersion_layers=[8]",
+    "--set",
+    "policy_layers=[8]",
+    "--set",
+    "num_frames=120",
+    "--set",
+    "eval_interval=0",
+    "--set",
+    "save_interval=1",
+];
+
+#[test]
+fn bad_input_is_a_clear_error() {
+    let out = run(&["--preset", "sdvtt", "--out", "/tmp/never"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("unknown preset `sdvtt`"), "{}", stderr(&out));
+    let out = run(&["--out", "/tmp/never-a", "--set", "no_such_key=1"]);
+    assert!(!out.status.success() && stderr(&out).contains("`no_such_key`"), "{}", stderr(&out));
+    let out = run(&["--out", "/tmp/never-b", "--set", "policy_num_steps=10"]);
+    assert!(!out.status.success() && stderr(&out).contains("max_rollouts_per_task"), "{}", stderr(&out));
+    let out = run(&["--benchmark", "atari", "--out", "/tmp/never-c"]);
+    assert!(!out.status.success() && stderr(&out).contains("`atari`"), "{}", stderr(&out));
+    let out = run(&["--frobnicate"]);
+    assert!(!out.status.success() && stderr(&out).contains("--frobnicate"), "{}", stderr(&out));
+    let out = run(&["resume", "/nonexistent/run"]);
+    assert!(!out.status.success() && stderr(&out).contains("/nonexistent/run"), "{}", stderr(&out));
+    let out = run(&["eval", "/nonexistent/ckpt"]);
+    assert!(!out.status.success() && stderr(&out).contains("/nonexistent/ckpt"), "{}", stderr(&out));
+    let help = run(&["--help"]);
+    let text = String::from_utf8_lossy(&help.stdout);
+    for word in ["--preset", "--benchmark", "--profile", "--set", "--out", "resume", "eval", "init"] {
+        assert!(text.contains(word), "--help lacks {word}");
+    }
+}
+
+#[test]
+fn init_writes_an_untrained_checkpoint_of_any_shape() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("untrained");
+    let out = run(&["init", "--obs-dim", "39", "--action-dim", "4", "--out", out_dir.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let loaded = checkpoint::load(&out_dir, tch::Device::Cpu).unwrap();
+    assert_eq!(loaded.model.dims.state_dim(), 40);
+    assert_eq!(loaded.model.parameter_count(ParamGroup::Encoder), 1_047_455);
+    assert_eq!(loaded.manifest.info.source.preset, "sdvt-lw");
+    let small = dir.path().join("small");
+    let out = run(&[
+        "init",
+        "--obs-dim",
+        "7",
+        "--action-dim",
+        "2",
+        "--preset",
+        "varibad",
+        "--profile",
+        "cpu",
+        "--out",
+        small.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(checkpoint::load(&small, tch::Device::Cpu).unwrap().model.dims.obs_dim, 7);
+    let again = run(&["init", "--obs-dim", "7", "--action-dim", "2", "--out", small.to_str().unwrap()]);
+    assert!(!again.status.success() && stderr(&again).contains("already exists"), "{}", stderr(&again));
+}
+
+fn wait_for(path: &Path, timeout: Duration) {
+    let start = Instant::now();
+    while !path.exists() {
+        assert!(start.elapsed() < timeout, "the trainer never reached the pause point");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn a_run_killed_while_saving_resumes_from_the_previous_checkpoint() {
+    for point in ["checkpoint-before-rename", "resume-before-rename"] {
+        let dir = tempfile::tempdir().unwrap();
+        let run_dir = dir.path().join("run");
+        let marker = dir.path().join("paused");
+        let mut args = vec!["--preset", "sdvt", "--no-progress", "--out", run_dir.to_str().unwrap()];
+        args.extend_from_slice(TINY);
+        let mut child = bin()
+            .args(&args)
+            .env("SDVT_TEST_PAUSE_AT", point)
+            .env("SDVT_TEST_PAUSE_SKIP", "2")
+            .env("SDVT_TEST_PAUSE_MARKER", &marker)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        wait_for(&marker, Duration::from_secs(120));
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+        let ckpt = |i: u32| run_dir.join("checkpoints").join(format!("iter-{i:06}"));
+        assert!(!ckpt(3).exists(), "{point}: the interrupted checkpoint appeared");
+        checkpoint::load(&ckpt(2), tch::Device::Cpu)
+            .unwrap_or_else(|e| panic!("{point}: previous checkpoint unusable: {e}"));
+        let out = run(&["resume", run_dir.to_str().unwrap(), "--no-progress"]);
+        assert!(out.status.success(), "{point}: {}", stderr(&out));
+        assert!(stderr(&out).contains("at iteration 2"), "{}", stderr(&out));
+        // 120 frames / (2 slots x 12 steps) = 5 iterations; the run finished and evaluated.
+        checkpoint::load(&ckpt(5), tch::Device::Cpu).unwrap();
+        assert!(run_dir.join("eval").join("final.md").exists());
+        let out = run(&["eval", ckpt(5).to_str().unwrap(), "--split", "test", "--variants", "3", "--deterministic"]);
+        assert!(out.status.success(), "{}", stderr(&out));
+        let table = String::from_utf8_lossy(&out.stdout);
+        assert!(table.contains("test mean") && table.contains("deterministic"), "{table}");
+        assert!(run_dir.join("eval").join("eval-test-deterministic-seed0-composition.png").exists());
+    }
+}
