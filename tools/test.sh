@@ -7,5 +7,7 @@ bash tools/setup.sh
 start=$(date +%s)
 cargo fmt --all --check
 cargo clippy --release --workspace --all-targets --locked -- -D warnings
+ruff check .
+ruff format --check .
 cargo test --release --workspace --locked
 echo "test: all checks passed in $(( $(date +%s) - start )) s after setup" >&2

@@ -10,6 +10,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod decoder;
+pub mod device;
 pub mod encoder;
 pub mod losses;
 pub mod model;

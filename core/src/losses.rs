@@ -57,17 +57,13 @@ pub fn state_reconstruction_loss(predicted: &Tensor, target: &Tensor) -> Tensor 
     (predicted - target).square().mean_dim(-1, false, Kind::Float).mean(Kind::Float)
 }
 
-/// KL(q_t || q_{t-1}) between consecutive diagonal Gaussian posteriors along axis 0, with
-/// q_{-1} = N(0, I). Inputs [T+1, B, L] -> [T+1, B].
-pub fn kl_to_previous_posterior(mu: &Tensor, logvar: &Tensor) -> Tensor {
-    let zeros = mu.narrow(0, 0, 1).zeros_like();
-    let last = mu.size()[0] - 1;
-    let prev_mu = Tensor::cat(&[&zeros, &mu.narrow(0, 0, last)], 0);
-    let prev_logvar = Tensor::cat(&[&zeros, &logvar.narrow(0, 0, last)], 0);
+/// Analytic KL(N(mu, exp(logvar)) || N(prior_mu, exp(prior_logvar))) of diagonal Gaussians,
+/// summed over the last axis.
+pub fn gaussian_kl(mu: &Tensor, logvar: &Tensor, prior_mu: &Tensor, prior_logvar: &Tensor) -> Tensor {
     let l = *mu.size().last().expect("latent axis") as f64;
-    let ratio = (logvar - &prev_logvar).exp();
-    let mahalanobis = (&prev_mu - mu).square() / prev_logvar.exp();
-    ((&prev_logvar - logvar).sum_dim_intlist(-1, false, None) - l
+    let ratio = (logvar - prior_logvar).exp();
+    let mahalanobis = (prior_mu - mu).square() / prior_logvar.exp();
+    ((prior_logvar - logvar).sum_dim_intlist(-1, false, None) - l
         + ratio.sum_dim_intlist(-1, false, None)
         + mahalanobis.sum_dim_intlist(-1, false, None))
         * 0.5
@@ -184,26 +180,30 @@ fn gather_time(x: &Tensor, index: &Tensor) -> Tensor {
 }
 
 /// The VAE loss of one batch (spec 4.2 to 4.5 and 4.8). Needs the decoders (not RL2).
+///
+/// The GRU runs over the whole meta-episodes; the latent heads are evaluated only at the
+/// subsampled ELBO indices (and, for VariBAD's KL, the index before each), with the noise of
+/// those indices. The terms equal the reference's, which evaluates every index and then
+/// subsamples, at a fraction of the cost.
 pub fn vae_loss(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise) -> VaeLossTerms {
     let config = &model.config;
     let reward_decoder = model.reward_decoder.as_ref().expect("vae_loss needs the decoders (not RL2)");
     let state_decoder = model.state_decoder.as_ref().expect("vae_loss needs the decoders (not RL2)");
-    let tbptt = Some(config.tbptt_stepsize);
-    let post = model.encoder.encode_sequence(
-        &batch.actions,
-        &batch.next_states,
-        &batch.rewards,
-        &noise.gumbel,
-        &noise.latent,
-        tbptt,
-    );
-    let mixture = model.encoder.is_mixture();
+    let encoder = &model.encoder;
+    let b = batch.actions.size()[1];
+    let h0 = Tensor::zeros([b, encoder.hidden_size as i64], (batch.actions.kind(), batch.actions.device()));
+    let hs = encoder.gru_sequence(&batch.actions, &batch.next_states, &batch.rewards, &h0, Some(config.tbptt_stepsize));
+    let hidden = Tensor::cat(&[h0.unsqueeze(0), hs], 0); // [T+1, B, Hd], index 0 = prior
+    let at_elbo = |x: &Tensor| gather_time(x, &noise.elbo_index);
+    let post = encoder.heads(&at_elbo(&hidden), &at_elbo(&noise.gumbel), &at_elbo(&noise.latent));
+    let mixture = encoder.is_mixture();
 
     // The GMVAE decodes an independent sample z_hat; VariBAD/LDM decode the encoder's z.
-    let decoded_latent =
-        if mixture { &post.mu + (&post.logvar * 0.5).exp() * &noise.reconstruction } else { post.z.shallow_clone() };
-    let at_elbo = |x: &Tensor| gather_time(x, &noise.elbo_index);
-    let z_hat = at_elbo(&decoded_latent);
+    let z_hat = if mixture {
+        &post.mu + (&post.logvar * 0.5).exp() * at_elbo(&noise.reconstruction)
+    } else {
+        post.z.shallow_clone()
+    };
     let at_decode = |x: &Tensor| gather_time(x, &noise.decode_index);
     let (prev, action, next, reward) = (
         at_decode(&batch.prev_states),
@@ -221,36 +221,42 @@ pub fn vae_loss(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise) -> VaeLos
     let state_loss = state_reconstruction_loss(&predicted_state, &next);
     let mut total = &reward_loss * config.rew_loss_coeff + &state_loss * config.state_loss_coeff;
 
-    let (mut gaussian_kl, mut categorical_kl, mut occupancy, mut dispersion, mut kl_previous) =
+    let (mut gaussian_kl_term, mut categorical_kl, mut occupancy, mut dispersion, mut kl_previous) =
         (None, None, None, None, None);
     if mixture {
-        let y = at_elbo(&post.y);
-        let (prior_mu, prior_var) = reward_decoder.prior(&y).expect("the GMVAE has a learned prior");
-        let g = gaussian_kl_to_prior(&at_elbo(&post.z), &at_elbo(&post.mu), &at_elbo(&post.var), &prior_mu, &prior_var);
-        let c = categorical_kl_to_uniform(&at_elbo(&post.logits));
+        let (prior_mu, prior_var) = reward_decoder.prior(&post.y).expect("the GMVAE has a learned prior");
+        let g = gaussian_kl_to_prior(&post.z, &post.mu, &post.var, &prior_mu, &prior_var);
+        let c = categorical_kl_to_uniform(&post.logits);
         total += &g * config.gauss_loss_coeff + &c * config.cat_loss_coeff;
         if config.occ_loss_coeff != 0.0 {
-            let o = occupancy_loss(&y);
+            let o = occupancy_loss(&post.y);
             total += &o * config.occ_loss_coeff;
             occupancy = Some(o);
         }
         if reward_decoder.has_dispersion() {
-            let d = dispersion_loss(&context, &at_elbo(&post.hidden));
+            let d = dispersion_loss(&context, &post.hidden);
             total += &d * config.ext_loss_coeff;
             dispersion = Some(d);
         }
-        gaussian_kl = Some(g);
+        gaussian_kl_term = Some(g);
         categorical_kl = Some(c);
     } else {
-        let kl = kl_to_previous_posterior(&post.mu, &post.logvar).unsqueeze(-1);
-        let k = at_elbo(&kl).squeeze_dim(-1).mean_dim(0, false, Kind::Float).sum(Kind::Float);
+        // KL(q_j || q_{j-1}) with q_{-1} = N(0, I), at each ELBO index j.
+        let previous_index = (&noise.elbo_index - 1).clamp_min(0);
+        let at_previous = |x: &Tensor| gather_time(x, &previous_index);
+        let previous = encoder.heads(&at_previous(&hidden), &at_previous(&noise.gumbel), &at_previous(&noise.latent));
+        let first = noise.elbo_index.eq(0).unsqueeze(-1);
+        let prior_mu = previous.mu.zeros_like().where_self(&first, &previous.mu);
+        let prior_logvar = previous.logvar.zeros_like().where_self(&first, &previous.logvar);
+        let kl = gaussian_kl(&post.mu, &post.logvar, &prior_mu, &prior_logvar);
+        let k = kl.mean_dim(0, false, Kind::Float).sum(Kind::Float);
         total += &k * config.kl_weight;
         kl_previous = Some(k);
     }
     VaeLossTerms {
         reward: reward_loss,
         state: state_loss,
-        gaussian_kl,
+        gaussian_kl: gaussian_kl_term,
         categorical_kl,
         occupancy,
         dispersion,

@@ -99,22 +99,62 @@ fn reconstruction_losses_are_means() {
 }
 
 #[test]
-fn kl_to_previous_posterior_by_hand() {
-    // T+1 = 2 indices, one trajectory, L = 2.
-    let mu = [[0.5f64, -0.2], [0.1, 0.4]];
-    let logvar = [[-0.3f64, 0.2], [0.5, -1.0]];
-    let kl = |m1: &[f64], lv1: &[f64], m0: &[f64], lv0: &[f64]| -> f64 {
-        (0..2)
-            .map(|i| 0.5 * (lv0[i] - lv1[i] - 1.0 + (lv1[i] - lv0[i]).exp() + (m0[i] - m1[i]).powi(2) / lv0[i].exp()))
-            .sum()
-    };
-    let expected = [kl(&mu[0], &logvar[0], &[0.0, 0.0], &[0.0, 0.0]), kl(&mu[1], &logvar[1], &mu[0], &logvar[0])];
-    let to_t = |a: [[f64; 2]; 2]| {
-        Tensor::from_slice(&a.iter().flatten().map(|&v| v as f32).collect::<Vec<_>>()).reshape([2, 1, 2])
-    };
-    let got = Vec::<f32>::try_from(kl_to_previous_posterior(&to_t(mu), &to_t(logvar)).flatten(0, -1)).unwrap();
-    for (g, e) in got.iter().zip(expected) {
-        assert!((*g as f64 - e).abs() < 1e-5, "{g} vs {e}");
+fn gaussian_kl_by_hand() {
+    let (mu, logvar) = ([0.5f64, -0.2], [-0.3f64, 0.2]);
+    let (pmu, plogvar) = ([0.1f64, 0.4], [0.5f64, -1.0]);
+    let expected: f64 = (0..2)
+        .map(|i| {
+            0.5 * (plogvar[i] - logvar[i] - 1.0
+                + (logvar[i] - plogvar[i]).exp()
+                + (pmu[i] - mu[i]).powi(2) / plogvar[i].exp())
+        })
+        .sum();
+    let f = |a: [f64; 2]| t(&[&[a[0] as f32, a[1] as f32]]);
+    let got = gaussian_kl(&f(mu), &f(logvar), &f(pmu), &f(plogvar)).double_value(&[0]);
+    assert!((got - expected).abs() < 1e-5, "{got} vs {expected}");
+    // Against itself, 0; against N(0, I) from N(0, I), 0.
+    assert!(gaussian_kl(&f(mu), &f(logvar), &f(mu), &f(logvar)).double_value(&[0]).abs() < 1e-6);
+}
+
+/// The VAE loss evaluates the heads only at the subsampled indices; it must equal the
+/// reference's order (heads at every index, then subsample), term by term.
+#[test]
+fn subsampled_heads_equal_the_full_computation() {
+    let small = ["vae_subsample_elbos=6", "vae_subsample_decodes=4", "tbptt_stepsize=4", "dropout_rate=0.0"];
+    for preset in ["sdvt", "varibad"] {
+        let m = model(preset, "cpu", &small);
+        let batch = tiny_batch(9, 3);
+        let noise = VaeNoise::draw(&m.config, 9, 3, Device::Cpu, &mut NoiseStream::new(8));
+        let terms = vae_loss(&m, &batch, &noise);
+        // Full computation: every index, then gather.
+        let post = m.encoder.encode_sequence(
+            &batch.actions,
+            &batch.next_states,
+            &batch.rewards,
+            &noise.gumbel,
+            &noise.latent,
+            Some(4),
+        );
+        let at = |x: &Tensor| {
+            let d = x.size()[2];
+            x.gather(0, &noise.elbo_index.unsqueeze(-1).expand([6, 3, d], false), false)
+        };
+        if preset == "sdvt" {
+            let rd = m.reward_decoder.as_ref().unwrap();
+            let (pm, pv) = rd.prior(&at(&post.y)).unwrap();
+            let g = gaussian_kl_to_prior(&at(&post.z), &at(&post.mu), &at(&post.var), &pm, &pv);
+            assert!((scalar(&g) - scalar(terms.gaussian_kl.as_ref().unwrap())).abs() < 1e-4);
+            let c = categorical_kl_to_uniform(&at(&post.logits));
+            assert!((scalar(&c) - scalar(terms.categorical_kl.as_ref().unwrap())).abs() < 1e-5);
+        } else {
+            // KL(q_t || q_{t-1}) at every t, with q_{-1} = N(0, I), then gathered.
+            let zeros = post.mu.narrow(0, 0, 1).zeros_like();
+            let prev_mu = Tensor::cat(&[&zeros, &post.mu.narrow(0, 0, 9)], 0);
+            let prev_lv = Tensor::cat(&[&zeros, &post.logvar.narrow(0, 0, 9)], 0);
+            let kl = gaussian_kl(&post.mu, &post.logvar, &prev_mu, &prev_lv).unsqueeze(-1);
+            let expected = at(&kl).squeeze_dim(-1).mean_dim(0, false, Kind::Float).sum(Kind::Float);
+            assert!((scalar(&expected) - scalar(terms.kl_previous.as_ref().unwrap())).abs() < 1e-4);
+        }
     }
 }
 

@@ -123,18 +123,6 @@ enum Command {
     },
 }
 
-fn device(name: &str) -> anyhow::Result<Device> {
-    match name {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" => Ok(Device::Cuda(0)),
-        _ => name
-            .strip_prefix("cuda:")
-            .and_then(|n| n.parse().ok())
-            .map(Device::Cuda)
-            .ok_or_else(|| anyhow::anyhow!("unknown device `{name}` (cpu, cuda or cuda:N)")),
-    }
-}
-
 fn run_options(flags: &RunFlags) -> RunOptions {
     RunOptions {
         progress: !flags.no_progress,
@@ -147,7 +135,8 @@ fn run_options(flags: &RunFlags) -> RunOptions {
 fn build_trainer(info: &RunInfo, flags: &RunFlags) -> anyhow::Result<Trainer> {
     tch::set_num_threads(flags.threads);
     let pool = pool_for(&info.benchmark, info.config.num_processes)?;
-    let model = SdvtModel::new(&info.config, info.dims, device(&flags.device)?, info.config.seed);
+    let model =
+        SdvtModel::new(&info.config, info.dims, sdvt_core::device::parse_device(&flags.device)?, info.config.seed);
     Ok(Trainer::new(model, pool))
 }
 

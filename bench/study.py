@@ -1,0 +1,184 @@
+"""The native-benchmark study (issue: do subtask decomposition and virtual training generalise
+to unseen compositions?).
+
+Trains every method preset on the native benchmark's default split with equal frames per
+run, several seeds each, two runs at a time (one libtorch thread each); resumable: finished
+runs are skipped and unfinished ones resumed with `sdvt-train resume`. Then writes a results
+table like the paper's Table 1 (final-rollout success on train and test, mean and 95% CI over
+seeds; returns), learning curves, and a composition heatmap per method.
+
+Usage (after `. tools/env.sh`):
+    python bench/study.py [--quick] [--out runs/study] [--jobs 2] [--seeds 0 1 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+METHODS = ["sdvt", "sdvt-lw", "sd", "sd-lw", "ldm", "varibad", "rl2"]
+# Two-sided 95% Student t quantiles by degrees of freedom.
+T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+
+
+def trainer_binary() -> Path:
+    target = os.environ.get("CARGO_TARGET_DIR")
+    if not target:
+        sys.exit("run `. tools/env.sh` first (CARGO_TARGET_DIR is not set)")
+    return Path(target) / "release" / "sdvt-train"
+
+
+def run_one(run_dir: Path, method: str, seed: int, frames: int) -> tuple[str, float]:
+    """Train (or resume) one run; returns its status and wall seconds."""
+    if (run_dir / "eval" / "final.json").exists():
+        return "done", 0.0
+    base = [str(trainer_binary())]
+    common = ["--no-progress", "--threads", "1"]
+    if (run_dir / "run.json").exists():
+        args = base + ["resume", str(run_dir)] + common
+    else:
+        args = base + ["--preset", method, "--benchmark", "native", "--profile", "cpu", "--out", str(run_dir)]
+        args += ["--set", f"seed={seed}", "--set", f"num_frames={frames}"] + common
+    start = time.time()
+    log = run_dir.parent / f"{run_dir.name}.log"
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as out:
+        result = subprocess.run(args, check=False, stdout=out, stderr=subprocess.STDOUT)
+    status = "trained" if result.returncode == 0 else f"failed (see {log})"
+    return status, time.time() - start
+
+
+def mean_ci(values: list[float]) -> tuple[float, float]:
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, float("nan")
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    return mean, T95.get(n - 1, 1.96) * sd / math.sqrt(n)
+
+
+def split_mean(report: dict, split: str, key: str) -> float:
+    for name, scores in report["split_means"]:
+        if name == split:
+            return scores[key]
+    raise KeyError(split)
+
+
+def learning_curve(run_dir: Path) -> list[tuple[int, float, float]]:
+    rows = []
+    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
+        record = json.loads(line)
+        if "eval/train_final_success" in record:
+            rows.append((record["frames"], record["eval/train_final_success"], record["eval/test_final_success"]))
+    return sorted(set(rows))
+
+
+def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, command: str, wall: dict) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    lines = [
+        "| method | train SF | test SF | train R | test R | seeds |",
+        "|---|---|---|---|---|---|",
+    ]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    methods = sorted({m for m, _ in runs}, key=METHODS.index)
+    for method in methods:
+        reports = []
+        curves = []
+        for (m, seed), run_dir in sorted(runs.items()):
+            final = run_dir / "eval" / "final.json"
+            if m == method and final.exists():
+                reports.append(json.loads(final.read_text()))
+                curves.append(learning_curve(run_dir))
+        if not reports:
+            continue
+        cells = []
+        for split, key in [
+            ("train", "final_success"),
+            ("test", "final_success"),
+            ("train", "mean_return"),
+            ("test", "mean_return"),
+        ]:
+            mean, ci = mean_ci([split_mean(r, split, key) for r in reports])
+            cells.append(f"{mean:.2f} ± {ci:.2f}" if key == "final_success" else f"{mean:.1f} ± {ci:.1f}")
+        lines.append(f"| {method} | " + " | ".join(cells) + f" | {len(reports)} |")
+        for ax, column in zip(axes, [1, 2]):
+            common = min(len(c) for c in curves)
+            if common == 0:
+                continue
+            xs = [curves[0][i][0] for i in range(common)]
+            ys = [sum(c[i][column] for c in curves) / len(curves) for i in range(common)]
+            ax.plot(xs, ys, label=method)
+        _heatmap(plt, reports, figures / f"composition-{method}.png", method)
+    for ax, title in zip(axes, ["train tasks", "test tasks (unseen compositions)"]):
+        ax.set_title(title)
+        ax.set_xlabel("frames")
+        ax.set_ylabel("final-rollout success (interim eval, 10 variants)")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(figures / "learning-curves.png", dpi=120)
+    table = "\n".join(lines)
+    (out / "results.md").write_text(
+        f"# Native study results\n\nCommand: `{command}`\n\nFrames per run: {frames}; "
+        f"wall time of this invocation: {wall['total']:.0f} s.\n\n{table}\n"
+    )
+    return out / "results.md"
+
+
+def _heatmap(plt, reports: list[dict], path: Path, method: str) -> None:
+    tasks = [f"{t['task']} ({t['split']})" for t in reports[0]["tasks"]]
+    k = len(reports[0]["tasks"][0]["composition"])
+    values = [
+        [sum(r["tasks"][i]["composition"][j] for r in reports) / len(reports) for j in range(k)]
+        for i in range(len(tasks))
+    ]
+    fig, ax = plt.subplots(figsize=(1.2 + 0.6 * k, 0.45 * len(tasks) + 1.2))
+    image = ax.imshow(values, cmap="viridis", vmin=0, vmax=1, aspect="auto")
+    ax.set_yticks(range(len(tasks)), tasks)
+    ax.set_xticks(range(k), [f"y{j + 1}" for j in range(k)])
+    ax.set_title(f"{method}: terminal omega per task")
+    fig.colorbar(image, ax=ax)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="one seed and a quarter of the frames")
+    parser.add_argument("--out", type=Path, default=Path("runs/study"))
+    parser.add_argument("--jobs", type=int, default=2, help="runs at a time (one core each)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--frames", type=int, default=3_000_000, help="frames per run")
+    parser.add_argument("--methods", nargs="+", default=METHODS, choices=METHODS)
+    args = parser.parse_args()
+    seeds = args.seeds[:1] if args.quick else args.seeds
+    frames = args.frames // 4 if args.quick else args.frames
+    out = args.out / ("quick" if args.quick else "full")
+    runs = {(m, s): out / "runs" / f"{m}-seed{s}" for m in args.methods for s in seeds}
+    start = time.time()
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        jobs = {key: pool.submit(run_one, path, key[0], key[1], frames) for key, path in runs.items()}
+        for (method, seed), job in jobs.items():
+            status, seconds = job.result()
+            print(f"{method} seed {seed}: {status} ({seconds:.0f} s)", flush=True)
+    command = "python bench/study.py " + " ".join(sys.argv[1:])
+    results = write_results(out, runs, frames, command, {"total": time.time() - start})
+    print(results.read_text())
+    print(f"wrote {results} and {out / 'figures'}")
+
+
+if __name__ == "__main__":
+    main()
