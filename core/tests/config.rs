@@ -72,7 +72,7 @@ fn precedence_is_preset_then_profile_then_benchmark_then_set() {
     assert_eq!(c.encoder_mixture_layers, vec![32, 16]);
     assert_eq!(c.virtual_dist, "none");
     assert_eq!(c.lr_vae, 1.0);
-    assert_eq!(c.encoder_gru_hidden_size, 128, "from the cpu profile");
+    assert_eq!(c.encoder_gru_hidden_size, 64, "from the cpu profile");
 }
 
 #[test]
