@@ -130,9 +130,14 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
     fig.tight_layout()
     fig.savefig(figures / "learning-curves.png", dpi=120)
     table = "\n".join(lines)
+    first = json.loads((next(iter(runs.values())) / "run.json").read_text())
+    versions = ", ".join(f"{k} {v}" for k, v in sorted(first["benchmark"]["versions"].items()))
     (out / "results.md").write_text(
         f"# Native study results\n\nCommand: `{command}`\n\nFrames per run: {frames}; "
-        f"wall time of this invocation: {wall['total']:.0f} s.\n\n{table}\n"
+        f"wall time of this invocation: {wall['total']:.0f} s. Benchmark: {versions}.\n\n"
+        "Final-rollout success (SF) and mean return per rollout (R) of the final evaluation "
+        "(all 50 variants per task, stochastic actions), mean ± 95% CI over seeds.\n\n"
+        f"{table}\n"
     )
     return out / "results.md"
 
@@ -150,8 +155,7 @@ def _heatmap(plt, reports: list[dict], path: Path, method: str) -> None:
     ax.set_xticks(range(k), [f"y{j + 1}" for j in range(k)])
     ax.set_title(f"{method}: terminal omega per task")
     fig.colorbar(image, ax=ax)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -161,7 +165,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/study"))
     parser.add_argument("--jobs", type=int, default=2, help="runs at a time (one core each)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--frames", type=int, default=3_000_000, help="frames per run")
+    parser.add_argument("--frames", type=int, default=5_000_000, help="frames per run (the cpu profile's budget)")
     parser.add_argument("--methods", nargs="+", default=METHODS, choices=METHODS)
     args = parser.parse_args()
     seeds = args.seeds[:1] if args.quick else args.seeds
