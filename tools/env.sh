@@ -22,5 +22,7 @@ fi
 export VIRTUAL_ENV="$SDVT_VENV"
 export PATH="$SDVT_VENV/bin:$PATH"
 export LIBTORCH_USE_PYTORCH=1
+# pyo3 (the Meta-World workers embed Python) builds against the venv's interpreter.
+export PYO3_PYTHON="$SDVT_VENV/bin/python"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$SDVT_CACHE/target}"
 export SDVT_ROOT SDVT_CACHE SDVT_VENV

@@ -10,4 +10,5 @@ cargo clippy --release --workspace --all-targets --locked -- -D warnings
 ruff check .
 ruff format --check .
 cargo test --release --workspace --locked
+python -m pytest -q tests/python
 echo "test: all checks passed in $(( $(date +%s) - start )) s after setup" >&2

@@ -1,7 +1,7 @@
 //! Environment backends. A pool holds one environment per slot (P parallel meta-episodes);
 //! every slot keeps its task and variant for all rollouts of a meta-episode. The trainer and
-//! the evaluator only see this trait, so Meta-World (through pyo3 workers) plugs in beside the
-//! native benchmark.
+//! the evaluator only see this trait; Meta-World (pyo3 worker processes, `crate::metaworld`)
+//! plugs in beside the native benchmark.
 
 use crate::native::{self, NativeEnv, Split, Task, World};
 use sdvt_core::checkpoint::BenchmarkRecord;
@@ -153,6 +153,20 @@ pub fn pool_for(benchmark: &BenchmarkRecord, slots: usize) -> anyhow::Result<Box
             }
             Ok(Box::new(pool))
         }
-        other => anyhow::bail!("benchmark `{other}` is not available in this build (available: native)"),
+        name if crate::metaworld::parse_name(name).is_some() => {
+            Ok(Box::new(crate::metaworld::MetaWorldPool::for_record(benchmark, slots)?))
+        }
+        other => anyhow::bail!(
+            "benchmark `{other}` is not available in this build (available: native, metaworld:ML1/<task>, \
+             metaworld:ML10, metaworld:ML45)"
+        ),
     }
+}
+
+/// The number of variants per task of a recorded benchmark, without starting its environments.
+pub fn recorded_num_variants(benchmark: &BenchmarkRecord) -> anyhow::Result<u32> {
+    if crate::metaworld::parse_name(&benchmark.name).is_some() {
+        return Ok(crate::metaworld::NUM_VARIANTS);
+    }
+    Ok(pool_for(benchmark, 1)?.benchmark().num_variants)
 }

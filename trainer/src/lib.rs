@@ -2,9 +2,11 @@
 //! evaluation, logging and checkpointing. `sdvt-train` (src/main.rs) is its command line.
 
 pub mod adam;
+pub mod bare;
 pub mod env;
 pub mod eval;
 pub mod logging;
+pub mod metaworld;
 pub mod native;
 pub mod plots;
 pub mod ppo;

@@ -6,9 +6,11 @@ use clap::{Args, Parser, Subcommand};
 use sdvt_core::checkpoint::{self, BenchmarkRecord, CheckpointInfo};
 use sdvt_core::config::{BenchmarkSpec, Config, METHOD_PRESETS};
 use sdvt_core::{Dims, SdvtModel};
-use sdvt_trainer::env::{pool_for, EnvPool, NativePool};
+use sdvt_trainer::env::{pool_for, recorded_num_variants, EnvPool, NativePool};
 use sdvt_trainer::eval::{evaluate, EvalOptions};
 use sdvt_trainer::logging::Progress;
+use sdvt_trainer::metaworld::v3_eval::{evaluate_v3, write_v3_eval, V3Options};
+use sdvt_trainer::metaworld::{self, MetaWorldPool, PoolOptions};
 use sdvt_trainer::native::{Split, World};
 use sdvt_trainer::run::{run_training, write_eval, RunOptions};
 use sdvt_trainer::run_dir::{RunDir, RunInfo};
@@ -38,7 +40,7 @@ struct TrainArgs {
     /// Method preset: sdvt, sdvt-lw, sd, sd-lw, ldm, varibad, rl2.
     #[arg(long, default_value = "sdvt-lw")]
     preset: String,
-    /// Benchmark: native (more arrive with the Meta-World backend).
+    /// Benchmark: native, metaworld:ML1/<task> (e.g. metaworld:ML1/reach-v3), metaworld:ML10, metaworld:ML45.
     #[arg(long, default_value = "native")]
     benchmark: String,
     /// Size profile: paper or cpu (default: cpu for native, paper for Meta-World).
@@ -71,6 +73,9 @@ struct RunFlags {
     /// Variants per task in the periodic evaluations during training.
     #[arg(long, default_value_t = 10)]
     interim_eval_variants: u32,
+    /// Meta-World worker processes (default: min(slots, 10), the paper's 10).
+    #[arg(long)]
+    workers: Option<usize>,
 }
 
 #[derive(Subcommand)]
@@ -81,12 +86,25 @@ enum Command {
         #[command(flatten)]
         run: RunFlags,
     },
-    /// Evaluate a checkpoint under the paper's protocol; writes JSON, markdown and a heatmap.
+    /// Evaluate a checkpoint (paper protocol, or Meta-World v3's); writes JSON, markdown and a heatmap.
     Eval {
         checkpoint: PathBuf,
-        /// train, test or all.
-        #[arg(long, default_value = "all")]
-        split: String,
+        /// paper (all variants, n_roll x H, final-rollout success) or metaworld-v3 (adaptation
+        /// episodes, then evaluation episodes that end on success).
+        #[arg(long, default_value = "paper")]
+        protocol: String,
+        /// train, test or all (default: all for paper, test for metaworld-v3).
+        #[arg(long)]
+        split: Option<String>,
+        /// metaworld-v3: adaptation episodes per goal.
+        #[arg(long, default_value_t = 10)]
+        adaptation_episodes: usize,
+        /// metaworld-v3: evaluation episodes per goal (they end on success).
+        #[arg(long, default_value_t = 3)]
+        evaluation_episodes: usize,
+        /// Meta-World worker processes (default: min(variants, 10)).
+        #[arg(long)]
+        workers: Option<usize>,
         /// Act with the policy mean (the belief still uses the seeded streams).
         #[arg(long)]
         deterministic: bool,
@@ -121,6 +139,9 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// A Meta-World worker process (started by the trainer; frames on stdin/stdout).
+    #[command(hide = true)]
+    MetaworldWorker,
 }
 
 fn run_options(flags: &RunFlags) -> RunOptions {
@@ -132,9 +153,12 @@ fn run_options(flags: &RunFlags) -> RunOptions {
     }
 }
 
-fn build_trainer(info: &RunInfo, flags: &RunFlags) -> anyhow::Result<Trainer> {
+fn build_trainer(info: &RunInfo, flags: &RunFlags, pool: Option<Box<dyn EnvPool>>) -> anyhow::Result<Trainer> {
     tch::set_num_threads(flags.threads);
-    let pool = pool_for(&info.benchmark, info.config.num_processes)?;
+    let pool = match pool {
+        Some(pool) => pool,
+        None => pool_for(&info.benchmark, info.config.num_processes)?,
+    };
     let model =
         SdvtModel::new(&info.config, info.dims, sdvt_core::device::parse_device(&flags.device)?, info.config.seed);
     Ok(Trainer::new(model, pool))
@@ -153,6 +177,10 @@ fn print_outcome(run: &RunDir, report: Option<sdvt_trainer::eval::EvalReport>) {
 }
 
 fn main() -> anyhow::Result<()> {
+    // Workers skip argument parsing: they only serve frames.
+    if std::env::args().nth(1).as_deref() == Some("metaworld-worker") {
+        return metaworld::worker::worker_main();
+    }
     let cli = Cli::parse();
     match cli.command {
         None => {
@@ -165,15 +193,39 @@ fn main() -> anyhow::Result<()> {
                 METHOD_PRESETS.join(", ")
             );
             let benchmark_name = args.benchmark.as_str();
-            anyhow::ensure!(
-                benchmark_name == "native",
-                "benchmark `{benchmark_name}` is not available in this build (available: native)"
-            );
-            let split = Split::default_split()?;
-            let spec = BenchmarkSpec { name: benchmark_name.into(), num_train_tasks: split.train.len() };
-            let (config, source) = Config::resolve(&args.preset, args.profile.as_deref(), &spec, &args.overrides)?;
-            let pool = NativePool::new(World::default_world()?, split, config.seed, 1)?;
-            let benchmark = pool.benchmark().clone();
+            metaworld::set_default_workers(args.run.workers.unwrap_or(0));
+            let (config, source, benchmark, prebuilt): (_, _, _, Option<Box<dyn EnvPool>>) =
+                if metaworld::parse_name(benchmark_name).is_some() {
+                    let spec = BenchmarkSpec {
+                        name: benchmark_name.into(),
+                        num_train_tasks: metaworld::num_train_tasks(benchmark_name)?,
+                    };
+                    let (config, source) =
+                        Config::resolve(&args.preset, args.profile.as_deref(), &spec, &args.overrides)?;
+                    anyhow::ensure!(
+                        config.max_episode_steps <= metaworld::MAX_PATH_LENGTH,
+                        "max_episode_steps = {} but Meta-World v3 episodes end at {} steps",
+                        config.max_episode_steps,
+                        metaworld::MAX_PATH_LENGTH
+                    );
+                    let pool =
+                        MetaWorldPool::new(benchmark_name, config.seed, config.num_processes, &PoolOptions::default())?;
+                    let benchmark = pool.benchmark().clone();
+                    (config, source, benchmark, Some(Box::new(pool)))
+                } else {
+                    anyhow::ensure!(
+                        benchmark_name == "native",
+                        "unknown benchmark `{benchmark_name}` (native, metaworld:ML1/<task>, metaworld:ML10, \
+                         metaworld:ML45)"
+                    );
+                    let split = Split::default_split()?;
+                    let spec = BenchmarkSpec { name: benchmark_name.into(), num_train_tasks: split.train.len() };
+                    let (config, source) =
+                        Config::resolve(&args.preset, args.profile.as_deref(), &spec, &args.overrides)?;
+                    let pool = NativePool::new(World::default_world()?, split, config.seed, 1)?;
+                    let benchmark = pool.benchmark().clone();
+                    (config, source, benchmark, None)
+                };
             let info = RunInfo {
                 config,
                 source,
@@ -181,7 +233,7 @@ fn main() -> anyhow::Result<()> {
                 dims: Dims { obs_dim: benchmark.obs_dim, action_dim: benchmark.action_dim },
             };
             let run = RunDir::create(&out, &info)?;
-            let mut trainer = build_trainer(&info, &args.run)?;
+            let mut trainer = build_trainer(&info, &args.run, prebuilt)?;
             eprintln!(
                 "training {} on {} ({} profile): {} iterations of {} frames into {}",
                 info.source.preset,
@@ -196,29 +248,75 @@ fn main() -> anyhow::Result<()> {
         }
         Some(Command::Resume { run_dir, run: flags }) => {
             let (run, info) = RunDir::open(&run_dir)?;
-            let mut trainer = build_trainer(&info, &flags)?;
+            metaworld::set_default_workers(flags.workers.unwrap_or(0));
+            let mut trainer = build_trainer(&info, &flags, None)?;
             let iteration = run.restore(&mut trainer)?;
             eprintln!("resuming {} at iteration {iteration} ({} frames)", run_dir.display(), trainer.state.frames);
             let report = run_training(&mut trainer, &run, &info, &run_options(&flags))?;
             print_outcome(&run, report);
         }
-        Some(Command::Eval { checkpoint, split, deterministic, seed, variants, out, threads }) => {
+        Some(Command::Eval {
+            checkpoint,
+            protocol,
+            split,
+            adaptation_episodes,
+            evaluation_episodes,
+            workers,
+            deterministic,
+            seed,
+            variants,
+            out,
+            threads,
+        }) => {
             tch::set_num_threads(threads);
+            metaworld::set_default_workers(workers.unwrap_or(0));
             let loaded = checkpoint::load(&checkpoint, Device::Cpu)?;
             let benchmark = loaded.manifest.info.benchmark.clone();
+            anyhow::ensure!(
+                protocol == "paper" || protocol == "metaworld-v3",
+                "unknown protocol `{protocol}` (paper or metaworld-v3)"
+            );
+            let split = split.unwrap_or_else(|| if protocol == "paper" { "all" } else { "test" }.into());
             let splits: Vec<&str> = match split.as_str() {
                 "all" => vec!["train", "test"],
                 "train" => vec!["train"],
                 "test" => vec!["test"],
                 other => anyhow::bail!("unknown split `{other}` (train, test or all)"),
             };
-            let num_variants = pool_for(&benchmark, 1)?.benchmark().num_variants;
+            let num_variants = recorded_num_variants(&benchmark)?;
             let variants = variants.unwrap_or(num_variants);
             let task_count: usize = splits
                 .iter()
                 .map(|s| if *s == "train" { benchmark.train_tasks.len() } else { benchmark.test_tasks.len() })
                 .sum();
-            let progress = Progress::counter(task_count as u64, "evaluating tasks");
+            let progress = Progress::counter(task_count as u64, &format!("evaluating tasks ({protocol} protocol)"));
+            let out =
+                out.unwrap_or_else(|| checkpoint.parent().and_then(|p| p.parent()).unwrap_or(&checkpoint).join("eval"));
+            let mode = if deterministic { "deterministic" } else { "stochastic" };
+            if protocol == "metaworld-v3" {
+                let report = evaluate_v3(
+                    &loaded.model,
+                    &|slots| pool_for(&benchmark, slots),
+                    &V3Options {
+                        splits: &splits,
+                        variants,
+                        adaptation_episodes,
+                        evaluation_episodes,
+                        deterministic,
+                        seed,
+                        preset: loaded.manifest.info.source.preset.clone(),
+                        frames: loaded.manifest.info.frames,
+                    },
+                    &mut |_| progress.inc(1),
+                )?;
+                progress.finish();
+                let files = write_v3_eval(&report, &out, &format!("eval-metaworld-v3-{split}-{mode}-seed{seed}"))?;
+                println!("{}", report.markdown());
+                for f in files {
+                    println!("wrote {}", f.display());
+                }
+                return Ok(());
+            }
             let report = evaluate(
                 &loaded.model,
                 &|slots| pool_for(&benchmark, slots),
@@ -233,10 +331,7 @@ fn main() -> anyhow::Result<()> {
                 &mut |_| progress.inc(1),
             )?;
             progress.finish();
-            let out =
-                out.unwrap_or_else(|| checkpoint.parent().and_then(|p| p.parent()).unwrap_or(&checkpoint).join("eval"));
-            let stem =
-                format!("eval-{}-{}-seed{seed}", split, if deterministic { "deterministic" } else { "stochastic" });
+            let stem = format!("eval-{split}-{mode}-seed{seed}");
             let files = write_eval(&report, &out, &stem)?;
             println!("{}", report.markdown());
             for f in files {
@@ -244,10 +339,9 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Some(Command::Init { obs_dim, action_dim, preset, profile, benchmark, overrides, out }) => {
-            let spec = BenchmarkSpec {
-                name: benchmark.clone(),
-                num_train_tasks: if benchmark == "metaworld:ML45" { 45 } else { 10 },
-            };
+            let num_train_tasks =
+                if metaworld::parse_name(&benchmark).is_some() { metaworld::num_train_tasks(&benchmark)? } else { 10 };
+            let spec = BenchmarkSpec { name: benchmark.clone(), num_train_tasks };
             let (config, source) = Config::resolve(&preset, Some(&profile), &spec, &overrides)?;
             anyhow::ensure!(obs_dim > 0 && action_dim > 0, "--obs-dim and --action-dim must be positive");
             let model = SdvtModel::new(&config, Dims { obs_dim, action_dim }, Device::Cpu, config.seed);
@@ -261,6 +355,7 @@ fn main() -> anyhow::Result<()> {
             let sha = checkpoint::save(&model, &info, &out)?;
             println!("wrote untrained {preset} ({profile}) checkpoint {} (sha256 {sha})", out.display());
         }
+        Some(Command::MetaworldWorker) => metaworld::worker::worker_main()?,
     }
     Ok(())
 }

@@ -115,7 +115,9 @@ pub fn run_training(
         }
         metrics.append(&serde_json::Value::Object(record))?;
         progress.update(trainer.state.frames, Some(stats.mean_return), Some(stats.final_success));
-        if finished || iteration.is_multiple_of(c.save_interval as u64) {
+        let stopping = options.max_iterations.is_some_and(|m| done_here == m);
+        // A run stopped early (--max-iterations) is saved too, so that it can be resumed.
+        if finished || stopping || iteration.is_multiple_of(c.save_interval as u64) {
             run.save(trainer, info)?;
         }
     }
@@ -132,7 +134,7 @@ pub fn run_training(
         &|slots| pool_for(&info.benchmark, slots),
         &EvalOptions {
             splits: &["train", "test"],
-            variants: crate::native::NUM_VARIANTS,
+            variants: trainer.envs.benchmark().num_variants,
             deterministic: false,
             seed: 0,
             preset: info.source.preset.clone(),

@@ -167,12 +167,12 @@ fn main() -> anyhow::Result<()> {
     let stepping_allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
     println!("allocations in 1,000,000 steps and 10,000 resets: {stepping_allocations}");
     anyhow::ensure!(stepping_allocations == 0, "stepping allocated");
-    trainer_end_to_end(iterations)
+    trainer_end_to_end(iterations, total_steps as f64 / total_time)
 }
 
 /// Meta-training iterations of SDVT-LW (`cpu` profile) on one thread, after one warm-up
 /// iteration (which only collects).
-fn trainer_end_to_end(iterations: u64) -> anyhow::Result<()> {
+fn trainer_end_to_end(iterations: u64, raw_steps_per_s: f64) -> anyhow::Result<()> {
     use sdvt_core::config::{BenchmarkSpec, Config};
     use sdvt_trainer::env::{EnvPool, NativePool};
     tch::set_num_threads(1);
@@ -205,5 +205,18 @@ fn trainer_end_to_end(iterations: u64) -> anyhow::Result<()> {
         vae / iterations as f64,
         (wall - collect - ppo - vae) / iterations as f64
     );
+    let n = iterations as f64;
+    let steps = config.policy_num_steps();
+    let bare = sdvt_trainer::bare::bare_timings(&trainer.model, config.num_processes, steps, steps);
+    sdvt_trainer::bare::print_comparison(&[
+        (
+            "rollout (all)",
+            collect / n,
+            frames / n / raw_steps_per_s + bare.inference_per_step_s * steps as f64,
+            "raw env + bare forwards",
+        ),
+        ("PPO", ppo / n, bare.ppo_s, "bare policy forward+backward passes"),
+        ("VAE", vae / n, bare.vae_update_s * config.num_vae_updates as f64, "bare GRU and decoder passes"),
+    ]);
     Ok(())
 }

@@ -1,0 +1,52 @@
+"""Print the serving figures of sdvt-server and the Python baseline against the budgets of
+ARCHITECTURE.md ("Budgets"). Usage: compare.py RUST.json PYTHON.json (written by sdvt-loadgen)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def main(rust_path: str, python_path: str) -> int:
+    rust = json.loads(Path(rust_path).read_text())
+    py = json.loads(Path(python_path).read_text())
+    rows = []
+
+    def budget(name: str, value: float | None, limit: float, at_most: bool, unit: str = "") -> None:
+        if value is None:
+            rows.append((name, "n/a", f"{'<=' if at_most else '>='} {limit}{unit}", "SKIPPED"))
+            return
+        ok = value <= limit if at_most else value >= limit
+        rows.append(
+            (name, f"{value:.3f}{unit}", f"{'<=' if at_most else '>='} {limit}{unit}", "ok" if ok else "MISSED")
+        )
+
+    for mode in ["unary", "stream"]:
+        budget(f"p50 round trip, 1 session ({mode})", rust.get(f"latency_{mode}_p50_ms"), 0.5, True, " ms")
+        budget(f"p99 round trip, 1 session ({mode})", rust.get(f"latency_{mode}_p99_ms"), 2.0, True, " ms")
+    budget("stream steps/s at 256 sessions / raw batched forward", rust.get("ratio_stream_256_to_raw"), 0.6, False)
+    for n, limit in [(1, 3.0), (16, 3.0), (256, 1.0)]:
+        for mode in ["unary", "stream"]:
+            r, p = rust.get(f"throughput_{mode}_{n}"), py.get(f"throughput_{mode}_{n}")
+            ratio = r / p if r and p else None
+            budget(f"steps/s vs Python baseline, {n} sessions ({mode})", ratio, limit, False, "x")
+    budget(f"RSS of {rust.get('idle_sessions', 0)} idle sessions", rust.get("idle_rss_mb"), 100.0, True, " MB")
+
+    width = max(len(r[0]) for r in rows)
+    print(f"{'figure':{width}}  {'measured':>12}  {'budget':>10}")
+    for name, value, limit, verdict in rows:
+        print(f"{name:{width}}  {value:>12}  {limit:>10}  {verdict}")
+    print()
+    print(f"{'steps/s':>8} {'sessions':>8} {'sdvt-server':>12} {'python':>10}")
+    for mode in ["unary", "stream"]:
+        for key in sorted(k for k in rust if k.startswith(f"throughput_{mode}_")):
+            n = key.rsplit("_", 1)[1]
+            print(f"{mode:>8} {n:>8} {rust[key]:>12.0f} {py.get(key, float('nan')):>10.0f}")
+    if "raw_forward_256" in rust:
+        print(f"raw batched forward (256 agents): {rust['raw_forward_256']:.0f} steps/s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(*sys.argv[1:3]))

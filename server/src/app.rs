@@ -1,0 +1,107 @@
+//! Startup and shutdown: load the models, bind both ports, print the one machine-readable
+//! line `sdvt-server listening grpc=IP:PORT http=IP:PORT` on stdout, serve until SIGINT or
+//! SIGTERM, then stop accepting, let requests in progress finish (at most 10 s) and exit.
+
+use crate::auth::Auth;
+use crate::batcher::{BatchConfig, Engine};
+use crate::config::Settings;
+use crate::models::Registry;
+use crate::service::{reaper, Service};
+use crate::sessions::SessionStore;
+use crate::{grpc, rest};
+use anyhow::Context;
+use std::io::Write;
+use std::sync::Arc;
+use std::time::Duration;
+use tonic::transport::server::TcpIncoming;
+
+async fn terminated() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        Ok(mut term) => {
+            tokio::select! {
+                _ = ctrl_c => {}
+                _ = term.recv() => {}
+            }
+        }
+        Err(_) => {
+            let _ = ctrl_c.await;
+        }
+    }
+}
+
+pub async fn run(settings: Settings) -> anyhow::Result<()> {
+    let device = sdvt_core::device::parse_device(&settings.device).context("--device")?;
+    tch::set_num_threads(settings.torch_threads);
+    let engine = Engine::start(BatchConfig {
+        max_batch: settings.max_batch,
+        max_wait: settings.max_wait,
+        adaptive_wait: settings.adaptive_wait,
+        torch_threads: settings.torch_threads,
+        device,
+        inference_cpu: settings.inference_cpu,
+    })
+    .context("starting the inference threads")?;
+    let mut models = Vec::new();
+    for spec in &settings.models {
+        let meta = engine.load(&spec.name, spec.path.clone()).await.map_err(|e| anyhow::anyhow!("{}", e.message))?;
+        tracing::info!(model = %meta.id, path = %meta.path.display(), sha256 = %meta.sha256, "model loaded");
+        models.push(meta);
+    }
+    let service = Arc::new(Service::new(
+        Registry::new(models),
+        SessionStore::new(settings.session_ttl, settings.max_sessions),
+        engine,
+    ));
+
+    let incoming = TcpIncoming::bind(settings.grpc_addr)
+        .map_err(|e| anyhow::anyhow!("--grpc-addr {}: {e}", settings.grpc_addr))?
+        .with_nodelay(Some(true));
+    let grpc_addr = incoming.local_addr()?;
+    let listener = tokio::net::TcpListener::bind(settings.http_addr)
+        .await
+        .with_context(|| format!("--http-addr {}", settings.http_addr))?;
+    let http_addr = listener.local_addr()?;
+
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let until_stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|&s| s).await;
+    };
+    let auth = Auth::new(settings.token.as_deref());
+    let options = grpc::GrpcOptions {
+        max_message_bytes: settings.max_message_bytes,
+        keepalive: settings.keepalive,
+        auth: auth.clone(),
+    };
+    let mut grpc_task = tokio::spawn(grpc::serve(service.clone(), incoming, options, until_stopped(stopped.clone())));
+    let state = rest::AppState { service: service.clone(), auth, max_body_bytes: settings.max_message_bytes };
+    let mut rest_task = tokio::spawn(rest::serve(state, listener, until_stopped(stopped.clone())));
+    let reaper_task = tokio::spawn(reaper(service.clone()));
+
+    println!("sdvt-server listening grpc={grpc_addr} http={http_addr}");
+    std::io::stdout().flush()?;
+    tracing::info!(%grpc_addr, %http_addr, token = settings.token.is_some(), "serving");
+
+    let early = tokio::select! {
+        _ = terminated() => None,
+        r = &mut grpc_task => Some(format!("the gRPC server stopped: {r:?}")),
+        r = &mut rest_task => Some(format!("the REST server stopped: {r:?}")),
+    };
+    if let Some(reason) = early {
+        anyhow::bail!(reason);
+    }
+    tracing::info!("shutting down");
+    service.set_ready(false);
+    let _ = stop.send(true);
+    let drained = tokio::time::timeout(Duration::from_secs(10), async {
+        let _ = (&mut grpc_task).await;
+        let _ = (&mut rest_task).await;
+    })
+    .await;
+    if drained.is_err() {
+        tracing::warn!("requests still open after 10 s; exiting anyway");
+    }
+    reaper_task.abort();
+    tracing::info!("stopped");
+    Ok(())
+}

@@ -1,0 +1,460 @@
+//! The libtorch side of the server: two dedicated OS threads own every tensor.
+//!
+//! * The inference thread (the batcher) owns the weights of every loaded generation. Steps
+//!   (and session creations, which compute the prior belief) arrive on a channel; it gathers up
+//!   to `max_batch` of them, waiting at most `max_wait` after the first (and, with adaptive
+//!   waiting, no longer once the batch is as large as the recent ones), groups them by model
+//!   generation and runs ONE `sdvt_core::protocol::step` per group. It also loads checkpoints.
+//!   It writes each session's new state back itself, so a client that goes away mid-step never
+//!   leaves its session stuck; steps whose client left before their batch ran are dropped.
+//! * The replay thread runs `sdvt_core::protocol::replay` for posted trajectories (long jobs
+//!   that must not stall step batches), on its own copy of each generation's weights.
+//!
+//! Results go back on oneshot channels.
+
+use crate::errors::{ApiError, Code};
+use crate::metrics::METRICS;
+use crate::models::ModelMeta;
+use crate::sessions::{abort_step, complete_step, SessionCell};
+use crate::validation::StepInput;
+use sdvt_core::checkpoint;
+use sdvt_core::protocol::{self, AgentState, Belief, StepOutcome, StepRecord};
+use sdvt_core::SdvtModel;
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{self, RecvTimeoutError, TryRecvError};
+use std::sync::{Arc, Weak};
+use std::time::{Duration, Instant};
+use tch::{Kind, Tensor};
+use tokio::sync::oneshot;
+
+#[derive(Debug, Clone)]
+pub struct BatchConfig {
+    pub max_batch: usize,
+    pub max_wait: Duration,
+    pub adaptive_wait: bool,
+    pub torch_threads: i32,
+    pub device: tch::Device,
+    /// Pin the inference thread to this CPU (keeps the weights in its caches).
+    pub inference_cpu: Option<usize>,
+}
+
+/// Pin the calling thread to one CPU.
+fn pin_to_cpu(cpu: usize) -> std::io::Result<()> {
+    if cpu >= libc::CPU_SETSIZE as usize {
+        return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, "CPU index out of range"));
+    }
+    // SAFETY: cpu_set_t is plain data (all-zero is the empty set); CPU_SET writes inside it
+    // (the index is checked above); sched_setaffinity(0, ...) reads it for the calling thread.
+    let rc = unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
+    };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
+/// What a step returns to its caller.
+#[derive(Debug, Clone)]
+pub struct StepReply {
+    pub outcome: StepOutcome,
+    pub seq: u64,
+    pub steps: u64,
+    pub rollouts: u64,
+    pub finished: bool,
+}
+
+pub struct StepJob {
+    pub session: Arc<SessionCell>,
+    pub model: Arc<ModelMeta>,
+    /// A copy of the session's state; the batcher steps it and writes it back.
+    pub agent: AgentState,
+    pub input: StepInput,
+    pub seq: u64,
+    pub enqueued: Instant,
+    pub reply: oneshot::Sender<Result<StepReply, ApiError>>,
+}
+
+struct CreateJob {
+    model: Arc<ModelMeta>,
+    seed: u64,
+    deterministic: bool,
+    reply: oneshot::Sender<Result<(AgentState, Belief), ApiError>>,
+}
+
+struct LoadJob {
+    id: String,
+    path: PathBuf,
+    reply: oneshot::Sender<Result<Arc<ModelMeta>, ApiError>>,
+}
+
+// Steps are nearly every job; boxing them would cost an allocation per step.
+#[allow(clippy::large_enum_variant)]
+enum Job {
+    Step(StepJob),
+    Create(CreateJob),
+    Load(LoadJob),
+}
+
+struct ComposeJob {
+    model: Arc<ModelMeta>,
+    records: Vec<StepRecord>,
+    seed: u64,
+    /// `steps` (gRPC) or `trajectory` (REST): how errors name the offending record.
+    field: &'static str,
+    reply: oneshot::Sender<Result<Vec<Belief>, ApiError>>,
+}
+
+enum ReplayJob {
+    Install { meta: Weak<ModelMeta>, key: u64, model: Box<SdvtModel> },
+    Compose(ComposeJob),
+}
+
+/// The handle the transports use; cloning it is cheap.
+#[derive(Clone)]
+pub struct Engine {
+    jobs: mpsc::Sender<Job>,
+    replays: mpsc::Sender<ReplayJob>,
+}
+
+fn gone() -> ApiError {
+    ApiError::unavailable()
+}
+
+impl Engine {
+    /// Start the inference and replay threads.
+    pub fn start(config: BatchConfig) -> std::io::Result<Engine> {
+        let (jobs, job_rx) = mpsc::channel();
+        let (replays, replay_rx) = mpsc::channel();
+        let threads = config.torch_threads;
+        let replay_sender = replays.clone();
+        std::thread::Builder::new()
+            .name("sdvt-inference".into())
+            .spawn(move || Batcher::new(config, replay_sender).run(job_rx))?;
+        std::thread::Builder::new().name("sdvt-replay".into()).spawn(move || replay_loop(replay_rx, threads))?;
+        Ok(Engine { jobs, replays })
+    }
+
+    /// Load and verify a checkpoint as a new generation of model `id`.
+    pub async fn load(&self, id: &str, path: PathBuf) -> Result<Arc<ModelMeta>, ApiError> {
+        let (reply, rx) = oneshot::channel();
+        self.jobs.send(Job::Load(LoadJob { id: id.to_owned(), path, reply })).map_err(|_| gone())?;
+        rx.await.map_err(|_| gone())?
+    }
+
+    /// A fresh agent for a session and its prior belief: exactly the belief its first step
+    /// will report (the heads at h = 0 with the noise the first step will draw, read from a
+    /// copy of the session's stream, so the stream itself is not consumed).
+    pub async fn create(
+        &self,
+        model: Arc<ModelMeta>,
+        seed: u64,
+        deterministic: bool,
+    ) -> Result<(AgentState, Belief), ApiError> {
+        let (reply, rx) = oneshot::channel();
+        self.jobs.send(Job::Create(CreateJob { model, seed, deterministic, reply })).map_err(|_| gone())?;
+        rx.await.map_err(|_| gone())?
+    }
+
+    /// Queue a validated step. Gives the job back if the inference thread is gone.
+    pub fn submit(&self, job: StepJob) -> Result<(), Box<StepJob>> {
+        self.jobs.send(Job::Step(job)).map_err(|e| match e.0 {
+            Job::Step(job) => Box::new(job),
+            _ => unreachable!("sent a step"),
+        })
+    }
+
+    /// The beliefs of a recorded trajectory (core::protocol::replay), one per record.
+    pub async fn compose(
+        &self,
+        model: Arc<ModelMeta>,
+        records: Vec<StepRecord>,
+        seed: u64,
+        field: &'static str,
+    ) -> Result<Vec<Belief>, ApiError> {
+        let (reply, rx) = oneshot::channel();
+        self.replays.send(ReplayJob::Compose(ComposeJob { model, records, seed, field, reply })).map_err(|_| gone())?;
+        rx.await.map_err(|_| gone())?
+    }
+}
+
+fn to_rows(t: &Tensor) -> Result<Vec<Vec<f32>>, ApiError> {
+    let t = t.to_kind(Kind::Float).to_device(tch::Device::Cpu).contiguous();
+    let width = t.size().get(1).copied().unwrap_or(1).max(1) as usize;
+    let flat = Vec::<f32>::try_from(t.flatten(0, -1)).map_err(|e| ApiError::internal(format!("tensor read: {e}")))?;
+    Ok(flat.chunks(width).map(<[f32]>::to_vec).collect())
+}
+
+/// The prior beliefs of fresh agents: the latent heads at h = 0 with the noise each agent's
+/// first step will draw (from copies of their streams).
+fn priors(model: &SdvtModel, agents: &[&AgentState]) -> Result<Vec<Belief>, ApiError> {
+    let (k, l, a) = (model.encoder.num_subtasks, model.encoder.latent_dim, model.dims.action_dim);
+    let n = agents.len() as i64;
+    let device = model.device();
+    let noise: Vec<_> = agents.iter().map(|agent| agent.noise.clone().step_noise(k, l, a)).collect();
+    let stack = |width: usize, rows: Vec<&[f32]>| {
+        let flat: Vec<f32> = rows.into_iter().flatten().copied().collect();
+        Tensor::from_slice(&flat).reshape([n, width as i64]).to(device)
+    };
+    tch::no_grad(|| {
+        let hidden = Tensor::zeros([n, model.encoder.hidden_size as i64], (Kind::Float, device));
+        let gumbel = stack(k, noise.iter().map(|s| s.gumbel.as_slice()).collect());
+        let latent = stack(l, noise.iter().map(|s| s.latent.as_slice()).collect());
+        let posterior = model.encoder.heads(&hidden, &gumbel, &latent);
+        let (omega, mu, logvar) = (to_rows(&posterior.omega)?, to_rows(&posterior.mu)?, to_rows(&posterior.logvar)?);
+        Ok(omega.into_iter().zip(mu).zip(logvar).map(|((omega, mu), logvar)| Belief { omega, mu, logvar }).collect())
+    })
+}
+
+/// An independent copy of a model's weights (for the replay thread).
+fn copy_model(src: &SdvtModel) -> Result<SdvtModel, ApiError> {
+    let mut model = SdvtModel::new(&src.config, src.dims, src.device(), 0);
+    model.vs.copy(&src.vs).map_err(|e| ApiError::internal(format!("copying weights: {e}")))?;
+    model.policy.set_normalisers(src.policy.normalisers().clone());
+    Ok(model)
+}
+
+static NEXT_KEY: AtomicU64 = AtomicU64::new(1);
+
+/// How many recent batch sizes adaptive waiting looks at.
+const RECENT: usize = 16;
+
+struct Batcher {
+    config: BatchConfig,
+    models: HashMap<u64, (Weak<ModelMeta>, SdvtModel)>,
+    replays: mpsc::Sender<ReplayJob>,
+    recent: [usize; RECENT],
+    recent_at: usize,
+}
+
+impl Batcher {
+    fn new(config: BatchConfig, replays: mpsc::Sender<ReplayJob>) -> Self {
+        Self { config, models: HashMap::new(), replays, recent: [1; RECENT], recent_at: 0 }
+    }
+
+    fn run(mut self, rx: mpsc::Receiver<Job>) {
+        tch::set_num_threads(self.config.torch_threads);
+        if let Some(cpu) = self.config.inference_cpu {
+            match pin_to_cpu(cpu) {
+                Ok(()) => tracing::info!(cpu, "inference thread pinned"),
+                Err(e) => tracing::warn!(cpu, error = %e, "cannot pin the inference thread"),
+            }
+        }
+        let mut steps = Vec::with_capacity(self.config.max_batch);
+        let mut creates = Vec::new();
+        let mut loads = Vec::new();
+        while let Ok(first) = rx.recv() {
+            let deadline = match &first {
+                Job::Step(job) => job.enqueued + self.config.max_wait,
+                _ => Instant::now() + self.config.max_wait,
+            };
+            let mut open = true;
+            let mut push = |job: Job, steps: &mut Vec<StepJob>| match job {
+                Job::Step(job) => steps.push(job),
+                Job::Create(job) => creates.push(job),
+                Job::Load(job) => loads.push(job),
+            };
+            push(first, &mut steps);
+            let expected = self.recent.iter().copied().max().unwrap_or(1);
+            loop {
+                while steps.len() < self.config.max_batch {
+                    match rx.try_recv() {
+                        Ok(job) => push(job, &mut steps),
+                        Err(TryRecvError::Empty) => break,
+                        Err(TryRecvError::Disconnected) => {
+                            open = false;
+                            break;
+                        }
+                    }
+                }
+                let full = steps.len() >= self.config.max_batch;
+                let enough = self.config.adaptive_wait && steps.len() >= expected;
+                let now = Instant::now();
+                if !open || full || enough || steps.is_empty() || now >= deadline {
+                    break;
+                }
+                match rx.recv_timeout(deadline - now) {
+                    Ok(job) => push(job, &mut steps),
+                    Err(RecvTimeoutError::Timeout) => break,
+                    Err(RecvTimeoutError::Disconnected) => {
+                        open = false;
+                        break;
+                    }
+                }
+            }
+            for job in loads.drain(..) {
+                self.load(job);
+            }
+            if !creates.is_empty() {
+                self.create(std::mem::take(&mut creates));
+            }
+            if !steps.is_empty() {
+                self.recent[self.recent_at] = steps.len();
+                self.recent_at = (self.recent_at + 1) % RECENT;
+                self.steps(&mut steps);
+            }
+            self.models.retain(|_, (meta, _)| meta.strong_count() > 0);
+            if !open {
+                break;
+            }
+        }
+    }
+
+    fn load(&mut self, job: LoadJob) {
+        let result = (|| {
+            let loaded = checkpoint::load(&job.path, self.config.device).map_err(|e| {
+                ApiError::precondition("model", format!("model `{}`: cannot load the checkpoint: {e}", job.id))
+            })?;
+            let replica = copy_model(&loaded.model)?;
+            let meta = Arc::new(ModelMeta {
+                key: NEXT_KEY.fetch_add(1, Ordering::Relaxed),
+                id: job.id.clone(),
+                path: job.path.clone(),
+                sha256: loaded.sha256,
+                dims: loaded.model.dims,
+                hidden_size: loaded.model.encoder.hidden_size,
+                num_subtasks: loaded.model.encoder.num_subtasks,
+                latent_dim: loaded.model.encoder.latent_dim,
+                manifest: loaded.manifest,
+            });
+            let install = ReplayJob::Install { meta: Arc::downgrade(&meta), key: meta.key, model: Box::new(replica) };
+            self.replays.send(install).map_err(|_| gone())?;
+            self.models.insert(meta.key, (Arc::downgrade(&meta), loaded.model));
+            Ok(meta)
+        })();
+        let _ = job.reply.send(result);
+    }
+
+    fn create(&mut self, jobs: Vec<CreateJob>) {
+        for (key, group) in groups(jobs, |job| job.model.key) {
+            let Some((_, model)) = self.models.get(&key) else {
+                for job in group {
+                    let _ = job.reply.send(Err(ApiError::internal("the model is not loaded")));
+                }
+                continue;
+            };
+            let agents: Vec<AgentState> =
+                group.iter().map(|job| AgentState::new(model, job.seed, job.deterministic)).collect();
+            let result = priors(model, &agents.iter().collect::<Vec<_>>());
+            for (i, (job, agent)) in group.into_iter().zip(agents).enumerate() {
+                let _ = job.reply.send(result.as_ref().map(|p| (agent, p[i].clone())).map_err(Clone::clone));
+            }
+        }
+    }
+
+    fn steps(&mut self, jobs: &mut Vec<StepJob>) {
+        let started = Instant::now();
+        let mut live = Vec::with_capacity(jobs.len());
+        for job in jobs.drain(..) {
+            if job.reply.is_closed() {
+                // The client went away (deadline, cancellation) before the batch ran.
+                abort_step(&job.session);
+            } else {
+                METRICS.queue_wait.observe_duration(started.saturating_duration_since(job.enqueued));
+                live.push(job);
+            }
+        }
+        if live.is_empty() {
+            return;
+        }
+        METRICS.batch_size.observe(live.len() as f64);
+        for (key, group) in groups(live, |job| job.model.key) {
+            self.step_group(key, group);
+        }
+    }
+
+    /// One forward pass for the steps of one model generation. A step the core refuses
+    /// (validation makes this unexpected) is answered alone and the others run without it.
+    fn step_group(&mut self, key: u64, mut group: Vec<StepJob>) {
+        let Some((_, model)) = self.models.get(&key) else {
+            for job in group {
+                abort_step(&job.session);
+                let _ = job.reply.send(Err(ApiError::internal("the session's model is not loaded")));
+            }
+            return;
+        };
+        while !group.is_empty() {
+            let forward = Instant::now();
+            match run_group(model, &mut group) {
+                Ok(outcomes) => {
+                    METRICS.forward.observe_duration(forward.elapsed());
+                    METRICS.steps_total.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
+                    for (job, outcome) in group.drain(..).zip(outcomes) {
+                        let StepJob { session, agent, seq, reply, .. } = job;
+                        let answer = StepReply {
+                            outcome,
+                            seq,
+                            steps: agent.steps,
+                            rollouts: agent.rollouts,
+                            finished: agent.finished,
+                        };
+                        complete_step(&session, agent);
+                        // Let go of the session before answering: a client that closes it
+                        // right after must find nothing else holding it.
+                        drop(session);
+                        let _ = reply.send(Ok(answer));
+                    }
+                }
+                Err((i, error)) => {
+                    let job = group.remove(i);
+                    abort_step(&job.session);
+                    let _ = job.reply.send(Err(error));
+                }
+            }
+        }
+    }
+}
+
+/// Split items into runs of equal keys (sorted by key, stable within a key).
+fn groups<T>(mut items: Vec<T>, key: impl Fn(&T) -> u64) -> Vec<(u64, Vec<T>)> {
+    items.sort_by_key(|item| key(item));
+    let mut out: Vec<(u64, Vec<T>)> = Vec::new();
+    for item in items {
+        let k = key(&item);
+        match out.last_mut() {
+            Some((last, group)) if *last == k => group.push(item),
+            _ => out.push((k, vec![item])),
+        }
+    }
+    out
+}
+
+fn run_group(model: &SdvtModel, group: &mut [StepJob]) -> Result<Vec<StepOutcome>, (usize, ApiError)> {
+    let obs_dim = model.dims.obs_dim;
+    let mut requests = Vec::with_capacity(group.len());
+    let mut agents = Vec::with_capacity(group.len());
+    for (i, job) in group.iter_mut().enumerate() {
+        let StepJob { input, agent, .. } = job;
+        let input: &StepInput = input;
+        let request = input.request(agent.started, obs_dim).map_err(|e| (i, ApiError::protocol(&e, "")))?;
+        requests.push(request);
+        agents.push(agent);
+    }
+    protocol::step(model, &mut agents, &requests, false).map_err(|(i, e)| (i, ApiError::protocol(&e, "")))
+}
+
+fn replay_loop(rx: mpsc::Receiver<ReplayJob>, threads: i32) {
+    tch::set_num_threads(threads);
+    let mut models: HashMap<u64, (Weak<ModelMeta>, Box<SdvtModel>)> = HashMap::new();
+    while let Ok(job) = rx.recv() {
+        models.retain(|_, (meta, _)| meta.strong_count() > 0);
+        match job {
+            ReplayJob::Install { meta, key, model } => {
+                models.insert(key, (meta, model));
+            }
+            ReplayJob::Compose(job) => {
+                let result = match models.get(&job.model.key) {
+                    None => Err(ApiError::new(Code::Internal, "the model's replay copy is missing")),
+                    Some((_, model)) => protocol::replay(model, &job.records, job.seed)
+                        .map_err(|(i, e)| ApiError::protocol(&e, &format!("{}[{i}]", job.field))),
+                };
+                let _ = job.reply.send(result);
+            }
+        }
+    }
+}

@@ -1,0 +1,225 @@
+//! The one error type of the server, mapped once to a gRPC status and once to an HTTP status
+//! with the JSON body `{"error": {"code", "message", "field"}}`.
+
+use sdvt_core::protocol::ProtocolError;
+use serde::Serialize;
+
+/// The error codes of the serving API (ARCHITECTURE.md, session protocol).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Code {
+    InvalidArgument,
+    NotFound,
+    FailedPrecondition,
+    /// The session cap (HTTP 429).
+    ResourceExhausted,
+    /// A message over the size limit: RESOURCE_EXHAUSTED on gRPC, HTTP 413.
+    PayloadTooLarge,
+    Unauthenticated,
+    /// The server is shutting down.
+    Unavailable,
+    Internal,
+}
+
+impl Code {
+    pub const ALL: [Code; 8] = [
+        Code::InvalidArgument,
+        Code::NotFound,
+        Code::FailedPrecondition,
+        Code::ResourceExhausted,
+        Code::PayloadTooLarge,
+        Code::Unauthenticated,
+        Code::Unavailable,
+        Code::Internal,
+    ];
+
+    /// The gRPC code name, which is also the `code` of REST error bodies.
+    pub fn name(self) -> &'static str {
+        match self {
+            Code::InvalidArgument => "INVALID_ARGUMENT",
+            Code::NotFound => "NOT_FOUND",
+            Code::FailedPrecondition => "FAILED_PRECONDITION",
+            Code::ResourceExhausted | Code::PayloadTooLarge => "RESOURCE_EXHAUSTED",
+            Code::Unauthenticated => "UNAUTHENTICATED",
+            Code::Unavailable => "UNAVAILABLE",
+            Code::Internal => "INTERNAL",
+        }
+    }
+
+    /// The label used in metrics (distinguishes the two RESOURCE_EXHAUSTED causes).
+    pub fn metric_label(self) -> &'static str {
+        match self {
+            Code::PayloadTooLarge => "RESOURCE_EXHAUSTED_SIZE",
+            other => other.name(),
+        }
+    }
+
+    pub fn grpc(self) -> tonic::Code {
+        match self {
+            Code::InvalidArgument => tonic::Code::InvalidArgument,
+            Code::NotFound => tonic::Code::NotFound,
+            Code::FailedPrecondition => tonic::Code::FailedPrecondition,
+            Code::ResourceExhausted | Code::PayloadTooLarge => tonic::Code::ResourceExhausted,
+            Code::Unauthenticated => tonic::Code::Unauthenticated,
+            Code::Unavailable => tonic::Code::Unavailable,
+            Code::Internal => tonic::Code::Internal,
+        }
+    }
+
+    pub fn http(self) -> http::StatusCode {
+        use http::StatusCode as S;
+        match self {
+            Code::InvalidArgument => S::BAD_REQUEST,
+            Code::NotFound => S::NOT_FOUND,
+            Code::FailedPrecondition => S::CONFLICT,
+            Code::ResourceExhausted => S::TOO_MANY_REQUESTS,
+            Code::PayloadTooLarge => S::PAYLOAD_TOO_LARGE,
+            Code::Unauthenticated => S::UNAUTHORIZED,
+            Code::Unavailable => S::SERVICE_UNAVAILABLE,
+            Code::Internal => S::INTERNAL_SERVER_ERROR,
+        }
+    }
+}
+
+/// The gRPC metadata key that carries the offending field (the message names it too).
+pub const FIELD_METADATA_KEY: &str = "sdvt-error-field";
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ApiError {
+    pub code: Code,
+    pub message: String,
+    /// The request field the error is about, if any (`obs`, `seq`, `trajectory[3].obs`, ...).
+    pub field: Option<String>,
+}
+
+impl std::fmt::Display for ApiError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.code.name(), self.message)
+    }
+}
+
+impl std::error::Error for ApiError {}
+
+impl ApiError {
+    pub fn new(code: Code, message: impl Into<String>) -> Self {
+        Self { code, message: message.into(), field: None }
+    }
+
+    pub fn with_field(mut self, field: impl Into<String>) -> Self {
+        self.field = Some(field.into());
+        self
+    }
+
+    pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::new(Code::InvalidArgument, message).with_field(field)
+    }
+
+    pub fn not_found(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::new(Code::NotFound, message).with_field(field)
+    }
+
+    pub fn precondition(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::new(Code::FailedPrecondition, message).with_field(field)
+    }
+
+    pub fn too_large(limit: usize, got: Option<usize>) -> Self {
+        let got = got.map(|g| format!(" ({g} bytes)")).unwrap_or_default();
+        Self::new(Code::PayloadTooLarge, format!("the message is over the size limit of {limit} bytes{got}"))
+    }
+
+    pub fn unauthenticated(message: impl Into<String>) -> Self {
+        Self::new(Code::Unauthenticated, message)
+    }
+
+    pub fn internal(message: impl Into<String>) -> Self {
+        Self::new(Code::Internal, message)
+    }
+
+    pub fn unavailable() -> Self {
+        Self::new(Code::Unavailable, "the server is shutting down")
+    }
+
+    /// A step-protocol error about a field of a request; `prefix` locates the record
+    /// (`trajectory[3].` on REST compositions), empty for steps.
+    pub fn protocol(error: &ProtocolError, prefix: &str) -> Self {
+        match error {
+            ProtocolError::Finished => Self::new(
+                Code::FailedPrecondition,
+                "the meta-episode already ended with a final step; close the session",
+            ),
+            other => {
+                let message = if prefix.is_empty() { other.to_string() } else { format!("{prefix}: {other}") };
+                let field = other.field().map(|f| format!("{prefix}{}{f}", if prefix.is_empty() { "" } else { "." }));
+                Self { code: Code::InvalidArgument, message, field }
+            }
+        }
+    }
+
+    pub fn to_status(&self) -> tonic::Status {
+        let mut status = tonic::Status::new(self.code.grpc(), self.message.clone());
+        if let Some(field) = &self.field {
+            if let Ok(value) = field.parse() {
+                status.metadata_mut().insert(FIELD_METADATA_KEY, value);
+            }
+        }
+        status
+    }
+
+    pub fn body(&self) -> ErrorBody {
+        ErrorBody {
+            error: ErrorDetail { code: self.code.name(), message: self.message.clone(), field: self.field.clone() },
+        }
+    }
+}
+
+impl From<ApiError> for tonic::Status {
+    fn from(error: ApiError) -> Self {
+        error.to_status()
+    }
+}
+
+/// The JSON error body of the REST API.
+#[derive(Debug, Clone, Serialize)]
+pub struct ErrorBody {
+    pub error: ErrorDetail,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ErrorDetail {
+    pub code: &'static str,
+    pub message: String,
+    pub field: Option<String>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn codes_map_to_the_documented_statuses() {
+        let expected = [
+            (Code::InvalidArgument, tonic::Code::InvalidArgument, 400),
+            (Code::NotFound, tonic::Code::NotFound, 404),
+            (Code::FailedPrecondition, tonic::Code::FailedPrecondition, 409),
+            (Code::ResourceExhausted, tonic::Code::ResourceExhausted, 429),
+            (Code::PayloadTooLarge, tonic::Code::ResourceExhausted, 413),
+            (Code::Unauthenticated, tonic::Code::Unauthenticated, 401),
+        ];
+        for (code, grpc, http) in expected {
+            assert_eq!(code.grpc(), grpc);
+            assert_eq!(code.http().as_u16(), http);
+        }
+    }
+
+    #[test]
+    fn protocol_errors_name_their_field() {
+        let e = ApiError::protocol(&ProtocolError::NonFinite { field: "obs" }, "");
+        assert_eq!((e.code, e.field.as_deref()), (Code::InvalidArgument, Some("obs")));
+        let e = ApiError::protocol(&ProtocolError::WrongLength { field: "obs", expected: 3, got: 2 }, "trajectory[4]");
+        assert_eq!(e.field.as_deref(), Some("trajectory[4].obs"));
+        assert!(e.message.starts_with("trajectory[4]: "), "{}", e.message);
+        let e = ApiError::protocol(&ProtocolError::Finished, "");
+        assert_eq!((e.code, e.field), (Code::FailedPrecondition, None));
+        let status = ApiError::invalid("seq", "bad").to_status();
+        assert_eq!(status.metadata().get(FIELD_METADATA_KEY).unwrap(), "seq");
+    }
+}

@@ -1,0 +1,354 @@
+//! The gRPC transport (tonic): `sdvt.v1.PolicyService`, the standard health service and
+//! server reflection (v1 and v1alpha). Everything but health requires the bearer token when
+//! one is configured. Requests over `--max-message-bytes` are refused with RESOURCE_EXHAUSTED.
+
+use crate::auth::Auth;
+use crate::errors::{ApiError, Code};
+use crate::logging::RequestIdLayer;
+use crate::metrics::METRICS;
+use crate::proto::policy_service_server::{PolicyService, PolicyServiceServer};
+use crate::proto::{self, StepResponse};
+use crate::service::{self, Service};
+use crate::validation::StepInput;
+use futures_util::stream::{FuturesUnordered, StreamExt};
+use http::{HeaderValue, Request, Response};
+use sdvt_core::protocol::StepRecord;
+use std::collections::{HashMap, VecDeque};
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::task::{Context, Poll};
+use std::time::Duration;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::server::TcpIncoming;
+use tonic::{Request as GrpcRequest, Response as GrpcResponse, Status, Streaming};
+
+/// How many steps of one session a stream may queue behind the one in flight.
+const MAX_QUEUED_PER_SESSION: usize = 1024;
+
+#[derive(Clone)]
+pub struct GrpcApi {
+    service: Arc<Service>,
+    max_message_bytes: usize,
+}
+
+fn fail(error: ApiError) -> Status {
+    METRICS.error(error.code);
+    error.to_status()
+}
+
+fn non_empty(values: Vec<f32>) -> Option<Vec<f32>> {
+    (!values.is_empty()).then_some(values)
+}
+
+/// The protocol fields of a step (repeated fields: empty means absent).
+fn step_input(request: &mut proto::StepRequest) -> StepInput {
+    StepInput {
+        obs: non_empty(std::mem::take(&mut request.obs)),
+        reward: request.reward,
+        terminal_obs: non_empty(std::mem::take(&mut request.terminal_obs)),
+        episode_start: request.episode_start,
+        final_step: request.r#final,
+    }
+}
+
+fn record(r: proto::StepRecord) -> StepRecord {
+    StepRecord {
+        obs: non_empty(r.obs),
+        reward: r.reward,
+        terminal_obs: non_empty(r.terminal_obs),
+        episode_start: r.episode_start,
+        final_step: r.r#final,
+        action: non_empty(r.action),
+    }
+}
+
+/// tonic reports an oversized message as OUT_OF_RANGE; the API says RESOURCE_EXHAUSTED.
+fn oversized(status: &Status) -> bool {
+    status.code() == tonic::Code::OutOfRange && status.message().contains("message length too large")
+}
+
+impl GrpcApi {
+    async fn step_one(&self, mut request: proto::StepRequest) -> Result<StepResponse, ApiError> {
+        let input = step_input(&mut request);
+        self.service.step(&request.session_id, request.epoch, request.seq, input).await
+    }
+}
+
+type StepStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<StepResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl PolicyService for GrpcApi {
+    async fn create_session(
+        &self,
+        request: GrpcRequest<proto::CreateSessionRequest>,
+    ) -> Result<GrpcResponse<proto::CreateSessionResponse>, Status> {
+        let r = request.into_inner();
+        let created = self.service.create_session(&r.model, r.seed, r.deterministic).await.map_err(fail)?;
+        Ok(GrpcResponse::new(created))
+    }
+
+    async fn step(&self, request: GrpcRequest<proto::StepRequest>) -> Result<GrpcResponse<StepResponse>, Status> {
+        Ok(GrpcResponse::new(self.step_one(request.into_inner()).await.map_err(fail)?))
+    }
+
+    type StepStreamStream = StepStream;
+
+    /// Steps of any sessions over one stream. Steps of one session run one after another in
+    /// request order (a step waits for the previous one of its session); steps of different
+    /// sessions run concurrently and so share batches. The first error ends the stream.
+    async fn step_stream(
+        &self,
+        request: GrpcRequest<Streaming<proto::StepRequest>>,
+    ) -> Result<GrpcResponse<StepStream>, Status> {
+        let mut inbound = request.into_inner();
+        let (tx, rx) = mpsc::channel::<Result<StepResponse, Status>>(256);
+        let api = self.clone();
+        tokio::spawn(async move {
+            let mut running = FuturesUnordered::new();
+            // Sessions with a step running here, and the steps queued behind it.
+            let mut waiting: HashMap<String, VecDeque<proto::StepRequest>> = HashMap::new();
+            let mut inbound_open = true;
+            let launch = |request: proto::StepRequest| {
+                let api = api.clone();
+                async move {
+                    let id = request.session_id.clone();
+                    (id, api.step_one(request).await)
+                }
+            };
+            loop {
+                tokio::select! {
+                    message = inbound.message(), if inbound_open => match message {
+                        Ok(Some(request)) => match waiting.get_mut(&request.session_id) {
+                            Some(queue) if queue.len() >= MAX_QUEUED_PER_SESSION => {
+                                let e = ApiError::new(Code::ResourceExhausted, format!(
+                                    "more than {MAX_QUEUED_PER_SESSION} steps of session `{}` queued on this stream",
+                                    request.session_id
+                                ));
+                                let _ = tx.send(Err(fail(e))).await;
+                                return;
+                            }
+                            Some(queue) => queue.push_back(request),
+                            None => {
+                                waiting.insert(request.session_id.clone(), VecDeque::new());
+                                running.push(launch(request));
+                            }
+                        },
+                        Ok(None) => inbound_open = false,
+                        Err(status) => {
+                            let status = if oversized(&status) {
+                                fail(ApiError::too_large(api.max_message_bytes, None))
+                            } else {
+                                status
+                            };
+                            let _ = tx.send(Err(status)).await;
+                            return;
+                        }
+                    },
+                    Some((id, result)) = running.next(), if !running.is_empty() => {
+                        match result {
+                            Ok(response) => {
+                                if tx.send(Ok(response)).await.is_err() {
+                                    return;
+                                }
+                            }
+                            Err(e) => {
+                                let _ = tx.send(Err(fail(e))).await;
+                                return;
+                            }
+                        }
+                        match waiting.get_mut(&id).and_then(VecDeque::pop_front) {
+                            Some(next) => running.push(launch(next)),
+                            None => {
+                                waiting.remove(&id);
+                            }
+                        }
+                    },
+                    else => return,
+                }
+            }
+        });
+        Ok(GrpcResponse::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn get_session(
+        &self,
+        request: GrpcRequest<proto::GetSessionRequest>,
+    ) -> Result<GrpcResponse<proto::SessionInfo>, Status> {
+        Ok(GrpcResponse::new(self.service.get_session(&request.into_inner().session_id).map_err(fail)?))
+    }
+
+    async fn snapshot_session(
+        &self,
+        request: GrpcRequest<proto::SnapshotSessionRequest>,
+    ) -> Result<GrpcResponse<proto::SnapshotSessionResponse>, Status> {
+        Ok(GrpcResponse::new(self.service.snapshot(&request.into_inner().session_id).map_err(fail)?))
+    }
+
+    async fn restore_session(
+        &self,
+        request: GrpcRequest<proto::RestoreSessionRequest>,
+    ) -> Result<GrpcResponse<proto::RestoreSessionResponse>, Status> {
+        Ok(GrpcResponse::new(self.service.restore(&request.into_inner().snapshot).map_err(fail)?))
+    }
+
+    async fn close_session(
+        &self,
+        request: GrpcRequest<proto::CloseSessionRequest>,
+    ) -> Result<GrpcResponse<proto::CloseSessionResponse>, Status> {
+        Ok(GrpcResponse::new(self.service.close(&request.into_inner().session_id).map_err(fail)?))
+    }
+
+    async fn list_models(
+        &self,
+        _request: GrpcRequest<proto::ListModelsRequest>,
+    ) -> Result<GrpcResponse<proto::ListModelsResponse>, Status> {
+        Ok(GrpcResponse::new(self.service.list_models()))
+    }
+
+    async fn get_model(
+        &self,
+        request: GrpcRequest<proto::GetModelRequest>,
+    ) -> Result<GrpcResponse<proto::ModelInfo>, Status> {
+        Ok(GrpcResponse::new(self.service.get_model(&request.into_inner().model).map_err(fail)?))
+    }
+
+    async fn reload_model(
+        &self,
+        request: GrpcRequest<proto::ReloadModelRequest>,
+    ) -> Result<GrpcResponse<proto::ModelInfo>, Status> {
+        Ok(GrpcResponse::new(self.service.reload_model(&request.into_inner().model).await.map_err(fail)?))
+    }
+
+    async fn compute_composition(
+        &self,
+        request: GrpcRequest<proto::ComputeCompositionRequest>,
+    ) -> Result<GrpcResponse<proto::ComputeCompositionResponse>, Status> {
+        let r = request.into_inner();
+        let records = r.steps.into_iter().map(record).collect();
+        let c = self.service.compose(&r.model, records, r.seed, r.top, "steps").await.map_err(fail)?;
+        Ok(GrpcResponse::new(proto::ComputeCompositionResponse {
+            beliefs: c.beliefs.iter().map(service::belief).collect(),
+            composition: c.composition,
+            top_subtasks: c.top.into_iter().map(|(index, weight)| proto::SubtaskWeight { index, weight }).collect(),
+        }))
+    }
+}
+
+/// The interceptor that checks the bearer token.
+fn interceptor(auth: Auth) -> impl FnMut(GrpcRequest<()>) -> Result<GrpcRequest<()>, Status> + Clone {
+    move |request: GrpcRequest<()>| {
+        let header = request.metadata().get("authorization").map(|v| v.as_bytes());
+        auth.check(header).map_err(fail)?;
+        Ok(request)
+    }
+}
+
+/// Rewrites tonic's OUT_OF_RANGE answer to an oversized unary request (a trailers-only
+/// response) as RESOURCE_EXHAUSTED.
+#[derive(Clone, Copy)]
+struct OversizeLayer {
+    limit: usize,
+}
+
+impl<S> tower::Layer<S> for OversizeLayer {
+    type Service = Oversize<S>;
+
+    fn layer(&self, inner: S) -> Oversize<S> {
+        Oversize { inner, limit: self.limit }
+    }
+}
+
+#[derive(Clone)]
+struct Oversize<S> {
+    inner: S,
+    limit: usize,
+}
+
+impl<S, B, RB> tower::Service<Request<B>> for Oversize<S>
+where
+    S: tower::Service<Request<B>, Response = Response<RB>>,
+    S::Future: Send + 'static,
+{
+    type Response = Response<RB>;
+    type Error = S::Error;
+    type Future = Pin<Box<dyn Future<Output = Result<Response<RB>, S::Error>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, request: Request<B>) -> Self::Future {
+        let future = self.inner.call(request);
+        let limit = self.limit;
+        Box::pin(async move {
+            let mut response = future.await?;
+            let headers = response.headers();
+            let is_oversize = headers.get("grpc-status").is_some_and(|v| v == "11")
+                && headers
+                    .get("grpc-message")
+                    .and_then(|v| v.to_str().ok())
+                    .is_some_and(|m| m.contains("too%20large") || m.contains("too large"));
+            if is_oversize {
+                let error = ApiError::too_large(limit, None);
+                METRICS.error(error.code);
+                let headers = response.headers_mut();
+                headers.insert("grpc-status", HeaderValue::from_static("8"));
+                let message = error.message.replace(' ', "%20");
+                if let Ok(value) = HeaderValue::from_str(&message) {
+                    headers.insert("grpc-message", value);
+                }
+            }
+            Ok(response)
+        })
+    }
+}
+
+pub struct GrpcOptions {
+    pub max_message_bytes: usize,
+    pub keepalive: Option<Duration>,
+    pub auth: Auth,
+}
+
+/// Serve gRPC on `incoming` until `shutdown` completes.
+pub async fn serve(
+    service: Arc<Service>,
+    incoming: TcpIncoming,
+    options: GrpcOptions,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<PolicyServiceServer<GrpcApi>>().await;
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection().build_v1()?;
+    let reflection_v1alpha = reflection().build_v1alpha()?;
+    let api = GrpcApi { service: service.clone(), max_message_bytes: options.max_message_bytes };
+    let policy = PolicyServiceServer::new(api)
+        .max_decoding_message_size(options.max_message_bytes)
+        .max_encoding_message_size(usize::MAX);
+    let check = interceptor(options.auth.clone());
+    let mut builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(options.keepalive)
+        .http2_keepalive_timeout(options.keepalive.map(|k| k.min(Duration::from_secs(20))))
+        .layer(RequestIdLayer { transport: "grpc" })
+        .layer(OversizeLayer { limit: options.max_message_bytes });
+    let health_for_shutdown = health.clone();
+    let shutdown = async move {
+        shutdown.await;
+        health_for_shutdown.set_not_serving::<PolicyServiceServer<GrpcApi>>().await;
+    };
+    builder
+        .add_service(health_service)
+        .add_service(InterceptedService::new(reflection_v1, check.clone()))
+        .add_service(InterceptedService::new(reflection_v1alpha, check.clone()))
+        .add_service(InterceptedService::new(policy, check))
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await?;
+    Ok(())
+}

@@ -1,0 +1,35 @@
+//! sdvt-server: serves SDVT checkpoints with server-side belief sessions (ARCHITECTURE.md,
+//! "Session protocol (serving)").
+//!
+//! * [`config`]: flags, `SDVT_*` environment variables, the TOML file;
+//! * [`models`]: the model registry (reloadable generations);
+//! * [`sessions`]: the session store (TTL, tombstones, cap) and [`snapshot`]: snapshot bytes;
+//! * [`batcher`]: the inference thread (cross-session batching) and the replay thread;
+//! * [`validation`]: checks done before a step is queued;
+//! * [`errors`]: the one error type, mapped to gRPC and HTTP;
+//! * [`service`]: the API independent of the transport; [`grpc`] and [`rest`] serve it;
+//! * [`metrics`], [`auth`], [`logging`], [`app`] (startup and shutdown).
+
+pub mod app;
+pub mod auth;
+pub mod batcher;
+pub mod config;
+pub mod errors;
+pub mod grpc;
+pub mod logging;
+pub mod metrics;
+pub mod models;
+pub mod rest;
+pub mod service;
+pub mod sessions;
+pub mod snapshot;
+pub mod validation;
+
+/// The code generated from `proto/sdvt/v1/policy.proto`.
+pub mod proto {
+    #![allow(clippy::all, missing_docs)]
+    tonic::include_proto!("sdvt.v1");
+
+    /// The encoded descriptor set of sdvt.v1 (server reflection).
+    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("sdvt_v1_descriptor");
+}

@@ -1,0 +1,37 @@
+//! The sdvt-server binary (see the crate documentation and `sdvt-server --help`).
+use clap::Parser;
+use sdvt_server::config::{Cli, Settings};
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    let settings = match Settings::resolve(Cli::parse()) {
+        Ok(settings) => settings,
+        Err(e) => {
+            eprintln!("sdvt-server: {e:#}");
+            return ExitCode::from(2);
+        }
+    };
+    if let Err(e) = sdvt_server::logging::init(&settings.log) {
+        eprintln!("sdvt-server: {e:#}");
+        return ExitCode::from(2);
+    }
+    let mut builder = tokio::runtime::Builder::new_multi_thread();
+    if let Some(threads) = settings.io_threads {
+        builder.worker_threads(threads);
+    }
+    let runtime = match builder.enable_all().thread_name("sdvt-io").build() {
+        Ok(runtime) => runtime,
+        Err(e) => {
+            eprintln!("sdvt-server: cannot start the runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match runtime.block_on(sdvt_server::app::run(settings)) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!(error = %format!("{e:#}"), "fatal");
+            eprintln!("sdvt-server: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

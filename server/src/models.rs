@@ -1,0 +1,169 @@
+//! The model registry. Weights live on the inference thread (libtorch tensors are not `Sync`);
+//! everywhere else a loaded checkpoint is an `Arc<ModelMeta>`: its id, sha256, manifest and
+//! sizes. A session holds the `Arc` of the generation it started with, and the inference thread
+//! keeps a generation's weights while any `Arc` to it lives, so reloading a model swaps the
+//! registry's `Arc` and never disturbs open sessions (of that model or any other).
+
+use crate::errors::ApiError;
+use crate::proto;
+use sdvt_core::checkpoint::Manifest;
+use sdvt_core::Dims;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, RwLock, Weak};
+
+/// One loaded checkpoint (one generation of a model).
+#[derive(Debug)]
+pub struct ModelMeta {
+    /// Unique per load in this process: the inference thread's key for the weights.
+    pub key: u64,
+    pub id: String,
+    pub path: PathBuf,
+    /// sha256 of manifest.json.
+    pub sha256: String,
+    pub manifest: Manifest,
+    pub dims: Dims,
+    pub hidden_size: usize,
+    pub num_subtasks: usize,
+    pub latent_dim: usize,
+}
+
+/// One served model: its checkpoint directory and the generation new sessions get.
+#[derive(Debug)]
+pub struct ModelEntry {
+    pub id: String,
+    pub path: PathBuf,
+    current: RwLock<Arc<ModelMeta>>,
+    /// Earlier generations still used by open sessions (restores of their snapshots need them).
+    previous: Mutex<Vec<Weak<ModelMeta>>>,
+    open_sessions: AtomicU64,
+    /// Serialises reloads of this model.
+    pub reload_lock: tokio::sync::Mutex<()>,
+}
+
+fn read<T>(lock: &RwLock<T>) -> std::sync::RwLockReadGuard<'_, T> {
+    lock.read().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+impl ModelEntry {
+    pub fn new(meta: Arc<ModelMeta>) -> Self {
+        Self {
+            id: meta.id.clone(),
+            path: meta.path.clone(),
+            current: RwLock::new(meta),
+            previous: Mutex::new(Vec::new()),
+            open_sessions: AtomicU64::new(0),
+            reload_lock: tokio::sync::Mutex::new(()),
+        }
+    }
+
+    pub fn current(&self) -> Arc<ModelMeta> {
+        read(&self.current).clone()
+    }
+
+    /// Make `meta` the generation new sessions get.
+    pub fn swap(&self, meta: Arc<ModelMeta>) {
+        let old = {
+            let mut current = self.current.write().unwrap_or_else(|poisoned| poisoned.into_inner());
+            std::mem::replace(&mut *current, meta)
+        };
+        let mut previous = self.previous.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        previous.retain(|w| w.strong_count() > 0);
+        previous.push(Arc::downgrade(&old));
+    }
+
+    /// The generation with this checkpoint sha256, if it is current or still used.
+    pub fn find(&self, sha256: &str) -> Option<Arc<ModelMeta>> {
+        let current = self.current();
+        if current.sha256 == sha256 {
+            return Some(current);
+        }
+        let previous = self.previous.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        previous.iter().filter_map(Weak::upgrade).find(|m| m.sha256 == sha256)
+    }
+
+    pub fn open_sessions(&self) -> u64 {
+        self.open_sessions.load(Ordering::Relaxed)
+    }
+
+    pub fn info(&self) -> proto::ModelInfo {
+        model_info(&self.current(), self.open_sessions())
+    }
+}
+
+/// What a session holds of its model: the generation it uses, counted as an open session of
+/// the model while it lives.
+#[derive(Debug)]
+pub struct SessionModel {
+    pub meta: Arc<ModelMeta>,
+    entry: Arc<ModelEntry>,
+}
+
+impl SessionModel {
+    pub fn new(entry: Arc<ModelEntry>, meta: Arc<ModelMeta>) -> Self {
+        entry.open_sessions.fetch_add(1, Ordering::Relaxed);
+        Self { meta, entry }
+    }
+}
+
+impl Drop for SessionModel {
+    fn drop(&mut self) {
+        self.entry.open_sessions.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// The served models by id (fixed at startup; each can be reloaded).
+#[derive(Debug, Default)]
+pub struct Registry {
+    entries: BTreeMap<String, Arc<ModelEntry>>,
+}
+
+impl Registry {
+    pub fn new(models: Vec<Arc<ModelMeta>>) -> Self {
+        Self { entries: models.into_iter().map(|m| (m.id.clone(), Arc::new(ModelEntry::new(m)))).collect() }
+    }
+
+    pub fn entries(&self) -> impl Iterator<Item = &Arc<ModelEntry>> {
+        self.entries.values()
+    }
+
+    /// A model by id; an empty id names the only model when there is one.
+    pub fn get(&self, id: &str, field: &str) -> Result<Arc<ModelEntry>, ApiError> {
+        if id.is_empty() {
+            return match self.entries.len() {
+                1 => Ok(self.entries.values().next().cloned().expect("one entry")),
+                n => Err(ApiError::invalid(field, format!("`{field}` is required: this server serves {n} models"))),
+            };
+        }
+        self.entries.get(id).cloned().ok_or_else(|| {
+            let known: Vec<&str> = self.entries.keys().map(String::as_str).collect();
+            ApiError::not_found(field, format!("unknown model `{id}` (served: {})", known.join(", ")))
+        })
+    }
+}
+
+pub fn model_info(meta: &ModelMeta, open_sessions: u64) -> proto::ModelInfo {
+    let m = &meta.manifest;
+    proto::ModelInfo {
+        id: meta.id.clone(),
+        checkpoint_path: meta.path.display().to_string(),
+        checkpoint_sha256: meta.sha256.clone(),
+        preset: m.info.source.preset.clone(),
+        profile: m.info.source.profile.clone(),
+        obs_dim: meta.dims.obs_dim as u32,
+        action_dim: meta.dims.action_dim as u32,
+        num_subtasks: meta.num_subtasks as u32,
+        latent_dim: meta.latent_dim as u32,
+        benchmark: m.info.benchmark.name.clone(),
+        benchmark_seed: m.info.benchmark.seed,
+        train_tasks: m.info.benchmark.train_tasks.clone(),
+        test_tasks: m.info.benchmark.test_tasks.clone(),
+        versions: m.info.benchmark.versions.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
+        frames: m.info.frames,
+        max_episode_steps: m.config.max_episode_steps as u32,
+        max_rollouts_per_task: m.config.max_rollouts_per_task as u32,
+        manifest_json: serde_json::to_string(m).unwrap_or_default(),
+        open_sessions,
+    }
+}

@@ -1,0 +1,467 @@
+//! The REST transport (axum, HTTP/1.1 and HTTP/2): `/v1` mirrors the gRPC API (described in
+//! `openapi.yaml`), plus `/healthz`, `/readyz` and `/metrics`. JSON bodies refuse unknown
+//! fields (400 naming the field); bodies over `--max-message-bytes` get 413. Errors are
+//! `{"error": {"code", "message", "field"}}`.
+
+use crate::auth::Auth;
+use crate::errors::{ApiError, Code};
+use crate::logging::RequestIdLayer;
+use crate::metrics::METRICS;
+use crate::proto;
+use crate::service::Service;
+use crate::validation::StepInput;
+use axum::body::Bytes;
+use axum::extract::{DefaultBodyLimit, FromRequest, Path, Request, State};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use base64::Engine as _;
+use sdvt_core::protocol::StepRecord;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::sync::Arc;
+
+#[derive(Clone)]
+pub struct AppState {
+    pub service: Arc<Service>,
+    pub auth: Auth,
+    pub max_body_bytes: usize,
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        METRICS.error(self.code);
+        let mut response = (self.code.http(), Json(self.body())).into_response();
+        if self.code == Code::Unauthenticated {
+            response.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        }
+        response
+    }
+}
+
+/// A JSON body: size-limited, unknown fields refused, errors naming the field.
+pub struct JsonBody<T>(pub T);
+
+/// The text between the first pair of backticks after `marker` in a serde message.
+fn backticked<'a>(message: &'a str, marker: &str) -> Option<&'a str> {
+    let rest = &message[message.find(marker)? + marker.len()..];
+    rest.split('`').next()
+}
+
+fn json_error(error: serde_path_to_error::Error<serde_json::Error>) -> ApiError {
+    let path = error.path().to_string();
+    let inner = error.into_inner();
+    let message = inner.to_string();
+    if !inner.is_data() {
+        let error = ApiError::new(Code::InvalidArgument, format!("the body is not valid JSON: {message}"));
+        return if inner.is_eof() || path == "." { error } else { error.with_field(path) };
+    }
+    let named = backticked(&message, "unknown field `").or_else(|| backticked(&message, "missing field `"));
+    let field = match named {
+        Some(name) if path == "." => name.to_owned(),
+        Some(name) if path == name || path.ends_with(&format!(".{name}")) => path,
+        Some(name) => format!("{path}.{name}"),
+        None => path,
+    };
+    ApiError::invalid(field, message)
+}
+
+impl<T: DeserializeOwned> FromRequest<AppState> for JsonBody<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(request: Request, state: &AppState) -> Result<Self, ApiError> {
+        let bytes = Bytes::from_request(request, state).await.map_err(|rejection| {
+            if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                ApiError::too_large(state.max_body_bytes, None)
+            } else {
+                ApiError::new(Code::InvalidArgument, format!("cannot read the body: {}", rejection.body_text()))
+            }
+        })?;
+        let bytes: &[u8] = if bytes.iter().all(u8::is_ascii_whitespace) { b"{}" } else { &bytes };
+        let mut deserializer = serde_json::Deserializer::from_slice(bytes);
+        let value = serde_path_to_error::deserialize(&mut deserializer).map_err(json_error)?;
+        deserializer
+            .end()
+            .map_err(|e| ApiError::new(Code::InvalidArgument, format!("the body is not valid JSON: {e}")))?;
+        Ok(JsonBody(value))
+    }
+}
+
+// ---- request bodies ----
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CreateSessionBody {
+    #[serde(default)]
+    pub model: String,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default)]
+    pub deterministic: bool,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StepBody {
+    pub epoch: u64,
+    pub seq: u64,
+    pub obs: Option<Vec<f32>>,
+    pub reward: Option<f32>,
+    pub terminal_obs: Option<Vec<f32>>,
+    #[serde(default)]
+    pub episode_start: bool,
+    #[serde(default, rename = "final")]
+    pub final_step: bool,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RestoreBody {
+    pub snapshot: String,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CompositionBody {
+    #[serde(default)]
+    pub model: String,
+    pub trajectory: Vec<StepRecord>,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default)]
+    pub top: u32,
+}
+
+// ---- response bodies ----
+
+#[derive(Debug, Serialize)]
+pub struct BeliefJson {
+    pub omega_y: Vec<f32>,
+    pub mu_z: Vec<f32>,
+    pub logvar_z: Vec<f32>,
+}
+
+impl From<proto::Belief> for BeliefJson {
+    fn from(b: proto::Belief) -> Self {
+        Self { omega_y: b.omega_y, mu_z: b.mu_z, logvar_z: b.logvar_z }
+    }
+}
+
+fn belief(b: Option<proto::Belief>) -> Option<BeliefJson> {
+    b.map(BeliefJson::from)
+}
+
+#[derive(Debug, Serialize)]
+pub struct ModelJson {
+    pub id: String,
+    pub checkpoint_path: String,
+    pub checkpoint_sha256: String,
+    pub preset: String,
+    pub profile: String,
+    pub obs_dim: u32,
+    pub action_dim: u32,
+    pub num_subtasks: u32,
+    pub latent_dim: u32,
+    pub benchmark: String,
+    pub benchmark_seed: u64,
+    pub train_tasks: Vec<String>,
+    pub test_tasks: Vec<String>,
+    pub versions: BTreeMap<String, String>,
+    pub frames: u64,
+    pub max_episode_steps: u32,
+    pub max_rollouts_per_task: u32,
+    /// The checkpoint's manifest.json, as JSON.
+    pub manifest: serde_json::Value,
+    pub open_sessions: u64,
+}
+
+impl From<proto::ModelInfo> for ModelJson {
+    fn from(m: proto::ModelInfo) -> Self {
+        Self {
+            manifest: serde_json::from_str(&m.manifest_json).unwrap_or(serde_json::Value::Null),
+            id: m.id,
+            checkpoint_path: m.checkpoint_path,
+            checkpoint_sha256: m.checkpoint_sha256,
+            preset: m.preset,
+            profile: m.profile,
+            obs_dim: m.obs_dim,
+            action_dim: m.action_dim,
+            num_subtasks: m.num_subtasks,
+            latent_dim: m.latent_dim,
+            benchmark: m.benchmark,
+            benchmark_seed: m.benchmark_seed,
+            train_tasks: m.train_tasks,
+            test_tasks: m.test_tasks,
+            versions: m.versions.into_iter().collect(),
+            frames: m.frames,
+            max_episode_steps: m.max_episode_steps,
+            max_rollouts_per_task: m.max_rollouts_per_task,
+            open_sessions: m.open_sessions,
+        }
+    }
+}
+
+#[derive(Debug, Serialize)]
+pub struct CreateSessionJson {
+    pub session_id: String,
+    pub epoch: u64,
+    pub prior: Option<BeliefJson>,
+    pub model: Option<ModelJson>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct StepJson {
+    pub session_id: String,
+    pub seq: u64,
+    pub action: Vec<f32>,
+    pub action_raw: Vec<f32>,
+    pub belief: Option<BeliefJson>,
+    pub steps: u64,
+    pub rollouts: u64,
+    pub finished: bool,
+}
+
+#[derive(Debug, Serialize)]
+pub struct SessionJson {
+    pub session_id: String,
+    pub model: String,
+    pub checkpoint_sha256: String,
+    pub epoch: u64,
+    pub next_seq: u64,
+    pub steps: u64,
+    pub rollouts: u64,
+    pub finished: bool,
+    pub deterministic: bool,
+    pub belief: Option<BeliefJson>,
+    pub idle_seconds: f64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct SnapshotJson {
+    /// The snapshot bytes, base64 (standard alphabet, padded).
+    pub snapshot: String,
+    pub epoch: u64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct RestoreJson {
+    pub session_id: String,
+    pub epoch: u64,
+    pub next_seq: u64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct CloseJson {
+    pub steps: u64,
+    pub rollouts: u64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ModelsJson {
+    pub models: Vec<ModelJson>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct SubtaskWeightJson {
+    pub index: u32,
+    pub weight: f32,
+}
+
+#[derive(Debug, Serialize)]
+pub struct CompositionJson {
+    pub beliefs: Vec<BeliefJson>,
+    pub composition: Vec<f32>,
+    pub top_subtasks: Vec<SubtaskWeightJson>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct StatusJson {
+    pub status: &'static str,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ReadyJson {
+    pub status: &'static str,
+    pub models: usize,
+    pub sessions: usize,
+}
+
+// ---- handlers ----
+
+type ApiResult<T> = Result<Json<T>, ApiError>;
+
+async fn healthz() -> Json<StatusJson> {
+    Json(StatusJson { status: "ok" })
+}
+
+async fn readyz(State(state): State<AppState>) -> Response {
+    let service = &state.service;
+    let ready = service.ready();
+    let body = ReadyJson {
+        status: if ready { "ready" } else { "not ready" },
+        models: service.registry.entries().count(),
+        sessions: service.sessions.live(),
+    };
+    let code = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    (code, Json(body)).into_response()
+}
+
+async fn metrics(State(state): State<AppState>) -> Response {
+    let text = state.service.metrics_text();
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
+}
+
+async fn list_models(State(state): State<AppState>) -> Json<ModelsJson> {
+    Json(ModelsJson { models: state.service.list_models().models.into_iter().map(ModelJson::from).collect() })
+}
+
+async fn get_model(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<ModelJson> {
+    Ok(Json(state.service.get_model(&id)?.into()))
+}
+
+/// `POST /v1/models/{id}:reload` (the `:reload` suffix is part of the path segment).
+async fn model_action(State(state): State<AppState>, Path(segment): Path<String>) -> ApiResult<ModelJson> {
+    match segment.rsplit_once(':') {
+        Some((id, "reload")) => Ok(Json(state.service.reload_model(id).await?.into())),
+        _ => Err(ApiError::new(
+            Code::NotFound,
+            format!("no endpoint POST /v1/models/{segment}; use POST /v1/models/{{id}}:reload"),
+        )),
+    }
+}
+
+async fn compositions(
+    State(state): State<AppState>,
+    JsonBody(body): JsonBody<CompositionBody>,
+) -> ApiResult<CompositionJson> {
+    let c = state.service.compose(&body.model, body.trajectory, body.seed, body.top, "trajectory").await?;
+    Ok(Json(CompositionJson {
+        beliefs: c.beliefs.iter().map(|b| crate::service::belief(b).into()).collect(),
+        composition: c.composition,
+        top_subtasks: c.top.into_iter().map(|(index, weight)| SubtaskWeightJson { index, weight }).collect(),
+    }))
+}
+
+async fn create_session(
+    State(state): State<AppState>,
+    JsonBody(body): JsonBody<CreateSessionBody>,
+) -> ApiResult<CreateSessionJson> {
+    let r = state.service.create_session(&body.model, body.seed, body.deterministic).await?;
+    Ok(Json(CreateSessionJson {
+        session_id: r.session_id,
+        epoch: r.epoch,
+        prior: belief(r.prior),
+        model: r.model.map(ModelJson::from),
+    }))
+}
+
+async fn step(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    JsonBody(body): JsonBody<StepBody>,
+) -> ApiResult<StepJson> {
+    let input = StepInput {
+        obs: body.obs,
+        reward: body.reward,
+        terminal_obs: body.terminal_obs,
+        episode_start: body.episode_start,
+        final_step: body.final_step,
+    };
+    let r = state.service.step(&id, body.epoch, body.seq, input).await?;
+    Ok(Json(StepJson {
+        session_id: r.session_id,
+        seq: r.seq,
+        action: r.action,
+        action_raw: r.action_raw,
+        belief: belief(r.belief),
+        steps: r.steps,
+        rollouts: r.rollouts,
+        finished: r.finished,
+    }))
+}
+
+async fn get_session(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<SessionJson> {
+    let s = state.service.get_session(&id)?;
+    Ok(Json(SessionJson {
+        session_id: s.session_id,
+        model: s.model,
+        checkpoint_sha256: s.checkpoint_sha256,
+        epoch: s.epoch,
+        next_seq: s.next_seq,
+        steps: s.steps,
+        rollouts: s.rollouts,
+        finished: s.finished,
+        deterministic: s.deterministic,
+        belief: belief(s.belief),
+        idle_seconds: s.idle_seconds,
+    }))
+}
+
+async fn snapshot(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<SnapshotJson> {
+    let s = state.service.snapshot(&id)?;
+    Ok(Json(SnapshotJson { snapshot: base64::engine::general_purpose::STANDARD.encode(&s.snapshot), epoch: s.epoch }))
+}
+
+async fn restore(State(state): State<AppState>, JsonBody(body): JsonBody<RestoreBody>) -> ApiResult<RestoreJson> {
+    let bytes = base64::engine::general_purpose::STANDARD
+        .decode(body.snapshot.trim())
+        .map_err(|e| ApiError::invalid("snapshot", format!("`snapshot` is not base64: {e}")))?;
+    let r = state.service.restore(&bytes)?;
+    Ok(Json(RestoreJson { session_id: r.session_id, epoch: r.epoch, next_seq: r.next_seq }))
+}
+
+async fn close_session(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<CloseJson> {
+    let r = state.service.close(&id)?;
+    Ok(Json(CloseJson { steps: r.steps, rollouts: r.rollouts }))
+}
+
+async fn not_found(request: Request) -> ApiError {
+    ApiError::new(Code::NotFound, format!("no endpoint {} {}", request.method(), request.uri().path()))
+}
+
+async fn require_token(State(state): State<AppState>, request: Request, next: Next) -> Response {
+    let header = request.headers().get(header::AUTHORIZATION).map(HeaderValue::as_bytes);
+    match state.auth.check(header) {
+        Ok(()) => next.run(request).await,
+        Err(e) => e.into_response(),
+    }
+}
+
+pub fn router(state: AppState) -> Router {
+    let protected = Router::new()
+        .route("/metrics", get(metrics))
+        .route("/v1/models", get(list_models))
+        .route("/v1/models/{id}", get(get_model).post(model_action))
+        .route("/v1/compositions", post(compositions))
+        .route("/v1/sessions", post(create_session))
+        .route("/v1/sessions:restore", post(restore))
+        .route("/v1/sessions/{id}", get(get_session).delete(close_session))
+        .route("/v1/sessions/{id}/steps", post(step))
+        .route("/v1/sessions/{id}/snapshot", post(snapshot))
+        .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .merge(protected)
+        .fallback(not_found)
+        .layer(DefaultBodyLimit::max(state.max_body_bytes))
+        .layer(RequestIdLayer { transport: "rest" })
+        .with_state(state)
+}
+
+/// Serve REST on `listener` until `shutdown` completes.
+pub async fn serve(
+    state: AppState,
+    listener: tokio::net::TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    use axum::serve::ListenerExt;
+    let listener = listener.tap_io(|tcp| {
+        let _ = tcp.set_nodelay(true);
+    });
+    axum::serve(listener, router(state)).with_graceful_shutdown(shutdown).await
+}

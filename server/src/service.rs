@@ -1,0 +1,259 @@
+//! The serving API, independent of the transport: both gRPC and REST call these methods and
+//! only convert messages. Results are the wire messages of `proto/sdvt/v1/policy.proto`.
+
+use crate::batcher::{Engine, StepJob};
+use crate::errors::ApiError;
+use crate::metrics::METRICS;
+use crate::models::{model_info, Registry, SessionModel};
+use crate::proto;
+use crate::sessions::{abort_step, lock, new_session_id, Session, SessionStore};
+use crate::snapshot::SnapshotV1;
+use crate::validation::{check_step, StepInput};
+use sdvt_core::protocol::{Belief, StepRecord};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+use tokio::sync::oneshot;
+
+pub const DEFAULT_TOP: u32 = 3;
+
+pub struct Service {
+    pub registry: Registry,
+    pub sessions: SessionStore,
+    pub engine: Engine,
+    ready: AtomicBool,
+}
+
+pub fn belief(b: &Belief) -> proto::Belief {
+    proto::Belief { omega_y: b.omega.clone(), mu_z: b.mu.clone(), logvar_z: b.logvar.clone() }
+}
+
+/// A composition computed from a recorded trajectory.
+pub struct Composition {
+    pub beliefs: Vec<Belief>,
+    pub composition: Vec<f32>,
+    /// (subtask index, weight), heaviest first.
+    pub top: Vec<(u32, f32)>,
+}
+
+impl Service {
+    pub fn new(registry: Registry, sessions: SessionStore, engine: Engine) -> Self {
+        Self { registry, sessions, engine, ready: AtomicBool::new(true) }
+    }
+
+    pub fn ready(&self) -> bool {
+        self.ready.load(Ordering::Relaxed)
+    }
+
+    pub fn set_ready(&self, ready: bool) {
+        self.ready.store(ready, Ordering::Relaxed);
+    }
+
+    pub async fn create_session(
+        &self,
+        model: &str,
+        seed: u64,
+        deterministic: bool,
+    ) -> Result<proto::CreateSessionResponse, ApiError> {
+        let entry = self.registry.get(model, "model")?;
+        if !self.sessions.has_room() {
+            return Err(self.sessions.full());
+        }
+        let meta = entry.current();
+        let (agent, prior) = self.engine.create(meta.clone(), seed, deterministic).await?;
+        let info = model_info(&meta, entry.open_sessions() + 1);
+        let session = Session {
+            id: new_session_id(),
+            model: SessionModel::new(entry, meta),
+            agent,
+            epoch: 1,
+            next_seq: 0,
+            in_flight: false,
+            last_active: Instant::now(),
+        };
+        let id = session.id.clone();
+        self.sessions.insert(session)?;
+        METRICS.sessions_created_total.fetch_add(1, Ordering::Relaxed);
+        Ok(proto::CreateSessionResponse { session_id: id, epoch: 1, prior: Some(belief(&prior)), model: Some(info) })
+    }
+
+    pub async fn step(
+        &self,
+        session_id: &str,
+        epoch: u64,
+        seq: u64,
+        input: StepInput,
+    ) -> Result<proto::StepResponse, ApiError> {
+        let received = Instant::now();
+        let cell = self.sessions.get(session_id)?;
+        let (reply, rx) = oneshot::channel();
+        let job = {
+            let mut session = lock(&cell);
+            check_step(&session, epoch, seq, &input)?;
+            session.in_flight = true;
+            session.last_active = received;
+            StepJob {
+                session: cell.clone(),
+                model: session.model.meta.clone(),
+                agent: session.agent.clone(),
+                input,
+                seq,
+                enqueued: received,
+                reply,
+            }
+        };
+        if let Err(job) = self.engine.submit(job) {
+            abort_step(&job.session);
+            return Err(ApiError::unavailable());
+        }
+        let reply = rx.await.map_err(|_| ApiError::unavailable())??;
+        METRICS.step_latency.observe_duration(received.elapsed());
+        let outcome = reply.outcome;
+        Ok(proto::StepResponse {
+            session_id: session_id.to_owned(),
+            seq: reply.seq,
+            action: outcome.action_clipped.unwrap_or_default(),
+            action_raw: outcome.action.unwrap_or_default(),
+            belief: Some(belief(&outcome.belief)),
+            steps: reply.steps,
+            rollouts: reply.rollouts,
+            finished: reply.finished,
+        })
+    }
+
+    pub fn get_session(&self, session_id: &str) -> Result<proto::SessionInfo, ApiError> {
+        let cell = self.sessions.get(session_id)?;
+        let s = lock(&cell);
+        Ok(proto::SessionInfo {
+            session_id: s.id.clone(),
+            model: s.model.meta.id.clone(),
+            checkpoint_sha256: s.model.meta.sha256.clone(),
+            epoch: s.epoch,
+            next_seq: s.next_seq,
+            steps: s.agent.steps,
+            rollouts: s.agent.rollouts,
+            finished: s.agent.finished,
+            deterministic: s.agent.deterministic,
+            belief: s.agent.belief.as_ref().map(belief),
+            idle_seconds: s.last_active.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// The session's state after its last completed step (a step in flight is not in it, and
+    /// the snapshot's next_seq says so).
+    pub fn snapshot(&self, session_id: &str) -> Result<proto::SnapshotSessionResponse, ApiError> {
+        let cell = self.sessions.get(session_id)?;
+        let s = lock(&cell);
+        let snapshot = SnapshotV1::capture(&s.id, &s.model.meta, &s.agent, s.epoch, s.next_seq);
+        Ok(proto::SnapshotSessionResponse { snapshot: snapshot.encode(), epoch: s.epoch })
+    }
+
+    /// Recreate a session from a snapshot under its id, at an epoch above both the snapshot's
+    /// and that of any open session with the id (whose clients are then stale).
+    pub fn restore(&self, bytes: &[u8]) -> Result<proto::RestoreSessionResponse, ApiError> {
+        let snap = SnapshotV1::decode(bytes)?;
+        if snap.session_id.is_empty() || snap.session_id.len() > 128 {
+            return Err(ApiError::invalid("snapshot", "the snapshot's session id is malformed"));
+        }
+        let entry = self.registry.get(&snap.model, "snapshot").map_err(|e| {
+            if e.code == crate::errors::Code::InvalidArgument {
+                ApiError::invalid("snapshot", "the snapshot names no model")
+            } else {
+                ApiError::not_found("snapshot", format!("the snapshot's model `{}` is not served here", snap.model))
+            }
+        })?;
+        let meta = entry.find(&snap.checkpoint_sha256).ok_or_else(|| {
+            ApiError::precondition(
+                "snapshot",
+                format!(
+                    "the snapshot was taken with checkpoint {} of model `{}`; this server has {}",
+                    snap.checkpoint_sha256,
+                    snap.model,
+                    entry.current().sha256
+                ),
+            )
+        })?;
+        let agent = snap.agent(&meta)?;
+        let epoch = snap.epoch.max(self.sessions.open_epoch(&snap.session_id).unwrap_or(0)) + 1;
+        let session = Session {
+            id: snap.session_id.clone(),
+            model: SessionModel::new(entry, meta),
+            agent,
+            epoch,
+            next_seq: snap.next_seq,
+            in_flight: false,
+            last_active: Instant::now(),
+        };
+        self.sessions.restore(session)?;
+        METRICS.sessions_restored_total.fetch_add(1, Ordering::Relaxed);
+        Ok(proto::RestoreSessionResponse { session_id: snap.session_id, epoch, next_seq: snap.next_seq })
+    }
+
+    pub fn close(&self, session_id: &str) -> Result<proto::CloseSessionResponse, ApiError> {
+        let (steps, rollouts) = self.sessions.close(session_id)?;
+        METRICS.sessions_closed_total.fetch_add(1, Ordering::Relaxed);
+        Ok(proto::CloseSessionResponse { steps, rollouts })
+    }
+
+    pub fn list_models(&self) -> proto::ListModelsResponse {
+        proto::ListModelsResponse { models: self.registry.entries().map(|e| e.info()).collect() }
+    }
+
+    pub fn get_model(&self, id: &str) -> Result<proto::ModelInfo, ApiError> {
+        Ok(self.registry.get(id, "model")?.info())
+    }
+
+    /// Reload one model's checkpoint from its directory. Its open sessions keep their weights.
+    pub async fn reload_model(&self, id: &str) -> Result<proto::ModelInfo, ApiError> {
+        let entry = self.registry.get(id, "model")?;
+        let _guard = entry.reload_lock.lock().await;
+        let meta = self.engine.load(&entry.id, entry.path.clone()).await?;
+        tracing::info!(model = %entry.id, sha256 = %meta.sha256, "model reloaded");
+        entry.swap(meta);
+        METRICS.model_reloads_total.fetch_add(1, Ordering::Relaxed);
+        Ok(entry.info())
+    }
+
+    /// Per-step beliefs of a recorded trajectory (`field` names the list in errors).
+    pub async fn compose(
+        &self,
+        model: &str,
+        records: Vec<StepRecord>,
+        seed: u64,
+        top: u32,
+        field: &'static str,
+    ) -> Result<Composition, ApiError> {
+        let entry = self.registry.get(model, "model")?;
+        if records.is_empty() {
+            return Err(ApiError::invalid(field, format!("`{field}` holds no step records")));
+        }
+        let beliefs = self.engine.compose(entry.current(), records, seed, field).await?;
+        let composition = beliefs.last().map(|b| b.omega.clone()).unwrap_or_default();
+        let mut top_list: Vec<(u32, f32)> = composition.iter().enumerate().map(|(i, &w)| (i as u32, w)).collect();
+        top_list.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        top_list.truncate(if top == 0 { DEFAULT_TOP } else { top } as usize);
+        Ok(Composition { beliefs, composition, top: top_list })
+    }
+
+    /// The exposition text of /metrics.
+    pub fn metrics_text(&self) -> String {
+        let models: Vec<(String, String, u64)> =
+            self.registry.entries().map(|e| (e.id.clone(), e.current().sha256.clone(), e.open_sessions())).collect();
+        METRICS.render(self.sessions.live(), &models)
+    }
+}
+
+/// Periodically remove expired sessions and old tombstones.
+pub async fn reaper(service: Arc<Service>) {
+    let period =
+        (service.sessions.ttl() / 4).clamp(std::time::Duration::from_millis(5), std::time::Duration::from_secs(1));
+    let mut interval = tokio::time::interval(period);
+    interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        interval.tick().await;
+        let expired = service.sessions.reap();
+        if expired > 0 {
+            tracing::debug!(expired, "idle sessions expired");
+        }
+    }
+}

@@ -1,0 +1,143 @@
+"""Fixtures for the server's Python tests: checkpoints written by the real `sdvt-train init`,
+real `sdvt-server` processes on free loopback ports (stopped when the test ends), and gRPC
+stubs generated from the proto files at test time with grpc_tools.protoc."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+TARGET = Path(os.environ.get("CARGO_TARGET_DIR", Path.home() / ".cache" / "sdvt" / "target"))
+SERVER_BIN = TARGET / "release" / "sdvt-server"
+TRAIN_BIN = TARGET / "release" / "sdvt-train"
+
+# A small SDVT-LW model: quick to load and step.
+SMALL = [
+    "--set",
+    "encoder_gru_hidden_size=16",
+    "--set",
+    "encoder_mixture_layers=[16]",
+    "--set",
+    "dispersion_layers=[16]",
+    "--set",
+    "policy_layers=[16]",
+]
+OBS_DIM = 6
+ACTION_DIM = 2
+
+
+def make_checkpoint(dest: Path, seed: int = 0) -> Path:
+    """Write an untrained checkpoint with `sdvt-train init` (weights depend on `seed`)."""
+    if not TRAIN_BIN.exists():
+        pytest.fail(f"{TRAIN_BIN} is missing: run `cargo build --release -p sdvt-trainer` first")
+    cmd = [str(TRAIN_BIN), "init", "--obs-dim", str(OBS_DIM), "--action-dim", str(ACTION_DIM), "--profile", "cpu"]
+    cmd += [*SMALL, "--set", f"seed={seed}", "--out", str(dest)]
+    subprocess.run(cmd, check=True, capture_output=True)
+    return dest
+
+
+class ServerProcess:
+    """One `sdvt-server` process; `stop()` (called by the fixtures) ends it."""
+
+    def __init__(self, args: list[str], log: Path):
+        if not SERVER_BIN.exists():
+            pytest.fail(f"{SERVER_BIN} is missing: run `cargo build --release -p sdvt-server` first")
+        self.log = log
+        self._log_file = open(log, "w")  # noqa: SIM115 (closed in stop)
+        cmd = [str(SERVER_BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", *args]
+        env = {k: v for k, v in os.environ.items() if not k.startswith("SDVT_")}
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._log_file, text=True, env=env)
+        line: list[str] = []
+        reader = threading.Thread(target=lambda: line.append(self.proc.stdout.readline()), daemon=True)
+        reader.start()
+        reader.join(timeout=60)
+        if not line or not line[0].startswith("sdvt-server listening "):
+            self.stop()
+            pytest.fail(f"sdvt-server did not start: {line!r}\n{log.read_text()}")
+        fields = dict(part.split("=", 1) for part in line[0].split()[2:])
+        self.grpc = fields["grpc"]
+        self.http = fields["http"]
+        self.base = f"http://{self.http}"
+
+    def stop(self) -> int | None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log_file.close()
+        return self.proc.returncode
+
+
+@pytest.fixture(scope="session")
+def checkpoint(tmp_path_factory) -> Path:
+    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "m")
+
+
+@pytest.fixture
+def start_server(tmp_path):
+    """A factory: start_server(*args) -> ServerProcess; every server stops at teardown."""
+    servers: list[ServerProcess] = []
+
+    def start(*args: str) -> ServerProcess:
+        server = ServerProcess(list(args), tmp_path / f"server-{len(servers)}.log")
+        servers.append(server)
+        return server
+
+    yield start
+    for server in servers:
+        server.stop()
+
+
+def _crate_proto_dir(crate: str) -> Path:
+    """The `proto/` folder shipped inside a Rust dependency (health, reflection)."""
+    host = subprocess.run(["rustc", "-vV"], check=True, capture_output=True, text=True).stdout
+    triple = next(line.split(": ", 1)[1] for line in host.splitlines() if line.startswith("host: "))
+    cmd = ["cargo", "metadata", "--format-version", "1", "--offline", "--filter-platform", triple]
+    meta = subprocess.run(
+        [*cmd, "--manifest-path", str(REPO / "Cargo.toml")], check=True, capture_output=True, text=True
+    )
+    for package in json.loads(meta.stdout)["packages"]:
+        if package["name"] == crate:
+            return Path(package["manifest_path"]).parent / "proto"
+    raise LookupError(f"crate {crate} is not a dependency")
+
+
+@pytest.fixture(scope="session")
+def stubs(tmp_path_factory):
+    """Python modules generated at test time: sdvt.v1 from proto/, and the standard health and
+    reflection services from the .proto files that tonic-health and tonic-reflection ship."""
+    from grpc_tools import protoc
+
+    out = tmp_path_factory.mktemp("stubs")
+    jobs = [(REPO / "proto", ["sdvt/v1/policy.proto"])]
+    jobs.append((_crate_proto_dir("tonic-health"), ["health.proto"]))
+    jobs.append((_crate_proto_dir("tonic-reflection"), ["reflection_v1.proto", "reflection_v1alpha.proto"]))
+    include = str(Path(protoc.__file__).parent / "_proto")
+    for root, files in jobs:
+        args = ["protoc", f"-I{root}", f"-I{include}", f"--python_out={out}", f"--grpc_python_out={out}"]
+        if protoc.main([*args, *[str(root / f) for f in files]]) != 0:
+            raise RuntimeError(f"protoc failed on {files}")
+    sys.path.insert(0, str(out))
+    names = {
+        "policy": "sdvt.v1.policy_pb2",
+        "policy_grpc": "sdvt.v1.policy_pb2_grpc",
+        "health": "health_pb2",
+        "health_grpc": "health_pb2_grpc",
+        "reflection": "reflection_v1_pb2",
+        "reflection_grpc": "reflection_v1_pb2_grpc",
+        "reflection_alpha": "reflection_v1alpha_pb2",
+        "reflection_alpha_grpc": "reflection_v1alpha_pb2_grpc",
+    }
+    modules = {key: importlib.import_module(name) for key, name in names.items()}
+    return type("Stubs", (), modules)

@@ -1,0 +1,45 @@
+//! Build script of sdvt-trainer: libtorch's rpath (shared with the other crates), and for the
+//! Meta-World workers the Python they embed: libpython's directory as an rpath and the venv's
+//! site-packages and its base prefix, recorded as SDVT_PYTHON_SITE_PACKAGES and
+//! SDVT_PYTHON_HOME, so the binaries find the right standard library and metaworld without
+//! activation, PYTHONHOME or PYTHONPATH.
+include!("../tools/build_support.rs");
+
+use std::process::Command;
+
+fn python() -> String {
+    if let Ok(p) = std::env::var("PYO3_PYTHON") {
+        return p;
+    }
+    if let Ok(venv) = std::env::var("VIRTUAL_ENV") {
+        return format!("{venv}/bin/python");
+    }
+    "python3".into()
+}
+
+fn main() {
+    emit_libtorch_rpath();
+    println!("cargo:rerun-if-env-changed=PYO3_PYTHON");
+    println!("cargo:rerun-if-env-changed=VIRTUAL_ENV");
+    println!("cargo:rerun-if-changed=python/sdvt_metaworld_worker.py");
+    let script = "import site, sys, sysconfig; print(sysconfig.get_config_var('LIBDIR')); \
+                  print(site.getsitepackages()[0]); print(sys.base_prefix)";
+    println!("cargo:rustc-env=SDVT_PYTHON={}", python());
+    let out = Command::new(python()).args(["-c", script]).output();
+    match out {
+        Ok(out) if out.status.success() => {
+            let text = String::from_utf8_lossy(&out.stdout).to_string();
+            let mut lines = text.lines();
+            if let Some(libdir) = lines.next().filter(|l| !l.is_empty() && *l != "None") {
+                println!("cargo:rustc-link-arg=-Wl,-rpath,{libdir}");
+            }
+            if let Some(site) = lines.next() {
+                println!("cargo:rustc-env=SDVT_PYTHON_SITE_PACKAGES={site}");
+            }
+            if let Some(home) = lines.next() {
+                println!("cargo:rustc-env=SDVT_PYTHON_HOME={home}");
+            }
+        }
+        _ => println!("cargo:warning=could not ask {} for its paths; Meta-World workers need SDVT_PYTHON_SITE_PACKAGES at run time", python()),
+    }
+}

@@ -1,0 +1,95 @@
+//! Bare counterparts of the parts of an iteration, for the benchmark commands: the same
+//! networks called directly on ready tensors of the same shapes, with none of the trainer's
+//! bookkeeping (no step protocol, storage, noise streams, subsampling, optimiser or clipping).
+//! A part of the trainer is efficient when it is close to its counterpart.
+
+use sdvt_core::policy::PolicyInput;
+use sdvt_core::{Config, SdvtModel};
+use std::time::Instant;
+use tch::{Kind, Tensor};
+
+#[derive(Debug, Clone, Copy)]
+pub struct BareTimings {
+    /// One batched forward of every slot (GRU step, latent heads, policy with value), seconds.
+    pub inference_per_step_s: f64,
+    /// PPO's passes: forward and backward of the policy on every minibatch of every epoch.
+    pub ppo_s: f64,
+    /// One VAE update's passes: GRU forward + backward over the batch's meta-episodes and the
+    /// decoders on the subsampled shapes.
+    pub vae_update_s: f64,
+}
+
+fn randn(shape: &[i64]) -> Tensor {
+    Tensor::randn(shape, (Kind::Float, tch::Device::Cpu))
+}
+
+/// Time the counterparts for `slots` parallel meta-episodes of `steps` steps.
+pub fn bare_timings(model: &SdvtModel, slots: usize, steps: usize, inference_steps: usize) -> BareTimings {
+    let c: &Config = &model.config;
+    let (s, a) = (model.dims.state_dim() as i64, model.dims.action_dim as i64);
+    let (k, l, hd) =
+        (model.encoder.num_subtasks as i64, model.encoder.latent_dim as i64, model.encoder.hidden_size as i64);
+    let p = slots as i64;
+
+    // Rollout inference.
+    let (state, action, reward) = (randn(&[p, s]), randn(&[p, a]), randn(&[p, 1]));
+    let (gumbel, noise) = (randn(&[p, k]), randn(&[p, l]));
+    let mut hidden = Tensor::zeros([p, hd], (Kind::Float, tch::Device::Cpu));
+    let start = Instant::now();
+    tch::no_grad(|| {
+        for _ in 0..inference_steps {
+            hidden = model.encoder.gru_step(&hidden, &action, &state, &reward);
+            let post = model.encoder.heads(&hidden, &gumbel, &noise);
+            let latent = Tensor::cat(&[&post.mu, &post.logvar], -1);
+            let _ = model.policy.forward(&PolicyInput { state: &state, latent: &latent, omega: &post.omega });
+        }
+    });
+    let inference_per_step_s = start.elapsed().as_secs_f64() / inference_steps.max(1) as f64;
+
+    // PPO passes.
+    let rows = (slots * steps) as i64;
+    let per = (rows / c.ppo_num_minibatch.max(1) as i64).max(1);
+    let (states, latents, omegas) = (randn(&[per, s]), randn(&[per, 2 * l]), randn(&[per, k]).softmax(-1, Kind::Float));
+    let start = Instant::now();
+    for _ in 0..c.ppo_num_epochs * c.ppo_num_minibatch {
+        let (mean, value) = model.policy.forward(&PolicyInput { state: &states, latent: &latents, omega: &omegas });
+        (mean.square().mean(Kind::Float) + value.square().mean(Kind::Float)).backward();
+    }
+    let ppo_s = start.elapsed().as_secs_f64();
+
+    // One VAE update's passes.
+    let (t, b) = (steps as i64, c.vae_batch_num_trajs as i64);
+    let (ne, nd) = (c.vae_subsample_elbos as i64, c.vae_subsample_decodes as i64);
+    let start = Instant::now();
+    let h0 = Tensor::zeros([b, hd], (Kind::Float, tch::Device::Cpu));
+    let hs = model.encoder.gru_sequence(&randn(&[t, b, a]), &randn(&[t, b, s]), &randn(&[t, b, 1]), &h0, None);
+    let mut loss = hs.square().mean(Kind::Float);
+    let elbo_hidden = hs.narrow(0, 0, ne.min(t));
+    let post = model.encoder.heads(&elbo_hidden, &randn(&[ne.min(t), b, k]), &randn(&[ne.min(t), b, l]));
+    loss += post.z.square().mean(Kind::Float);
+    if let (Some(rd), Some(sd)) = (&model.reward_decoder, &model.state_decoder) {
+        let z = post.z.unsqueeze(1);
+        let shape = |d: i64| randn(&[ne.min(t), nd, b, d]);
+        let context = rd.context(&z);
+        let none = sdvt_core::decoder::Dropout::Off;
+        loss += rd.forward(&context, &shape(s), &shape(s), &shape(a), none).square().mean(Kind::Float);
+        loss += sd.forward(&z, &shape(s), &shape(a), none).square().mean(Kind::Float);
+    }
+    loss.backward();
+    let vae_update_s = start.elapsed().as_secs_f64();
+    for (_, v) in model.vs.variables() {
+        let mut g = v.grad();
+        if g.defined() {
+            let _ = g.zero_();
+        }
+    }
+    BareTimings { inference_per_step_s, ppo_s, vae_update_s }
+}
+
+/// Print each part's time next to its counterpart's and the ratio (goal: at most 1.25).
+pub fn print_comparison(parts: &[(&str, f64, f64, &str)]) {
+    println!("each part of an iteration next to its bare counterpart (goal: ratio <= 1.25):");
+    for (name, ours, bare, what) in parts {
+        println!("  {name:<18} {ours:>8.3} s vs {bare:>8.3} s ({what}): {:.2}x", ours / bare.max(1e-9));
+    }
+}

@@ -1,0 +1,166 @@
+//! `metaworld-bench`: Meta-World v3 speed with P worker processes.
+//!
+//! 1. Raw: P slots on P workers (ML10 train classes, one per slot), uniform random actions,
+//!    a reset every 500 steps; environment steps per second over all slots, and the workers'
+//!    resident memory.
+//! 2. The trainer end to end: SDVT-LW with the paper profile on ML10 (P = num_processes slots,
+//!    H = 500, n_roll = 10), a few iterations, frames per second and the split of one
+//!    iteration into env stepping, rollout inference (collection minus stepping), PPO and VAE.
+//!
+//! Usage: `metaworld-bench [--workers P] [--seconds S] [--iterations N] [--benchmark metaworld:ML45]`
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use sdvt_core::config::{BenchmarkSpec, Config};
+use sdvt_core::{Dims, SdvtModel};
+use sdvt_trainer::env::{Benchmark, EnvPool, TaskInstance};
+use sdvt_trainer::metaworld::{self, MetaWorldPool, PoolOptions};
+use sdvt_trainer::train::Trainer;
+use std::cell::Cell;
+use std::rc::Rc;
+use std::time::Instant;
+
+fn arg(name: &str) -> Option<String> {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1).cloned())
+}
+
+fn rss_mib(pid: u32) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    let kib: f64 = status
+        .lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0);
+    kib / 1024.0
+}
+
+/// Times the env calls of the pool it wraps.
+struct Timed {
+    inner: MetaWorldPool,
+    seconds: Rc<Cell<f64>>,
+}
+
+impl EnvPool for Timed {
+    fn benchmark(&self) -> &Benchmark {
+        self.inner.benchmark()
+    }
+    fn num_slots(&self) -> usize {
+        self.inner.num_slots()
+    }
+    fn set_task(&mut self, slot: usize, instance: TaskInstance) -> anyhow::Result<()> {
+        let t = Instant::now();
+        let r = self.inner.set_task(slot, instance);
+        self.seconds.set(self.seconds.get() + t.elapsed().as_secs_f64());
+        r
+    }
+    fn reset(&mut self, slot: usize, obs: &mut [f32]) -> anyhow::Result<()> {
+        let t = Instant::now();
+        let r = self.inner.reset(slot, obs);
+        self.seconds.set(self.seconds.get() + t.elapsed().as_secs_f64());
+        r
+    }
+    fn step(&mut self, a: &[f32], o: &mut [f32], r: &mut [f32], s: &mut [bool]) -> anyhow::Result<()> {
+        let t = Instant::now();
+        let out = self.inner.step(a, o, r, s);
+        self.seconds.set(self.seconds.get() + t.elapsed().as_secs_f64());
+        out
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let workers: usize = arg("--workers").map_or(Ok(metaworld::DEFAULT_WORKERS), |v| v.parse())?;
+    let seconds: f64 = arg("--seconds").map_or(Ok(20.0), |v| v.parse())?;
+    let iterations: u64 = arg("--iterations").map_or(Ok(1), |v| v.parse())?;
+    let name = arg("--benchmark").unwrap_or_else(|| "metaworld:ML10".into());
+    let options = PoolOptions { workers: Some(workers), ..Default::default() };
+    let started = Instant::now();
+    let mut pool = MetaWorldPool::new(&name, 0, workers, &options)?;
+    println!("{name}: {workers} workers started in {:.1} s", started.elapsed().as_secs_f64());
+    let n_train = pool.benchmark().record.train_tasks.len();
+    let mut obs = vec![0.0f32; workers * metaworld::OBS_DIM];
+    for slot in 0..workers {
+        pool.set_task(slot, TaskInstance { task: slot % n_train, variant: slot as u32 })?;
+        pool.reset(slot, &mut obs[slot * metaworld::OBS_DIM..(slot + 1) * metaworld::OBS_DIM])?;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let actions: Vec<f32> = (0..workers * metaworld::ACTION_DIM * 500).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let (mut rewards, mut success) = (vec![0.0f32; workers], vec![false; workers]);
+    let (clock, mut steps, mut t) = (Instant::now(), 0u64, 0usize);
+    while clock.elapsed().as_secs_f64() < seconds {
+        let a = &actions[t * workers * 4..(t + 1) * workers * 4];
+        pool.step(a, &mut obs, &mut rewards, &mut success)?;
+        steps += workers as u64;
+        t += 1;
+        if t == 500 {
+            for slot in 0..workers {
+                pool.reset(slot, &mut obs[slot * metaworld::OBS_DIM..(slot + 1) * metaworld::OBS_DIM])?;
+            }
+            t = 0;
+        }
+    }
+    let rss: Vec<f64> = pool.worker_pids().iter().map(|&p| rss_mib(p)).collect();
+    let raw_steps_per_s = steps as f64 / clock.elapsed().as_secs_f64();
+    println!(
+        "raw Meta-World v3: {:.0} env steps/s over {workers} processes ({} cores); worker RSS {:.0} MiB each \
+         (max), {:.0} MiB in all",
+        raw_steps_per_s,
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        rss.iter().cloned().fold(0.0, f64::max),
+        rss.iter().sum::<f64>()
+    );
+    if iterations == 0 {
+        return Ok(());
+    }
+    let spec = BenchmarkSpec { name: name.clone(), num_train_tasks: metaworld::num_train_tasks(&name)? };
+    let sets = vec![format!("num_processes={workers}"), "precollect_len=0".to_string()];
+    let (config, _) = Config::resolve("sdvt-lw", Some("paper"), &spec, &sets)?;
+    let env_seconds = Rc::new(Cell::new(0.0));
+    let timed = Timed { inner: pool, seconds: env_seconds.clone() };
+    let model = SdvtModel::new(&config, Dims { obs_dim: 39, action_dim: 4 }, tch::Device::Cpu, 0);
+    let mut trainer = Trainer::new(model, Box::new(timed));
+    let frames = trainer.frames_per_iteration();
+    let (mut collect, mut env, mut ppo, mut vae, mut wall) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for i in 0..=iterations {
+        env_seconds.set(0.0);
+        let clock = Instant::now();
+        let stats = trainer.iteration()?;
+        // Iteration 0 only collects; the timed ones are 1..=N.
+        if i > 0 {
+            wall += clock.elapsed().as_secs_f64();
+            collect += stats.collect_s;
+            env += env_seconds.get();
+            ppo += stats.ppo_s;
+            vae += stats.vae_s;
+        }
+    }
+    let n = iterations as f64;
+    println!(
+        "trainer end to end (sdvt-lw, paper profile, {name}, P = {workers}, H = {}, n_roll = {}): {:.0} frames/s; \
+         per iteration ({frames} frames): {:.1} s = env stepping {:.1} s + rollout inference {:.1} s + PPO {:.1} s + \
+         VAE {:.1} s",
+        config.max_episode_steps,
+        config.max_rollouts_per_task,
+        frames as f64 * n / wall,
+        wall / n,
+        env / n,
+        (collect - env) / n,
+        ppo / n,
+        vae / n
+    );
+    let bare = sdvt_trainer::bare::bare_timings(&trainer.model, workers, config.policy_num_steps(), 200);
+    let steps_per_iteration = config.policy_num_steps() as f64;
+    sdvt_trainer::bare::print_comparison(&[
+        ("env stepping", env / n, frames as f64 / raw_steps_per_s, "raw env steps with the same P"),
+        (
+            "rollout inference",
+            (collect - env) / n,
+            bare.inference_per_step_s * steps_per_iteration,
+            "bare batched forwards",
+        ),
+        ("PPO", ppo / n, bare.ppo_s, "bare policy forward+backward passes"),
+        ("VAE", vae / n, bare.vae_update_s * config.num_vae_updates as f64, "bare GRU and decoder passes"),
+    ]);
+    Ok(())
+}
