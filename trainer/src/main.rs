@@ -9,7 +9,7 @@ use sdvt_core::{Dims, SdvtModel};
 use sdvt_trainer::env::{pool_for, recorded_num_variants, EnvPool, NativePool};
 use sdvt_trainer::eval::{evaluate, EvalOptions};
 use sdvt_trainer::logging::Progress;
-use sdvt_trainer::metaworld::v3_eval::{evaluate_v3, write_v3_eval, V3Options};
+use sdvt_trainer::metaworld::v3_eval::{evaluate_v3, V3Options};
 use sdvt_trainer::metaworld::{self, MetaWorldPool, PoolOptions};
 use sdvt_trainer::native::{Split, World};
 use sdvt_trainer::run::{run_training, write_eval, RunOptions};
@@ -310,7 +310,7 @@ fn main() -> anyhow::Result<()> {
                     &mut |_| progress.inc(1),
                 )?;
                 progress.finish();
-                let files = write_v3_eval(&report, &out, &format!("eval-metaworld-v3-{split}-{mode}-seed{seed}"))?;
+                let files = write_eval(&report, &out, &format!("eval-metaworld-v3-{split}-{mode}-seed{seed}"))?;
                 println!("{}", report.markdown());
                 for f in files {
                     println!("wrote {}", f.display());

@@ -49,19 +49,40 @@ fn eval_scalars(report: &EvalReport) -> Vec<(String, f64)> {
     out
 }
 
+/// What an evaluation report gives its files: a markdown table, heatmap rows and a title.
+pub trait EvalTable: serde::Serialize {
+    fn markdown(&self) -> String;
+    /// Row labels, terminal omega per row, and how many leading rows are train tasks.
+    fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize);
+    fn heatmap_title(&self) -> String;
+}
+
+impl EvalTable for EvalReport {
+    fn markdown(&self) -> String {
+        EvalReport::markdown(self)
+    }
+
+    fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize) {
+        let names = self.tasks.iter().map(|t| format!("{} ({})", t.task, t.split)).collect();
+        let values = self.tasks.iter().map(|t| t.composition.clone()).collect();
+        (names, values, self.tasks.iter().filter(|t| t.split == "train").count())
+    }
+
+    fn heatmap_title(&self) -> String {
+        format!("terminal omega per task, {} after {} frames", self.preset, self.frames)
+    }
+}
+
 /// Write an evaluation's JSON, markdown table and composition heatmap into `dir`.
-pub fn write_eval(report: &EvalReport, dir: &Path, stem: &str) -> anyhow::Result<Vec<PathBuf>> {
+pub fn write_eval(report: &impl EvalTable, dir: &Path, stem: &str) -> anyhow::Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir)?;
     let json = dir.join(format!("{stem}.json"));
     let md = dir.join(format!("{stem}.md"));
     let png = dir.join(format!("{stem}-composition.png"));
     std::fs::write(&json, serde_json::to_vec_pretty(report)?)?;
     std::fs::write(&md, report.markdown())?;
-    let names: Vec<String> = report.tasks.iter().map(|t| format!("{} ({})", t.task, t.split)).collect();
-    let values: Vec<Vec<f64>> = report.tasks.iter().map(|t| t.composition.clone()).collect();
-    let train_count = report.tasks.iter().filter(|t| t.split == "train").count();
-    let title = format!("terminal omega per task, {} after {} frames", report.preset, report.frames);
-    crate::plots::composition_heatmap(&png, &title, &names, &values, train_count)?;
+    let (names, values, train_count) = report.composition_rows();
+    crate::plots::composition_heatmap(&png, &report.heatmap_title(), &names, &values, train_count)?;
     Ok(vec![json, md, png])
 }
 

@@ -372,19 +372,18 @@ impl V3Report {
     }
 }
 
-/// Write the report's JSON, markdown table and composition heatmap into `dir`.
-pub fn write_v3_eval(report: &V3Report, dir: &std::path::Path, stem: &str) -> anyhow::Result<Vec<std::path::PathBuf>> {
-    std::fs::create_dir_all(dir)?;
-    let json = dir.join(format!("{stem}.json"));
-    let md = dir.join(format!("{stem}.md"));
-    let png = dir.join(format!("{stem}-composition.png"));
-    std::fs::write(&json, serde_json::to_vec_pretty(report)?)?;
-    std::fs::write(&md, report.markdown())?;
-    let names: Vec<String> = report.tasks.iter().map(|t| format!("{} ({})", t.task, t.split)).collect();
-    let values: Vec<Vec<f64>> = report.tasks.iter().map(|t| t.composition.clone()).collect();
-    let train_count = report.tasks.iter().filter(|t| t.split == "train").count();
-    let title =
-        format!("terminal omega per task (metaworld-v3 protocol), {} after {} frames", report.preset, report.frames);
-    crate::plots::composition_heatmap(&png, &title, &names, &values, train_count)?;
-    Ok(vec![json, md, png])
+impl crate::run::EvalTable for V3Report {
+    fn markdown(&self) -> String {
+        V3Report::markdown(self)
+    }
+
+    fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize) {
+        let names = self.tasks.iter().map(|t| format!("{} ({})", t.task, t.split)).collect();
+        let values = self.tasks.iter().map(|t| t.composition.clone()).collect();
+        (names, values, self.tasks.iter().filter(|t| t.split == "train").count())
+    }
+
+    fn heatmap_title(&self) -> String {
+        format!("terminal omega per task (metaworld-v3 protocol), {} after {} frames", self.preset, self.frames)
+    }
 }
