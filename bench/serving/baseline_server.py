@@ -257,8 +257,65 @@ class Batcher:
         return out
 
 
+class StepError(Exception):
+    def __init__(self, code: grpc.StatusCode, message: str):
+        super().__init__(message)
+        self.code, self.message = code, message
+
+
 def build_servicer(pb, pb_grpc, model: Model, batcher: Batcher):
     sessions: dict[str, Session] = {}
+
+    def check(ok: bool, code: grpc.StatusCode, message: str) -> None:
+        if not ok:
+            raise StepError(code, message)
+
+    async def step(request):
+        session = sessions.get(request.session_id)
+        check(session is not None, grpc.StatusCode.NOT_FOUND, f"unknown session_id `{request.session_id}`")
+        check(request.epoch == session.epoch, grpc.StatusCode.FAILED_PRECONDITION, "stale epoch")
+        check(not session.busy, grpc.StatusCode.FAILED_PRECONDITION, "another step is in flight")
+        check(request.seq == session.next_seq, grpc.StatusCode.FAILED_PRECONDITION, f"expects seq {session.next_seq}")
+        check(not session.finished, grpc.StatusCode.FAILED_PRECONDITION, "the meta-episode ended")
+        if not session.started:
+            kind = "first"
+        elif request.final:
+            kind = "final"
+        elif request.episode_start:
+            kind = "rollout_end"
+        else:
+            kind = "ordinary"
+        obs, terminal = list(request.obs), list(request.terminal_obs)
+        vectors = ([] if kind == "final" else [obs]) + ([] if kind in ("first", "ordinary") else [terminal])
+        valid = all(len(v) == model.obs_dim and np.all(np.isfinite(v)) for v in vectors)
+        check(valid, grpc.StatusCode.INVALID_ARGUMENT, "bad obs or terminal_obs")
+        if kind != "first":
+            check(
+                request.HasField("reward") and np.isfinite(request.reward), grpc.StatusCode.INVALID_ARGUMENT, "reward"
+            )
+        session.busy = True
+        future = asyncio.get_running_loop().create_future()
+        await batcher.queue.put((session, kind, obs, request.reward, terminal, future))
+        try:
+            omega, mu, logvar, action, clipped = await future
+        finally:
+            session.busy = False
+        session.started = True
+        session.next_seq += 1
+        session.steps += kind != "first"
+        session.rollouts += kind in ("rollout_end", "final")
+        session.finished = kind == "final"
+        acts = kind != "final"
+        return pb.StepResponse(
+            session_id=session.id,
+            seq=request.seq,
+            action=clipped if acts else [],
+            action_raw=action if acts else [],
+            belief=pb.Belief(omega_y=omega, mu_z=mu, logvar_z=logvar),
+            steps=session.steps,
+            rollouts=session.rollouts,
+            finished=session.finished,
+        )
 
     class Servicer(pb_grpc.PolicyServiceServicer):
         async def CreateSession(self, request, context):
@@ -266,62 +323,52 @@ def build_servicer(pb, pb_grpc, model: Model, batcher: Batcher):
             sessions[session.id] = session
             return pb.CreateSessionResponse(session_id=session.id, epoch=1)
 
-        async def _step(self, request, context):
-            session = sessions.get(request.session_id)
-            if session is None:
-                await context.abort(grpc.StatusCode.NOT_FOUND, f"unknown session_id `{request.session_id}`")
-            if request.epoch != session.epoch:
-                await context.abort(grpc.StatusCode.FAILED_PRECONDITION, "stale epoch")
-            if session.busy:
-                await context.abort(grpc.StatusCode.FAILED_PRECONDITION, "another step is in flight")
-            if request.seq != session.next_seq:
-                await context.abort(grpc.StatusCode.FAILED_PRECONDITION, f"expects seq {session.next_seq}")
-            if session.finished:
-                await context.abort(grpc.StatusCode.FAILED_PRECONDITION, "finished")
-            if not session.started:
-                kind = "first"
-            elif request.final:
-                kind = "final"
-            elif request.episode_start:
-                kind = "rollout_end"
-            else:
-                kind = "ordinary"
-            obs, terminal = list(request.obs), list(request.terminal_obs)
-            vectors = ([] if kind == "final" else [obs]) + ([] if kind in ("first", "ordinary") else [terminal])
-            if any(len(v) != model.obs_dim or not np.all(np.isfinite(v)) for v in vectors):
-                await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "bad obs or terminal_obs")
-            if kind != "first" and (not request.HasField("reward") or not np.isfinite(request.reward)):
-                await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "reward is required")
-            session.busy = True
-            future = asyncio.get_running_loop().create_future()
-            await batcher.queue.put((session, kind, obs, request.reward, terminal, future))
-            try:
-                omega, mu, logvar, action, clipped = await future
-            finally:
-                session.busy = False
-            session.started = True
-            session.next_seq += 1
-            session.steps += kind != "first"
-            session.rollouts += kind in ("rollout_end", "final")
-            session.finished = kind == "final"
-            acts = kind != "final"
-            return pb.StepResponse(
-                session_id=session.id,
-                seq=request.seq,
-                action=clipped if acts else [],
-                action_raw=action if acts else [],
-                belief=pb.Belief(omega_y=omega, mu_z=mu, logvar_z=logvar),
-                steps=session.steps,
-                rollouts=session.rollouts,
-                finished=session.finished,
-            )
-
         async def Step(self, request, context):
-            return await self._step(request, context)
+            try:
+                return await step(request)
+            except StepError as e:
+                await context.abort(e.code, e.message)
 
         async def StepStream(self, request_iterator, context):
-            async for request in request_iterator:
-                yield await self._step(request, context)
+            """Steps of any sessions: each runs as its own task (so steps of different sessions
+            share batches); a session's steps run in request order; the first error ends it."""
+            await context.send_initial_metadata(())
+            done: asyncio.Queue = asyncio.Queue()
+            last: dict[str, asyncio.Task] = {}
+            launched = 0
+
+            async def run(request, previous):
+                if previous is not None:
+                    await asyncio.wait([previous])
+                return await step(request)
+
+            async def read():
+                nonlocal launched
+                async for request in request_iterator:
+                    previous = last.get(request.session_id)
+                    task = asyncio.create_task(run(request, previous), name=request.session_id)
+                    last[request.session_id] = task
+                    launched += 1
+                    task.add_done_callback(done.put_nowait)
+                done.put_nowait(None)
+
+            reader = asyncio.create_task(read())
+            yielded, reading = 0, True
+            try:
+                while reading or yielded < launched:
+                    task = await done.get()
+                    if task is None:
+                        reading = False
+                        continue
+                    yielded += 1
+                    if last.get(task.get_name()) is task:
+                        del last[task.get_name()]
+                    try:
+                        yield task.result()
+                    except StepError as e:
+                        await context.abort(e.code, e.message)
+            finally:
+                reader.cancel()
 
         async def GetSession(self, request, context):
             session = sessions.get(request.session_id)

@@ -25,9 +25,12 @@ def main(rust_path: str, python_path: str) -> int:
     for mode in ["unary", "stream"]:
         budget(f"p50 round trip, 1 session ({mode})", rust.get(f"latency_{mode}_p50_ms"), 0.5, True, " ms")
         budget(f"p99 round trip, 1 session ({mode})", rust.get(f"latency_{mode}_p99_ms"), 2.0, True, " ms")
-    budget("stream steps/s at 256 sessions / raw batched forward", rust.get("ratio_stream_256_to_raw"), 0.6, False)
+    for mode in ["stream", "mux"]:
+        budget(
+            f"steps/s at 256 sessions ({mode}) / raw batched forward", rust.get(f"ratio_{mode}_256_to_raw"), 0.6, False
+        )
     for n, limit in [(1, 3.0), (16, 3.0), (256, 1.0)]:
-        for mode in ["unary", "stream"]:
+        for mode in ["unary", "stream", "mux"]:
             r, p = rust.get(f"throughput_{mode}_{n}"), py.get(f"throughput_{mode}_{n}")
             ratio = r / p if r and p else None
             budget(f"steps/s vs Python baseline, {n} sessions ({mode})", ratio, limit, False, "x")
@@ -39,8 +42,10 @@ def main(rust_path: str, python_path: str) -> int:
         print(f"{name:{width}}  {value:>12}  {limit:>10}  {verdict}")
     print()
     print(f"{'steps/s':>8} {'sessions':>8} {'sdvt-server':>12} {'python':>10}")
-    for mode in ["unary", "stream"]:
-        for key in sorted(k for k in rust if k.startswith(f"throughput_{mode}_")):
+    for mode in ["unary", "stream", "mux"]:
+        for key in sorted(
+            (k for k in rust if k.startswith(f"throughput_{mode}_")), key=lambda k: int(k.rsplit("_", 1)[1])
+        ):
             n = key.rsplit("_", 1)[1]
             print(f"{mode:>8} {n:>8} {rust[key]:>12.0f} {py.get(key, float('nan')):>10.0f}")
     if "raw_forward_256" in rust:

@@ -51,7 +51,7 @@ pub struct Cli {
     /// Pin the inference thread to this CPU index (default: not pinned).
     #[arg(long, env = "SDVT_INFERENCE_CPU", value_name = "CPU")]
     pub inference_cpu: Option<usize>,
-    /// Threads of the async runtime serving both ports [default: the number of CPUs]
+    /// Threads of the async runtime serving both ports [default: the number of CPUs - 1]
     #[arg(long, env = "SDVT_IO_THREADS")]
     pub io_threads: Option<usize>,
     /// Idle sessions expire after this many milliseconds; closed ones answer
@@ -118,7 +118,7 @@ pub struct Settings {
     pub adaptive_wait: bool,
     pub torch_threads: i32,
     pub inference_cpu: Option<usize>,
-    /// None: one per CPU.
+    /// None: one per CPU but one (the inference thread's).
     pub io_threads: Option<usize>,
     pub session_ttl: Duration,
     pub max_sessions: usize,

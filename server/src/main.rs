@@ -15,10 +15,10 @@ fn main() -> ExitCode {
         eprintln!("sdvt-server: {e:#}");
         return ExitCode::from(2);
     }
+    // Default: one thread per CPU but one, which the inference thread keeps busy.
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
     let mut builder = tokio::runtime::Builder::new_multi_thread();
-    if let Some(threads) = settings.io_threads {
-        builder.worker_threads(threads);
-    }
+    builder.worker_threads(settings.io_threads.unwrap_or(cpus.saturating_sub(1).max(1)));
     let runtime = match builder.enable_all().thread_name("sdvt-io").build() {
         Ok(runtime) => runtime,
         Err(e) => {

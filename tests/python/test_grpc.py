@@ -75,7 +75,7 @@ def test_a_session_from_python(server, stubs):
             client.Step(pb.StepRequest(session_id=created.session_id, epoch=1, seq=1, obs=obs[:3], reward=0.0))
         assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
         assert dict(err.value.trailing_metadata())["sdvt-error-field"] == "obs"
-        # A streamed step and a deadline that the server honours.
+        # A streamed step.
         responses = list(
             client.StepStream(
                 iter([pb.StepRequest(session_id=created.session_id, epoch=1, seq=1, obs=obs, reward=1.0)]), timeout=10

@@ -48,9 +48,10 @@ struct Args {
     seconds: f64,
     #[arg(long, value_delimiter = ',', default_value = "1,16,64,256")]
     sessions: Vec<usize>,
-    /// unary, stream or both.
-    #[arg(long, default_value = "both")]
-    mode: String,
+    /// Comma-separated: unary, stream (one StepStream per session), mux (the sessions of a
+    /// connection on one StepStream).
+    #[arg(long, value_delimiter = ',', default_value = "unary,stream,mux")]
+    mode: Vec<String>,
     /// Round trips timed for the latency figures.
     #[arg(long, default_value_t = 3000)]
     latency_steps: usize,
@@ -169,15 +170,20 @@ struct Streamer {
 }
 
 impl Streamer {
+    /// Open the stream with its first step already queued (a server may send its response
+    /// headers only with the first response).
     async fn open(client: &mut Client, seed: u64) -> anyhow::Result<Self> {
         let id = new_session(client, seed).await?;
         let (tx, requests) = mpsc::channel(4);
+        tx.send(request(&id, 0)).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
         let rx = client.step_stream(ReceiverStream::new(requests)).await?.into_inner();
         Ok(Self { tx, rx, id, t: 0 })
     }
 
     async fn step(&mut self) -> anyhow::Result<()> {
-        self.tx.send(request(&self.id, self.t)).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
+        if self.t > 0 {
+            self.tx.send(request(&self.id, self.t)).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
+        }
         match self.rx.message().await? {
             Some(_) => {
                 self.t += 1;
@@ -220,14 +226,76 @@ async fn latency(client: &mut Client, streaming: bool, n: usize) -> anyhow::Resu
     Ok((percentile(&times, 0.5), percentile(&times, 0.99)))
 }
 
+/// The closed loops of several sessions multiplexed on ONE StepStream: each response of a
+/// session sends that session's next step.
+async fn mux_loop(
+    mut client: Client,
+    seeds: Vec<u64>,
+    done: Arc<AtomicU64>,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<()> {
+    let mut ids = Vec::new();
+    for &seed in &seeds {
+        ids.push(new_session(&mut client, seed).await?);
+    }
+    let index: std::collections::HashMap<String, usize> = ids.iter().cloned().zip(0..).collect();
+    let mut next = vec![0u64; ids.len()];
+    let (tx, requests) = mpsc::channel(2 * ids.len() + 4);
+    for id in &ids {
+        tx.send(request(id, 0)).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
+    }
+    let mut responses = client.step_stream(ReceiverStream::new(requests)).await?.into_inner();
+    let mut outstanding = ids.len();
+    while outstanding > 0 {
+        let Some(response) = responses.message().await? else { bail!("the stream ended") };
+        done.fetch_add(1, Ordering::Relaxed);
+        let i = *index.get(&response.session_id).context("a response of an unknown session")?;
+        next[i] += 1;
+        if stop.load(Ordering::Relaxed) {
+            outstanding -= 1;
+        } else {
+            tx.send(request(&ids[i], next[i])).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
+        }
+    }
+    Ok(())
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    Unary,
+    /// One StepStream per session.
+    Stream,
+    /// The sessions of each connection multiplexed on one StepStream.
+    Mux,
+}
+
+impl Mode {
+    fn name(self) -> &'static str {
+        match self {
+            Mode::Unary => "unary",
+            Mode::Stream => "stream",
+            Mode::Mux => "mux",
+        }
+    }
+}
+
 /// Steps/s of `sessions` concurrent closed-loop sessions.
-async fn throughput(clients: &[Client], sessions: usize, streaming: bool, seconds: f64) -> anyhow::Result<f64> {
+async fn throughput(clients: &[Client], sessions: usize, mode: Mode, seconds: f64) -> anyhow::Result<f64> {
     let done = Arc::new(AtomicU64::new(0));
     let stop = Arc::new(AtomicBool::new(false));
     let mut tasks = Vec::new();
-    for i in 0..sessions {
+    if mode == Mode::Mux {
+        for (c, client) in clients.iter().enumerate() {
+            let seeds: Vec<u64> = (0..sessions as u64).filter(|i| *i as usize % clients.len() == c).collect();
+            if !seeds.is_empty() {
+                tasks.push(tokio::spawn(mux_loop(client.clone(), seeds, done.clone(), stop.clone())));
+            }
+        }
+    }
+    for i in (0..sessions).filter(|_| mode != Mode::Mux) {
         let mut client = clients[i % clients.len()].clone();
         let (done, stop) = (done.clone(), stop.clone());
+        let streaming = mode == Mode::Stream;
         tasks.push(tokio::spawn(async move {
             if streaming {
                 let mut s = Streamer::open(&mut client, i as u64).await?;
@@ -337,11 +405,15 @@ async fn main() -> anyhow::Result<()> {
     println!("sdvt-loadgen: {} at {target} (pid {pid:?}), checkpoint {}", args.label, checkpoint.display());
     let mut figures = serde_json::Map::new();
     figures.insert("label".into(), args.label.clone().into());
-    let modes: Vec<bool> = match args.mode.as_str() {
-        "unary" => vec![false],
-        "stream" => vec![true],
-        _ => vec![false, true],
-    };
+    let mut modes = Vec::new();
+    for m in &args.mode {
+        modes.push(match m.as_str() {
+            "unary" => Mode::Unary,
+            "stream" => Mode::Stream,
+            "mux" => Mode::Mux,
+            other => bail!("--mode {other}: unary, stream or mux"),
+        });
+    }
     let mut client = connect(&target).await?;
     let max_sessions = args.sessions.iter().copied().max().unwrap_or(1);
     let connections = max_sessions.div_ceil(args.sessions_per_connection.max(1)).max(1);
@@ -357,18 +429,18 @@ async fn main() -> anyhow::Result<()> {
         figures.insert("idle_sessions".into(), args.idle_sessions.into());
         figures.insert("idle_rss_mb".into(), mb.into());
     }
-    for &streaming in &modes {
-        let name = if streaming { "stream" } else { "unary" };
+    for &mode in modes.iter().filter(|&&m| m != Mode::Mux) {
+        let (name, streaming) = (mode.name(), mode == Mode::Stream);
         let (p50, p99) = latency(&mut client, streaming, args.latency_steps).await?;
         println!("latency {name:6} 1 session: p50 {p50:.3} ms, p99 {p99:.3} ms ({} round trips)", args.latency_steps);
         figures.insert(format!("latency_{name}_p50_ms"), p50.into());
         figures.insert(format!("latency_{name}_p99_ms"), p99.into());
     }
-    for &streaming in &modes {
-        let name = if streaming { "stream" } else { "unary" };
+    for &mode in &modes {
+        let name = mode.name();
         for &n in &args.sessions {
             let used = n.div_ceil(args.sessions_per_connection.max(1)).max(1);
-            let rate = throughput(&clients[..used], n, streaming, args.seconds).await?;
+            let rate = throughput(&clients[..used], n, mode, args.seconds).await?;
             println!("throughput {name:6} {n:4} sessions: {rate:9.0} steps/s");
             figures.insert(format!("throughput_{name}_{n}"), rate.into());
         }
@@ -383,8 +455,8 @@ async fn main() -> anyhow::Result<()> {
             args.torch_threads
         );
         figures.insert("raw_forward_256".into(), raw.into());
-        for &streaming in &modes {
-            let name = if streaming { "stream" } else { "unary" };
+        for &mode in &modes {
+            let name = mode.name();
             if let Some(rate) = figures.get(&format!("throughput_{name}_256")).and_then(|v| v.as_f64()) {
                 println!("ratio {name} 256 sessions / raw forward: {:.2}", rate / raw);
                 figures.insert(format!("ratio_{name}_256_to_raw"), (rate / raw).into());
