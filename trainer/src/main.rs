@@ -12,7 +12,7 @@ use sdvt_trainer::logging::Progress;
 use sdvt_trainer::metaworld::v3_eval::{evaluate_v3, V3Options};
 use sdvt_trainer::metaworld::{self, MetaWorldPool, PoolOptions};
 use sdvt_trainer::native::{Split, World};
-use sdvt_trainer::run::{run_training, write_eval, RunOptions};
+use sdvt_trainer::run::{run_training, write_eval, EvalTable, RunOptions};
 use sdvt_trainer::run_dir::{RunDir, RunInfo};
 use sdvt_trainer::train::Trainer;
 use std::path::PathBuf;
@@ -176,6 +176,16 @@ fn print_outcome(run: &RunDir, report: Option<sdvt_trainer::eval::EvalReport>) {
     println!("logs:        {} (metrics.jsonl, TensorBoard events)", run.root.display());
 }
 
+/// Write an evaluation's files, then print its table and where the files are.
+fn publish_eval(report: &impl EvalTable, out: &std::path::Path, stem: &str) -> anyhow::Result<()> {
+    let files = write_eval(report, out, stem)?;
+    println!("{}", report.markdown());
+    for f in files {
+        println!("wrote {}", f.display());
+    }
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     // Workers skip argument parsing: they only serve frames.
     if std::env::args().nth(1).as_deref() == Some("metaworld-worker") {
@@ -310,12 +320,7 @@ fn main() -> anyhow::Result<()> {
                     &mut |_| progress.inc(1),
                 )?;
                 progress.finish();
-                let files = write_eval(&report, &out, &format!("eval-metaworld-v3-{split}-{mode}-seed{seed}"))?;
-                println!("{}", report.markdown());
-                for f in files {
-                    println!("wrote {}", f.display());
-                }
-                return Ok(());
+                return publish_eval(&report, &out, &format!("eval-metaworld-v3-{split}-{mode}-seed{seed}"));
             }
             let report = evaluate(
                 &loaded.model,
@@ -331,12 +336,7 @@ fn main() -> anyhow::Result<()> {
                 &mut |_| progress.inc(1),
             )?;
             progress.finish();
-            let stem = format!("eval-{split}-{mode}-seed{seed}");
-            let files = write_eval(&report, &out, &stem)?;
-            println!("{}", report.markdown());
-            for f in files {
-                println!("wrote {}", f.display());
-            }
+            publish_eval(&report, &out, &format!("eval-{split}-{mode}-seed{seed}"))?;
         }
         Some(Command::Init { obs_dim, action_dim, preset, profile, benchmark, overrides, out }) => {
             let num_train_tasks =
