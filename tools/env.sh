@@ -26,3 +26,15 @@ export LIBTORCH_USE_PYTORCH=1
 export PYO3_PYTHON="$SDVT_VENV/bin/python"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$SDVT_CACHE/target}"
 export SDVT_ROOT SDVT_CACHE SDVT_VENV
+
+# The Python client: stubs generated from proto/ (only when it changed), then an editable
+# install of client-py into the venv, redone when this checkout (or its pyproject) is not the
+# one installed.
+"$SDVT_VENV/bin/python" "$SDVT_ROOT/client-py/generate_stubs.py" >/dev/null
+SDVT_CLIENT_STAMP="$SDVT_ROOT $(sha256sum "$SDVT_ROOT/client-py/pyproject.toml" | cut -c1-16)"
+if [ "$(cat "$SDVT_VENV/.sdvt-client-stamp" 2>/dev/null)" != "$SDVT_CLIENT_STAMP" ]; then
+  echo "setup: installing sdvt_client from $SDVT_ROOT/client-py" >&2
+  "$SDVT_VENV/bin/python" -m pip install --quiet --no-deps --no-build-isolation -e "$SDVT_ROOT/client-py" 2>/dev/null \
+    || "$SDVT_VENV/bin/python" -m pip install --no-deps --no-build-isolation -e "$SDVT_ROOT/client-py"
+  echo "$SDVT_CLIENT_STAMP" >"$SDVT_VENV/.sdvt-client-stamp"
+fi

@@ -141,3 +141,35 @@ def stubs(tmp_path_factory):
     }
     modules = {key: importlib.import_module(name) for key, name in names.items()}
     return type("Stubs", (), modules)
+
+
+# A tiny SDVT-LW agent really trained on Meta-World ML10 for one iteration (H = 10, n_roll = 2):
+# its manifest records ML10, the benchmark seed and versions, as a full run's does.
+TINY_METAWORLD = [
+    *SMALL,
+    "--set",
+    "max_episode_steps=10",
+    "--set",
+    "max_rollouts_per_task=2",
+    "--set",
+    "num_processes=2",
+    "--set",
+    "precollect_len=0",
+    "--set",
+    "tbptt_stepsize=10",
+]
+
+
+@pytest.fixture(scope="session")
+def metaworld_checkpoint(tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("mw") / "run"
+    cmd = [str(TRAIN_BIN), "--preset", "sdvt-lw", "--benchmark", "metaworld:ML10", "--out", str(run)]
+    cmd += ["--max-iterations", "1", "--workers", "1", "--no-progress", *TINY_METAWORLD]
+    subprocess.run(cmd, check=True, capture_output=True)
+    (checkpoint,) = sorted((run / "checkpoints").iterdir())
+    return checkpoint
+
+
+@pytest.fixture
+def metaworld_server(start_server, metaworld_checkpoint):
+    return start_server("--model", f"mw={metaworld_checkpoint}")

@@ -1,0 +1,38 @@
+"""sdvt_client: drive environments against sdvt-server's belief sessions over gRPC.
+
+- `rollout(task)`: one meta-episode of a Meta-World v3 task (or a Gymnasium env), MCAP-logged
+  when `mcap_path` is given;
+- `evaluate(...)`: a benchmark split under the paper's protocol or Meta-World v3's, over
+  processes or a Ray cluster;
+- `composition(trajectory | mcap_path)`: the subtask composition the model infers;
+- `Client` / `Session`: the step protocol itself; `read_mcap`: logs back into numpy arrays.
+"""
+
+__version__ = "0.1.0"
+
+from .client import Belief, Client, ModelInfo, Session, StepResult
+from .composition import Composition, composition
+from .errors import SdvtError
+from .evaluate import EvalTable, evaluate
+from .mcap_log import McapRecorder, Recording, read_mcap
+from .rollout import RolloutResult, rollout
+from .seeds import session_seed
+
+__all__ = [
+    "Belief",
+    "Client",
+    "Composition",
+    "EvalTable",
+    "McapRecorder",
+    "ModelInfo",
+    "Recording",
+    "RolloutResult",
+    "SdvtError",
+    "Session",
+    "StepResult",
+    "composition",
+    "evaluate",
+    "read_mcap",
+    "rollout",
+    "session_seed",
+]

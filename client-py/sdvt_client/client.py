@@ -1,0 +1,336 @@
+"""gRPC client of sdvt-server: models, sessions and the four kinds of step.
+
+A session is one meta-episode (one task instance): the server keeps the GRU hidden state and
+the belief, the client sends what the environment returned and owns the rollout boundaries
+(ARCHITECTURE.md, step protocol):
+
+    with Client() as client:
+        session = client.create_session(seed=7)
+        out = session.first(obs)                      # s_0
+        out = session.step(obs, reward)               # s_t, r_t
+        out = session.rollout_end(obs, reward, s_H)   # after the env reset: s'_0, r_H, s_H
+        out = session.final(reward, s_H)              # no action; then close()
+        session.close()
+
+Steps go over one bidirectional stream per session by default (`streaming=False` uses the
+unary `Step`). Every server error becomes an `SdvtError` with the server's code and message.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any, Self
+
+import grpc
+import numpy as np
+
+from ._proto import policy_pb2 as pb
+from ._proto import policy_pb2_grpc as pb_grpc
+from .errors import SdvtError, from_rpc_error
+
+DEFAULT_SERVER = "127.0.0.1:50051"
+DEFAULT_REST_PORT = 8080
+
+
+def server_address(server: str | None = None) -> str:
+    """The gRPC address: the argument, else `SDVT_SERVER`, else 127.0.0.1:50051."""
+    return server or os.environ.get("SDVT_SERVER") or DEFAULT_SERVER
+
+
+def rest_url(server: str | None = None, url: str | None = None) -> str:
+    """The REST base URL: the argument, else `SDVT_REST_URL`, else port 8080 on the gRPC host."""
+    found = url or os.environ.get("SDVT_REST_URL")
+    if found:
+        return found.rstrip("/")
+    host = server_address(server).rsplit(":", 1)[0]
+    return f"http://{host}:{DEFAULT_REST_PORT}"
+
+
+@dataclass(frozen=True)
+class Belief:
+    """omega (K), the subtask composition; mu and logvar (L) of the Gaussian context z."""
+
+    omega: np.ndarray
+    mu: np.ndarray
+    logvar: np.ndarray
+
+    @classmethod
+    def from_proto(cls, b: pb.Belief) -> Belief:
+        return cls(
+            np.asarray(b.omega_y, dtype=np.float32),
+            np.asarray(b.mu_z, dtype=np.float32),
+            np.asarray(b.logvar_z, dtype=np.float32),
+        )
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What GetModel says about a served checkpoint."""
+
+    id: str
+    checkpoint_sha256: str
+    checkpoint_path: str
+    preset: str
+    profile: str
+    obs_dim: int
+    action_dim: int
+    num_subtasks: int
+    latent_dim: int
+    benchmark: str
+    benchmark_seed: int
+    train_tasks: list[str]
+    test_tasks: list[str]
+    versions: dict[str, str]
+    frames: int
+    max_episode_steps: int
+    max_rollouts_per_task: int
+    manifest: dict[str, Any] = field(repr=False)
+
+    @classmethod
+    def from_proto(cls, m: pb.ModelInfo) -> ModelInfo:
+        return cls(
+            id=m.id,
+            checkpoint_sha256=m.checkpoint_sha256,
+            checkpoint_path=m.checkpoint_path,
+            preset=m.preset,
+            profile=m.profile,
+            obs_dim=m.obs_dim,
+            action_dim=m.action_dim,
+            num_subtasks=m.num_subtasks,
+            latent_dim=m.latent_dim,
+            benchmark=m.benchmark,
+            benchmark_seed=m.benchmark_seed,
+            train_tasks=list(m.train_tasks),
+            test_tasks=list(m.test_tasks),
+            versions=dict(m.versions),
+            frames=m.frames,
+            max_episode_steps=m.max_episode_steps,
+            max_rollouts_per_task=m.max_rollouts_per_task,
+            manifest=json.loads(m.manifest_json) if m.manifest_json else {},
+        )
+
+    def split_of(self, task: str) -> str | None:
+        if task in self.train_tasks:
+            return "train"
+        if task in self.test_tasks:
+            return "test"
+        return None
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """The server's answer to one step: the clipped action to send to the env (None after the
+    final step), the unclipped one the agent encodes next, the belief and the counters."""
+
+    seq: int
+    action: np.ndarray | None
+    action_raw: np.ndarray | None
+    belief: Belief
+    steps: int
+    rollouts: int
+    finished: bool
+    latency_s: float
+
+    @classmethod
+    def from_proto(cls, r: pb.StepResponse, latency_s: float) -> StepResult:
+        has_action = len(r.action) > 0
+        return cls(
+            seq=r.seq,
+            action=np.asarray(r.action, dtype=np.float32) if has_action else None,
+            action_raw=np.asarray(r.action_raw, dtype=np.float32) if has_action else None,
+            belief=Belief.from_proto(r.belief),
+            steps=r.steps,
+            rollouts=r.rollouts,
+            finished=r.finished,
+            latency_s=latency_s,
+        )
+
+
+def _floats(values: Any) -> list[float]:
+    return [] if values is None else np.asarray(values, dtype=np.float32).ravel().tolist()
+
+
+class _StepStream:
+    """One StepStream call: requests go in through a queue, responses come back in order."""
+
+    _END = object()
+
+    def __init__(self, stub: pb_grpc.PolicyServiceStub, metadata: list[tuple[str, str]]):
+        self._requests: queue.Queue[Any] = queue.Queue()
+        self._responses: Iterator[pb.StepResponse] = stub.StepStream(self._iter(), metadata=metadata)
+
+    def _iter(self) -> Iterator[pb.StepRequest]:
+        while (item := self._requests.get()) is not self._END:
+            yield item
+
+    def send(self, request: pb.StepRequest) -> pb.StepResponse:
+        self._requests.put(request)
+        return next(self._responses)
+
+    def close(self) -> None:
+        self._requests.put(self._END)
+        # Drain so the call completes cleanly (the server ends the stream after our end).
+        for _ in self._responses:
+            pass
+
+
+class Session:
+    """One server-side belief session (one meta-episode); see the module docstring.
+    `last_request` is the last step request the server answered (what MCAP logs record)."""
+
+    def __init__(
+        self,
+        client: Client,
+        reply: pb.CreateSessionResponse,
+        *,
+        seed: int,
+        deterministic: bool,
+        streaming: bool,
+    ):
+        self.client = client
+        self.id = reply.session_id
+        self.epoch = reply.epoch
+        self.prior = Belief.from_proto(reply.prior)
+        self.model = ModelInfo.from_proto(reply.model)
+        self.seed = seed
+        self.deterministic = deterministic
+        self.next_seq = 0
+        self.closed = False
+        self.last_request: pb.StepRequest | None = None
+        self._stream = _StepStream(client._stub, client._metadata) if streaming else None
+
+    # The four kinds of step.
+    def first(self, obs: Any) -> StepResult:
+        return self._send(obs=_floats(obs), episode_start=True)
+
+    def step(self, obs: Any, reward: float) -> StepResult:
+        return self._send(obs=_floats(obs), reward=float(reward))
+
+    def rollout_end(self, obs: Any, reward: float, terminal_obs: Any) -> StepResult:
+        return self._send(
+            obs=_floats(obs), reward=float(reward), terminal_obs=_floats(terminal_obs), episode_start=True
+        )
+
+    def final(self, reward: float, terminal_obs: Any) -> StepResult:
+        return self._send(reward=float(reward), terminal_obs=_floats(terminal_obs), final=True)
+
+    def _send(self, **fields: Any) -> StepResult:
+        if self.closed:
+            raise SdvtError("FAILED_PRECONDITION", f"session {self.id} is closed on this client")
+        request = pb.StepRequest(session_id=self.id, epoch=self.epoch, seq=self.next_seq, **fields)
+        start = time.perf_counter()
+        try:
+            if self._stream is not None:
+                reply = self._stream.send(request)
+            else:
+                reply = self.client._stub.Step(request, timeout=self.client.timeout, metadata=self.client._metadata)
+        except grpc.RpcError as error:
+            self._stream = None  # a failed step ends the stream
+            raise from_rpc_error(error, f"sending step {self.next_seq} of session {self.id}") from None
+        except StopIteration:
+            self._stream = None
+            raise SdvtError("UNAVAILABLE", f"the step stream of session {self.id} ended early") from None
+        result = StepResult.from_proto(reply, time.perf_counter() - start)
+        self.next_seq += 1
+        self.last_request = request
+        return result
+
+    def info(self) -> pb.SessionInfo:
+        return self.client._call("GetSession", pb.GetSessionRequest(session_id=self.id))
+
+    def snapshot(self) -> bytes:
+        return self.client._call("SnapshotSession", pb.SnapshotSessionRequest(session_id=self.id)).snapshot
+
+    def close(self, *, best_effort: bool = False) -> pb.CloseSessionResponse | None:
+        """End the stream and close the session (idempotent; the trial's end, not a rollout's).
+        `best_effort` swallows server errors (cleanup while another error propagates)."""
+        if self.closed:
+            return None
+        self.closed = True
+        stream, self._stream = self._stream, None
+        try:
+            if stream is not None:
+                try:
+                    stream.close()
+                except grpc.RpcError:
+                    pass  # the stream already failed; CloseSession reports the state below
+            return self.client._call("CloseSession", pb.CloseSessionRequest(session_id=self.id))
+        except SdvtError:
+            if best_effort:
+                return None
+            raise
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self.close(best_effort=exc_type is not None)
+
+
+class Client:
+    """A connection to sdvt-server's gRPC port (context manager).
+
+    `server` defaults to `SDVT_SERVER` (else 127.0.0.1:50051), `token` to `SDVT_TOKEN`."""
+
+    def __init__(
+        self,
+        server: str | None = None,
+        *,
+        token: str | None = None,
+        timeout: float = 30.0,
+        streaming: bool = True,
+    ):
+        self.address = server_address(server)
+        self.timeout = timeout
+        self.streaming = streaming
+        token = token or os.environ.get("SDVT_TOKEN")
+        self._metadata = [("authorization", f"Bearer {token}")] if token else []
+        self._channel = grpc.insecure_channel(self.address)
+        self._stub = pb_grpc.PolicyServiceStub(self._channel)
+        self._models: dict[str, ModelInfo] = {}
+
+    def _call(self, method: str, request: Any) -> Any:
+        try:
+            return getattr(self._stub, method)(request, timeout=self.timeout, metadata=self._metadata)
+        except grpc.RpcError as error:
+            raise from_rpc_error(error, f"calling {method} on {self.address}") from None
+
+    def list_models(self) -> list[ModelInfo]:
+        return [ModelInfo.from_proto(m) for m in self._call("ListModels", pb.ListModelsRequest()).models]
+
+    def model(self, model: str | None = None) -> ModelInfo:
+        """GetModel (cached per id); `None` means the server's only model."""
+        key = model or ""
+        if key not in self._models:
+            self._models[key] = ModelInfo.from_proto(self._call("GetModel", pb.GetModelRequest(model=key)))
+        return self._models[key]
+
+    def create_session(
+        self, model: str | None = None, *, seed: int = 0, deterministic: bool = False, streaming: bool | None = None
+    ) -> Session:
+        request = pb.CreateSessionRequest(model=model or "", seed=seed, deterministic=deterministic)
+        reply = self._call("CreateSession", request)
+        return Session(
+            self,
+            reply,
+            seed=seed,
+            deterministic=deterministic,
+            streaming=self.streaming if streaming is None else streaming,
+        )
+
+    def restore_session(self, snapshot: bytes) -> pb.RestoreSessionResponse:
+        return self._call("RestoreSession", pb.RestoreSessionRequest(snapshot=snapshot))
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

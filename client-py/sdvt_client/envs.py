@@ -1,0 +1,168 @@
+"""Environments for rollouts: Meta-World v3 task instances built exactly as the trainer's
+workers build them (the benchmark object from the model's benchmark seed, the variant's frozen
+task, `seeded_rand_vec`, the recorded reward version), or any Gymnasium env.
+
+Meta-World traps handled here: `reset(seed=...)` alone does not fix goals (the benchmark's
+tasks do); task names are lower-case and end in `-v3`; the goal must be hidden (checked); the
+env raises past its 500 steps, so every rollout ends with an explicit reset.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import numpy as np
+
+from .client import ModelInfo
+
+METAWORLD_VERSION = "3.1.1"
+NUM_VARIANTS = 50
+GOAL_DIMS = slice(36, 39)
+DEFAULT_REWARD_VERSION = "v2"
+
+
+def import_metaworld() -> Any:
+    try:
+        import metaworld
+    except ImportError as error:
+        raise ImportError(
+            f"Meta-World tasks need `pip install metaworld=={METAWORLD_VERSION} mujoco==3.3.0` "
+            "(or `pip install sdvt-client[metaworld]`)"
+        ) from error
+    return metaworld
+
+
+@functools.lru_cache(maxsize=4)
+def benchmark(name: str, seed: int) -> Any:
+    """The Meta-World benchmark object `ML10`, `ML45` or `ML1/<task>` built with `seed` (cached:
+    ML45 takes tens of seconds)."""
+    mw = import_metaworld()
+    if name == "ML10":
+        return mw.ML10(seed=seed)
+    if name == "ML45":
+        return mw.ML45(seed=seed)
+    if name.startswith("ML1/"):
+        task = name[len("ML1/") :]
+        check_task_name(task, mw.ML1.ENV_NAMES)
+        return mw.ML1(task, seed=seed)
+    raise ValueError(f"unknown Meta-World benchmark `{name}` (ML1/<task>, ML10 or ML45)")
+
+
+def check_task_name(task: str, known: list[str]) -> None:
+    if task in known:
+        return
+    close = [t for t in known if task.lower().replace("_", "-").removesuffix("-v3").removesuffix("-v2") in t]
+    hint = f"; did you mean {', '.join(close[:5])}?" if close else ""
+    raise ValueError(f"unknown Meta-World v3 task `{task}` (names are lower-case and end in -v3{hint})")
+
+
+def benchmark_name(model: ModelInfo) -> str | None:
+    """`metaworld:ML10` -> `ML10`; None when the model was not trained on Meta-World."""
+    prefix = "metaworld:"
+    return model.benchmark[len(prefix) :] if model.benchmark.startswith(prefix) else None
+
+
+def resolve_benchmark(model: ModelInfo, task: str, benchmark_hint: str | None = None) -> str:
+    """Which benchmark object holds `task`'s variants: the given one, else the model's own when it
+    lists the task, else ML1/<task> (built with the model's benchmark seed)."""
+    if benchmark_hint:
+        return benchmark_hint
+    own = benchmark_name(model)
+    if own and model.split_of(task):
+        return own
+    check_task_name(task, import_metaworld().ML1.ENV_NAMES)
+    return f"ML1/{task}"
+
+
+def task_variants(bench_name: str, seed: int, task: str) -> tuple[type, list[Any]]:
+    """The env class and the 50 frozen variants of `task` in the benchmark, train split first."""
+    bench = benchmark(bench_name, seed)
+    for classes, tasks in ((bench.train_classes, bench.train_tasks), (bench.test_classes, bench.test_tasks)):
+        if task in classes:
+            variants = [t for t in tasks if t.env_name == task]
+            if len(variants) != NUM_VARIANTS:
+                raise RuntimeError(f"{task}: {len(variants)} goal variants in {bench_name}, expected {NUM_VARIANTS}")
+            return classes[task], variants
+    check_task_name(task, sorted([*bench.train_classes, *bench.test_classes]))
+    raise AssertionError("unreachable")
+
+
+class MetaWorldTask:
+    """One Meta-World task instance (task, variant) as the trainer's workers build it. Envs are
+    kept per process and reused across variants of a class (`set_task` replaces the goal)."""
+
+    _envs: ClassVar[dict[tuple[str, str, int], Any]] = {}
+
+    def __init__(self, model: ModelInfo, task: str, variant: int = 0, *, benchmark_name: str | None = None):
+        if not 0 <= variant < NUM_VARIANTS:
+            raise ValueError(f"variant must be in 0..{NUM_VARIANTS - 1}, got {variant}")
+        self.task = task
+        self.variant = variant
+        self.benchmark = resolve_benchmark(model, task, benchmark_name)
+        self.seed = model.benchmark_seed
+        self.reward_version = model.versions.get("metaworld_reward_version", DEFAULT_REWARD_VERSION)
+        cls, variants = task_variants(self.benchmark, self.seed, task)
+        key = (task, self.reward_version, self.seed)
+        env = self._envs.get(key)
+        if env is None:
+            env = cls(reward_function_version=self.reward_version)
+            # Goals come frozen from the task; nothing may draw from the global np.random.
+            env.seeded_rand_vec = True
+            env.seed(self.seed)
+            self._envs[key] = env
+        env.set_task(variants[variant])
+        if not env._partially_observable:
+            raise RuntimeError(f"{task} variant {variant}: the goal is visible (task not partially observable)")
+        self.env = env
+
+    @property
+    def observation_space(self) -> Any:
+        return self.env.observation_space
+
+    @property
+    def action_space(self) -> Any:
+        return self.env.action_space
+
+    def reset(self) -> tuple[np.ndarray, dict]:
+        obs, info = self.env.reset()
+        self._check_hidden(obs)
+        return obs, info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._check_hidden(obs)
+        return obs, reward, terminated, truncated, info
+
+    def _check_hidden(self, obs: np.ndarray) -> None:
+        if np.any(np.asarray(obs)[GOAL_DIMS] != 0.0):
+            raise RuntimeError(f"{self.task}: the goal is visible in the observation")
+
+
+EnvLike = Any  # a Gymnasium env (reset/step, observation_space, action_space)
+
+
+def make_env(task: str | EnvLike | Callable[[], EnvLike], model: ModelInfo, variant: int | None) -> tuple[Any, str]:
+    """The env for a rollout and its display name: a Meta-World task name, a Gymnasium env, or a
+    factory; checks its sizes against the model before anything is sent."""
+    if isinstance(task, str):
+        env: Any = MetaWorldTask(model, task, variant or 0)
+        name = task
+    else:
+        env = task() if callable(task) and not hasattr(task, "step") else task
+        name = getattr(getattr(env, "spec", None), "id", None) or type(env).__name__
+    check_sizes(env, model, name)
+    return env, name
+
+
+def check_sizes(env: Any, model: ModelInfo, name: str) -> None:
+    obs_shape = tuple(getattr(env.observation_space, "shape", ()) or ())
+    act_shape = tuple(getattr(env.action_space, "shape", ()) or ())
+    obs_dim = int(np.prod(obs_shape)) if obs_shape else None
+    act_dim = int(np.prod(act_shape)) if act_shape else None
+    if obs_dim != model.obs_dim or act_dim != model.action_dim:
+        raise ValueError(
+            f"{name} has observation size {obs_dim} and action size {act_dim} (spaces {env.observation_space} / "
+            f"{env.action_space}); model `{model.id}` expects {model.obs_dim} and {model.action_dim}"
+        )

@@ -1,0 +1,414 @@
+"""`evaluate(...)`: a Meta-World benchmark split against the server, under the paper's protocol
+or Meta-World v3's, parallel over local processes (default) or a Ray cluster.
+
+Each (task, variant) is one trial in its own session seeded with
+`session_seed(benchmark seed, task, variant, seed)`, on the variant built from the model's
+benchmark seed, exactly as `sdvt-train eval` does, so both give the same episodes.
+- paper: n_roll rollouts of H steps, no early termination; per task, averaged over variants:
+  SF (final-rollout success, the paper's number), S (mean rollout success), R (mean rollout
+  return), RF (final-rollout return).
+- metaworld-v3 (`metaworld.evaluation.metalearning_evaluation`): A adaptation episodes of H
+  steps, then E evaluation episodes that end on success, the belief kept across all of them;
+  the success rate is counted per environment instance (task, variant), then averaged.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import multiprocessing
+import os
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .client import Client, ModelInfo
+from .envs import MetaWorldTask, benchmark, benchmark_name
+from .seeds import session_seed
+from .trial import run_trial
+
+PAPER = "paper"
+METAWORLD_V3 = "metaworld-v3"
+PROTOCOL_TEXT = {
+    PAPER: "paper (SDVT spec section 7: all variants, n_roll x H steps, no early termination, final-rollout success)",
+    METAWORLD_V3: "metaworld-v3 (metalearning_evaluation: held-out goals, adaptation episodes, then evaluation "
+    "episodes that end on success; tallied per environment instance)",
+}
+
+
+@dataclass(frozen=True)
+class Job:
+    """One trial: everything a worker process needs (picklable)."""
+
+    server: str
+    model: str
+    benchmark: str
+    task: str
+    split: str
+    variant: int
+    seed: int
+    deterministic: bool
+    protocol: str
+    horizon: int
+    n_roll: int
+    adaptation_episodes: int
+    evaluation_episodes: int
+
+
+_CLIENTS: dict[str, Client] = {}
+
+
+def run_job(job: Job) -> dict[str, Any]:
+    """Play one trial in this process (a pool worker or a Ray task) and return its episode."""
+    client = _CLIENTS.get(job.server)
+    if client is None:
+        client = _CLIENTS[job.server] = Client(job.server)
+    info = client.model(job.model)
+    env = MetaWorldTask(info, job.task, job.variant, benchmark_name=job.benchmark)
+    if job.protocol == PAPER:
+        schedule = [False] * job.n_roll
+    else:
+        schedule = [False] * job.adaptation_episodes + [True] * job.evaluation_episodes
+    seed = session_seed(info.benchmark_seed, job.task, job.variant, job.seed)
+    with client.create_session(info.id, seed=seed, deterministic=job.deterministic) as session:
+        trial = run_trial(session, env, job.horizon, schedule)
+    omega = [] if trial.final_omega is None else trial.final_omega.tolist()
+    episode: dict[str, Any] = {"task": job.task, "split": job.split, "variant": job.variant, "final_omega": omega}
+    if job.protocol == PAPER:
+        episode["rollout_returns"] = trial.rollout_returns
+        episode["rollout_success"] = trial.rollout_success
+    else:
+        a = job.adaptation_episodes
+        episode["adaptation_returns"] = trial.rollout_returns[:a]
+        episode["adaptation_success"] = trial.rollout_success[:a]
+        episode["evaluation_returns"] = trial.rollout_returns[a:]
+        episode["evaluation_success"] = trial.rollout_success[a:]
+        episode["evaluation_lengths"] = trial.rollout_lengths[a:]
+        episode["success_rate"] = sum(trial.rollout_success[a:]) / job.evaluation_episodes
+    episode["steps"] = trial.steps
+    episode["wall_s"] = trial.wall_s
+    return episode
+
+
+def _mean(values: Iterable[float]) -> float:
+    values = list(values)
+    return float(sum(values) / len(values)) if values else 0.0
+
+
+def task_scores(protocol: str, episodes: Sequence[dict[str, Any]]) -> dict[str, float]:
+    """Per-task scores from its episodes (one per variant), as the trainer computes them."""
+    if protocol == PAPER:
+        return {
+            "final_success": _mean(float(e["rollout_success"][-1]) for e in episodes),
+            "mean_success": _mean(_mean(map(float, e["rollout_success"])) for e in episodes),
+            "mean_return": _mean(_mean(e["rollout_returns"]) for e in episodes),
+            "final_return": _mean(e["rollout_returns"][-1] for e in episodes),
+        }
+    return {
+        "success_rate": _mean(e["success_rate"] for e in episodes),
+        "evaluation_return": _mean(r for e in episodes for r in e["evaluation_returns"]),
+        "adaptation_return": _mean(r for e in episodes for r in e["adaptation_returns"]),
+    }
+
+
+@dataclass
+class TaskRow:
+    task: str
+    split: str
+    scores: dict[str, float]
+    composition: list[float]
+    episodes: list[dict[str, Any]]
+
+
+@dataclass
+class EvalTable:
+    """A table like the paper's Table 6 with its provenance: protocol, Meta-World version, the
+    model's frame budget, the benchmark seed that fixed the variants."""
+
+    protocol: str
+    protocol_description: str
+    benchmark: str
+    benchmark_seed: int
+    model: str
+    checkpoint_sha256: str
+    preset: str
+    frames: int
+    versions: dict[str, str]
+    deterministic: bool
+    seed: int
+    max_episode_steps: int
+    episodes_per_trial: dict[str, int]
+    variants: list[int]
+    tasks: list[TaskRow]
+    split_means: dict[str, dict[str, float]] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+    @property
+    def score_names(self) -> list[str]:
+        return list(self.tasks[0].scores) if self.tasks else []
+
+    def task(self, name: str) -> TaskRow:
+        return next(t for t in self.tasks if t.task == name)
+
+    def markdown(self) -> str:
+        label = {
+            "final_success": "SF",
+            "mean_success": "S",
+            "mean_return": "R",
+            "final_return": "RF",
+            "success_rate": "success",
+            "evaluation_return": "eval return",
+            "adaptation_return": "adapt return",
+        }
+        mw = self.versions.get("metaworld", "?")
+        lines = [
+            f"Protocol: {self.protocol_description}",
+            (
+                f"Benchmark: Meta-World {mw} {self.benchmark} (seed {self.benchmark_seed}, reward "
+                f"{self.versions.get('metaworld_reward_version', '?')}, MuJoCo {self.versions.get('mujoco', '?')}), "
+                f"{len(self.variants)} variants per task"
+            ),
+            (
+                f"Model: {self.model} ({self.preset}, {self.frames:,} frames, checkpoint {self.checkpoint_sha256[:12]}), "
+                f"{'deterministic' if self.deterministic else 'stochastic'} actions, seed {self.seed}, "
+                f"H = {self.max_episode_steps}, episodes per trial {self.episodes_per_trial}"
+            ),
+            "",
+            "| task | split | " + " | ".join(label[s] for s in self.score_names) + " |",
+            "|---|---|" + "---:|" * len(self.score_names),
+        ]
+        for row in self.tasks:
+            lines.append(
+                f"| {row.task} | {row.split} | " + " | ".join(_fmt(row.scores[s]) for s in self.score_names) + " |"
+            )
+        for split, means in self.split_means.items():
+            lines.append(
+                f"| **{split} mean** | {split} | " + " | ".join(_fmt(means[s]) for s in self.score_names) + " |"
+            )
+        return "\n".join(lines) + "\n"
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def save(self, out: str | Path) -> dict[str, Path]:
+        """Write eval.json, eval.md and composition.png into `out`; returns the paths."""
+        from .plots import composition_heatmap
+
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        paths = {"json": out / "eval.json", "markdown": out / "eval.md", "heatmap": out / "composition.png"}
+        paths["json"].write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        paths["markdown"].write_text(self.markdown())
+        title = f"{self.model}: terminal omega per task ({self.protocol}, mean over variants)"
+        composition_heatmap([t.task for t in self.tasks], [t.composition for t in self.tasks], title, paths["heatmap"])
+        return paths
+
+
+def _fmt(value: float) -> str:
+    return f"{value:.2f}" if abs(value) < 1e4 else f"{value:.3g}"
+
+
+def _installed(name: str) -> str | None:
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def version_warnings(model: ModelInfo) -> list[str]:
+    """Loud warnings for every Meta-World/MuJoCo version that differs from the model's."""
+    out = []
+    for key in ["metaworld", "mujoco"]:
+        recorded, installed = model.versions.get(key), _installed(key)
+        if recorded and recorded != installed:
+            out.append(
+                f"WARNING: {key} differs: the model was trained with {recorded} and this evaluation uses "
+                f"{installed}; results are not comparable bit for bit"
+            )
+    return out
+
+
+def split_tasks(model: ModelInfo, bench: str, split: str) -> list[tuple[str, str]]:
+    """(task, split) pairs of the benchmark: the model's recorded lists for its own benchmark."""
+    if benchmark_name(model) == bench and (model.train_tasks or model.test_tasks):
+        train, test = model.train_tasks, model.test_tasks
+    else:
+        built = benchmark(bench, model.benchmark_seed)
+        train, test = list(built.train_classes), list(built.test_classes)
+    chosen = {"train": [("train", train)], "test": [("test", test)], "all": [("train", train), ("test", test)]}
+    if split not in chosen:
+        raise ValueError(f"split must be train, test or all, not `{split}`")
+    return [(t, s) for s, names in chosen[split] for t in names]
+
+
+def evaluate(
+    benchmark: str | None = "ML10",
+    split: str = "test",
+    variants: Iterable[int] = range(50),
+    protocol: str = PAPER,
+    deterministic: bool = False,
+    seed: int = 0,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    *,
+    server: str | None = None,
+    model: str | None = None,
+    tasks: Sequence[str] | None = None,
+    n_roll: int | None = None,
+    adaptation_episodes: int = 10,
+    evaluation_episodes: int = 3,
+    progress: bool | Callable[[dict[str, Any]], None] = True,
+) -> EvalTable:
+    """Evaluate the served model on `split` ("train", "test", "all") of `benchmark` (None: the
+    model's own), over `variants`, `tasks` (default: all of the split).
+
+    Trials run in `workers` local processes (default: one per CPU, at most one per trial), or
+    as Ray tasks when `ray_address` is given ("local" starts a local Ray; the package must be
+    importable on the cluster's workers). `progress` is a tqdm bar (True), nothing (False), or a
+    callback receiving each finished episode."""
+    import time
+
+    if protocol not in PROTOCOL_TEXT:
+        raise ValueError(f"protocol must be `{PAPER}` or `{METAWORLD_V3}`, not `{protocol}`")
+    started = time.perf_counter()
+    with Client(server) as client:
+        info = client.model(model)
+        address = client.address
+    bench = benchmark or benchmark_name(info)
+    if bench is None:
+        raise ValueError(f"model `{info.id}` was trained on {info.benchmark}, not Meta-World: pass benchmark=")
+    for warning in version_warnings(info):
+        print(warning, flush=True)
+    pairs = split_tasks(info, bench, split)
+    if tasks is not None:
+        known = {t for t, _ in pairs}
+        unknown = [t for t in tasks if t not in known]
+        if unknown:
+            raise ValueError(f"tasks {unknown} are not in the {split} split of {bench} ({sorted(known)})")
+        pairs = [(t, s) for t, s in pairs if t in set(tasks)]
+    variant_list = sorted({int(v) for v in variants})
+    if not variant_list or variant_list[0] < 0 or variant_list[-1] >= 50:
+        raise ValueError("variants must be a non-empty set of indices in 0..49")
+    rollouts = n_roll or info.max_rollouts_per_task
+    jobs = [
+        Job(
+            server=address,
+            model=info.id,
+            benchmark=bench,
+            task=t,
+            split=s,
+            variant=v,
+            seed=seed,
+            deterministic=deterministic,
+            protocol=protocol,
+            horizon=info.max_episode_steps,
+            n_roll=rollouts,
+            adaptation_episodes=adaptation_episodes,
+            evaluation_episodes=evaluation_episodes,
+        )
+        for t, s in pairs
+        for v in variant_list
+    ]
+    episodes = _run(jobs, workers, ray_address, progress)
+    rows = []
+    for t, s in pairs:
+        mine = sorted((e for e in episodes if e["task"] == t), key=lambda e: e["variant"])
+        k = len(mine[0]["final_omega"]) if mine else 0
+        comp = [_mean(e["final_omega"][j] for e in mine) for j in range(k)]
+        rows.append(TaskRow(task=t, split=s, scores=task_scores(protocol, mine), composition=comp, episodes=mine))
+    means = {}
+    for s in dict.fromkeys(s for _, s in pairs):
+        chosen = [r for r in rows if r.split == s]
+        means[s] = {name: _mean(r.scores[name] for r in chosen) for name in chosen[0].scores}
+    versions = dict(info.versions)
+    versions.setdefault("metaworld", _installed("metaworld") or "?")
+    versions["metaworld_installed"] = _installed("metaworld") or "none"
+    per_trial = (
+        {"rollouts": rollouts}
+        if protocol == PAPER
+        else {"adaptation": adaptation_episodes, "evaluation": evaluation_episodes}
+    )
+    return EvalTable(
+        protocol=protocol,
+        protocol_description=PROTOCOL_TEXT[protocol],
+        benchmark=bench,
+        benchmark_seed=info.benchmark_seed,
+        model=info.id,
+        checkpoint_sha256=info.checkpoint_sha256,
+        preset=info.preset,
+        frames=info.frames,
+        versions=versions,
+        deterministic=deterministic,
+        seed=seed,
+        max_episode_steps=info.max_episode_steps,
+        episodes_per_trial=per_trial,
+        variants=variant_list,
+        tasks=rows,
+        split_means=means,
+        wall_s=time.perf_counter() - started,
+    )
+
+
+def _run(
+    jobs: list[Job], workers: int | None, ray_address: str | None, progress: bool | Callable[[dict[str, Any]], None]
+) -> list[dict[str, Any]]:
+    bar = None
+    if progress is True:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc="trials", unit="trial")
+
+    def done(episode: dict[str, Any]) -> None:
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"{episode['task']} v{episode['variant']}")
+        elif callable(progress):
+            progress(episode)
+
+    try:
+        if ray_address is not None:
+            return _run_ray(jobs, ray_address, workers, done)
+        count = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+        # spawn: gRPC channels and MuJoCo do not survive fork.
+        context = multiprocessing.get_context("spawn")
+        results = []
+        with ProcessPoolExecutor(max_workers=count, mp_context=context) as pool:
+            for future in as_completed([pool.submit(run_job, job) for job in jobs]):
+                results.append(future.result())
+                done(results[-1])
+        return results
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _run_ray(
+    jobs: list[Job], address: str, workers: int | None, done: Callable[[dict[str, Any]], None]
+) -> list[dict[str, Any]]:
+    try:
+        import ray
+    except ImportError as error:
+        raise ImportError("ray_address needs Ray: `pip install sdvt-client[ray]`") from error
+    started_here = not ray.is_initialized()
+    if started_here:
+        if address == "local":
+            ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(run_job)
+        pending = [remote.remote(job) for job in jobs]
+        results = []
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            results.append(ray.get(ready[0]))
+            done(results[-1])
+        return results
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+__all__ = ["METAWORLD_V3", "PAPER", "EvalTable", "Job", "evaluate", "run_job", "task_scores"]

@@ -1,0 +1,156 @@
+"""`sdvt_client.rollout(task)`: one meta-episode of a Meta-World v3 task (or any Gymnasium env)
+against the server, with an optional MCAP log."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .client import Client, ModelInfo
+from .envs import EnvLike, make_env
+from .mcap_log import McapRecorder
+from .seeds import session_seed
+from .trial import TrialResult, run_trial
+
+
+@dataclass
+class Timings:
+    wall_s: float
+    env_s: float
+    server_s: float
+    steps: int
+    step_latency_p50_ms: float
+    step_latency_p99_ms: float
+
+
+@dataclass
+class RolloutResult:
+    """One meta-episode: per-rollout success and return, the final (last-rollout) success, the
+    per-step composition omega (one row per step sent: first step to final) and timings."""
+
+    task: str
+    variant: int | None
+    split: str | None
+    seed: int
+    deterministic: bool
+    model: str
+    checkpoint_sha256: str
+    rollout_returns: list[float]
+    rollout_success: list[bool]
+    final_success: bool
+    omega: np.ndarray
+    final_omega: np.ndarray
+    timings: Timings
+    mcap_path: Path | None
+
+    @property
+    def mean_success(self) -> float:
+        return float(np.mean(self.rollout_success)) if self.rollout_success else 0.0
+
+    def top_subtasks(self, n: int = 3) -> list[tuple[int, float]]:
+        order = np.argsort(-self.final_omega)[:n]
+        return [(int(i), float(self.final_omega[i])) for i in order]
+
+
+def timings_of(trial: TrialResult) -> Timings:
+    lat = np.asarray(trial.latencies_s) * 1e3 if trial.latencies_s else np.zeros(1)
+    return Timings(
+        wall_s=trial.wall_s,
+        env_s=trial.env_s,
+        server_s=trial.server_s,
+        steps=trial.steps,
+        step_latency_p50_ms=float(np.percentile(lat, 50)),
+        step_latency_p99_ms=float(np.percentile(lat, 99)),
+    )
+
+
+def mcap_metadata(model: ModelInfo, task: str, variant: int | None, seed: int, deterministic: bool, **extra: Any):
+    return {
+        "model_id": model.id,
+        "checkpoint_sha256": model.checkpoint_sha256,
+        "preset": model.preset,
+        "benchmark": model.benchmark,
+        "benchmark_seed": model.benchmark_seed,
+        "task": task,
+        "variant": "" if variant is None else variant,
+        "seed": seed,
+        "deterministic": deterministic,
+        "max_episode_steps": model.max_episode_steps,
+        "client": f"sdvt_client {__version__}",
+        **extra,
+    }
+
+
+def rollout(
+    task: str | EnvLike | Callable[[], EnvLike],
+    variant: int | None = None,
+    *,
+    server: str | None = None,
+    model: str | None = None,
+    n_roll: int = 10,
+    seed: int | None = None,
+    deterministic: bool = False,
+    mcap_path: str | Path | None = None,
+    horizon: int | None = None,
+    client: Client | None = None,
+) -> RolloutResult:
+    """Play one meta-episode of `n_roll` rollouts of H steps (the model's `max_episode_steps`
+    unless `horizon` is given) and return its result.
+
+    `task` is a Meta-World v3 task name (the variants come from the model's benchmark seed: from
+    the model's own ML10/ML45 split when it lists the task, else from ML1/<task>), or a
+    Gymnasium env or a factory of one whose sizes match the model (checked before the first
+    step). `variant` defaults to 0 for Meta-World. `seed` is the session seed; by default it is
+    `session_seed(benchmark seed, task, variant, 0)`, the seed the trainer's `eval --seed 0`
+    gives the same episode. The server address comes from `server` or `SDVT_SERVER`."""
+    if n_roll < 1:
+        raise ValueError(f"n_roll must be at least 1, got {n_roll}")
+    own = client is None
+    client = client or Client(server)
+    try:
+        info = client.model(model)
+        env, name = make_env(task, info, variant)
+        if isinstance(task, str) and variant is None:
+            variant = 0
+        session_seed_value = seed if seed is not None else session_seed(info.benchmark_seed, name, variant or 0, 0)
+        steps_per_rollout = horizon or info.max_episode_steps
+        if steps_per_rollout < 1:
+            raise ValueError("the model records no max_episode_steps: pass horizon=")
+        session = client.create_session(info.id, seed=session_seed_value, deterministic=deterministic)
+        recorder = None
+        try:
+            if mcap_path is not None:
+                metadata = mcap_metadata(info, name, variant, session_seed_value, deterministic, n_roll=n_roll)
+                recorder = McapRecorder(mcap_path, metadata)
+            trial = run_trial(session, env, steps_per_rollout, [False] * n_roll, recorder=recorder)
+        except BaseException:
+            session.close(best_effort=True)
+            raise
+        finally:
+            if recorder is not None:
+                recorder.close()
+        session.close()
+        return RolloutResult(
+            task=name,
+            variant=variant,
+            split=info.split_of(name),
+            seed=session_seed_value,
+            deterministic=deterministic,
+            model=info.id,
+            checkpoint_sha256=info.checkpoint_sha256,
+            rollout_returns=trial.rollout_returns,
+            rollout_success=trial.rollout_success,
+            final_success=bool(trial.rollout_success[-1]),
+            omega=np.stack(trial.omega),
+            final_omega=trial.final_omega if trial.final_omega is not None else np.zeros(0, np.float32),
+            timings=timings_of(trial),
+            mcap_path=Path(mcap_path) if mcap_path is not None else None,
+        )
+    finally:
+        if own:
+            client.close()

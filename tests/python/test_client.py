@@ -1,0 +1,280 @@
+"""sdvt_client against a real sdvt-server on loopback and real Meta-World v3: rollouts, MCAP logs
+read back with the official reader, compositions, evaluation equal to the trainer's own (in
+processes and on a local Ray), Gymnasium envs, and server errors as exceptions."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import sdvt_client as sc
+from conftest import SMALL, TRAIN_BIN
+from mcap.decoder import DecoderFactory as McapDecoderFactory
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+from sdvt_client._proto import policy_pb2 as pb
+
+H, N_ROLL = 10, 2  # the tiny Meta-World checkpoint's horizon and rollouts
+
+
+class Spy:
+    """Records what the env returned and the actions it was given; `on_step(n)` runs after step n."""
+
+    def __init__(self, env, on_step=None):
+        self.env, self.observation_space, self.action_space = env, env.observation_space, env.action_space
+        self.spec = gym.envs.registration.EnvSpec(env.task)  # the name the rollout reports
+        self.resets, self.steps, self.actions, self.on_step = [], [], [], on_step
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.resets.append(np.asarray(obs, dtype=np.float32))
+        return obs, info
+
+    def step(self, action):
+        self.actions.append(np.array(action, dtype=np.float32))
+        out = self.env.step(action)
+        self.steps.append((np.asarray(out[0], dtype=np.float32), np.float32(out[1]), float(out[4]["success"])))
+        if self.on_step is not None:
+            self.on_step(len(self.steps))
+        return out
+
+
+class JsonDecoderFactory(McapDecoderFactory):
+    def decoder_for(self, message_encoding, schema):
+        return json.loads if message_encoding == "json" else None
+
+
+def metaworld_env(server, task, variant, on_step=None):
+    with sc.Client(server.grpc) as client:
+        info = client.model()
+    return Spy(sc.envs.MetaWorldTask(info, task, variant), on_step)
+
+
+def test_session_seed_matches_the_core():
+    # The golden value the Rust core checks too (core/src/noise.rs).
+    assert sc.session_seed(7, "pick-place", 3, 2) == 4505362016042228034
+
+
+def test_rollout_result_and_mcap_read_back_with_the_official_reader(metaworld_server, tmp_path):
+    path = tmp_path / "reach.mcap"
+    spy = metaworld_env(metaworld_server, "reach-v3", 1)
+    result = sc.rollout(lambda: spy, 1, server=metaworld_server.grpc, n_roll=N_ROLL, mcap_path=path)
+    assert result.task == "reach-v3" and result.split == "train" and result.variant == 1
+    assert result.seed == sc.session_seed(0, "reach-v3", 1, 0)
+    assert len(result.rollout_returns) == len(result.rollout_success) == N_ROLL
+    assert result.final_success == result.rollout_success[-1]
+    assert result.omega.shape == (N_ROLL * H + 1, 5)
+    np.testing.assert_allclose(result.omega.sum(axis=1), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(result.final_omega, result.omega[-1])
+    assert result.timings.steps == N_ROLL * H and result.timings.wall_s > 0
+    np.testing.assert_allclose(result.rollout_returns[0], sum(float(r) for _, r, _ in spy.steps[:H]), rtol=1e-9)
+
+    # The official reader, protobuf messages decoded from the schemas stored in the file.
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
+        (meta,) = [m for m in reader.iter_metadata() if m.name == "sdvt"]
+        decoded = {"/sdvt/step_record": [], "/sdvt/step_response": [], "/sdvt/env": []}
+        for _schema, channel, message, proto in reader.iter_decoded_messages():
+            decoded[channel.topic].append((message.sequence, proto))
+    assert meta.metadata["model_id"] == "mw" and meta.metadata["task"] == "reach-v3"
+    assert meta.metadata["variant"] == "1" and int(meta.metadata["seed"]) == result.seed
+    assert meta.metadata["checkpoint_sha256"] == result.checkpoint_sha256
+    records = [p for _, p in sorted(decoded["/sdvt/step_record"], key=lambda x: x[0])]
+    responses = [p for _, p in sorted(decoded["/sdvt/step_response"], key=lambda x: x[0])]
+    env_side = [p for _, p in sorted(decoded["/sdvt/env"], key=lambda x: x[0])]
+    assert len(records) == len(responses) == len(env_side) == N_ROLL * H + 1
+
+    # What was sent: s_0, then per env step its obs and reward (rollout ends: terminal + reset obs).
+    sent_obs = [spy.resets[0]]
+    for t, (obs, reward, _) in enumerate(spy.steps, start=1):
+        record = records[t]
+        assert record.reward == reward
+        if t % H == 0:
+            np.testing.assert_array_equal(record.terminal_obs, obs)
+            assert record.final == (t == N_ROLL * H) and record.episode_start == (t < N_ROLL * H)
+            if t < N_ROLL * H:
+                sent_obs.append(spy.resets[t // H])
+        else:
+            sent_obs.append(obs)
+            assert not record.terminal_obs and not record.episode_start
+    assert records[0].episode_start and not records[0].HasField("reward")
+    np.testing.assert_array_equal([list(r.obs) for r in records if r.obs], sent_obs)
+    # What was received: the clipped actions the env got, the raw ones, the beliefs.
+    np.testing.assert_array_equal([list(r.action) for r in responses[:-1]], spy.actions)
+    np.testing.assert_array_equal([list(r.action) for r in records[:-1]], [list(r.action_raw) for r in responses[:-1]])
+    np.testing.assert_array_equal([list(r.belief.omega_y) for r in responses], result.omega)
+    assert [e["success"] for e in env_side[1:]] == [s > 0 for _, _, s in spy.steps]
+
+    # The package's reader gives the same values as arrays.
+    rec = sc.read_mcap(path)
+    assert rec.complete and len(rec) == N_ROLL * H + 1
+    np.testing.assert_array_equal(rec.omega, result.omega)
+    np.testing.assert_array_equal(rec.action[:-1], np.stack(spy.actions))
+    assert np.isnan(rec.obs[-1]).all() and np.isnan(rec.reward[0])
+
+
+def test_composition_of_a_recorded_file_equals_the_recorded_beliefs(metaworld_server, tmp_path):
+    path = tmp_path / "door.mcap"
+    result = sc.rollout("door-close-v3", 2, server=metaworld_server.grpc, n_roll=N_ROLL, mcap_path=path)
+    assert result.split == "test"
+    rest = metaworld_server.base
+    from_file = sc.composition(path, server=metaworld_server.grpc, rest=rest)
+    np.testing.assert_allclose(from_file.omega, result.omega, atol=1e-5)
+    np.testing.assert_allclose(from_file.composition, result.final_omega, atol=1e-5)
+    assert from_file.top_subtasks[0][0] == int(np.argmax(result.final_omega))
+    # The same records posted as a list, with the recorded session seed.
+    records = sc.read_mcap(path).trajectory()
+    again = sc.composition(records, seed=result.seed, rest=rest, top=2)
+    np.testing.assert_allclose(again.omega, from_file.omega, atol=1e-6)
+    assert len(again.top_subtasks) == 2
+
+
+def _trainer_eval(checkpoint, out, *args):
+    cmd = [
+        str(TRAIN_BIN),
+        "eval",
+        str(checkpoint),
+        "--split",
+        "train",
+        "--variants",
+        "2",
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+    ]
+    subprocess.run([*cmd, *args], check=True, capture_output=True)
+    (report,) = out.glob("*.json")
+    return json.loads(report.read_text())
+
+
+TASKS = ["reach-v3", "push-v3"]
+
+
+@pytest.mark.parametrize("deterministic", [True, False], ids=["deterministic", "stochastic"])
+def test_evaluate_equals_the_trainers_eval(metaworld_server, metaworld_checkpoint, tmp_path, deterministic):
+    table = sc.evaluate(
+        "ML10", "train", range(2), deterministic=deterministic, workers=2, tasks=TASKS,
+        server=metaworld_server.grpc, progress=False,
+    )  # fmt: skip
+    flags = ["--deterministic"] if deterministic else []
+    trainer = _trainer_eval(metaworld_checkpoint, tmp_path / "trainer", *flags)
+    assert [t.task for t in table.tasks] == TASKS
+    for row in table.tasks:
+        (theirs,) = [t for t in trainer["tasks"] if t["task"] == row.task]
+        for ours, ref in zip(row.episodes, theirs["episodes"], strict=True):
+            assert ours["variant"] == ref["variant"]
+            assert ours["rollout_success"] == ref["rollout_success"]
+            np.testing.assert_allclose(ours["rollout_returns"], ref["rollout_returns"], rtol=1e-5)
+            np.testing.assert_allclose(ours["final_omega"], ref["final_omega"], atol=1e-5)
+        for name, value in theirs["scores"].items():
+            assert row.scores[name] == pytest.approx(value, rel=1e-5, abs=1e-9), name
+    assert table.protocol == "paper" and table.frames == trainer["frames"]
+    assert table.versions["metaworld"] == "3.1.1" and "Meta-World 3.1.1" in table.markdown()
+    paths = table.save(tmp_path / "client")
+    assert all(p.stat().st_size > 0 for p in paths.values())
+
+
+def test_evaluate_metaworld_v3_protocol_equals_the_trainers(metaworld_server, metaworld_checkpoint, tmp_path):
+    table = sc.evaluate(
+        "ML10", "train", range(2), protocol="metaworld-v3", workers=2, tasks=TASKS, server=metaworld_server.grpc,
+        adaptation_episodes=2, evaluation_episodes=2, progress=False,
+    )  # fmt: skip
+    trainer = _trainer_eval(
+        metaworld_checkpoint, tmp_path / "trainer", "--protocol", "metaworld-v3",
+        "--adaptation-episodes", "2", "--evaluation-episodes", "2",
+    )  # fmt: skip
+    for row in table.tasks:
+        (theirs,) = [t for t in trainer["tasks"] if t["task"] == row.task]
+        for ours, ref in zip(row.episodes, theirs["instances"], strict=True):
+            assert len(ours["adaptation_returns"]) == 2 and len(ours["evaluation_returns"]) == 2
+            for key in ["adaptation_success", "evaluation_success", "evaluation_lengths"]:
+                assert ours[key] == ref[key], key
+            np.testing.assert_allclose(ours["evaluation_returns"], ref["evaluation_returns"], rtol=1e-5)
+        assert row.scores["success_rate"] == pytest.approx(theirs["success_rate"])
+    assert "metaworld-v3" in table.markdown()
+
+
+def test_evaluate_on_a_local_ray_equals_processes(metaworld_server):
+    kwargs = {"tasks": TASKS, "server": metaworld_server.grpc, "progress": False, "deterministic": True}
+    on_ray = sc.evaluate("ML10", "train", range(2), workers=2, ray_address="local", **kwargs)
+    in_processes = sc.evaluate("ML10", "train", range(2), workers=2, **kwargs)
+    for a, b in zip(on_ray.tasks, in_processes.tasks, strict=True):
+        assert [e["rollout_success"] for e in a.episodes] == [e["rollout_success"] for e in b.episodes]
+        for x, y in zip(a.episodes, b.episodes, strict=True):
+            np.testing.assert_allclose(x["rollout_returns"], y["rollout_returns"], rtol=1e-5)
+
+
+def test_server_errors_are_exceptions_with_the_servers_code(metaworld_server):
+    with sc.Client(metaworld_server.grpc) as client:
+        with pytest.raises(sc.SdvtError) as err:
+            client.model("no-such-model")
+        assert err.value.code == "NOT_FOUND" and "no-such-model" in err.value.message
+        session = client.create_session(seed=1)
+        with pytest.raises(sc.SdvtError) as err:
+            session.first(np.zeros(5, dtype=np.float32))  # the model takes 39 values
+        assert err.value.code == "INVALID_ARGUMENT" and "39" in err.value.message
+    with pytest.raises(sc.SdvtError) as err:
+        sc.composition([{"obs": [0.0] * 39, "episode_start": True, "bogus": 1}], rest=metaworld_server.base)
+    assert err.value.http_status == 400 and err.value.code == "INVALID_ARGUMENT"
+    assert err.value.field is not None and "bogus" in err.value.field
+
+
+@pytest.fixture
+def pendulum_server(start_server, tmp_path):
+    ckpt = tmp_path / "pendulum"
+    cmd = [str(TRAIN_BIN), "init", "--obs-dim", "3", "--action-dim", "1", "--profile", "cpu", *SMALL]
+    subprocess.run([*cmd, "--out", str(ckpt)], check=True, capture_output=True)
+    return start_server("--model", f"pendulum={ckpt}")
+
+
+def test_rollout_of_a_gymnasium_env(pendulum_server):
+    result = sc.rollout(lambda: gym.make("Pendulum-v1"), server=pendulum_server.grpc, n_roll=3, horizon=20, seed=5)
+    assert result.task == "Pendulum-v1" and result.split is None and result.seed == 5
+    assert len(result.rollout_returns) == 3 and result.omega.shape[0] == 3 * 20 + 1
+    with pytest.raises(ValueError, match="observation size 2 .* expects 3"):
+        sc.rollout(gym.make("MountainCarContinuous-v0"), server=pendulum_server.grpc, horizon=5)
+    # The mismatch was caught before any session was opened.
+    with sc.Client(pendulum_server.grpc) as client:
+        assert client._call("GetModel", pb.GetModelRequest(model="pendulum")).open_sessions == 0
+
+
+def test_server_killed_mid_rollout_gives_a_clear_error_and_a_readable_file(metaworld_server, tmp_path):
+    path = tmp_path / "killed.mcap"
+    kill_at = H + 4
+    spy = metaworld_env(
+        metaworld_server, "reach-v3", 0, on_step=lambda n: n == kill_at and metaworld_server.proc.kill()
+    )
+    with pytest.raises(sc.SdvtError) as err:
+        sc.rollout(spy, server=metaworld_server.grpc, n_roll=N_ROLL, mcap_path=path)
+    assert err.value.code == "UNAVAILABLE" and "went away" in err.value.message
+    with open(path, "rb") as f:
+        messages = list(make_reader(f).iter_messages(topics=["/sdvt/step_record"]))
+    assert len(messages) == kill_at  # s_0 and every step answered before the kill
+    rec = sc.read_mcap(path)
+    assert not rec.complete and len(rec) == kill_at and rec.metadata["task"] == "reach-v3"
+
+
+def test_sdvt_eval_cli_writes_json_markdown_and_heatmap(metaworld_server, tmp_path):
+    out = tmp_path / "eval"
+    cmd = ["sdvt-eval", "--server", metaworld_server.grpc, "--split", "train", "--tasks", "reach-v3"]
+    proc = subprocess.run(
+        [*cmd, "--variants", "1", "--workers", "1", "--out", str(out)], check=False, capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "| reach-v3 | train |" in proc.stdout and "trials" in proc.stderr  # the progress bar
+    report = json.loads((out / "eval.json").read_text())
+    assert report["protocol"] == "paper" and report["tasks"][0]["episodes"][0]["variant"] == 0
+    assert (out / "composition.png").read_bytes()[:4] == b"\x89PNG"
+    bad = subprocess.run([*cmd[:-2], "--tasks", "nope-v3"], check=False, capture_output=True, text=True)
+    assert bad.returncode == 2 and "nope-v3" in bad.stderr
+
+
+def test_rest_url_defaults_to_port_8080_on_the_grpc_host(monkeypatch):
+    monkeypatch.delenv("SDVT_REST_URL", raising=False)
+    assert sc.client.rest_url("10.0.0.2:50051") == "http://10.0.0.2:8080"
+    monkeypatch.setenv("SDVT_REST_URL", "http://rest.example:9000/")
+    assert sc.client.rest_url("10.0.0.2:50051") == "http://rest.example:9000"
