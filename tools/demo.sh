@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# The main command (README): set up, train an SDVT-LW agent on the native benchmark with the
-# `cpu` profile, evaluate it on the train and test splits, and print the table and where the
-# checkpoint, logs and composition heatmap are. Extra arguments go to `sdvt-train`.
+# The main command (README): the end-to-end demo. Sets up (venv, build), starts sdvt-server on
+# free loopback ports with the shipped ML10 SDVT-LW checkpoint (models/), runs
+# sdvt_client.rollout on an ML10 train task and a test task with MCAP logs, prints success, the
+# composition and where the files are, and stops the server. Extra arguments go to tools/demo.py.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
-bash tools/setup.sh
 . tools/env.sh
-out="runs/demo-$(date +%Y%m%d-%H%M%S)"
-"$CARGO_TARGET_DIR/release/sdvt-train" --preset sdvt-lw --benchmark native --profile cpu --out "$out" "$@"
+echo "setup: building sdvt-server into $CARGO_TARGET_DIR" >&2
+cargo build --release --locked -p sdvt-server --bin sdvt-server
+python tools/demo.py "$@"

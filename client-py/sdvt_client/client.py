@@ -292,7 +292,6 @@ class Client:
         self._metadata = [("authorization", f"Bearer {token}")] if token else []
         self._channel = grpc.insecure_channel(self.address)
         self._stub = pb_grpc.PolicyServiceStub(self._channel)
-        self._models: dict[str, ModelInfo] = {}
 
     def _call(self, method: str, request: Any) -> Any:
         try:
@@ -304,11 +303,8 @@ class Client:
         return [ModelInfo.from_proto(m) for m in self._call("ListModels", pb.ListModelsRequest()).models]
 
     def model(self, model: str | None = None) -> ModelInfo:
-        """GetModel (cached per id); `None` means the server's only model."""
-        key = model or ""
-        if key not in self._models:
-            self._models[key] = ModelInfo.from_proto(self._call("GetModel", pb.GetModelRequest(model=key)))
-        return self._models[key]
+        """GetModel; `None` means the server's only model."""
+        return ModelInfo.from_proto(self._call("GetModel", pb.GetModelRequest(model=model or "")))
 
     def create_session(
         self, model: str | None = None, *, seed: int = 0, deterministic: bool = False, streaming: bool | None = None

@@ -14,6 +14,7 @@ benchmark seed, exactly as `sdvt-train eval` does, so both give the same episode
 
 from __future__ import annotations
 
+import atexit
 import importlib.metadata
 import json
 import multiprocessing
@@ -64,6 +65,9 @@ def run_job(job: Job) -> dict[str, Any]:
     """Play one trial in this process (a pool worker or a Ray task) and return its episode."""
     client = _CLIENTS.get(job.server)
     if client is None:
+        for stale in _CLIENTS.values():
+            stale.close()
+        _CLIENTS.clear()
         client = _CLIENTS[job.server] = Client(job.server)
     info = client.model(job.model)
     env = MetaWorldTask(info, job.task, job.variant, benchmark_name=job.benchmark)
@@ -351,6 +355,27 @@ def evaluate(
     )
 
 
+_POOLS: dict[int, ProcessPoolExecutor] = {}
+
+
+def _process_pool(size: int) -> ProcessPoolExecutor:
+    """A pool of `size` worker processes kept for later evaluations, so that each builds the
+    Meta-World benchmark (tens of seconds for ML45) and its envs once; replaced if broken."""
+    pool = _POOLS.get(size)
+    if pool is None or getattr(pool, "_broken", False):
+        # spawn: gRPC channels and MuJoCo do not survive fork.
+        pool = ProcessPoolExecutor(max_workers=size, mp_context=multiprocessing.get_context("spawn"))
+        _POOLS[size] = pool
+    return pool
+
+
+@atexit.register
+def _shutdown_pools() -> None:
+    for pool in _POOLS.values():
+        pool.shutdown(wait=False, cancel_futures=True)
+    _POOLS.clear()
+
+
 def _run(
     jobs: list[Job], workers: int | None, ray_address: str | None, progress: bool | Callable[[dict[str, Any]], None]
 ) -> list[dict[str, Any]]:
@@ -370,14 +395,11 @@ def _run(
     try:
         if ray_address is not None:
             return _run_ray(jobs, ray_address, workers, done)
-        count = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
-        # spawn: gRPC channels and MuJoCo do not survive fork.
-        context = multiprocessing.get_context("spawn")
+        pool = _process_pool(max(1, min(workers or os.cpu_count() or 1, len(jobs))))
         results = []
-        with ProcessPoolExecutor(max_workers=count, mp_context=context) as pool:
-            for future in as_completed([pool.submit(run_job, job) for job in jobs]):
-                results.append(future.result())
-                done(results[-1])
+        for future in as_completed([pool.submit(run_job, job) for job in jobs]):
+            results.append(future.result())
+            done(results[-1])
         return results
     finally:
         if bar is not None:

@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# The native training demo (README, second command): set up, train an SDVT-LW agent on the native benchmark with the
+# `cpu` profile, evaluate it on the train and test splits, and print the table and where the
+# checkpoint, logs and composition heatmap are. Extra arguments go to `sdvt-train`.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+bash tools/setup.sh
+. tools/env.sh
+out="runs/demo-$(date +%Y%m%d-%H%M%S)"
+"$CARGO_TARGET_DIR/release/sdvt-train" --preset sdvt-lw --benchmark native --profile cpu --out "$out" "$@"
