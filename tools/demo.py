@@ -46,8 +46,10 @@ def describe(result: sc.RolloutResult, measured: dict) -> str:
         f"  success per rollout: {rollouts}   final-rollout success: {int(result.final_success)}",
         f"  returns per rollout: {' '.join(f'{r:.0f}' for r in result.rollout_returns)}",
         f"  final composition omega: [{' '.join(f'{w:.2f}' for w in result.final_omega)}]   top: {top}",
-        f"  {result.timings.steps} steps in {result.timings.wall_s:.1f} s "
-        f"(server round trip p50 {result.timings.step_latency_p50_ms:.2f} ms, env {result.timings.env_s:.1f} s)",
+        (
+            f"  {result.timings.steps} steps in {result.timings.wall_s:.1f} s "
+            f"(server round trip p50 {result.timings.step_latency_p50_ms:.2f} ms, env {result.timings.env_s:.1f} s)"
+        ),
         f"  MCAP log: {result.mcap_path}",
     ]
     if measured:
@@ -67,7 +69,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=REPO / "runs" / f"demo-client-{time.strftime('%Y%m%d-%H%M%S')}")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    provenance = json.loads((SHIPPED / "provenance.json").read_text()) if args.checkpoint.parent == SHIPPED else {}
+    shipped = args.checkpoint.parent == SHIPPED and (SHIPPED / "provenance.json").exists()
+    provenance = json.loads((SHIPPED / "provenance.json").read_text()) if shipped else {}
     proc, grpc_addr, http_addr = start_server(args.checkpoint, args.out / "server.log")
     try:
         with sc.Client(grpc_addr) as client:

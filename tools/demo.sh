@@ -5,7 +5,6 @@
 # composition and where the files are, and stops the server. Extra arguments go to tools/demo.py.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
+bash tools/setup.sh
 . tools/env.sh
-echo "setup: building sdvt-server into $CARGO_TARGET_DIR" >&2
-cargo build --release --locked -p sdvt-server --bin sdvt-server
 python tools/demo.py "$@"
