@@ -9,33 +9,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
 import sdvt_client as sc
+from sdvt_client.local_server import LocalServer
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "models" / "ml10-sdvt-lw"
-SERVER = Path(os.environ.get("CARGO_TARGET_DIR", Path.home() / ".cache/sdvt/target")) / "release" / "sdvt-server"
-
-
-def start_server(checkpoint: Path, log: Path) -> tuple[subprocess.Popen, str, str]:
-    """sdvt-server on free loopback ports; returns the process and its gRPC and HTTP addresses."""
-    cmd = [str(SERVER), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--model", f"ml10={checkpoint}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(log, "w"), text=True)  # noqa: SIM115
-    line: list[str] = []
-    reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)
-    reader.start()
-    reader.join(timeout=60)
-    if not line or not line[0].startswith("sdvt-server listening "):
-        proc.kill()
-        sys.exit(f"sdvt-server did not start; its log: {log}\n{log.read_text()[-2000:]}")
-    fields = dict(part.split("=", 1) for part in line[0].split()[2:])
-    return proc, fields["grpc"], fields["http"]
 
 
 def describe(result: sc.RolloutResult, measured: dict) -> str:
@@ -71,7 +52,8 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     shipped = args.checkpoint.parent == SHIPPED and (SHIPPED / "provenance.json").exists()
     provenance = json.loads((SHIPPED / "provenance.json").read_text()) if shipped else {}
-    proc, grpc_addr, http_addr = start_server(args.checkpoint, args.out / "server.log")
+    server = LocalServer(["--model", f"ml10={args.checkpoint}"], args.out / "server.log")
+    grpc_addr, http_addr = server.grpc, server.http
     try:
         with sc.Client(grpc_addr) as client:
             model = client.model()
@@ -91,8 +73,7 @@ def main() -> None:
             print(f"\nAt this budget: {provenance['honest_note']}")
         print(f"\nfiles: {args.out} (MCAP logs, server.log); read one with sdvt_client.read_mcap(path)")
     finally:
-        proc.terminate()
-        proc.wait(timeout=15)
+        server.stop()
         print("server stopped")
 
 

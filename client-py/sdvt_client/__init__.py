@@ -5,7 +5,8 @@
 - `evaluate(...)`: a benchmark split under the paper's protocol or Meta-World v3's, over
   processes or a Ray cluster;
 - `composition(trajectory | mcap_path)`: the subtask composition the model infers;
-- `Client` / `Session`: the step protocol itself; `read_mcap`: logs back into numpy arrays.
+- `Client` / `Session`: the step protocol itself; `read_mcap`: logs back into numpy arrays;
+  `LocalServer`: an sdvt-server process on free loopback ports.
 """
 
 __version__ = "0.1.0"
@@ -14,6 +15,7 @@ from .client import Belief, Client, ModelInfo, Session, StepResult
 from .composition import Composition, composition
 from .errors import SdvtError
 from .evaluate import EvalTable, evaluate
+from .local_server import LocalServer
 from .mcap_log import McapRecorder, Recording, read_mcap
 from .rollout import RolloutResult, rollout
 from .seeds import session_seed
@@ -23,6 +25,7 @@ __all__ = [
     "Client",
     "Composition",
     "EvalTable",
+    "LocalServer",
     "McapRecorder",
     "ModelInfo",
     "Recording",

@@ -9,10 +9,10 @@ import json
 import os
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import pytest
+from sdvt_client.local_server import LocalServer
 
 REPO = Path(__file__).resolve().parents[2]
 TARGET = Path(os.environ.get("CARGO_TARGET_DIR", Path.home() / ".cache" / "sdvt" / "target"))
@@ -44,39 +44,18 @@ def make_checkpoint(dest: Path, seed: int = 0) -> Path:
     return dest
 
 
-class ServerProcess:
-    """One `sdvt-server` process; `stop()` (called by the fixtures) ends it."""
+class ServerProcess(LocalServer):
+    """One `sdvt-server` process on free loopback ports (sdvt_client.LocalServer, without the
+    caller's SDVT_* settings); `stop()` (called by the fixtures) ends it."""
 
     def __init__(self, args: list[str], log: Path):
         if not SERVER_BIN.exists():
             pytest.fail(f"{SERVER_BIN} is missing: run `cargo build --release -p sdvt-server` first")
-        self.log = log
-        self._log_file = open(log, "w")  # noqa: SIM115 (closed in stop)
-        cmd = [str(SERVER_BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", *args]
         env = {k: v for k, v in os.environ.items() if not k.startswith("SDVT_")}
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._log_file, text=True, env=env)
-        line: list[str] = []
-        reader = threading.Thread(target=lambda: line.append(self.proc.stdout.readline()), daemon=True)
-        reader.start()
-        reader.join(timeout=60)
-        if not line or not line[0].startswith("sdvt-server listening "):
-            self.stop()
-            pytest.fail(f"sdvt-server did not start: {line!r}\n{log.read_text()}")
-        fields = dict(part.split("=", 1) for part in line[0].split()[2:])
-        self.grpc = fields["grpc"]
-        self.http = fields["http"]
-        self.base = f"http://{self.http}"
-
-    def stop(self) -> int | None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log_file.close()
-        return self.proc.returncode
+        try:
+            super().__init__(args, log, binary=SERVER_BIN, env=env)
+        except RuntimeError as error:
+            pytest.fail(str(error))
 
 
 @pytest.fixture(scope="session")
