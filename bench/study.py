@@ -17,6 +17,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -35,8 +36,31 @@ def trainer_binary() -> Path:
     return Path(target) / "release" / "sdvt-train"
 
 
-def run_one(run_dir: Path, method: str, seed: int, frames: int) -> tuple[str, float]:
+# What a finished run keeps in the archive (small, committed): enough for the table, the curves
+# and the heatmaps, so that a study can span working sessions whose run folders are gone.
+ARCHIVED = {"run.json": "run.json", "metrics.jsonl": "metrics.jsonl", "eval/final.json": "final.json"}
+
+
+def restore_from_archive(run_dir: Path, archive: Path) -> bool:
+    """Put an archived finished run back in place; True if there was one."""
+    if (run_dir / "eval" / "final.json").exists() or not (archive / "final.json").exists():
+        return False
+    for inside, name in ARCHIVED.items():
+        (run_dir / inside).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(archive / name, run_dir / inside)
+    return True
+
+
+def archive_run(run_dir: Path, archive: Path) -> None:
+    archive.mkdir(parents=True, exist_ok=True)
+    for inside, name in ARCHIVED.items():
+        shutil.copy(run_dir / inside, archive / name)
+
+
+def run_one(run_dir: Path, method: str, seed: int, frames: int, archive: Path | None) -> tuple[str, float]:
     """Train (or resume) one run; returns its status and wall seconds."""
+    if archive is not None and restore_from_archive(run_dir, archive):
+        return "done (archived)", 0.0
     if (run_dir / "eval" / "final.json").exists():
         return "done", 0.0
     base = [str(trainer_binary())]
@@ -52,6 +76,8 @@ def run_one(run_dir: Path, method: str, seed: int, frames: int) -> tuple[str, fl
     with open(log, "a") as out:
         result = subprocess.run(args, check=False, stdout=out, stderr=subprocess.STDOUT)
     status = "trained" if result.returncode == 0 else f"failed (see {log})"
+    if result.returncode == 0 and archive is not None:
+        archive_run(run_dir, archive)
     return status, time.time() - start
 
 
@@ -167,17 +193,35 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--frames", type=int, default=5_000_000, help="frames per run (the cpu profile's budget)")
     parser.add_argument("--methods", nargs="+", default=METHODS, choices=METHODS)
+    parser.add_argument(
+        "--archive",
+        type=Path,
+        default=None,
+        help="keep each finished run's run.json, metrics.jsonl and final eval here (e.g. under docs/) and take "
+        "finished runs from it, so the study can continue in a fresh checkout",
+    )
+    parser.add_argument("--report-only", action="store_true", help="train nothing: tabulate the finished runs")
     args = parser.parse_args()
     seeds = args.seeds[:1] if args.quick else args.seeds
     frames = args.frames // 4 if args.quick else args.frames
     out = args.out / ("quick" if args.quick else "full")
-    runs = {(m, s): out / "runs" / f"{m}-seed{s}" for m in args.methods for s in seeds}
+    # Seed-major order: a study cut short still has every method at the first seeds.
+    runs = {(m, s): out / "runs" / f"{m}-seed{s}" for s in seeds for m in args.methods}
     start = time.time()
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        jobs = {key: pool.submit(run_one, path, key[0], key[1], frames) for key, path in runs.items()}
-        for (method, seed), job in jobs.items():
-            status, seconds = job.result()
-            print(f"{method} seed {seed}: {status} ({seconds:.0f} s)", flush=True)
+    if args.report_only:
+        for path in runs.values():
+            if args.archive is not None:
+                restore_from_archive(path, args.archive / path.name)
+        runs = {key: path for key, path in runs.items() if (path / "eval" / "final.json").exists()}
+    else:
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            jobs = {
+                key: pool.submit(run_one, path, key[0], key[1], frames, args.archive and args.archive / path.name)
+                for key, path in runs.items()
+            }
+            for (method, seed), job in jobs.items():
+                status, seconds = job.result()
+                print(f"{method} seed {seed}: {status} ({seconds:.0f} s)", flush=True)
     command = "python bench/study.py " + " ".join(sys.argv[1:])
     results = write_results(out, runs, frames, command, {"total": time.time() - start})
     print(results.read_text())
