@@ -44,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ray-address", default=None, help="run trials on Ray (`local` starts one here)")
     parser.add_argument("--adaptation-episodes", type=int, default=10, help="metaworld-v3: per goal")
     parser.add_argument("--evaluation-episodes", type=int, default=3, help="metaworld-v3: per goal, end on success")
+    parser.add_argument("--mcap-dir", type=Path, default=None, help="log every trial to an MCAP file here")
     parser.add_argument("--out", type=Path, default=Path("runs/eval"), help="output folder (default runs/eval)")
     args = parser.parse_args(argv)
     try:
@@ -61,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             tasks=args.tasks.split(",") if args.tasks else None,
             adaptation_episodes=args.adaptation_episodes,
             evaluation_episodes=args.evaluation_episodes,
+            mcap_dir=args.mcap_dir,
         )
     except (SdvtError, ValueError) as error:
         print(f"sdvt-eval: {error}", file=sys.stderr)

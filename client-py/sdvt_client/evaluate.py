@@ -27,8 +27,8 @@ from typing import Any
 
 from .client import Client, ModelInfo
 from .envs import MetaWorldTask, benchmark, benchmark_name
+from .rollout import play
 from .seeds import session_seed
-from .trial import run_trial
 
 PAPER = "paper"
 METAWORLD_V3 = "metaworld-v3"
@@ -56,6 +56,7 @@ class Job:
     n_roll: int
     adaptation_episodes: int
     evaluation_episodes: int
+    mcap_dir: str | None = None
 
 
 _CLIENTS: dict[str, Client] = {}
@@ -76,8 +77,11 @@ def run_job(job: Job) -> dict[str, Any]:
     else:
         schedule = [False] * job.adaptation_episodes + [True] * job.evaluation_episodes
     seed = session_seed(info.benchmark_seed, job.task, job.variant, job.seed)
-    with client.create_session(info.id, seed=seed, deterministic=job.deterministic) as session:
-        trial = run_trial(session, env, job.horizon, schedule)
+    mcap_path = None if job.mcap_dir is None else Path(job.mcap_dir) / f"{job.task}-v{job.variant}-seed{job.seed}.mcap"
+    trial = play(
+        client, info, env, job.horizon, schedule,
+        task=job.task, variant=job.variant, seed=seed, deterministic=job.deterministic, mcap_path=mcap_path,
+    )  # fmt: skip
     omega = [] if trial.final_omega is None else trial.final_omega.tolist()
     episode: dict[str, Any] = {"task": job.task, "split": job.split, "variant": job.variant, "final_omega": omega}
     if job.protocol == PAPER:
@@ -91,6 +95,7 @@ def run_job(job: Job) -> dict[str, Any]:
         episode["evaluation_success"] = trial.rollout_success[a:]
         episode["evaluation_lengths"] = trial.rollout_lengths[a:]
         episode["success_rate"] = sum(trial.rollout_success[a:]) / job.evaluation_episodes
+    episode["mcap_path"] = None if mcap_path is None else str(mcap_path)
     episode["steps"] = trial.steps
     episode["wall_s"] = trial.wall_s
     return episode
@@ -264,6 +269,7 @@ def evaluate(
     adaptation_episodes: int = 10,
     evaluation_episodes: int = 3,
     progress: bool | Callable[[dict[str, Any]], None] = True,
+    mcap_dir: str | Path | None = None,
 ) -> EvalTable:
     """Evaluate the served model on `split` ("train", "test", "all") of `benchmark` (None: the
     model's own), over `variants`, `tasks` (default: all of the split).
@@ -271,7 +277,8 @@ def evaluate(
     Trials run in `workers` local processes (default: one per CPU, at most one per trial), or
     as Ray tasks when `ray_address` is given ("local" starts a local Ray; the package must be
     importable on the cluster's workers). `progress` is a tqdm bar (True), nothing (False), or a
-    callback receiving each finished episode."""
+    callback receiving each finished episode. With `mcap_dir`, every trial is logged to
+    `<mcap_dir>/<task>-v<variant>-seed<seed>.mcap` (a folder every worker can reach)."""
     import time
 
     if protocol not in PROTOCOL_TEXT:
@@ -311,6 +318,7 @@ def evaluate(
             n_roll=rollouts,
             adaptation_episodes=adaptation_episodes,
             evaluation_episodes=evaluation_episodes,
+            mcap_dir=None if mcap_dir is None else str(Path(mcap_dir).resolve()),
         )
         for t, s in pairs
         for v in variant_list

@@ -86,6 +86,38 @@ def mcap_metadata(model: ModelInfo, task: str, variant: int | None, seed: int, d
     }
 
 
+def play(
+    client: Client,
+    info: ModelInfo,
+    env: EnvLike,
+    horizon: int,
+    end_on_success: list[bool],
+    *,
+    task: str,
+    variant: int | None,
+    seed: int,
+    deterministic: bool,
+    mcap_path: str | Path | None,
+) -> TrialResult:
+    """One trial in a new session (closed at its end, also when it fails), logged to `mcap_path`
+    when given; shared by `rollout` and `evaluate`."""
+    session = client.create_session(info.id, seed=seed, deterministic=deterministic)
+    recorder = None
+    try:
+        if mcap_path is not None:
+            metadata = mcap_metadata(info, task, variant, seed, deterministic, episodes=len(end_on_success))
+            recorder = McapRecorder(mcap_path, metadata)
+        trial = run_trial(session, env, horizon, end_on_success, recorder=recorder)
+    except BaseException:
+        session.close(best_effort=True)
+        raise
+    finally:
+        if recorder is not None:
+            recorder.close()
+    session.close()
+    return trial
+
+
 def rollout(
     task: str | EnvLike | Callable[[], EnvLike],
     variant: int | None = None,
@@ -121,20 +153,10 @@ def rollout(
         steps_per_rollout = horizon or info.max_episode_steps
         if steps_per_rollout < 1:
             raise ValueError("the model records no max_episode_steps: pass horizon=")
-        session = client.create_session(info.id, seed=session_seed_value, deterministic=deterministic)
-        recorder = None
-        try:
-            if mcap_path is not None:
-                metadata = mcap_metadata(info, name, variant, session_seed_value, deterministic, n_roll=n_roll)
-                recorder = McapRecorder(mcap_path, metadata)
-            trial = run_trial(session, env, steps_per_rollout, [False] * n_roll, recorder=recorder)
-        except BaseException:
-            session.close(best_effort=True)
-            raise
-        finally:
-            if recorder is not None:
-                recorder.close()
-        session.close()
+        trial = play(
+            client, info, env, steps_per_rollout, [False] * n_roll,
+            task=name, variant=variant, seed=session_seed_value, deterministic=deterministic, mcap_path=mcap_path,
+        )  # fmt: skip
         return RolloutResult(
             task=name,
             variant=variant,

@@ -261,14 +261,16 @@ def test_server_killed_mid_rollout_gives_a_clear_error_and_a_readable_file(metaw
 def test_sdvt_eval_cli_writes_json_markdown_and_heatmap(metaworld_server, tmp_path):
     out = tmp_path / "eval"
     cmd = ["sdvt-eval", "--server", metaworld_server.grpc, "--split", "train", "--tasks", "reach-v3"]
-    proc = subprocess.run(
-        [*cmd, "--variants", "1", "--workers", "1", "--out", str(out)], check=False, capture_output=True, text=True
-    )
+    extra = ["--variants", "1", "--workers", "1", "--out", str(out), "--mcap-dir", str(tmp_path / "logs")]
+    proc = subprocess.run([*cmd, *extra], check=False, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert "| reach-v3 | train |" in proc.stdout and "trials" in proc.stderr  # the progress bar
     report = json.loads((out / "eval.json").read_text())
     assert report["protocol"] == "paper" and report["tasks"][0]["episodes"][0]["variant"] == 0
     assert (out / "composition.png").read_bytes()[:4] == b"\x89PNG"
+    # One MCAP file per trial, the one its episode names, complete.
+    logged = sc.read_mcap(report["tasks"][0]["episodes"][0]["mcap_path"])
+    assert logged.complete and logged.metadata["task"] == "reach-v3" and len(logged) == N_ROLL * H + 1
     bad = subprocess.run([*cmd[:-2], "--tasks", "nope-v3"], check=False, capture_output=True, text=True)
     assert bad.returncode == 2 and "nope-v3" in bad.stderr
 
