@@ -1,7 +1,7 @@
 """The end-to-end demo (`bash tools/demo.sh`): serve the shipped ML10 checkpoint and roll out
 one train task and one test task from Python, logging each meta-episode to MCAP.
 
-    python tools/demo.py [--checkpoint DIR] [--train-task reach-v3] [--test-task door-close-v3]
+    python tools/demo.py [--checkpoint DIR] [--train-task drawer-close-v3] [--test-task door-close-v3]
                          [--variant 0] [--out runs/demo-client-<time>]
 """
 
@@ -44,7 +44,7 @@ def describe(result: sc.RolloutResult, measured: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, default=SHIPPED / "checkpoint")
-    parser.add_argument("--train-task", default="reach-v3")
+    parser.add_argument("--train-task", default="drawer-close-v3")
     parser.add_argument("--test-task", default="door-close-v3")
     parser.add_argument("--variant", type=int, default=0)
     parser.add_argument("--out", type=Path, default=REPO / "runs" / f"demo-client-{time.strftime('%Y%m%d-%H%M%S')}")
