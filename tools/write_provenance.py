@@ -54,7 +54,10 @@ def main() -> None:
         f"250,000,000); Meta-World v3's protocol gives {v3_means.get('test', 0.0):.2f} on the test tasks. "
         + ("Success on test tasks is near zero at this budget. " if test_sf < 0.1 else "")
         + "Tasks with any final-rollout success: "
-        + (", ".join(f"{t} ({v['final_success']:.2f})" for t, v in per_task.items() if v["final_success"] > 0) or "none")
+        + (
+            ", ".join(f"{t} ({v['final_success']:.2f})" for t, v in per_task.items() if v["final_success"] > 0)
+            or "none"
+        )
         + "; every other task is at 0. "
         + (
             f"The composition has collapsed: every task's terminal omega peaks on subtask y{dominant[0]}."
