@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import sdvt_client as sc
-from conftest import SMALL, TRAIN_BIN
+from conftest import REPO, SMALL, TRAIN_BIN
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
@@ -280,3 +280,14 @@ def test_rest_url_defaults_to_port_8080_on_the_grpc_host(monkeypatch):
     assert sc.client.rest_url("10.0.0.2:50051") == "http://10.0.0.2:8080"
     monkeypatch.setenv("SDVT_REST_URL", "http://rest.example:9000/")
     assert sc.client.rest_url("10.0.0.2:50051") == "http://rest.example:9000"
+
+
+def test_the_shipped_checkpoint_is_served_as_its_provenance_says(start_server):
+    shipped = REPO / "models" / "ml10-sdvt-lw"
+    provenance = json.loads((shipped / "provenance.json").read_text())
+    server = start_server("--model", f"ml10={shipped / 'checkpoint'}")
+    with sc.Client(server.grpc) as client:
+        info = client.model()
+    assert info.checkpoint_sha256 == provenance["checkpoint_sha256"]
+    assert info.frames == provenance["frames"] and info.benchmark == "metaworld:ML10"
+    assert (info.obs_dim, info.action_dim, info.max_episode_steps) == (39, 4, 500)
