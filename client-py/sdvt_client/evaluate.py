@@ -276,7 +276,7 @@ def evaluate(
 
     Trials run in `workers` local processes (default: one per CPU, at most one per trial), or
     as Ray tasks when `ray_address` is given ("local" starts a local Ray; the package must be
-    importable on the cluster's workers). `progress` is a tqdm bar (True), nothing (False), or a
+    importable on the cluster's workers and `server` reachable from them). `progress` is a tqdm bar (True), nothing (False), or a
     callback receiving each finished episode. With `mcap_dir`, every trial is logged to
     `<mcap_dir>/<task>-v<variant>-seed<seed>.mcap` (a folder every worker can reach)."""
     import time
