@@ -181,14 +181,15 @@ class _StepStream:
 
 class Session:
     """One server-side belief session (one meta-episode); see the module docstring.
-    `last_request` is the last step request the server answered (what MCAP logs record)."""
+    `last_request` is the last step request the server answered (what MCAP logs record);
+    `seed` is None for a restored session (its stream position travels in the snapshot)."""
 
     def __init__(
         self,
         client: Client,
         reply: pb.CreateSessionResponse,
         *,
-        seed: int,
+        seed: int | None,
         deterministic: bool,
         streaming: bool,
     ):
@@ -319,8 +320,24 @@ class Client:
             streaming=self.streaming if streaming is None else streaming,
         )
 
-    def restore_session(self, snapshot: bytes) -> pb.RestoreSessionResponse:
-        return self._call("RestoreSession", pb.RestoreSessionRequest(snapshot=snapshot))
+    def restore_session(self, snapshot: bytes, *, streaming: bool | None = None) -> Session:
+        """Recreate a session from `Session.snapshot()` bytes (on this or another server with the
+        same checkpoint); it continues at the snapshot's step, one epoch higher."""
+        reply = self._call("RestoreSession", pb.RestoreSessionRequest(snapshot=snapshot))
+        state = self._call("GetSession", pb.GetSessionRequest(session_id=reply.session_id))
+        model = self._call("GetModel", pb.GetModelRequest(model=state.model))
+        created = pb.CreateSessionResponse(
+            session_id=reply.session_id, epoch=reply.epoch, prior=state.belief, model=model
+        )
+        session = Session(
+            self,
+            created,
+            seed=None,
+            deterministic=state.deterministic,
+            streaming=self.streaming if streaming is None else streaming,
+        )
+        session.next_seq = reply.next_seq
+        return session
 
     def close(self) -> None:
         self._channel.close()

@@ -291,3 +291,33 @@ def test_the_shipped_checkpoint_is_served_as_its_provenance_says(start_server):
     assert info.checkpoint_sha256 == provenance["checkpoint_sha256"]
     assert info.frames == provenance["frames"] and info.benchmark == "metaworld:ML10"
     assert (info.obs_dim, info.action_dim, info.max_episode_steps) == (39, 4, 500)
+
+
+def test_a_session_snapshot_continues_on_another_server(pendulum_server, start_server, tmp_path):
+    """Half a trial on one server, snapshot, the rest on a second one: the same actions and
+    beliefs as the uninterrupted session with the same seed."""
+    rng = np.random.default_rng(0)
+    observations = rng.normal(size=(12, 3)).astype(np.float32)
+    other = start_server("--model", f"pendulum={tmp_path / 'pendulum'}")
+
+    def play(session, start, stop):
+        out = []
+        for t in range(start, stop):
+            step = session.first(observations[0]) if t == 0 else session.step(observations[t], 0.1 * t)
+            out.append((step.action_raw, step.belief.omega))
+        return out
+
+    with sc.Client(pendulum_server.grpc) as client:
+        with client.create_session(seed=11) as session:
+            whole = play(session, 0, 12)
+        first = client.create_session(seed=11)
+        head = play(first, 0, 5)
+        snapshot = first.snapshot()
+    with sc.Client(other.grpc) as client:
+        restored = client.restore_session(snapshot)
+        assert restored.next_seq == 5 and restored.epoch > first.epoch and restored.seed is None
+        with restored:
+            tail = play(restored, 5, 12)
+    for (a, omega), (b, omega_b) in zip(whole, head + tail, strict=True):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(omega, omega_b)
