@@ -156,6 +156,21 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
     fig.tight_layout()
     fig.savefig(figures / "learning-curves.png", dpi=120)
     table = "\n".join(lines)
+    per_run = ["| run | frames | wall s | final virtual ratio | train SF | test SF |", "|---|---|---|---|---|---|"]
+    for (method, seed), run_dir in sorted(runs.items(), key=lambda kv: (METHODS.index(kv[0][0]), kv[0][1])):
+        final = run_dir / "eval" / "final.json"
+        if not final.exists():
+            continue
+        report = json.loads(final.read_text())
+        last = [
+            json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if '"wall_time_s"' in line
+        ]
+        end = last[-1] if last else {}
+        per_run.append(
+            f"| {method} seed {seed} | {end.get('frames', 0):,} | {end.get('wall_time_s', 0.0):.0f} | "
+            f"{end.get('train/virtual_ratio', 0.0):.3f} | {split_mean(report, 'train', 'final_success'):.3f} | "
+            f"{split_mean(report, 'test', 'final_success'):.3f} |"
+        )
     first = json.loads((next(iter(runs.values())) / "run.json").read_text())
     versions = ", ".join(f"{k} {v}" for k, v in sorted(first["benchmark"]["versions"].items()))
     (out / "results.md").write_text(
@@ -163,7 +178,7 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
         f"wall time of this invocation: {wall['total']:.0f} s. Benchmark: {versions}.\n\n"
         "Final-rollout success (SF) and mean return per rollout (R) of the final evaluation "
         "(all 50 variants per task, stochastic actions), mean ± 95% CI over seeds.\n\n"
-        f"{table}\n"
+        f"{table}\n\nPer run (from each run's metrics.jsonl and eval/final.json):\n\n" + "\n".join(per_run) + "\n"
     )
     return out / "results.md"
 
