@@ -18,10 +18,9 @@ cleanup() {
 trap cleanup EXIT
 "$bin/sdvt-train" init --obs-dim 39 --action-dim 4 --preset sdvt-lw --profile paper --out "$work/paper" >&2
 
-# The inference thread pinned to the last CPU (about 20% lower single-session latency here).
-cpu=$(( $(nproc) - 1 ))
-echo "== sdvt-server (--inference-cpu $cpu)" >&2
-"$bin/sdvt-loadgen" --checkpoint "$work/paper" --server-arg="--inference-cpu=$cpu" --json "$work/rust.json" "$@"
+# The server's defaults: batches of up to 16 steps on 2 libtorch threads, larger ones on one.
+echo "== sdvt-server" >&2
+"$bin/sdvt-loadgen" --checkpoint "$work/paper" --json "$work/rust.json" "$@"
 
 echo "== Python baseline" >&2
 python bench/serving/baseline_server.py --checkpoint "$work/paper" >"$work/baseline.out" 2>"$work/baseline.err" &

@@ -34,10 +34,23 @@ pub struct BatchConfig {
     pub max_batch: usize,
     pub max_wait: Duration,
     pub adaptive_wait: bool,
+    /// libtorch threads of batches of at most `multi_thread_max_batch` steps; larger ones use one.
     pub torch_threads: i32,
+    pub multi_thread_max_batch: usize,
     pub device: tch::Device,
     /// Pin the inference thread to this CPU (keeps the weights in its caches).
     pub inference_cpu: Option<usize>,
+}
+
+/// libtorch threads for a forward of `rows` steps. At small batches reading the weights bounds
+/// the forward, and two cores read them nearly twice as fast; at large ones the forward is
+/// efficient on one core and the other CPUs serve the transport.
+pub fn forward_threads(torch_threads: i32, multi_thread_max_batch: usize, rows: usize) -> i32 {
+    if rows <= multi_thread_max_batch {
+        torch_threads
+    } else {
+        1
+    }
 }
 
 /// Pin the calling thread to one CPU.
@@ -230,11 +243,14 @@ struct Batcher {
     replays: mpsc::Sender<ReplayJob>,
     recent: [usize; RECENT],
     recent_at: usize,
+    /// libtorch's current thread count (changed only when a batch needs another).
+    threads: i32,
 }
 
 impl Batcher {
     fn new(config: BatchConfig, replays: mpsc::Sender<ReplayJob>) -> Self {
-        Self { config, models: HashMap::new(), replays, recent: [1; RECENT], recent_at: 0 }
+        let threads = config.torch_threads;
+        Self { config, models: HashMap::new(), replays, recent: [1; RECENT], recent_at: 0, threads }
     }
 
     fn run(mut self, rx: mpsc::Receiver<Job>) {
@@ -363,6 +379,11 @@ impl Batcher {
             return;
         }
         METRICS.batch_size.observe(live.len() as f64);
+        let threads = forward_threads(self.config.torch_threads, self.config.multi_thread_max_batch, live.len());
+        if threads != self.threads {
+            tch::set_num_threads(threads);
+            self.threads = threads;
+        }
         for (key, group) in groups(live, |job| job.model.key) {
             self.step_group(key, group);
         }

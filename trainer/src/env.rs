@@ -46,6 +46,14 @@ pub trait EnvPool {
     fn set_task(&mut self, slot: usize, instance: TaskInstance) -> anyhow::Result<()>;
     /// Reset one slot to its task's initial state, writing obs_dim floats.
     fn reset(&mut self, slot: usize, obs: &mut [f32]) -> anyhow::Result<()>;
+    /// Reset every slot, writing [slots * obs_dim] floats (pools with workers do it in parallel).
+    fn reset_all(&mut self, obs: &mut [f32]) -> anyhow::Result<()> {
+        let obs_dim = self.benchmark().obs_dim;
+        for (slot, obs) in obs.chunks_mut(obs_dim).enumerate() {
+            self.reset(slot, obs)?;
+        }
+        Ok(())
+    }
     /// Step every slot with its (clipped) action: actions [slots * A] -> obs [slots * S],
     /// raw rewards and per-step success.
     fn step(

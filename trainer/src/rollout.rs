@@ -67,9 +67,7 @@ pub fn run_meta_episodes(
     anyhow::ensure!(agents.len() == slots, "one agent per environment slot");
     let obs_dim = envs.benchmark().obs_dim;
     let mut obs = vec![0.0f32; slots * obs_dim];
-    for slot in 0..slots {
-        envs.reset(slot, &mut obs[slot * obs_dim..(slot + 1) * obs_dim])?;
-    }
+    envs.reset_all(&mut obs)?;
     let protocol = |agents: &mut [AgentState], requests: &[StepRequest]| {
         let mut refs: Vec<&mut AgentState> = agents.iter_mut().collect();
         step(model, &mut refs, requests, with_value).map_err(|(i, e)| anyhow::anyhow!("slot {i}: {e}"))
@@ -102,9 +100,7 @@ pub fn run_meta_episodes(
         let mut encoded_rewards = rewards.clone();
         observer.transition(model, &transition, &mut encoded_rewards);
         if rollout_end && !last {
-            for slot in 0..slots {
-                envs.reset(slot, &mut reset_obs[slot * obs_dim..(slot + 1) * obs_dim])?;
-            }
+            envs.reset_all(&mut reset_obs)?;
         }
         let requests: Vec<StepRequest> = (0..slots)
             .map(|i| {

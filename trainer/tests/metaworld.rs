@@ -168,10 +168,9 @@ fn pool_matches_a_direct_python_loop() {
     assert_eq!(pool.num_workers(), 2);
     pool.set_task(0, TaskInstance { task: 0, variant: 3 }).unwrap();
     pool.set_task(1, TaskInstance { task: 1, variant: 5 }).unwrap();
+    // The pipelined reset of every slot (the per-slot one is used by the next test).
     let mut reset = vec![0.0f32; 2 * 39];
-    for slot in 0..2 {
-        pool.reset(slot, &mut reset[slot * 39..(slot + 1) * 39]).unwrap();
-    }
+    pool.reset_all(&mut reset).unwrap();
     let actions: Vec<Vec<f32>> = (0..50)
         .map(|t| (0..4).map(|j| (((t * 7 + j * 3) % 11) as f32 / 5.0 - 1.0).clamp(-1.0, 1.0)).collect())
         .collect();

@@ -16,6 +16,7 @@ use clap::Parser;
 use sdvt_core::checkpoint::{self, BenchmarkRecord, CheckpointInfo};
 use sdvt_core::protocol::{step, AgentState, StepRequest};
 use sdvt_core::{BenchmarkSpec, Config, Dims, SdvtModel};
+use sdvt_server::batcher::forward_threads;
 use sdvt_server::proto::policy_service_client::PolicyServiceClient;
 use sdvt_server::proto::{self, CreateSessionRequest};
 use std::io::{BufRead, BufReader};
@@ -61,9 +62,12 @@ struct Args {
     /// Sessions per HTTP/2 connection.
     #[arg(long, default_value_t = 16)]
     sessions_per_connection: usize,
-    /// libtorch threads of the raw forward (the server's --torch-threads).
-    #[arg(long, default_value_t = 1)]
+    /// libtorch threads of the raw forward at small batches (the server's --torch-threads).
+    #[arg(long, default_value_t = sdvt_server::config::DEFAULT_TORCH_THREADS)]
     torch_threads: i32,
+    /// The server's --multi-thread-max-batch: larger raw batches run on one thread, as there.
+    #[arg(long, default_value_t = sdvt_server::config::DEFAULT_MULTI_THREAD_MAX_BATCH)]
+    multi_thread_max_batch: usize,
     /// Skip the raw forward measurement.
     #[arg(long)]
     skip_raw: bool,
@@ -446,13 +450,14 @@ async fn main() -> anyhow::Result<()> {
         }
     }
     if !args.skip_raw {
-        let raw = tokio::task::block_in_place(|| raw_forward(&checkpoint, 256, args.seconds, args.torch_threads))?;
-        let single = tokio::task::block_in_place(|| raw_forward(&checkpoint, 1, 1.0, args.torch_threads))?;
+        let threads = |rows| forward_threads(args.torch_threads, args.multi_thread_max_batch, rows);
+        let raw = tokio::task::block_in_place(|| raw_forward(&checkpoint, 256, args.seconds, threads(256)))?;
+        let single = tokio::task::block_in_place(|| raw_forward(&checkpoint, 1, 1.0, threads(1)))?;
         println!("raw forward of 1 agent: {:.3} ms per step", 1e3 / single);
         figures.insert("raw_forward_1_ms".into(), (1e3 / single).into());
         println!(
             "raw batched forward (core::protocol::step, 256 agents, {} thread(s)): {raw:.0} steps/s",
-            args.torch_threads
+            threads(256)
         );
         figures.insert("raw_forward_256".into(), raw.into());
         for &mode in &modes {

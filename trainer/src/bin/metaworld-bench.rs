@@ -7,7 +7,9 @@
 //!    H = 500, n_roll = 10), a few iterations, frames per second and the split of one
 //!    iteration into env stepping, rollout inference (collection minus stepping), PPO and VAE.
 //!
-//! Usage: `metaworld-bench [--workers P] [--seconds S] [--iterations N] [--benchmark metaworld:ML45]`
+//! Usage: `metaworld-bench [--workers P] [--seconds S] [--iterations N] [--threads T]
+//! [--benchmark metaworld:ML45]`. `--threads` is libtorch's intra-op threads, 1 by default as in
+//! `sdvt-train`: with 2, OpenMP's spinning threads take CPU from the workers while they step.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -61,6 +63,12 @@ impl EnvPool for Timed {
         self.seconds.set(self.seconds.get() + t.elapsed().as_secs_f64());
         r
     }
+    fn reset_all(&mut self, obs: &mut [f32]) -> anyhow::Result<()> {
+        let t = Instant::now();
+        let r = self.inner.reset_all(obs);
+        self.seconds.set(self.seconds.get() + t.elapsed().as_secs_f64());
+        r
+    }
     fn step(&mut self, a: &[f32], o: &mut [f32], r: &mut [f32], s: &mut [bool]) -> anyhow::Result<()> {
         let t = Instant::now();
         let out = self.inner.step(a, o, r, s);
@@ -73,6 +81,8 @@ fn main() -> anyhow::Result<()> {
     let workers: usize = arg("--workers").map_or(Ok(metaworld::DEFAULT_WORKERS), |v| v.parse())?;
     let seconds: f64 = arg("--seconds").map_or(Ok(20.0), |v| v.parse())?;
     let iterations: u64 = arg("--iterations").map_or(Ok(1), |v| v.parse())?;
+    let threads: i32 = arg("--threads").map_or(Ok(1), |v| v.parse())?;
+    tch::set_num_threads(threads);
     let name = arg("--benchmark").unwrap_or_else(|| "metaworld:ML10".into());
     let options = PoolOptions { workers: Some(workers), ..Default::default() };
     let started = Instant::now();
@@ -82,8 +92,8 @@ fn main() -> anyhow::Result<()> {
     let mut obs = vec![0.0f32; workers * metaworld::OBS_DIM];
     for slot in 0..workers {
         pool.set_task(slot, TaskInstance { task: slot % n_train, variant: slot as u32 })?;
-        pool.reset(slot, &mut obs[slot * metaworld::OBS_DIM..(slot + 1) * metaworld::OBS_DIM])?;
     }
+    pool.reset_all(&mut obs)?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let actions: Vec<f32> = (0..workers * metaworld::ACTION_DIM * 500).map(|_| rng.random_range(-1.0..1.0)).collect();
     let (mut rewards, mut success) = (vec![0.0f32; workers], vec![false; workers]);
@@ -94,9 +104,7 @@ fn main() -> anyhow::Result<()> {
         steps += workers as u64;
         t += 1;
         if t == 500 {
-            for slot in 0..workers {
-                pool.reset(slot, &mut obs[slot * metaworld::OBS_DIM..(slot + 1) * metaworld::OBS_DIM])?;
-            }
+            pool.reset_all(&mut obs)?;
             t = 0;
         }
     }
@@ -137,7 +145,7 @@ fn main() -> anyhow::Result<()> {
     }
     let n = iterations as f64;
     println!(
-        "trainer end to end (sdvt-lw, paper profile, {name}, P = {workers}, H = {}, n_roll = {}): {:.0} frames/s; \
+        "trainer end to end (sdvt-lw, paper profile, {name}, P = {workers}, {threads} libtorch thread(s), H = {}, n_roll = {}): {:.0} frames/s; \
          per iteration ({frames} frames): {:.1} s = env stepping {:.1} s + rollout inference {:.1} s + PPO {:.1} s + \
          VAE {:.1} s",
         config.max_episode_steps,

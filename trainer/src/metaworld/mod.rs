@@ -446,6 +446,24 @@ impl EnvPool for MetaWorldPool {
         Ok(())
     }
 
+    /// Every request is sent before any answer is read, so the workers reset in parallel.
+    fn reset_all(&mut self, obs: &mut [f32]) -> anyhow::Result<()> {
+        for w in self.workers.iter_mut() {
+            for local in 0..w.slots {
+                w.send(OP_RESET, &[&(local as u32).to_le_bytes()])?;
+            }
+        }
+        for w in self.workers.iter_mut() {
+            for local in 0..w.slots {
+                w.recv(&mut self.buf)?;
+                anyhow::ensure!(self.buf.len() == OBS_DIM * 4, "reset answer of {} bytes", self.buf.len());
+                let slot = w.first_slot + local;
+                f32s_from(&self.buf, &mut obs[slot * OBS_DIM..(slot + 1) * OBS_DIM]);
+            }
+        }
+        Ok(())
+    }
+
     fn step(
         &mut self,
         actions: &[f32],
