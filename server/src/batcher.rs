@@ -379,7 +379,10 @@ impl Batcher {
             return;
         }
         METRICS.batch_size.observe(live.len() as f64);
-        let threads = forward_threads(self.config.torch_threads, self.config.multi_thread_max_batch, live.len());
+        // Judged on the recent batches too: many sessions arriving in small batches mean the
+        // CPUs are busy with the transport, and libtorch's spinning threads would take from it.
+        let recent = self.recent.iter().copied().max().unwrap_or(1).max(live.len());
+        let threads = forward_threads(self.config.torch_threads, self.config.multi_thread_max_batch, recent);
         if threads != self.threads {
             tch::set_num_threads(threads);
             self.threads = threads;

@@ -53,9 +53,10 @@ pub struct Cli {
     /// with --inference-cpu]
     #[arg(long, env = "SDVT_TORCH_THREADS")]
     pub torch_threads: Option<i32>,
-    /// Batches of at most this many steps use --torch-threads threads (a small forward is bound
-    /// by reading the weights, which two cores do nearly twice as fast); larger batches use one
-    /// thread and leave the other CPUs to the transport [default: 4]
+    /// Batches of at most this many steps, when the recent ones were no larger, use
+    /// --torch-threads threads (a small forward is bound by reading the weights, which two cores
+    /// do nearly twice as fast); otherwise one thread, leaving the other CPUs to the transport
+    /// [default: 4]
     #[arg(long, env = "SDVT_MULTI_THREAD_MAX_BATCH")]
     pub multi_thread_max_batch: Option<usize>,
     /// Pin the inference thread to this CPU index (default: not pinned; needs --torch-threads 1).
