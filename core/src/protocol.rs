@@ -250,21 +250,24 @@ pub struct StepOutcome {
     pub noise: StepNoise,
 }
 
-fn rows(t: &Tensor) -> Vec<Vec<f32>> {
-    let t = t.to_kind(Kind::Float).to_device(tch::Device::Cpu).contiguous();
-    let width = t.size()[1] as usize;
-    let flat = Vec::<f32>::try_from(t.flatten(0, -1)).unwrap_or_default();
-    flat.chunks(width.max(1)).map(<[f32]>::to_vec).collect()
-}
-
-/// Stack `n` rows of `width` floats into a [n, width] tensor.
-fn stack<'a>(n: usize, width: usize, device: tch::Device, row: impl Fn(usize) -> &'a [f32]) -> Tensor {
-    let flat: Vec<f32> = (0..n).flat_map(|i| row(i).iter().copied()).collect();
-    Tensor::from_slice(&flat).reshape([n as i64, width as i64]).to(device)
+/// Choose per row between two tensors by a flag, skipping the choice when every row agrees.
+fn select_rows(flags: &[bool], when_true: impl FnOnce() -> Tensor, when_false: impl FnOnce() -> Tensor) -> Tensor {
+    if flags.iter().all(|&f| f) {
+        when_true()
+    } else if !flags.iter().any(|&f| f) {
+        when_false()
+    } else {
+        let (a, b) = (when_true(), when_false());
+        let mask = Tensor::from_slice(flags).reshape([-1, 1]).to(a.device());
+        a.where_self(&mask, &b)
+    }
 }
 
 /// Run one protocol step for a batch of agents in one forward pass. All requests are checked
 /// first; on an error nothing changes. `with_value` also computes V(s_t, b_t) (training).
+///
+/// The rows go in as one packed tensor and come out as one: a step at batch 1 is bound by a
+/// few dozen small libtorch calls besides the matrix products, so each call saved counts.
 pub fn step(
     model: &SdvtModel,
     agents: &mut [&mut AgentState],
@@ -279,41 +282,46 @@ pub fn step(
         return Ok(Vec::new());
     }
     let device = model.device();
-    let (obs_dim, action_dim) = (model.dims.obs_dim, model.dims.action_dim);
+    let (obs_dim, action_dim, state_dim) = (model.dims.obs_dim, model.dims.action_dim, model.dims.state_dim());
     let (k, l, hd) = (model.encoder.num_subtasks, model.encoder.latent_dim, model.encoder.hidden_size);
-    let zero_obs = vec![0.0f32; obs_dim + 1];
-
     let noise: Vec<StepNoise> = agents.iter_mut().map(|a| a.noise.step_noise(k, l, action_dim)).collect();
-    let with_flag = |obs: &[f32], flag: f32| {
-        let mut s = obs.to_vec();
-        s.push(flag);
-        s
-    };
-    let encoded_states: Vec<Vec<f32>> = requests
-        .iter()
-        .map(|r| r.encoded().map_or_else(|| zero_obs.clone(), |(obs, flag, _)| with_flag(obs, flag)))
-        .collect();
-    let acted_states: Vec<Vec<f32>> =
-        requests.iter().map(|r| r.acted_on().map_or_else(|| zero_obs.clone(), |obs| with_flag(obs, 0.0))).collect();
-    let rewards: Vec<f32> = requests.iter().map(|r| r.encoded().map_or(0.0, |e| e.2)).collect();
     let encodes: Vec<bool> = requests.iter().map(|r| r.encoded().is_some()).collect();
     let deterministic: Vec<bool> = agents.iter().map(|a| a.deterministic).collect();
 
+    // Input row: [h | a_{t-1} | encoded s (with its flag) | r | Gumbel | eps_z | eps_a | acted s].
+    let input_widths = [hd, action_dim, state_dim, 1, k, l, action_dim, state_dim];
     let n = agents.len();
-    let (outputs, value) = tch::no_grad(|| {
-        let hidden = stack(n, hd, device, |i| agents[i].hidden.as_slice());
-        let last_action = stack(n, action_dim, device, |i| agents[i].last_action.as_slice());
-        let next_state = stack(n, obs_dim + 1, device, |i| encoded_states[i].as_slice());
-        let reward = Tensor::from_slice(&rewards).reshape([-1, 1]).to(device);
-        let encode_mask = Tensor::from_slice(&encodes).reshape([-1, 1]).to(device);
-        let gumbel = stack(n, k, device, |i| noise[i].gumbel.as_slice());
-        let latent_noise = stack(n, l, device, |i| noise[i].latent.as_slice());
-        let action_noise = stack(n, action_dim, device, |i| noise[i].action.as_slice());
-        let act_state = stack(n, obs_dim + 1, device, |i| acted_states[i].as_slice());
-        let deterministic_mask = Tensor::from_slice(&deterministic).reshape([-1, 1]).to(device);
+    let mut packed = Vec::with_capacity(n * input_widths.iter().sum::<usize>());
+    let push_state = |packed: &mut Vec<f32>, state: Option<(&[f32], f32)>| match state {
+        Some((obs, flag)) => {
+            packed.extend_from_slice(obs);
+            packed.push(flag);
+        }
+        None => packed.extend(std::iter::repeat_n(0.0, obs_dim + 1)),
+    };
+    for ((agent, request), noise) in agents.iter().zip(requests).zip(&noise) {
+        let encoded = request.encoded();
+        packed.extend_from_slice(&agent.hidden);
+        packed.extend_from_slice(&agent.last_action);
+        push_state(&mut packed, encoded.map(|(obs, flag, _)| (obs, flag)));
+        packed.push(encoded.map_or(0.0, |e| e.2));
+        packed.extend_from_slice(&noise.gumbel);
+        packed.extend_from_slice(&noise.latent);
+        packed.extend_from_slice(&noise.action);
+        push_state(&mut packed, request.acted_on().map(|obs| (obs, 0.0)));
+    }
 
-        let encoded = model.encoder.gru_step(&hidden, &last_action, &next_state, &reward);
-        let hidden = encoded.where_self(&encode_mask, &hidden);
+    let output_widths = [hd, k, l, l, action_dim, action_dim, usize::from(with_value)];
+    let flat = tch::no_grad(|| {
+        let input = Tensor::from_slice(&packed).reshape([n as i64, -1]).to(device);
+        let sizes: Vec<i64> = input_widths.iter().map(|&w| w as i64).collect();
+        let [hidden, last_action, next_state, reward, gumbel, latent_noise, action_noise, act_state]: [Tensor; 8] =
+            input.split_with_sizes(sizes.as_slice(), 1).try_into().expect("eight input groups");
+        let hidden = select_rows(
+            &encodes,
+            || model.encoder.gru_step(&hidden, &last_action, &next_state, &reward),
+            || hidden.shallow_clone(),
+        );
         let posterior = model.encoder.heads(&hidden, &gumbel, &latent_noise);
         let latent = Tensor::cat(&[&posterior.mu, &posterior.logvar], -1);
         let input = crate::policy::PolicyInput { state: &act_state, latent: &latent, omega: &posterior.omega };
@@ -323,20 +331,32 @@ pub fn step(
         } else {
             (model.policy.action_mean(&input), None)
         };
-        let sampled = &mean + model.policy.std() * &action_noise;
-        let action = mean.where_self(&deterministic_mask, &sampled);
-        let outputs =
-            [hidden, posterior.omega, posterior.mu, posterior.logvar, action.shallow_clone(), action.clamp(-1.0, 1.0)]
-                .map(|t| rows(&t));
-        (outputs, value.map(|v| rows(&v)))
+        let action =
+            select_rows(&deterministic, || mean.shallow_clone(), || &mean + model.policy.std() * &action_noise);
+        let mut outputs = vec![
+            hidden,
+            posterior.omega,
+            posterior.mu,
+            posterior.logvar,
+            action.shallow_clone(),
+            action.clamp(-1.0, 1.0),
+        ];
+        outputs.extend(value);
+        let out = Tensor::cat(&outputs, 1).to_kind(Kind::Float).to_device(tch::Device::Cpu).contiguous();
+        Vec::<f32>::try_from(out.flatten(0, -1)).expect("a float tensor")
     });
-    let [hidden, omega, mu, logvar, action, clipped] = outputs;
+    // Row i's outputs, split into the groups of `output_widths`.
+    let row_width: usize = output_widths.iter().sum();
+    let group = |i: usize, g: usize| {
+        let start = i * row_width + output_widths[..g].iter().sum::<usize>();
+        &flat[start..start + output_widths[g]]
+    };
 
     let mut results = Vec::with_capacity(agents.len());
-    for (i, (agent, request)) in agents.iter_mut().zip(requests).enumerate() {
-        let belief = Belief { omega: omega[i].clone(), mu: mu[i].clone(), logvar: logvar[i].clone() };
+    for (i, ((agent, request), noise)) in agents.iter_mut().zip(requests).zip(noise).enumerate() {
+        let belief = Belief { omega: group(i, 1).to_vec(), mu: group(i, 2).to_vec(), logvar: group(i, 3).to_vec() };
         let acts = request.acted_on().is_some();
-        agent.hidden.clone_from(&hidden[i]);
+        agent.hidden.copy_from_slice(group(i, 0));
         agent.belief = Some(belief.clone());
         agent.started = true;
         if request.encoded().is_some() {
@@ -346,16 +366,16 @@ pub fn step(
             agent.rollouts += 1;
         }
         if acts {
-            agent.last_action.clone_from(&action[i]);
+            agent.last_action.copy_from_slice(group(i, 4));
         } else {
             agent.finished = true;
         }
         results.push(StepOutcome {
-            action: acts.then(|| action[i].clone()),
-            action_clipped: acts.then(|| clipped[i].clone()),
+            action: acts.then(|| group(i, 4).to_vec()),
+            action_clipped: acts.then(|| group(i, 5).to_vec()),
             belief,
-            value: value.as_ref().map(|v| v[i][0]),
-            noise: noise[i].clone(),
+            value: with_value.then(|| group(i, 6)[0]),
+            noise,
         });
     }
     Ok(results)
