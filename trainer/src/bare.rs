@@ -23,27 +23,56 @@ fn randn(shape: &[i64]) -> Tensor {
     Tensor::randn(shape, (Kind::Float, tch::Device::Cpu))
 }
 
+/// The bare counterpart of one rollout step's inference: a batched GRU step, the latent heads
+/// and the policy with its value, on ready tensors of `slots` rows.
+pub struct BareForward {
+    state: Tensor,
+    action: Tensor,
+    reward: Tensor,
+    gumbel: Tensor,
+    noise: Tensor,
+    hidden: Tensor,
+}
+
+impl BareForward {
+    pub fn new(model: &SdvtModel, slots: usize) -> Self {
+        let p = slots as i64;
+        let (s, a) = (model.dims.state_dim() as i64, model.dims.action_dim as i64);
+        let (k, l, hd) =
+            (model.encoder.num_subtasks as i64, model.encoder.latent_dim as i64, model.encoder.hidden_size as i64);
+        Self {
+            state: randn(&[p, s]),
+            action: randn(&[p, a]),
+            reward: randn(&[p, 1]),
+            gumbel: randn(&[p, k]),
+            noise: randn(&[p, l]),
+            hidden: Tensor::zeros([p, hd], (Kind::Float, tch::Device::Cpu)),
+        }
+    }
+
+    pub fn run(&mut self, model: &SdvtModel) {
+        tch::no_grad(|| {
+            self.hidden = model.encoder.gru_step(&self.hidden, &self.action, &self.state, &self.reward);
+            let post = model.encoder.heads(&self.hidden, &self.gumbel, &self.noise);
+            let latent = Tensor::cat(&[&post.mu, &post.logvar], -1);
+            let _ = model.policy.forward(&PolicyInput { state: &self.state, latent: &latent, omega: &post.omega });
+        });
+    }
+}
+
 /// Time the counterparts for `slots` parallel meta-episodes of `steps` steps.
 pub fn bare_timings(model: &SdvtModel, slots: usize, steps: usize, inference_steps: usize) -> BareTimings {
     let c: &Config = &model.config;
     let (s, a) = (model.dims.state_dim() as i64, model.dims.action_dim as i64);
     let (k, l, hd) =
         (model.encoder.num_subtasks as i64, model.encoder.latent_dim as i64, model.encoder.hidden_size as i64);
-    let p = slots as i64;
 
-    // Rollout inference.
-    let (state, action, reward) = (randn(&[p, s]), randn(&[p, a]), randn(&[p, 1]));
-    let (gumbel, noise) = (randn(&[p, k]), randn(&[p, l]));
-    let mut hidden = Tensor::zeros([p, hd], (Kind::Float, tch::Device::Cpu));
+    // Rollout inference, back to back (the caches stay warm).
+    let mut forward = BareForward::new(model, slots);
     let start = Instant::now();
-    tch::no_grad(|| {
-        for _ in 0..inference_steps {
-            hidden = model.encoder.gru_step(&hidden, &action, &state, &reward);
-            let post = model.encoder.heads(&hidden, &gumbel, &noise);
-            let latent = Tensor::cat(&[&post.mu, &post.logvar], -1);
-            let _ = model.policy.forward(&PolicyInput { state: &state, latent: &latent, omega: &post.omega });
-        }
-    });
+    for _ in 0..inference_steps {
+        forward.run(model);
+    }
     let inference_per_step_s = start.elapsed().as_secs_f64() / inference_steps.max(1) as f64;
 
     // PPO passes.

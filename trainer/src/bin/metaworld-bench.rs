@@ -15,6 +15,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sdvt_core::config::{BenchmarkSpec, Config};
 use sdvt_core::{Dims, SdvtModel};
+use sdvt_trainer::bare::BareForward;
 use sdvt_trainer::env::{Benchmark, EnvPool, TaskInstance};
 use sdvt_trainer::metaworld::{self, MetaWorldPool, PoolOptions};
 use sdvt_trainer::train::Trainer;
@@ -96,20 +97,35 @@ fn main() -> anyhow::Result<()> {
     pool.reset_all(&mut obs)?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let actions: Vec<f32> = (0..workers * metaworld::ACTION_DIM * 500).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let spec = BenchmarkSpec { name: name.clone(), num_train_tasks: metaworld::num_train_tasks(&name)? };
+    let sets = vec![format!("num_processes={workers}"), "precollect_len=0".to_string()];
+    let (config, _) = Config::resolve("sdvt-lw", Some("paper"), &spec, &sets)?;
+    let model = SdvtModel::new(&config, Dims { obs_dim: 39, action_dim: 4 }, tch::Device::Cpu, 0);
+    // Raw stepping, with a bare batched forward after every step as in a rollout: the
+    // simulator's processes evict the forward's weights from the caches between steps, and the
+    // trainer's rollout inference pays for that too.
+    let mut forward = BareForward::new(&model, workers);
     let (mut rewards, mut success) = (vec![0.0f32; workers], vec![false; workers]);
     let (clock, mut steps, mut t) = (Instant::now(), 0u64, 0usize);
+    let (mut env_s, mut forward_s) = (0.0, 0.0);
     while clock.elapsed().as_secs_f64() < seconds {
         let a = &actions[t * workers * 4..(t + 1) * workers * 4];
+        let step_clock = Instant::now();
         pool.step(a, &mut obs, &mut rewards, &mut success)?;
-        steps += workers as u64;
         t += 1;
         if t == 500 {
             pool.reset_all(&mut obs)?;
             t = 0;
         }
+        env_s += step_clock.elapsed().as_secs_f64();
+        let forward_clock = Instant::now();
+        forward.run(&model);
+        forward_s += forward_clock.elapsed().as_secs_f64();
+        steps += workers as u64;
     }
+    let forward_between_steps_s = forward_s / (steps / workers as u64).max(1) as f64;
     let rss: Vec<f64> = pool.worker_pids().iter().map(|&p| rss_mib(p)).collect();
-    let raw_steps_per_s = steps as f64 / clock.elapsed().as_secs_f64();
+    let raw_steps_per_s = steps as f64 / env_s;
     println!(
         "raw Meta-World v3: {:.0} env steps/s over {workers} processes ({} cores); worker RSS {:.0} MiB each \
          (max), {:.0} MiB in all",
@@ -121,12 +137,8 @@ fn main() -> anyhow::Result<()> {
     if iterations == 0 {
         return Ok(());
     }
-    let spec = BenchmarkSpec { name: name.clone(), num_train_tasks: metaworld::num_train_tasks(&name)? };
-    let sets = vec![format!("num_processes={workers}"), "precollect_len=0".to_string()];
-    let (config, _) = Config::resolve("sdvt-lw", Some("paper"), &spec, &sets)?;
     let env_seconds = Rc::new(Cell::new(0.0));
     let timed = Timed { inner: pool, seconds: env_seconds.clone() };
-    let model = SdvtModel::new(&config, Dims { obs_dim: 39, action_dim: 4 }, tch::Device::Cpu, 0);
     let mut trainer = Trainer::new(model, Box::new(timed));
     let frames = trainer.frames_per_iteration();
     let (mut collect, mut env, mut ppo, mut vae, mut wall) = (0.0, 0.0, 0.0, 0.0, 0.0);
@@ -164,8 +176,11 @@ fn main() -> anyhow::Result<()> {
         (
             "rollout inference",
             (collect - env) / n,
-            bare.inference_per_step_s * steps_per_iteration,
-            "bare batched forwards",
+            forward_between_steps_s * steps_per_iteration,
+            &format!(
+                "bare batched forwards between raw env steps; back to back {:.3} s",
+                bare.inference_per_step_s * steps_per_iteration
+            ),
         ),
         ("PPO", ppo / n, bare.ppo_s, "bare policy forward+backward passes"),
         ("VAE", vae / n, bare.vae_update_s * config.num_vae_updates as f64, "bare GRU and decoder passes"),
