@@ -2,7 +2,8 @@
 //! Meta-World workers the Python they embed: libpython's directory as an rpath and the venv's
 //! site-packages and its base prefix, recorded as SDVT_PYTHON_SITE_PACKAGES and
 //! SDVT_PYTHON_HOME, so the binaries find the right standard library and metaworld without
-//! activation, PYTHONHOME or PYTHONPATH.
+//! activation, PYTHONHOME or PYTHONPATH. The commit the trainer is built from is recorded as
+//! SDVT_GIT_COMMIT for checkpoint manifests.
 include!("../tools/build_support.rs");
 
 use std::process::Command;
@@ -17,8 +18,32 @@ fn python() -> String {
     "python3".into()
 }
 
+/// Record the checkout's HEAD commit, rebuilding when HEAD or the branch it names moves.
+fn emit_git_commit() {
+    let dir = std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| ".".into());
+    let Ok(out) = Command::new("git").args(["-C", &dir, "rev-parse", "--absolute-git-dir", "HEAD"]).output() else {
+        return;
+    };
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    let mut lines = text.lines();
+    let (Some(git_dir), Some(commit)) = (lines.next(), lines.next()) else {
+        return;
+    };
+    if !out.status.success() {
+        return;
+    }
+    let head = format!("{git_dir}/HEAD");
+    println!("cargo:rerun-if-changed={head}");
+    println!("cargo:rerun-if-changed={git_dir}/packed-refs");
+    if let Some(branch) = std::fs::read_to_string(&head).ok().and_then(|h| h.strip_prefix("ref: ").map(str::to_owned)) {
+        println!("cargo:rerun-if-changed={git_dir}/{}", branch.trim());
+    }
+    println!("cargo:rustc-env=SDVT_GIT_COMMIT={commit}");
+}
+
 fn main() {
     emit_libtorch_rpath();
+    emit_git_commit();
     println!("cargo:rerun-if-env-changed=PYO3_PYTHON");
     println!("cargo:rerun-if-env-changed=VIRTUAL_ENV");
     println!("cargo:rerun-if-changed=python/sdvt_metaworld_worker.py");

@@ -42,10 +42,9 @@ fn iteration_name(iteration: u64) -> String {
     format!("iter-{iteration:06}")
 }
 
-/// The commit of the working tree the trainer runs in, if it is a git checkout.
+/// The commit this trainer was built from (absent when built outside a git checkout).
 pub fn git_commit() -> Option<String> {
-    let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok()?;
-    out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+    option_env!("SDVT_GIT_COMMIT").map(str::to_owned)
 }
 
 impl RunDir {

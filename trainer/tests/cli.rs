@@ -81,12 +81,24 @@ fn bad_input_is_a_clear_error() {
 fn init_writes_an_untrained_checkpoint_of_any_shape() {
     let dir = tempfile::tempdir().unwrap();
     let out_dir = dir.path().join("untrained");
-    let out = run(&["init", "--obs-dim", "39", "--action-dim", "4", "--out", out_dir.to_str().unwrap()]);
+    // Run from outside the checkout: the manifest names the commit the trainer was built from.
+    let out = bin()
+        .args(["init", "--obs-dim", "39", "--action-dim", "4", "--out", out_dir.to_str().unwrap()])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", stderr(&out));
     let loaded = checkpoint::load(&out_dir, tch::Device::Cpu).unwrap();
     assert_eq!(loaded.model.dims.state_dim(), 40);
     assert_eq!(loaded.model.parameter_count(ParamGroup::Encoder), 1_047_455);
     assert_eq!(loaded.manifest.info.source.preset, "sdvt-lw");
+    let head = std::process::Command::new("git")
+        .args(["-C", env!("CARGO_MANIFEST_DIR"), "rev-parse", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_owned());
+    assert_eq!(loaded.manifest.info.git_commit, head, "the build's commit");
     let small = dir.path().join("small");
     let out = run(&[
         "init",
