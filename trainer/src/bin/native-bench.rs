@@ -9,7 +9,8 @@
 //! meta-training iterations (collection, PPO, VAE updates), in frames per second with the
 //! share of each part.
 //!
-//! Usage: `cargo run --release -p sdvt-trainer --bin native-bench [-- --seconds S] [--iterations N]`
+//! Usage: `cargo run --release -p sdvt-trainer --bin native-bench [-- --seconds S] [--iterations N]
+//! [--set KEY=VALUE ...]` (`--set` overrides the `cpu` profile as in `sdvt-train`).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::hint::black_box;
@@ -89,6 +90,7 @@ fn pass(world: &World, task: &Task, actions: &[f32], cursor: &mut usize) -> Pass
 fn main() -> anyhow::Result<()> {
     let mut seconds = 3.0f64;
     let mut iterations = 8u64;
+    let mut sets = Vec::new();
     let mut args = std::env::args().skip(1);
     while let Some(arg) = args.next() {
         match arg.as_str() {
@@ -98,7 +100,10 @@ fn main() -> anyhow::Result<()> {
             "--iterations" => {
                 iterations = args.next().ok_or_else(|| anyhow::anyhow!("--iterations needs a value"))?.parse()?;
             }
-            other => anyhow::bail!("unknown argument `{other}` (usage: native-bench [--seconds S] [--iterations N])"),
+            "--set" => sets.push(args.next().ok_or_else(|| anyhow::anyhow!("--set needs KEY=VALUE"))?),
+            other => anyhow::bail!(
+                "unknown argument `{other}` (usage: native-bench [--seconds S] [--iterations N] [--set KEY=VALUE])"
+            ),
         }
     }
 
@@ -167,18 +172,18 @@ fn main() -> anyhow::Result<()> {
     let stepping_allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
     println!("allocations in 1,000,000 steps and 10,000 resets: {stepping_allocations}");
     anyhow::ensure!(stepping_allocations == 0, "stepping allocated");
-    trainer_end_to_end(iterations, total_steps as f64 / total_time)
+    trainer_end_to_end(iterations, total_steps as f64 / total_time, &sets)
 }
 
 /// Meta-training iterations of SDVT-LW (`cpu` profile) on one thread, after one warm-up
 /// iteration (which only collects).
-fn trainer_end_to_end(iterations: u64, raw_steps_per_s: f64) -> anyhow::Result<()> {
+fn trainer_end_to_end(iterations: u64, raw_steps_per_s: f64, sets: &[String]) -> anyhow::Result<()> {
     use sdvt_core::config::{BenchmarkSpec, Config};
     use sdvt_trainer::env::{EnvPool, NativePool};
     tch::set_num_threads(1);
     let split = Split::default_split()?;
     let spec = BenchmarkSpec { name: "native".into(), num_train_tasks: split.train.len() };
-    let (config, _) = Config::resolve("sdvt-lw", Some("cpu"), &spec, &[])?;
+    let (config, _) = Config::resolve("sdvt-lw", Some("cpu"), &spec, sets)?;
     let pool = NativePool::new(World::default_world()?, split, config.seed, config.num_processes)?;
     let dims = sdvt_core::Dims { obs_dim: pool.benchmark().obs_dim, action_dim: pool.benchmark().action_dim };
     let model = sdvt_core::SdvtModel::new(&config, dims, tch::Device::Cpu, config.seed);
