@@ -21,7 +21,8 @@ fn python() -> String {
 /// Record the checkout's HEAD commit, rebuilding when HEAD or the branch it names moves.
 fn emit_git_commit() {
     let dir = std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| ".".into());
-    let Ok(out) = Command::new("git").args(["-C", &dir, "rev-parse", "--absolute-git-dir", "HEAD"]).output() else {
+    let out = Command::new("git").args(["-C", &dir, "rev-parse", "--absolute-git-dir", "HEAD"]).output();
+    let Some(out) = out.ok().filter(|o| o.status.success()) else {
         return;
     };
     let text = String::from_utf8_lossy(&out.stdout).to_string();
@@ -29,9 +30,6 @@ fn emit_git_commit() {
     let (Some(git_dir), Some(commit)) = (lines.next(), lines.next()) else {
         return;
     };
-    if !out.status.success() {
-        return;
-    }
     let head = format!("{git_dir}/HEAD");
     println!("cargo:rerun-if-changed={head}");
     println!("cargo:rerun-if-changed={git_dir}/packed-refs");

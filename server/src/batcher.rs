@@ -253,6 +253,10 @@ impl Batcher {
         Self { config, models: HashMap::new(), replays, recent: [1; RECENT], recent_at: 0, threads }
     }
 
+    fn largest_recent_batch(&self) -> usize {
+        self.recent.iter().copied().max().unwrap_or(1)
+    }
+
     fn run(mut self, rx: mpsc::Receiver<Job>) {
         tch::set_num_threads(self.config.torch_threads);
         if let Some(cpu) = self.config.inference_cpu {
@@ -276,7 +280,7 @@ impl Batcher {
                 Job::Load(job) => loads.push(job),
             };
             push(first, &mut steps);
-            let expected = self.recent.iter().copied().max().unwrap_or(1);
+            let expected = self.largest_recent_batch();
             loop {
                 while steps.len() < self.config.max_batch {
                     match rx.try_recv() {
@@ -379,9 +383,10 @@ impl Batcher {
             return;
         }
         METRICS.batch_size.observe(live.len() as f64);
-        // Judged on the recent batches too: many sessions arriving in small batches mean the
-        // CPUs are busy with the transport, and libtorch's spinning threads would take from it.
-        let recent = self.recent.iter().copied().max().unwrap_or(1).max(live.len());
+        // Judged on the recent batches (this one included): many sessions arriving in small
+        // batches mean the CPUs are busy with the transport, and libtorch's spinning threads
+        // would take from it.
+        let recent = self.largest_recent_batch();
         let threads = forward_threads(self.config.torch_threads, self.config.multi_thread_max_batch, recent);
         if threads != self.threads {
             tch::set_num_threads(threads);
