@@ -1,13 +1,14 @@
 //! Cost of one protocol step (`sdvt_core::protocol::step`) against its bare counterpart: the
 //! same networks (GRU cell, latent heads, policy mean) on tensors that are already built, in
 //! the same run. The difference is what the protocol adds: validation, noise draws, moving rows
-//! between the agents' vectors and tensors, and the state updates.
+//! between the agents' vectors and tensors, and the state updates. The last column is the same
+//! step on the model's dense copy (`DenseModel`, the server's engine for small CPU batches).
 //!
 //!     cargo run --release -p sdvt-core --example step_bench [-- BATCH...]   (default: 1 16 256)
 
 use sdvt_core::config::{BenchmarkSpec, Config};
 use sdvt_core::model::Dims;
-use sdvt_core::protocol::{step, AgentState, StepRequest};
+use sdvt_core::protocol::{step, AgentState, DenseModel, StepRequest};
 use sdvt_core::SdvtModel;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -34,7 +35,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let model = SdvtModel::new(&config, dims, Device::Cpu, 0);
     let (k, l, hd) = (model.encoder.num_subtasks, model.encoder.latent_dim, model.encoder.hidden_size);
     println!("SDVT-LW paper model (K = {k}, L = {l}, GRU {hd}, S = 40, A = 4), one libtorch thread");
-    println!("{:>6} {:>14} {:>14} {:>7}", "batch", "step us/call", "bare us/call", "ratio");
+    let dense = DenseModel::new(&model);
+    println!("{:>6} {:>14} {:>14} {:>7} {:>15}", "batch", "step us/call", "bare us/call", "ratio", "dense us/call");
     for &n in &batches {
         let mut agents: Vec<AgentState> = (0..n).map(|i| AgentState::new(&model, i as u64, false)).collect();
         let obs = vec![0.1f32; 39];
@@ -48,6 +50,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             || {
                 let mut refs: Vec<&mut AgentState> = agents.iter_mut().collect();
                 step(&model, &mut refs, &requests, false).expect("valid steps");
+            },
+            1.0,
+        );
+        let mut copies = agents.clone();
+        let dense_step = time_per_call(
+            || {
+                let mut refs: Vec<&mut AgentState> = copies.iter_mut().collect();
+                step(&dense, &mut refs, &requests, false).expect("valid steps");
             },
             1.0,
         );
@@ -67,7 +77,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             },
             1.0,
         );
-        println!("{n:>6} {:>14.1} {:>14.1} {:>7.2}", protocol * 1e6, bare * 1e6, protocol / bare);
+        println!(
+            "{n:>6} {:>14.1} {:>14.1} {:>7.2} {:>15.1}",
+            protocol * 1e6,
+            bare * 1e6,
+            protocol / bare,
+            dense_step * 1e6
+        );
     }
     Ok(())
 }

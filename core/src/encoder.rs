@@ -8,7 +8,7 @@
 //! * Gaussian (VariBAD, LDM, RL2): mu, logvar = Linear(h); z = mu + exp(logvar / 2) * eps; K = 1.
 
 use crate::config::Config;
-use crate::nets::{linear, Activation, Embedding, Mlp};
+use crate::nets::{linear, to_vec, Activation, DenseEmbedding, DenseLinear, DenseMlp, Embedding, Mlp};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
@@ -238,4 +238,143 @@ impl Encoder {
         let hidden = Tensor::cat(&[h0.unsqueeze(0), hs], 0);
         self.heads(&hidden, gumbel, latent_noise)
     }
+}
+
+/// The encoder's weights copied out of libtorch for the small-batch CPU step
+/// ([`crate::protocol::DenseModel`]); each method computes what its namesake on [`Encoder`]
+/// computes, row by row, on row-major slices.
+#[derive(Debug, Clone)]
+pub struct DenseEncoder {
+    action_embedding: DenseEmbedding,
+    state_embedding: DenseEmbedding,
+    reward_embedding: DenseEmbedding,
+    input_gates: DenseLinear,
+    hidden_gates: DenseLinear,
+    head: DenseHead,
+    hidden_size: usize,
+}
+
+#[derive(Debug, Clone)]
+enum DenseHead {
+    Mixture { qy: DenseMlp, logits: DenseLinear, qz: DenseMlp, mu: DenseLinear, var: DenseLinear, temperature: f32 },
+    Gaussian { mu: DenseLinear, logvar: DenseLinear },
+}
+
+/// (omega, mu, logvar) rows of the latent heads.
+pub struct DenseBelief {
+    pub omega: Vec<f32>,
+    pub mu: Vec<f32>,
+    pub logvar: Vec<f32>,
+}
+
+impl Encoder {
+    pub fn dense(&self) -> DenseEncoder {
+        let head = match &self.head {
+            LatentHead::Mixture { qy, logits, qz, mu, var, temperature } => DenseHead::Mixture {
+                qy: DenseMlp::new(qy),
+                logits: DenseLinear::new(logits),
+                qz: DenseMlp::new(qz),
+                mu: DenseLinear::new(mu),
+                var: DenseLinear::new(var),
+                temperature: *temperature as f32,
+            },
+            LatentHead::Gaussian { mu, logvar } => {
+                DenseHead::Gaussian { mu: DenseLinear::new(mu), logvar: DenseLinear::new(logvar) }
+            }
+        };
+        let gates = |w: &Tensor, b: &Tensor| DenseLinear::from_parts(&to_vec(w), to_vec(b));
+        DenseEncoder {
+            action_embedding: DenseEmbedding::new(&self.action_embedding),
+            state_embedding: DenseEmbedding::new(&self.state_embedding),
+            reward_embedding: DenseEmbedding::new(&self.reward_embedding),
+            input_gates: gates(&self.weight_ih, &self.bias_ih),
+            hidden_gates: gates(&self.weight_hh, &self.bias_hh),
+            head,
+            hidden_size: self.hidden_size,
+        }
+    }
+}
+
+impl DenseEncoder {
+    /// [`Encoder::gru_step`]: PyTorch's GRU cell (gates r, z, n in that order) on the
+    /// embedded transition.
+    pub fn gru_step(&self, hidden: &[f32], action: &[f32], next_state: &[f32], reward: &[f32]) -> Vec<f32> {
+        let hd = self.hidden_size;
+        let rows = hidden.len() / hd;
+        let embedded = [
+            self.action_embedding.forward(action),
+            self.state_embedding.forward(next_state),
+            self.reward_embedding.forward(reward),
+        ];
+        let x = concat_rows(rows, &embedded);
+        let (gi, gh) = (self.input_gates.forward(&x), self.hidden_gates.forward(hidden));
+        let mut next = Vec::with_capacity(rows * hd);
+        for ((gi, gh), h) in gi.chunks_exact(3 * hd).zip(gh.chunks_exact(3 * hd)).zip(hidden.chunks_exact(hd)) {
+            for j in 0..hd {
+                let r = sigmoid(gi[j] + gh[j]);
+                let z = sigmoid(gi[hd + j] + gh[hd + j]);
+                let n = (gi[2 * hd + j] + r * gh[2 * hd + j]).tanh();
+                next.push((1.0 - z) * n + z * h[j]);
+            }
+        }
+        next
+    }
+
+    /// [`Encoder::heads`], keeping what acting needs: omega, mu and logvar (not z).
+    pub fn heads(&self, hidden: &[f32], gumbel: &[f32]) -> DenseBelief {
+        let rows = hidden.len() / self.hidden_size;
+        match &self.head {
+            DenseHead::Mixture { qy, logits, qz, mu, var, temperature } => {
+                let logits = logits.forward(&qy.forward(hidden));
+                let k = logits.len() / rows;
+                let mut omega = logits.clone();
+                omega.chunks_exact_mut(k).for_each(softmax);
+                let mut y: Vec<f32> = logits.iter().zip(gumbel).map(|(l, g)| (l + g) / temperature).collect();
+                y.chunks_exact_mut(k).for_each(softmax);
+                let q = qz.forward(&concat_rows(rows, &[hidden.to_vec(), y]));
+                let mu = mu.forward(&q);
+                let logvar = var.forward(&q).into_iter().map(|v| (softplus(v) + 1e-20).ln()).collect();
+                DenseBelief { omega, mu, logvar }
+            }
+            DenseHead::Gaussian { mu, logvar } => {
+                DenseBelief { omega: vec![1.0; rows], mu: mu.forward(hidden), logvar: logvar.forward(hidden) }
+            }
+        }
+    }
+}
+
+/// Row-wise concatenation of row-major blocks that all have `rows` rows.
+pub fn concat_rows(rows: usize, blocks: &[Vec<f32>]) -> Vec<f32> {
+    let widths: Vec<usize> = blocks.iter().map(|b| b.len() / rows.max(1)).collect();
+    let mut out = Vec::with_capacity(blocks.iter().map(Vec::len).sum());
+    for r in 0..rows {
+        for (block, &w) in blocks.iter().zip(&widths) {
+            out.extend_from_slice(&block[r * w..(r + 1) * w]);
+        }
+    }
+    out
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// PyTorch's softplus (beta 1, threshold 20).
+fn softplus(x: f32) -> f32 {
+    if x > 20.0 {
+        x
+    } else {
+        x.exp().ln_1p()
+    }
+}
+
+/// Softmax in place, shifted by the maximum as PyTorch does.
+fn softmax(x: &mut [f32]) {
+    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0;
+    for v in x.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    x.iter_mut().for_each(|v| *v /= sum);
 }

@@ -92,3 +92,205 @@ pub fn normc_(layer: &nn::Linear, gain: f64) {
         }
     });
 }
+
+/// A Linear layer's weights copied out of libtorch, for the small-batch CPU step
+/// ([`crate::protocol::DenseModel`]): at a few rows a step is bound by libtorch's per-call
+/// overhead (about 3 µs per op, a hundred ops), not by the arithmetic.
+#[derive(Debug, Clone)]
+pub struct DenseLinear {
+    /// Panels of [`PANEL`] outputs (the last padded with zeros), each stored input by input:
+    /// output `p * PANEL + j`'s weight of input i is at `(p * input + i) * PANEL + j`, so a
+    /// panel's pass reads its weights in one sequential stream.
+    panels: Vec<f32>,
+    bias: Vec<f32>,
+    input: usize,
+    padded: usize,
+}
+
+/// Outputs computed together, held in vector registers while every input is added in.
+const PANEL: usize = 32;
+/// Rows computed together (each weight is read once per this many rows).
+const ROWS: usize = 8;
+
+impl DenseLinear {
+    pub fn new(layer: &nn::Linear) -> Self {
+        let size = layer.ws.size();
+        let bias = match &layer.bs {
+            Some(bs) => to_vec(bs),
+            None => vec![0.0; size[0] as usize],
+        };
+        Self::from_parts(&to_vec(&layer.ws), bias)
+    }
+
+    /// From a row-major [out, in] weight and its bias.
+    pub fn from_parts(weight: &[f32], bias: Vec<f32>) -> Self {
+        let (out, input) = (bias.len(), weight.len() / bias.len().max(1));
+        assert_eq!(weight.len(), out * input, "weight is [out, in]");
+        let padded = out.div_ceil(PANEL) * PANEL;
+        let mut panels = vec![0.0; input * padded];
+        for (o, row) in weight.chunks_exact(input).enumerate() {
+            let (p, j) = (o / PANEL, o % PANEL);
+            for (i, w) in row.iter().enumerate() {
+                panels[(p * input + i) * PANEL + j] = *w;
+            }
+        }
+        Self { panels, bias, input, padded }
+    }
+
+    pub fn output_width(&self) -> usize {
+        self.bias.len()
+    }
+
+    /// y = W x + b for the rows stored one after another in `x`.
+    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+        let rows = x.len() / self.input.max(1);
+        let width = self.output_width();
+        let mut padded = vec![0.0; rows * self.padded];
+        for start in (0..rows).step_by(ROWS) {
+            let end = (start + ROWS).min(rows);
+            let block = &x[start * self.input..end * self.input];
+            let out = &mut padded[start * self.padded..end * self.padded];
+            matmul_panels(&self.panels, block, self.input, self.padded, out);
+        }
+        let mut out = Vec::with_capacity(rows * width);
+        for row in padded.chunks_exact(self.padded) {
+            out.extend(row[..width].iter().zip(&self.bias).map(|(y, b)| y + b));
+        }
+        out
+    }
+
+    /// The activation applied in place after the layer.
+    pub fn forward_with(&self, x: &[f32], activation: Activation) -> Vec<f32> {
+        let mut out = self.forward(x);
+        activation.apply_slice(&mut out);
+        out
+    }
+}
+
+/// out[r] = sum_i x[r][i] * column_i for up to [`ROWS`] rows, panel by panel, vectorised with
+/// AVX-512 or AVX2 + FMA where the CPU has them.
+fn matmul_panels(panels: &[f32], x: &[f32], input: usize, padded: usize, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") {
+            // SAFETY: the CPU supports the features the function is compiled for (checked above).
+            return unsafe { matmul_avx512(panels, x, input, padded, out) };
+        }
+        if has!("avx2") && has!("fma") {
+            // SAFETY: as above.
+            return unsafe { matmul_avx2(panels, x, input, padded, out) };
+        }
+    }
+    matmul_rows::<false>(panels, x, input, padded, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn matmul_avx512(panels: &[f32], x: &[f32], input: usize, padded: usize, out: &mut [f32]) {
+    matmul_rows::<true>(panels, x, input, padded, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn matmul_avx2(panels: &[f32], x: &[f32], input: usize, padded: usize, out: &mut [f32]) {
+    matmul_rows::<true>(panels, x, input, padded, out)
+}
+
+#[inline(always)]
+fn matmul_rows<const FMA: bool>(panels: &[f32], x: &[f32], input: usize, padded: usize, out: &mut [f32]) {
+    match x.len() / input.max(1) {
+        1 => panel_rows::<1, FMA>(panels, x, input, padded, out),
+        2 => panel_rows::<2, FMA>(panels, x, input, padded, out),
+        3 => panel_rows::<3, FMA>(panels, x, input, padded, out),
+        4 => panel_rows::<4, FMA>(panels, x, input, padded, out),
+        5 => panel_rows::<5, FMA>(panels, x, input, padded, out),
+        6 => panel_rows::<6, FMA>(panels, x, input, padded, out),
+        7 => panel_rows::<7, FMA>(panels, x, input, padded, out),
+        _ => panel_rows::<ROWS, FMA>(panels, x, input, padded, out),
+    }
+}
+
+/// `R` rows at a time; `FMA` fuses each multiply-add (only where the CPU has FMA: elsewhere it
+/// would be a libm call).
+#[inline(always)]
+fn panel_rows<const R: usize, const FMA: bool>(
+    panels: &[f32],
+    x: &[f32],
+    input: usize,
+    padded: usize,
+    out: &mut [f32],
+) {
+    for (p, panel) in panels.chunks_exact(input * PANEL).enumerate() {
+        let mut acc = [[0.0f32; PANEL]; R];
+        for (i, column) in panel.chunks_exact(PANEL).enumerate() {
+            let column: &[f32; PANEL] = column.try_into().expect("a full panel");
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let xi = x[r * input + i];
+                for (a, w) in acc.iter_mut().zip(column) {
+                    *a = if FMA { w.mul_add(xi, *a) } else { *a + w * xi };
+                }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            out[r * padded + p * PANEL..][..PANEL].copy_from_slice(acc);
+        }
+    }
+}
+
+impl Activation {
+    pub fn apply_slice(self, x: &mut [f32]) {
+        match self {
+            Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Activation::Tanh => x.iter_mut().for_each(|v| *v = v.tanh()),
+        }
+    }
+}
+
+/// [`Mlp`] with its weights copied out (see [`DenseLinear`]).
+#[derive(Debug, Clone)]
+pub struct DenseMlp {
+    layers: Vec<DenseLinear>,
+    activation: Activation,
+}
+
+impl DenseMlp {
+    pub fn new(mlp: &Mlp) -> Self {
+        Self { layers: mlp.layers.iter().map(DenseLinear::new).collect(), activation: mlp.activation }
+    }
+
+    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+        let mut out = x.to_vec();
+        for layer in &self.layers {
+            out = layer.forward_with(&out, self.activation);
+        }
+        out
+    }
+}
+
+/// [`Embedding`] with its weights copied out (see [`DenseLinear`]).
+#[derive(Debug, Clone)]
+pub struct DenseEmbedding {
+    linear: DenseLinear,
+    activation: Activation,
+}
+
+impl DenseEmbedding {
+    pub fn new(embedding: &Embedding) -> Self {
+        Self { linear: DenseLinear::new(&embedding.linear), activation: embedding.activation }
+    }
+
+    pub fn output_width(&self) -> usize {
+        self.linear.output_width()
+    }
+
+    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+        self.linear.forward_with(x, self.activation)
+    }
+}
+
+/// A float tensor's values, row-major.
+pub fn to_vec(t: &Tensor) -> Vec<f32> {
+    let t = t.detach().to_kind(tch::Kind::Float).to_device(tch::Device::Cpu).contiguous();
+    Vec::<f32>::try_from(t.flatten(0, -1)).expect("a float tensor")
+}

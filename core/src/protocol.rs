@@ -11,8 +11,10 @@
 //! Every step consumes the same amount of noise from the agent's own stream (K Gumbel, L and A
 //! normals), so a row's result never depends on the rest of its batch.
 
+use crate::encoder::{concat_rows, DenseEncoder};
 use crate::model::SdvtModel;
 use crate::noise::{NoiseStream, StepNoise};
+use crate::policy::DensePolicy;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
@@ -208,10 +210,11 @@ pub struct AgentState {
 }
 
 impl AgentState {
-    pub fn new(model: &SdvtModel, seed: u64, deterministic: bool) -> Self {
+    pub fn new<M: StepModel + ?Sized>(model: &M, seed: u64, deterministic: bool) -> Self {
+        let shape = model.shape();
         Self {
-            hidden: vec![0.0; model.encoder.hidden_size],
-            last_action: vec![0.0; model.dims.action_dim],
+            hidden: vec![0.0; shape.hidden_size],
+            last_action: vec![0.0; shape.action_dim],
             belief: None,
             steps: 0,
             rollouts: 0,
@@ -263,13 +266,191 @@ fn select_rows(flags: &[bool], when_true: impl FnOnce() -> Tensor, when_false: i
     }
 }
 
+/// The widths of a model's step inputs and outputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StepShape {
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    pub hidden_size: usize,
+    pub num_subtasks: usize,
+    pub latent_dim: usize,
+}
+
+impl StepShape {
+    /// An input row: [h | a_{t-1} | encoded s (with its flag) | r | Gumbel | eps_z | eps_a | acted s].
+    fn input_widths(&self) -> [usize; 8] {
+        let (a, s) = (self.action_dim, self.obs_dim + 1);
+        [self.hidden_size, a, s, 1, self.num_subtasks, self.latent_dim, a, s]
+    }
+
+    /// An output row: [h' | omega | mu | logvar | raw action | clipped action | value (if asked)].
+    fn output_widths(&self, with_value: bool) -> [usize; 7] {
+        let (k, l, a) = (self.num_subtasks, self.latent_dim, self.action_dim);
+        [self.hidden_size, k, l, l, a, a, usize::from(with_value)]
+    }
+}
+
+/// One batch of step inputs, packed row after row (layout: [`StepShape::input_widths`]).
+#[derive(Debug)]
+pub struct PackedRows {
+    shape: StepShape,
+    data: Vec<f32>,
+    rows: usize,
+    /// Rows that encode a transition (every step but the first).
+    encodes: Vec<bool>,
+    /// Rows that act with the policy mean.
+    deterministic: Vec<bool>,
+    with_value: bool,
+}
+
+impl PackedRows {
+    /// Input group `g` of the rows that `keep` selects, concatenated.
+    fn group(&self, g: usize, keep: impl Fn(usize) -> bool) -> Vec<f32> {
+        let widths = self.shape.input_widths();
+        let (width, start) = (widths.iter().sum::<usize>(), widths[..g].iter().sum::<usize>());
+        (0..self.rows)
+            .filter(|&r| keep(r))
+            .flat_map(|r| &self.data[r * width + start..][..widths[g]])
+            .copied()
+            .collect()
+    }
+}
+
+/// What the step protocol runs on: the libtorch [`SdvtModel`] (any device, any batch) or its
+/// [`DenseModel`] copy (CPU, a few rows).
+pub trait StepModel {
+    fn shape(&self) -> StepShape;
+    /// The packed output rows (layout: [`StepShape::output_widths`]) of packed input rows.
+    fn forward_rows(&self, input: &PackedRows) -> Vec<f32>;
+}
+
+impl StepModel for SdvtModel {
+    fn shape(&self) -> StepShape {
+        StepShape {
+            obs_dim: self.dims.obs_dim,
+            action_dim: self.dims.action_dim,
+            hidden_size: self.encoder.hidden_size,
+            num_subtasks: self.encoder.num_subtasks,
+            latent_dim: self.encoder.latent_dim,
+        }
+    }
+
+    /// The rows go in as one tensor and come out as one: at small batches a step is bound by
+    /// a hundred small libtorch calls besides the matrix products, so each call saved counts.
+    fn forward_rows(&self, input: &PackedRows) -> Vec<f32> {
+        let device = self.device();
+        tch::no_grad(|| {
+            let packed = Tensor::from_slice(&input.data).reshape([input.rows as i64, -1]).to(device);
+            let sizes: Vec<i64> = input.shape.input_widths().iter().map(|&w| w as i64).collect();
+            let [hidden, last_action, next_state, reward, gumbel, latent_noise, action_noise, act_state]: [Tensor; 8] =
+                packed.split_with_sizes(sizes.as_slice(), 1).try_into().expect("eight input groups");
+            let hidden = select_rows(
+                &input.encodes,
+                || self.encoder.gru_step(&hidden, &last_action, &next_state, &reward),
+                || hidden.shallow_clone(),
+            );
+            let posterior = self.encoder.heads(&hidden, &gumbel, &latent_noise);
+            let latent = Tensor::cat(&[&posterior.mu, &posterior.logvar], -1);
+            let policy_input =
+                crate::policy::PolicyInput { state: &act_state, latent: &latent, omega: &posterior.omega };
+            let (mean, value) = if input.with_value {
+                let (mean, value) = self.policy.forward(&policy_input);
+                (mean, Some(value))
+            } else {
+                (self.policy.action_mean(&policy_input), None)
+            };
+            let action = select_rows(
+                &input.deterministic,
+                || mean.shallow_clone(),
+                || &mean + self.policy.std() * &action_noise,
+            );
+            let mut outputs = vec![
+                hidden,
+                posterior.omega,
+                posterior.mu,
+                posterior.logvar,
+                action.shallow_clone(),
+                action.clamp(-1.0, 1.0),
+            ];
+            outputs.extend(value);
+            let out = Tensor::cat(&outputs, 1).to_kind(Kind::Float).to_device(tch::Device::Cpu).contiguous();
+            Vec::<f32>::try_from(out.flatten(0, -1)).expect("a float tensor")
+        })
+    }
+}
+
+/// The acting part of a model (encoder and policy) copied out of libtorch, for CPU batches of
+/// a few rows. There a libtorch step costs a hundred calls of about 3 µs of overhead each,
+/// more than its arithmetic; this copy computes the same values (to float rounding) in plain
+/// loops. Build it once per set of weights (a loaded checkpoint); it does not follow later
+/// changes to the model.
+#[derive(Debug, Clone)]
+pub struct DenseModel {
+    shape: StepShape,
+    encoder: DenseEncoder,
+    policy: DensePolicy,
+}
+
+impl DenseModel {
+    pub fn new(model: &SdvtModel) -> Self {
+        Self { shape: model.shape(), encoder: model.encoder.dense(), policy: model.policy.dense() }
+    }
+}
+
+impl StepModel for DenseModel {
+    fn shape(&self) -> StepShape {
+        self.shape
+    }
+
+    fn forward_rows(&self, input: &PackedRows) -> Vec<f32> {
+        let (n, shape) = (input.rows, self.shape);
+        let (hd, a) = (shape.hidden_size, shape.action_dim);
+        let all = |_| true;
+        let mut hidden = input.group(0, all);
+        let encoding = |r: usize| input.encodes[r];
+        if input.encodes.iter().any(|&e| e) {
+            let [h, action, state, reward] = [0, 1, 2, 3].map(|g| input.group(g, encoding));
+            let next = self.encoder.gru_step(&h, &action, &state, &reward);
+            let rows = (0..n).filter(|&r| encoding(r));
+            for (r, h) in rows.zip(next.chunks_exact(hd)) {
+                hidden[r * hd..(r + 1) * hd].copy_from_slice(h);
+            }
+        }
+        let belief = self.encoder.heads(&hidden, &input.group(4, all));
+        let latent = concat_rows(n, &[belief.mu.clone(), belief.logvar.clone()]);
+        let (mean, value) = self.policy.forward(n, &input.group(7, all), &latent, &belief.omega, input.with_value);
+        let action_noise = input.group(6, all);
+        let mut out = Vec::with_capacity(n * shape.output_widths(input.with_value).iter().sum::<usize>());
+        let (k, l) = (shape.num_subtasks, shape.latent_dim);
+        for r in 0..n {
+            out.extend_from_slice(&hidden[r * hd..][..hd]);
+            out.extend_from_slice(&belief.omega[r * k..][..k]);
+            out.extend_from_slice(&belief.mu[r * l..][..l]);
+            out.extend_from_slice(&belief.logvar[r * l..][..l]);
+            let mean = &mean[r * a..][..a];
+            let action: Vec<f32> = if input.deterministic[r] {
+                mean.to_vec()
+            } else {
+                mean.iter()
+                    .zip(self.policy.std())
+                    .zip(&action_noise[r * a..][..a])
+                    .map(|((m, s), e)| m + s * e)
+                    .collect()
+            };
+            out.extend_from_slice(&action);
+            out.extend(action.iter().map(|v| v.clamp(-1.0, 1.0)));
+            if let Some(value) = &value {
+                out.push(value[r]);
+            }
+        }
+        out
+    }
+}
+
 /// Run one protocol step for a batch of agents in one forward pass. All requests are checked
 /// first; on an error nothing changes. `with_value` also computes V(s_t, b_t) (training).
-///
-/// The rows go in as one packed tensor and come out as one: a step at batch 1 is bound by a
-/// few dozen small libtorch calls besides the matrix products, so each call saved counts.
-pub fn step(
-    model: &SdvtModel,
+pub fn step<M: StepModel + ?Sized>(
+    model: &M,
     agents: &mut [&mut AgentState],
     requests: &[StepRequest],
     with_value: bool,
@@ -281,71 +462,42 @@ pub fn step(
     if agents.is_empty() {
         return Ok(Vec::new());
     }
-    let device = model.device();
-    let (obs_dim, action_dim, state_dim) = (model.dims.obs_dim, model.dims.action_dim, model.dims.state_dim());
-    let (k, l, hd) = (model.encoder.num_subtasks, model.encoder.latent_dim, model.encoder.hidden_size);
-    let noise: Vec<StepNoise> = agents.iter_mut().map(|a| a.noise.step_noise(k, l, action_dim)).collect();
-    let encodes: Vec<bool> = requests.iter().map(|r| r.encoded().is_some()).collect();
-    let deterministic: Vec<bool> = agents.iter().map(|a| a.deterministic).collect();
+    let shape = model.shape();
+    let (k, l, a) = (shape.num_subtasks, shape.latent_dim, shape.action_dim);
+    let noise: Vec<StepNoise> = agents.iter_mut().map(|agent| agent.noise.step_noise(k, l, a)).collect();
 
-    // Input row: [h | a_{t-1} | encoded s (with its flag) | r | Gumbel | eps_z | eps_a | acted s].
-    let input_widths = [hd, action_dim, state_dim, 1, k, l, action_dim, state_dim];
     let n = agents.len();
-    let mut packed = Vec::with_capacity(n * input_widths.iter().sum::<usize>());
-    let push_state = |packed: &mut Vec<f32>, state: Option<(&[f32], f32)>| match state {
+    let mut data = Vec::with_capacity(n * shape.input_widths().iter().sum::<usize>());
+    let push_state = |data: &mut Vec<f32>, state: Option<(&[f32], f32)>| match state {
         Some((obs, flag)) => {
-            packed.extend_from_slice(obs);
-            packed.push(flag);
+            data.extend_from_slice(obs);
+            data.push(flag);
         }
-        None => packed.extend(std::iter::repeat_n(0.0, obs_dim + 1)),
+        None => data.extend(std::iter::repeat_n(0.0, shape.obs_dim + 1)),
     };
     for ((agent, request), noise) in agents.iter().zip(requests).zip(&noise) {
         let encoded = request.encoded();
-        packed.extend_from_slice(&agent.hidden);
-        packed.extend_from_slice(&agent.last_action);
-        push_state(&mut packed, encoded.map(|(obs, flag, _)| (obs, flag)));
-        packed.push(encoded.map_or(0.0, |e| e.2));
-        packed.extend_from_slice(&noise.gumbel);
-        packed.extend_from_slice(&noise.latent);
-        packed.extend_from_slice(&noise.action);
-        push_state(&mut packed, request.acted_on().map(|obs| (obs, 0.0)));
+        data.extend_from_slice(&agent.hidden);
+        data.extend_from_slice(&agent.last_action);
+        push_state(&mut data, encoded.map(|(obs, flag, _)| (obs, flag)));
+        data.push(encoded.map_or(0.0, |e| e.2));
+        data.extend_from_slice(&noise.gumbel);
+        data.extend_from_slice(&noise.latent);
+        data.extend_from_slice(&noise.action);
+        push_state(&mut data, request.acted_on().map(|obs| (obs, 0.0)));
     }
+    let input = PackedRows {
+        shape,
+        data,
+        rows: n,
+        encodes: requests.iter().map(|r| r.encoded().is_some()).collect(),
+        deterministic: agents.iter().map(|agent| agent.deterministic).collect(),
+        with_value,
+    };
+    let flat = model.forward_rows(&input);
 
-    let output_widths = [hd, k, l, l, action_dim, action_dim, usize::from(with_value)];
-    let flat = tch::no_grad(|| {
-        let input = Tensor::from_slice(&packed).reshape([n as i64, -1]).to(device);
-        let sizes: Vec<i64> = input_widths.iter().map(|&w| w as i64).collect();
-        let [hidden, last_action, next_state, reward, gumbel, latent_noise, action_noise, act_state]: [Tensor; 8] =
-            input.split_with_sizes(sizes.as_slice(), 1).try_into().expect("eight input groups");
-        let hidden = select_rows(
-            &encodes,
-            || model.encoder.gru_step(&hidden, &last_action, &next_state, &reward),
-            || hidden.shallow_clone(),
-        );
-        let posterior = model.encoder.heads(&hidden, &gumbel, &latent_noise);
-        let latent = Tensor::cat(&[&posterior.mu, &posterior.logvar], -1);
-        let input = crate::policy::PolicyInput { state: &act_state, latent: &latent, omega: &posterior.omega };
-        let (mean, value) = if with_value {
-            let (mean, value) = model.policy.forward(&input);
-            (mean, Some(value))
-        } else {
-            (model.policy.action_mean(&input), None)
-        };
-        let action =
-            select_rows(&deterministic, || mean.shallow_clone(), || &mean + model.policy.std() * &action_noise);
-        let mut outputs = vec![
-            hidden,
-            posterior.omega,
-            posterior.mu,
-            posterior.logvar,
-            action.shallow_clone(),
-            action.clamp(-1.0, 1.0),
-        ];
-        outputs.extend(value);
-        let out = Tensor::cat(&outputs, 1).to_kind(Kind::Float).to_device(tch::Device::Cpu).contiguous();
-        Vec::<f32>::try_from(out.flatten(0, -1)).expect("a float tensor")
-    });
     // Row i's outputs, split into the groups of `output_widths`.
+    let output_widths = shape.output_widths(with_value);
     let row_width: usize = output_widths.iter().sum();
     let group = |i: usize, g: usize| {
         let start = i * row_width + output_widths[..g].iter().sum::<usize>();
@@ -383,14 +535,19 @@ pub fn step(
 
 /// Recompute the beliefs of a recorded trajectory (one meta-episode), with the recorded raw
 /// actions in place of the policy's own. Returns one belief per record.
-pub fn replay(model: &SdvtModel, records: &[StepRecord], seed: u64) -> Result<Vec<Belief>, (usize, ProtocolError)> {
+pub fn replay<M: StepModel + ?Sized>(
+    model: &M,
+    records: &[StepRecord],
+    seed: u64,
+) -> Result<Vec<Belief>, (usize, ProtocolError)> {
+    let shape = model.shape();
     let mut agent = AgentState::new(model, seed, true);
     let mut beliefs = Vec::with_capacity(records.len());
     for (i, record) in records.iter().enumerate() {
-        let request = StepRequest::from_record(record, agent.started, model.dims.obs_dim).map_err(|e| (i, e))?;
+        let request = StepRequest::from_record(record, agent.started, shape.obs_dim).map_err(|e| (i, e))?;
         let acts = request.acted_on().is_some();
         match (&record.action, acts) {
-            (Some(action), true) => check_vector("action", action, model.dims.action_dim).map_err(|e| (i, e))?,
+            (Some(action), true) => check_vector("action", action, shape.action_dim).map_err(|e| (i, e))?,
             (None, true) => return Err((i, ProtocolError::MissingField { field: "action", kind: "recorded" })),
             (Some(_), false) => return Err((i, ProtocolError::UnexpectedField { field: "action", kind: "final" })),
             (None, false) => {}

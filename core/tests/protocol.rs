@@ -270,3 +270,76 @@ fn stream_positions_restore_exactly() {
     let ys: Vec<f32> = (0..10).map(|_| b.gumbel()).collect();
     assert_eq!(xs, ys);
 }
+
+/// The dense CPU copy (`DenseModel`) computes what the libtorch model computes, for every
+/// preset, every step kind, mixed batches (rows that encode and rows that do not,
+/// deterministic and stochastic rows) and batch sizes on both sides of its row blocks, with
+/// input normalisers that are not the identity.
+#[test]
+fn dense_copy_computes_the_libtorch_step() {
+    use sdvt_core::normaliser::RunningMeanStd;
+    use sdvt_core::protocol::DenseModel;
+    let mut env = NoiseStream::new(3);
+    let stats = |dim: usize, env: &mut NoiseStream| RunningMeanStd {
+        mean: (0..dim).map(|_| env.normal() as f64).collect(),
+        var: (0..dim).map(|_| 0.1 + env.uniform() as f64 * 4.0).collect(),
+        count: 100.0,
+    };
+    for preset in ["sdvt-lw", "sdvt", "sd-lw", "sd", "ldm", "varibad", "rl2"] {
+        let mut m = model(preset, "paper", &[]);
+        let mut normalisers = m.policy.normalisers().clone();
+        normalisers.state = stats(normalisers.state.dim(), &mut env);
+        normalisers.latent = stats(normalisers.latent.dim(), &mut env);
+        normalisers.prob = normalisers.prob.as_ref().map(|p| stats(p.dim(), &mut env));
+        m.policy.set_normalisers(normalisers);
+        let dense = DenseModel::new(&m);
+        for n in [1usize, 3, 8, 11] {
+            let mut torch: Vec<AgentState> = (0..n).map(|i| AgentState::new(&m, i as u64, i % 3 == 0)).collect();
+            let mut copy = torch.clone();
+            // Row i starts at step i % 2, so most batches mix first steps with encoding ones;
+            // the last step ends a rollout for some rows and the meta-episode for others.
+            let obs: Vec<Vec<Vec<f32>>> = (0..5).map(|_| (0..n).map(|_| random_obs(&mut env)).collect()).collect();
+            for t in 0..5 {
+                let requests: Vec<StepRequest> = (0..n)
+                    .filter(|i| t >= i % 2)
+                    .map(|i| match (t - i % 2, t) {
+                        (0, _) => StepRequest::First { obs: &obs[t][i] },
+                        (_, 4) if i % 4 == 1 => StepRequest::Final { reward: 2.5, terminal_obs: &obs[t - 1][i] },
+                        (_, 4) => {
+                            StepRequest::RolloutEnd { obs: &obs[t][i], reward: 1.0, terminal_obs: &obs[t - 1][i] }
+                        }
+                        _ => StepRequest::Ordinary { obs: &obs[t][i], reward: i as f32 * 0.7 },
+                    })
+                    .collect();
+                let rows: Vec<usize> = (0..n).filter(|i| t >= i % 2).collect();
+                let pick = |agents: &mut Vec<AgentState>| -> Vec<sdvt_core::protocol::StepOutcome> {
+                    let mut refs: Vec<&mut AgentState> =
+                        agents.iter_mut().enumerate().filter(|(i, _)| rows.contains(i)).map(|(_, a)| a).collect();
+                    step(&m, &mut refs, &requests, true).unwrap()
+                };
+                let expected = pick(&mut torch);
+                let mut refs: Vec<&mut AgentState> =
+                    copy.iter_mut().enumerate().filter(|(i, _)| rows.contains(i)).map(|(_, a)| a).collect();
+                let got = step(&dense, &mut refs, &requests, true).unwrap();
+                for (row, (e, g)) in expected.iter().zip(&got).enumerate() {
+                    let what = format!("{preset} batch {n} step {t} row {row}");
+                    assert_eq!(e.action.is_some(), g.action.is_some(), "{what}");
+                    if let (Some(ea), Some(ga)) = (&e.action, &g.action) {
+                        assert!(max_abs_diff(ea, ga) < 1e-5, "{what}: action");
+                        let (ec, gc) = (e.action_clipped.as_ref().unwrap(), g.action_clipped.as_ref().unwrap());
+                        assert!(max_abs_diff(ec, gc) < 1e-5, "{what}: clipped action");
+                    }
+                    assert!(max_abs_diff(&e.belief.omega, &g.belief.omega) < 1e-5, "{what}: omega");
+                    assert!(max_abs_diff(&e.belief.mu, &g.belief.mu) < 1e-5, "{what}: mu");
+                    assert!(max_abs_diff(&e.belief.logvar, &g.belief.logvar) < 1e-4, "{what}: logvar");
+                    assert!((e.value.unwrap() - g.value.unwrap()).abs() < 1e-4, "{what}: value");
+                    assert_eq!(e.noise, g.noise, "{what}: the same noise");
+                }
+                for (a, b) in torch.iter().zip(&copy) {
+                    assert!(max_abs_diff(&a.hidden, &b.hidden) < 1e-5, "{preset} batch {n} step {t}: hidden");
+                    assert_eq!((a.steps, a.rollouts, a.finished), (b.steps, b.rollouts, b.finished));
+                }
+            }
+        }
+    }
+}

@@ -38,7 +38,7 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         max_wait: settings.max_wait,
         adaptive_wait: settings.adaptive_wait,
         torch_threads: settings.torch_threads,
-        multi_thread_max_batch: settings.multi_thread_max_batch,
+        dense_max_batch: settings.dense_max_batch,
         device,
         inference_cpu: settings.inference_cpu,
     })

@@ -4,11 +4,14 @@
 //!   (and session creations, which compute the prior belief) arrive on a channel; it gathers up
 //!   to `max_batch` of them, waiting at most `max_wait` after the first (and, with adaptive
 //!   waiting, no longer once the batch is as large as the recent ones), groups them by model
-//!   generation and runs ONE `sdvt_core::protocol::step` per group. It also loads checkpoints.
+//!   generation and runs ONE `sdvt_core::protocol::step` per group: on the generation's
+//!   `DenseModel` copy for CPU groups of at most `dense_max_batch` steps, else on libtorch. It
+//!   also loads checkpoints.
 //!   It writes each session's new state back itself, so a client that goes away mid-step never
 //!   leaves its session stuck; steps whose client left before their batch ran are dropped.
 //! * The replay thread runs `sdvt_core::protocol::replay` for posted trajectories (long jobs
-//!   that must not stall step batches), on its own copy of each generation's weights.
+//!   that must not stall step batches), on its own copy of each generation's weights (the
+//!   dense one on the CPU: a replay steps one row at a time).
 //!
 //! Results go back on oneshot channels.
 
@@ -18,7 +21,7 @@ use crate::models::ModelMeta;
 use crate::sessions::{abort_step, complete_step, SessionCell};
 use crate::validation::StepInput;
 use sdvt_core::checkpoint;
-use sdvt_core::protocol::{self, AgentState, Belief, StepOutcome, StepRecord};
+use sdvt_core::protocol::{self, AgentState, Belief, DenseModel, StepModel, StepOutcome, StepRecord, StepRequest};
 use sdvt_core::SdvtModel;
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -26,7 +29,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError, TryRecvError};
 use std::sync::{Arc, Weak};
 use std::time::{Duration, Instant};
-use tch::{Kind, Tensor};
+
 use tokio::sync::oneshot;
 
 #[derive(Debug, Clone)]
@@ -34,23 +37,13 @@ pub struct BatchConfig {
     pub max_batch: usize,
     pub max_wait: Duration,
     pub adaptive_wait: bool,
-    /// libtorch threads of batches of at most `multi_thread_max_batch` steps; larger ones use one.
+    /// libtorch's intra-op threads.
     pub torch_threads: i32,
-    pub multi_thread_max_batch: usize,
+    /// CPU batches of at most this many steps run on the dense copy (0: never).
+    pub dense_max_batch: usize,
     pub device: tch::Device,
     /// Pin the inference thread to this CPU (keeps the weights in its caches).
     pub inference_cpu: Option<usize>,
-}
-
-/// libtorch threads for a forward of `rows` steps. At small batches reading the weights bounds
-/// the forward, and two cores read them nearly twice as fast; at large ones the forward is
-/// efficient on one core and the other CPUs serve the transport.
-pub fn forward_threads(torch_threads: i32, multi_thread_max_batch: usize, rows: usize) -> i32 {
-    if rows <= multi_thread_max_batch {
-        torch_threads
-    } else {
-        1
-    }
 }
 
 /// Pin the calling thread to one CPU.
@@ -124,7 +117,7 @@ struct ComposeJob {
 }
 
 enum ReplayJob {
-    Install { meta: Weak<ModelMeta>, key: u64, model: Box<SdvtModel> },
+    Install { meta: Weak<ModelMeta>, key: u64, model: Box<dyn StepModel + Send> },
     Compose(ComposeJob),
 }
 
@@ -196,32 +189,17 @@ impl Engine {
     }
 }
 
-fn to_rows(t: &Tensor) -> Result<Vec<Vec<f32>>, ApiError> {
-    let t = t.to_kind(Kind::Float).to_device(tch::Device::Cpu).contiguous();
-    let width = t.size().get(1).copied().unwrap_or(1).max(1) as usize;
-    let flat = Vec::<f32>::try_from(t.flatten(0, -1)).map_err(|e| ApiError::internal(format!("tensor read: {e}")))?;
-    Ok(flat.chunks(width).map(<[f32]>::to_vec).collect())
-}
-
-/// The prior beliefs of fresh agents: the latent heads at h = 0 with the noise each agent's
-/// first step will draw (from copies of their streams).
-fn priors(model: &SdvtModel, agents: &[&AgentState]) -> Result<Vec<Belief>, ApiError> {
-    let (k, l, a) = (model.encoder.num_subtasks, model.encoder.latent_dim, model.dims.action_dim);
-    let n = agents.len() as i64;
-    let device = model.device();
-    let noise: Vec<_> = agents.iter().map(|agent| agent.noise.clone().step_noise(k, l, a)).collect();
-    let stack = |width: usize, rows: Vec<&[f32]>| {
-        let flat: Vec<f32> = rows.into_iter().flatten().copied().collect();
-        Tensor::from_slice(&flat).reshape([n, width as i64]).to(device)
-    };
-    tch::no_grad(|| {
-        let hidden = Tensor::zeros([n, model.encoder.hidden_size as i64], (Kind::Float, device));
-        let gumbel = stack(k, noise.iter().map(|s| s.gumbel.as_slice()).collect());
-        let latent = stack(l, noise.iter().map(|s| s.latent.as_slice()).collect());
-        let posterior = model.encoder.heads(&hidden, &gumbel, &latent);
-        let (omega, mu, logvar) = (to_rows(&posterior.omega)?, to_rows(&posterior.mu)?, to_rows(&posterior.logvar)?);
-        Ok(omega.into_iter().zip(mu).zip(logvar).map(|((omega, mu), logvar)| Belief { omega, mu, logvar }).collect())
-    })
+/// The prior beliefs of fresh agents: the belief of a first step (h = 0, nothing encoded)
+/// taken by copies of them, so that their streams are not consumed. The first step then
+/// reports exactly this belief.
+fn priors(model: &dyn StepModel, agents: &[AgentState]) -> Result<Vec<Belief>, ApiError> {
+    let mut copies = agents.to_vec();
+    let obs = vec![0.0; model.shape().obs_dim];
+    let requests: Vec<StepRequest> = copies.iter().map(|_| StepRequest::First { obs: &obs }).collect();
+    let mut refs: Vec<&mut AgentState> = copies.iter_mut().collect();
+    let outcomes = protocol::step(model, &mut refs, &requests, false)
+        .map_err(|(_, e)| ApiError::internal(format!("prior belief: {e}")))?;
+    Ok(outcomes.into_iter().map(|o| o.belief).collect())
 }
 
 /// An independent copy of a model's weights (for the replay thread).
@@ -237,20 +215,33 @@ static NEXT_KEY: AtomicU64 = AtomicU64::new(1);
 /// How many recent batch sizes adaptive waiting looks at.
 const RECENT: usize = 16;
 
+/// One loaded generation's weights on the inference thread.
+struct Generation {
+    meta: Weak<ModelMeta>,
+    model: SdvtModel,
+    /// The acting weights for small CPU batches (None on other devices or when disabled).
+    dense: Option<DenseModel>,
+}
+
 struct Batcher {
     config: BatchConfig,
-    models: HashMap<u64, (Weak<ModelMeta>, SdvtModel)>,
+    models: HashMap<u64, Generation>,
     replays: mpsc::Sender<ReplayJob>,
     recent: [usize; RECENT],
     recent_at: usize,
-    /// libtorch's current thread count (changed only when a batch needs another).
-    threads: i32,
 }
 
 impl Batcher {
     fn new(config: BatchConfig, replays: mpsc::Sender<ReplayJob>) -> Self {
-        let threads = config.torch_threads;
-        Self { config, models: HashMap::new(), replays, recent: [1; RECENT], recent_at: 0, threads }
+        Self { config, models: HashMap::new(), replays, recent: [1; RECENT], recent_at: 0 }
+    }
+
+    /// What a batch of `rows` steps runs on: the dense copy for small CPU batches.
+    fn backend<'a>(&self, generation: &'a Generation, rows: usize) -> &'a dyn StepModel {
+        match &generation.dense {
+            Some(dense) if rows <= self.config.dense_max_batch => dense,
+            _ => &generation.model,
+        }
     }
 
     fn largest_recent_batch(&self) -> usize {
@@ -318,7 +309,7 @@ impl Batcher {
                 self.recent_at = (self.recent_at + 1) % RECENT;
                 self.steps(&mut steps);
             }
-            self.models.retain(|_, (meta, _)| meta.strong_count() > 0);
+            self.models.retain(|_, generation| generation.meta.strong_count() > 0);
             if !open {
                 break;
             }
@@ -330,7 +321,13 @@ impl Batcher {
             let loaded = checkpoint::load(&job.path, self.config.device).map_err(|e| {
                 ApiError::precondition("model", format!("model `{}`: cannot load the checkpoint: {e}", job.id))
             })?;
-            let replica = copy_model(&loaded.model)?;
+            let dense = (self.config.device == tch::Device::Cpu && self.config.dense_max_batch > 0)
+                .then(|| DenseModel::new(&loaded.model));
+            // A replay steps one row at a time: the dense copy where there is one.
+            let replica: Box<dyn StepModel + Send> = match &dense {
+                Some(dense) => Box::new(dense.clone()),
+                None => Box::new(copy_model(&loaded.model)?),
+            };
             let meta = Arc::new(ModelMeta {
                 key: NEXT_KEY.fetch_add(1, Ordering::Relaxed),
                 id: job.id.clone(),
@@ -342,9 +339,9 @@ impl Batcher {
                 latent_dim: loaded.model.encoder.latent_dim,
                 manifest: loaded.manifest,
             });
-            let install = ReplayJob::Install { meta: Arc::downgrade(&meta), key: meta.key, model: Box::new(replica) };
+            let install = ReplayJob::Install { meta: Arc::downgrade(&meta), key: meta.key, model: replica };
             self.replays.send(install).map_err(|_| gone())?;
-            self.models.insert(meta.key, (Arc::downgrade(&meta), loaded.model));
+            self.models.insert(meta.key, Generation { meta: Arc::downgrade(&meta), model: loaded.model, dense });
             Ok(meta)
         })();
         let _ = job.reply.send(result);
@@ -352,15 +349,16 @@ impl Batcher {
 
     fn create(&mut self, jobs: Vec<CreateJob>) {
         for (key, group) in groups(jobs, |job| job.model.key) {
-            let Some((_, model)) = self.models.get(&key) else {
+            let Some(generation) = self.models.get(&key) else {
                 for job in group {
                     let _ = job.reply.send(Err(ApiError::internal("the model is not loaded")));
                 }
                 continue;
             };
+            let model = self.backend(generation, group.len());
             let agents: Vec<AgentState> =
                 group.iter().map(|job| AgentState::new(model, job.seed, job.deterministic)).collect();
-            let result = priors(model, &agents.iter().collect::<Vec<_>>());
+            let result = priors(model, &agents);
             for (i, (job, agent)) in group.into_iter().zip(agents).enumerate() {
                 let _ = job.reply.send(result.as_ref().map(|p| (agent, p[i].clone())).map_err(Clone::clone));
             }
@@ -383,15 +381,6 @@ impl Batcher {
             return;
         }
         METRICS.batch_size.observe(live.len() as f64);
-        // Judged on the recent batches (this one included): many sessions arriving in small
-        // batches mean the CPUs are busy with the transport, and libtorch's spinning threads
-        // would take from it.
-        let recent = self.largest_recent_batch();
-        let threads = forward_threads(self.config.torch_threads, self.config.multi_thread_max_batch, recent);
-        if threads != self.threads {
-            tch::set_num_threads(threads);
-            self.threads = threads;
-        }
         for (key, group) in groups(live, |job| job.model.key) {
             self.step_group(key, group);
         }
@@ -400,7 +389,7 @@ impl Batcher {
     /// One forward pass for the steps of one model generation. A step the core refuses
     /// (validation makes this unexpected) is answered alone and the others run without it.
     fn step_group(&mut self, key: u64, mut group: Vec<StepJob>) {
-        let Some((_, model)) = self.models.get(&key) else {
+        let Some(generation) = self.models.get(&key) else {
             for job in group {
                 abort_step(&job.session);
                 let _ = job.reply.send(Err(ApiError::internal("the session's model is not loaded")));
@@ -409,7 +398,7 @@ impl Batcher {
         };
         while !group.is_empty() {
             let forward = Instant::now();
-            match run_group(model, &mut group) {
+            match run_group(self.backend(generation, group.len()), &mut group) {
                 Ok(outcomes) => {
                     METRICS.forward.observe_duration(forward.elapsed());
                     METRICS.steps_total.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
@@ -453,8 +442,8 @@ fn groups<T>(mut items: Vec<T>, key: impl Fn(&T) -> u64) -> Vec<(u64, Vec<T>)> {
     out
 }
 
-fn run_group(model: &SdvtModel, group: &mut [StepJob]) -> Result<Vec<StepOutcome>, (usize, ApiError)> {
-    let obs_dim = model.dims.obs_dim;
+fn run_group(model: &dyn StepModel, group: &mut [StepJob]) -> Result<Vec<StepOutcome>, (usize, ApiError)> {
+    let obs_dim = model.shape().obs_dim;
     let mut requests = Vec::with_capacity(group.len());
     let mut agents = Vec::with_capacity(group.len());
     for (i, job) in group.iter_mut().enumerate() {
@@ -469,7 +458,7 @@ fn run_group(model: &SdvtModel, group: &mut [StepJob]) -> Result<Vec<StepOutcome
 
 fn replay_loop(rx: mpsc::Receiver<ReplayJob>, threads: i32) {
     tch::set_num_threads(threads);
-    let mut models: HashMap<u64, (Weak<ModelMeta>, Box<SdvtModel>)> = HashMap::new();
+    let mut models: HashMap<u64, (Weak<ModelMeta>, Box<dyn StepModel + Send>)> = HashMap::new();
     while let Ok(job) = rx.recv() {
         models.retain(|_, (meta, _)| meta.strong_count() > 0);
         match job {
@@ -479,7 +468,7 @@ fn replay_loop(rx: mpsc::Receiver<ReplayJob>, threads: i32) {
             ReplayJob::Compose(job) => {
                 let result = match models.get(&job.model.key) {
                     None => Err(ApiError::new(Code::Internal, "the model's replay copy is missing")),
-                    Some((_, model)) => protocol::replay(model, &job.records, job.seed)
+                    Some((_, model)) => protocol::replay(model.as_ref(), &job.records, job.seed)
                         .map_err(|(i, e)| ApiError::protocol(&e, &format!("{}[{i}]", job.field))),
                 };
                 let _ = job.reply.send(result);

@@ -12,10 +12,8 @@ use std::time::Duration;
 pub const DEFAULT_GRPC_ADDR: &str = "127.0.0.1:50051";
 pub const DEFAULT_HTTP_ADDR: &str = "127.0.0.1:8080";
 pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 4 * 1024 * 1024;
-/// libtorch threads for small batches (capped by the CPUs there are).
-pub const DEFAULT_TORCH_THREADS: i32 = 2;
-/// Batches of at most this many steps run on `torch_threads` threads, larger ones on one.
-pub const DEFAULT_MULTI_THREAD_MAX_BATCH: usize = 4;
+/// CPU batches of at most this many steps run on the model's dense copy (see `--dense-max-batch`).
+pub const DEFAULT_DENSE_MAX_BATCH: usize = 8;
 
 /// sdvt-server: serves SDVT checkpoints with server-side belief sessions over gRPC (sdvt.v1)
 /// and REST (/v1).
@@ -49,16 +47,16 @@ pub struct Cli {
     /// Stop waiting early once a batch is as large as the recent ones (true|false) [default: true]
     #[arg(long, env = "SDVT_ADAPTIVE_WAIT", value_name = "BOOL")]
     pub adaptive_wait: Option<bool>,
-    /// libtorch intra-op threads for small batches [default: 2, at most the number of CPUs; 1
-    /// with --inference-cpu]
+    /// libtorch intra-op threads of the batches libtorch runs [default: 1, leaving the other
+    /// CPUs to the transport]
     #[arg(long, env = "SDVT_TORCH_THREADS")]
     pub torch_threads: Option<i32>,
-    /// Batches of at most this many steps, when the recent ones were no larger, use
-    /// --torch-threads threads (a small forward is bound by reading the weights, which two cores
-    /// do nearly twice as fast); otherwise one thread, leaving the other CPUs to the transport
-    /// [default: 4]
-    #[arg(long, env = "SDVT_MULTI_THREAD_MAX_BATCH")]
-    pub multi_thread_max_batch: Option<usize>,
+    /// On the CPU, batches of at most this many steps run on a dense copy of the acting
+    /// weights in plain loops on the inference thread (libtorch's per-call overhead costs more
+    /// than the arithmetic of a small batch); larger ones run on libtorch. 0: always libtorch
+    /// [default: 8]
+    #[arg(long, env = "SDVT_DENSE_MAX_BATCH")]
+    pub dense_max_batch: Option<usize>,
     /// Pin the inference thread to this CPU index (default: not pinned; needs --torch-threads 1).
     #[arg(long, env = "SDVT_INFERENCE_CPU", value_name = "CPU")]
     pub inference_cpu: Option<usize>,
@@ -100,7 +98,7 @@ pub struct FileConfig {
     pub max_wait_us: Option<u64>,
     pub adaptive_wait: Option<bool>,
     pub torch_threads: Option<i32>,
-    pub multi_thread_max_batch: Option<usize>,
+    pub dense_max_batch: Option<usize>,
     pub inference_cpu: Option<usize>,
     pub io_threads: Option<usize>,
     pub session_ttl_ms: Option<u64>,
@@ -109,11 +107,6 @@ pub struct FileConfig {
     pub token: Option<String>,
     pub log: Option<String>,
     pub keepalive_s: Option<u64>,
-}
-
-fn default_torch_threads() -> i32 {
-    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
-    DEFAULT_TORCH_THREADS.min(cpus as i32)
 }
 
 /// One model to serve.
@@ -134,7 +127,7 @@ pub struct Settings {
     pub max_wait: Duration,
     pub adaptive_wait: bool,
     pub torch_threads: i32,
-    pub multi_thread_max_batch: usize,
+    pub dense_max_batch: usize,
     pub inference_cpu: Option<usize>,
     /// None: one per CPU but one (the inference thread's).
     pub io_threads: Option<usize>,
@@ -227,18 +220,8 @@ impl Settings {
             max_batch: cli.max_batch.or(file.max_batch).unwrap_or(256),
             max_wait: Duration::from_micros(cli.max_wait_us.or(file.max_wait_us).unwrap_or(200)),
             adaptive_wait: cli.adaptive_wait.or(file.adaptive_wait).unwrap_or(true),
-            torch_threads: cli.torch_threads.or(file.torch_threads).unwrap_or_else(|| {
-                // A pinned inference thread would pin libtorch's threads to its CPU as well.
-                if inference_cpu.is_some() {
-                    1
-                } else {
-                    default_torch_threads()
-                }
-            }),
-            multi_thread_max_batch: cli
-                .multi_thread_max_batch
-                .or(file.multi_thread_max_batch)
-                .unwrap_or(DEFAULT_MULTI_THREAD_MAX_BATCH),
+            torch_threads: cli.torch_threads.or(file.torch_threads).unwrap_or(1),
+            dense_max_batch: cli.dense_max_batch.or(file.dense_max_batch).unwrap_or(DEFAULT_DENSE_MAX_BATCH),
             inference_cpu,
             io_threads: cli.io_threads.or(file.io_threads),
             session_ttl: Duration::from_millis(cli.session_ttl_ms.or(file.session_ttl_ms).unwrap_or(600_000)),
@@ -306,6 +289,9 @@ mod tests {
         assert_eq!(s.models, vec![ModelSpec { name: "m".into(), path: dir.path().join("ckpt") }]);
         assert_eq!(s.grpc_addr.to_string(), DEFAULT_GRPC_ADDR);
         assert_eq!(s.session_ttl, Duration::from_secs(600));
+        assert_eq!((s.torch_threads, s.dense_max_batch), (1, DEFAULT_DENSE_MAX_BATCH));
+        let s = Settings::resolve(cli(&["--model", "a=x", "--dense-max-batch", "0"])).unwrap();
+        assert_eq!(s.dense_max_batch, 0, "0 turns the dense copy off");
     }
 
     #[test]
@@ -322,16 +308,5 @@ mod tests {
         let pinned = ["--model", "a=x", "--inference-cpu", "0", "--torch-threads", "2"];
         let err = Settings::resolve(cli(&pinned)).unwrap_err();
         assert!(format!("{err:#}").contains("--torch-threads 1"), "{err:#}");
-    }
-
-    #[test]
-    fn small_batches_get_the_threads_and_a_pinned_thread_gets_one() {
-        let s = Settings::resolve(cli(&["--model", "a=x", "--torch-threads", "3"])).unwrap();
-        assert_eq!((s.torch_threads, s.multi_thread_max_batch), (3, DEFAULT_MULTI_THREAD_MAX_BATCH));
-        let threads = |rows| crate::batcher::forward_threads(s.torch_threads, s.multi_thread_max_batch, rows);
-        assert_eq!((threads(1), threads(DEFAULT_MULTI_THREAD_MAX_BATCH)), (3, 3));
-        assert_eq!(threads(DEFAULT_MULTI_THREAD_MAX_BATCH + 1), 1);
-        let pinned = Settings::resolve(cli(&["--model", "a=x", "--inference-cpu", "0"])).unwrap();
-        assert_eq!(pinned.torch_threads, 1);
     }
 }

@@ -5,7 +5,8 @@
 //! * steps/s at 1, 16, 64 and 256 concurrent sessions, each session a closed loop (streaming:
 //!   one StepStream per session; unary: one Step call after another);
 //! * the raw batched forward throughput of the same model in this process
-//!   (`sdvt_core::protocol::step` on 256 agents), measured while the server is idle;
+//!   (`sdvt_core::protocol::step` on 256 agents, on libtorch), measured while the server is
+//!   idle, and the raw forward of 1 agent (on the dense copy, as the server runs it);
 //! * the RSS the server gains from 10,000 idle sessions (/proc/<pid>/status VmRSS).
 //!
 //! `--target HOST:PORT --pid PID` measures another server (the Python baseline of
@@ -14,9 +15,8 @@
 use anyhow::{bail, Context};
 use clap::Parser;
 use sdvt_core::checkpoint::{self, BenchmarkRecord, CheckpointInfo};
-use sdvt_core::protocol::{step, AgentState, StepRequest};
+use sdvt_core::protocol::{step, AgentState, DenseModel, StepModel, StepRequest};
 use sdvt_core::{BenchmarkSpec, Config, Dims, SdvtModel};
-use sdvt_server::batcher::forward_threads;
 use sdvt_server::proto::policy_service_client::PolicyServiceClient;
 use sdvt_server::proto::{self, CreateSessionRequest};
 use std::io::{BufRead, BufReader};
@@ -62,12 +62,12 @@ struct Args {
     /// Sessions per HTTP/2 connection.
     #[arg(long, default_value_t = 16)]
     sessions_per_connection: usize,
-    /// libtorch threads of the raw forward at small batches (the server's --torch-threads).
-    #[arg(long, default_value_t = sdvt_server::config::DEFAULT_TORCH_THREADS)]
+    /// libtorch threads of the raw forward (the server's --torch-threads).
+    #[arg(long, default_value_t = 1)]
     torch_threads: i32,
-    /// The server's --multi-thread-max-batch: larger raw batches run on one thread, as there.
-    #[arg(long, default_value_t = sdvt_server::config::DEFAULT_MULTI_THREAD_MAX_BATCH)]
-    multi_thread_max_batch: usize,
+    /// The server's --dense-max-batch: raw batches up to this size run on the dense copy, as there.
+    #[arg(long, default_value_t = sdvt_server::config::DEFAULT_DENSE_MAX_BATCH)]
+    dense_max_batch: usize,
     /// Skip the raw forward measurement.
     #[arg(long)]
     skip_raw: bool,
@@ -331,16 +331,21 @@ async fn throughput(clients: &[Client], sessions: usize, mode: Mode, seconds: f6
 }
 
 /// Steps/s of core::protocol::step on `batch` agents in this process.
-fn raw_forward(checkpoint: &Path, batch: usize, seconds: f64, threads: i32) -> anyhow::Result<f64> {
+fn raw_forward(checkpoint: &Path, batch: usize, seconds: f64, threads: i32, dense: bool) -> anyhow::Result<f64> {
     tch::set_num_threads(threads);
-    let model = checkpoint::load(checkpoint, tch::Device::Cpu)?.model;
-    let mut agents: Vec<AgentState> = (0..batch).map(|i| AgentState::new(&model, i as u64, false)).collect();
+    let torch = checkpoint::load(checkpoint, tch::Device::Cpu)?.model;
+    let dense = dense.then(|| DenseModel::new(&torch));
+    let model: &dyn StepModel = match &dense {
+        Some(dense) => dense,
+        None => &torch,
+    };
+    let mut agents: Vec<AgentState> = (0..batch).map(|i| AgentState::new(model, i as u64, false)).collect();
     let obs: Vec<Vec<f32>> = (0..batch as u64).map(obs_for).collect();
     let first: Vec<StepRequest> = obs.iter().map(|o| StepRequest::First { obs: o }).collect();
     let ordinary: Vec<StepRequest> = obs.iter().map(|o| StepRequest::Ordinary { obs: o, reward: 0.5 }).collect();
     let mut run = |requests: &[StepRequest]| -> anyhow::Result<()> {
         let mut refs: Vec<&mut AgentState> = agents.iter_mut().collect();
-        step(&model, &mut refs, requests, false).map_err(|(i, e)| anyhow::anyhow!("agent {i}: {e}"))?;
+        step(model, &mut refs, requests, false).map_err(|(i, e)| anyhow::anyhow!("agent {i}: {e}"))?;
         Ok(())
     };
     run(&first)?;
@@ -450,15 +455,14 @@ async fn main() -> anyhow::Result<()> {
         }
     }
     if !args.skip_raw {
-        let threads = |rows| forward_threads(args.torch_threads, args.multi_thread_max_batch, rows);
-        let raw = tokio::task::block_in_place(|| raw_forward(&checkpoint, 256, args.seconds, threads(256)))?;
-        let single = tokio::task::block_in_place(|| raw_forward(&checkpoint, 1, 1.0, threads(1)))?;
-        println!("raw forward of 1 agent: {:.3} ms per step", 1e3 / single);
+        let (threads, dense) = (args.torch_threads, |rows| rows <= args.dense_max_batch);
+        let raw = tokio::task::block_in_place(|| raw_forward(&checkpoint, 256, args.seconds, threads, dense(256)))?;
+        let single = tokio::task::block_in_place(|| raw_forward(&checkpoint, 1, 1.0, threads, dense(1)))?;
+        let engine =
+            |rows| if dense(rows) { "dense copy".to_owned() } else { format!("libtorch, {threads} thread(s)") };
+        println!("raw forward of 1 agent ({}): {:.3} ms per step", engine(1), 1e3 / single);
         figures.insert("raw_forward_1_ms".into(), (1e3 / single).into());
-        println!(
-            "raw batched forward (core::protocol::step, 256 agents, {} thread(s)): {raw:.0} steps/s",
-            threads(256)
-        );
+        println!("raw batched forward (core::protocol::step, 256 agents, {}): {raw:.0} steps/s", engine(256));
         figures.insert("raw_forward_256".into(), raw.into());
         for &mode in &modes {
             let name = mode.name();
