@@ -96,7 +96,7 @@ pub fn normc_(layer: &nn::Linear, gain: f64) {
 /// A Linear layer's weights copied out of libtorch, for the small-batch CPU step
 /// ([`crate::protocol::DenseModel`]): at a few rows a step is bound by libtorch's per-call
 /// overhead (about 3 µs per op, a hundred ops), not by the arithmetic.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct DenseLinear {
     /// Panels of [`PANEL`] outputs (the last padded with zeros), each stored input by input:
     /// output `p * PANEL + j`'s weight of input i is at `(p * input + i) * PANEL + j`, so a
@@ -105,6 +105,13 @@ pub struct DenseLinear {
     bias: Vec<f32>,
     input: usize,
     padded: usize,
+}
+
+/// Its shape, not its thousands of weights.
+impl std::fmt::Debug for DenseLinear {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "DenseLinear({} -> {})", self.input, self.output_width())
+    }
 }
 
 /// Outputs computed together, held in vector registers while every input is added in.

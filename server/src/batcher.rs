@@ -7,6 +7,11 @@
 //!   generation and runs ONE `sdvt_core::protocol::step` per group: on the generation's
 //!   `DenseModel` copy for CPU groups of at most `dense_max_batch` steps, else on libtorch. It
 //!   also loads checkpoints.
+//! * At rest (no step queued or running, and no other session's step finished in the last
+//!   [`REST`]) a step with a dense copy runs at once on the caller's thread instead: handing it
+//!   to the inference thread and its answer back costs two thread wake-ups, about 100 µs on a
+//!   VM, a third of the step. With several sessions busy, steps queue and are batched as
+//!   before (running them inline would serialise them on the transport's threads).
 //!   It writes each session's new state back itself, so a client that goes away mid-step never
 //!   leaves its session stuck; steps whose client left before their batch ran are dropped.
 //! * The replay thread runs `sdvt_core::protocol::replay` for posted trajectories (long jobs
@@ -25,7 +30,7 @@ use sdvt_core::protocol::{self, AgentState, Belief, DenseModel, StepModel, StepO
 use sdvt_core::SdvtModel;
 use std::collections::HashMap;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError, TryRecvError};
 use std::sync::{Arc, Weak};
 use std::time::{Duration, Instant};
@@ -126,6 +131,46 @@ enum ReplayJob {
 pub struct Engine {
     jobs: mpsc::Sender<Job>,
     replays: mpsc::Sender<ReplayJob>,
+    /// Steps queued or running (on the inference thread or a caller's).
+    pending: Arc<AtomicUsize>,
+    /// When the last step finished.
+    clock: Arc<StepClock>,
+}
+
+/// A step of another session that finished this recently means several sessions are busy.
+const REST: Duration = Duration::from_millis(1);
+
+/// When the last step finished and whose it was.
+struct StepClock {
+    start: Instant,
+    /// Nanoseconds since `start`.
+    last_done: AtomicU64,
+    /// The session of that step (its cell's address), 0 after a batch.
+    last_session: AtomicUsize,
+}
+
+impl StepClock {
+    fn new() -> Self {
+        Self { start: Instant::now(), last_done: AtomicU64::new(0), last_session: AtomicUsize::new(0) }
+    }
+
+    fn now(&self) -> u64 {
+        self.start.elapsed().as_nanos() as u64
+    }
+
+    fn done(&self, session: usize) {
+        self.last_session.store(session, Ordering::Release);
+        self.last_done.store(self.now(), Ordering::Release);
+    }
+
+    fn resting_for(&self, session: usize) -> bool {
+        self.last_session.load(Ordering::Acquire) == session
+            || self.now().saturating_sub(self.last_done.load(Ordering::Acquire)) >= REST.as_nanos() as u64
+    }
+}
+
+fn session_key(session: &Arc<SessionCell>) -> usize {
+    Arc::as_ptr(session) as usize
 }
 
 fn gone() -> ApiError {
@@ -139,11 +184,11 @@ impl Engine {
         let (replays, replay_rx) = mpsc::channel();
         let threads = config.torch_threads;
         let replay_sender = replays.clone();
-        std::thread::Builder::new()
-            .name("sdvt-inference".into())
-            .spawn(move || Batcher::new(config, replay_sender).run(job_rx))?;
+        let (pending, clock) = (Arc::new(AtomicUsize::new(0)), Arc::new(StepClock::new()));
+        let batcher = Batcher::new(config, replay_sender, pending.clone(), clock.clone());
+        std::thread::Builder::new().name("sdvt-inference".into()).spawn(move || batcher.run(job_rx))?;
         std::thread::Builder::new().name("sdvt-replay".into()).spawn(move || replay_loop(replay_rx, threads))?;
-        Ok(Engine { jobs, replays })
+        Ok(Engine { jobs, replays, pending, clock })
     }
 
     /// Load and verify a checkpoint as a new generation of model `id`.
@@ -167,11 +212,30 @@ impl Engine {
         rx.await.map_err(|_| gone())?
     }
 
-    /// Queue a validated step. Gives the job back if the inference thread is gone.
+    /// Run or queue a validated step; its answer goes to the job's reply channel. At rest a
+    /// step with a dense copy runs here, on the caller's thread (for about a step's forward).
+    /// Gives the job back if the inference thread is gone.
     pub fn submit(&self, job: StepJob) -> Result<(), Box<StepJob>> {
-        self.jobs.send(Job::Step(job)).map_err(|e| match e.0 {
-            Job::Step(job) => Box::new(job),
-            _ => unreachable!("sent a step"),
+        if let Some(dense) = job.model.dense.clone() {
+            let session = session_key(&job.session);
+            if self.clock.resting_for(session)
+                && self.pending.compare_exchange(0, 1, Ordering::AcqRel, Ordering::Acquire).is_ok()
+            {
+                METRICS.queue_wait.observe_duration(job.enqueued.elapsed());
+                METRICS.batch_size.observe(1.0);
+                step_jobs(dense.as_ref(), vec![job]);
+                self.clock.done(session);
+                self.pending.fetch_sub(1, Ordering::AcqRel);
+                return Ok(());
+            }
+        }
+        self.pending.fetch_add(1, Ordering::AcqRel);
+        self.jobs.send(Job::Step(job)).map_err(|e| {
+            self.pending.fetch_sub(1, Ordering::AcqRel);
+            match e.0 {
+                Job::Step(job) => Box::new(job),
+                _ => unreachable!("sent a step"),
+            }
         })
     }
 
@@ -220,7 +284,7 @@ struct Generation {
     meta: Weak<ModelMeta>,
     model: SdvtModel,
     /// The acting weights for small CPU batches (None on other devices or when disabled).
-    dense: Option<DenseModel>,
+    dense: Option<Arc<DenseModel>>,
 }
 
 struct Batcher {
@@ -229,17 +293,24 @@ struct Batcher {
     replays: mpsc::Sender<ReplayJob>,
     recent: [usize; RECENT],
     recent_at: usize,
+    pending: Arc<AtomicUsize>,
+    clock: Arc<StepClock>,
 }
 
 impl Batcher {
-    fn new(config: BatchConfig, replays: mpsc::Sender<ReplayJob>) -> Self {
-        Self { config, models: HashMap::new(), replays, recent: [1; RECENT], recent_at: 0 }
+    fn new(
+        config: BatchConfig,
+        replays: mpsc::Sender<ReplayJob>,
+        pending: Arc<AtomicUsize>,
+        clock: Arc<StepClock>,
+    ) -> Self {
+        Self { config, models: HashMap::new(), replays, recent: [1; RECENT], recent_at: 0, pending, clock }
     }
 
     /// What a batch of `rows` steps runs on: the dense copy for small CPU batches.
     fn backend<'a>(&self, generation: &'a Generation, rows: usize) -> &'a dyn StepModel {
         match &generation.dense {
-            Some(dense) if rows <= self.config.dense_max_batch => dense,
+            Some(dense) if rows <= self.config.dense_max_batch => dense.as_ref(),
             _ => &generation.model,
         }
     }
@@ -322,10 +393,10 @@ impl Batcher {
                 ApiError::precondition("model", format!("model `{}`: cannot load the checkpoint: {e}", job.id))
             })?;
             let dense = (self.config.device == tch::Device::Cpu && self.config.dense_max_batch > 0)
-                .then(|| DenseModel::new(&loaded.model));
+                .then(|| Arc::new(DenseModel::new(&loaded.model)));
             // A replay steps one row at a time: the dense copy where there is one.
             let replica: Box<dyn StepModel + Send> = match &dense {
-                Some(dense) => Box::new(dense.clone()),
+                Some(dense) => Box::new(dense.as_ref().clone()),
                 None => Box::new(copy_model(&loaded.model)?),
             };
             let meta = Arc::new(ModelMeta {
@@ -338,6 +409,7 @@ impl Batcher {
                 num_subtasks: loaded.model.encoder.num_subtasks,
                 latent_dim: loaded.model.encoder.latent_dim,
                 manifest: loaded.manifest,
+                dense: dense.clone(),
             });
             let install = ReplayJob::Install { meta: Arc::downgrade(&meta), key: meta.key, model: replica };
             self.replays.send(install).map_err(|_| gone())?;
@@ -366,6 +438,13 @@ impl Batcher {
     }
 
     fn steps(&mut self, jobs: &mut Vec<StepJob>) {
+        let count = jobs.len();
+        self.steps_of(jobs);
+        self.clock.done(0);
+        self.pending.fetch_sub(count, Ordering::AcqRel);
+    }
+
+    fn steps_of(&mut self, jobs: &mut Vec<StepJob>) {
         let started = Instant::now();
         let mut live = Vec::with_capacity(jobs.len());
         for job in jobs.drain(..) {
@@ -386,9 +465,7 @@ impl Batcher {
         }
     }
 
-    /// One forward pass for the steps of one model generation. A step the core refuses
-    /// (validation makes this unexpected) is answered alone and the others run without it.
-    fn step_group(&mut self, key: u64, mut group: Vec<StepJob>) {
+    fn step_group(&mut self, key: u64, group: Vec<StepJob>) {
         let Some(generation) = self.models.get(&key) else {
             for job in group {
                 abort_step(&job.session);
@@ -396,33 +473,40 @@ impl Batcher {
             }
             return;
         };
-        while !group.is_empty() {
-            let forward = Instant::now();
-            match run_group(self.backend(generation, group.len()), &mut group) {
-                Ok(outcomes) => {
-                    METRICS.forward.observe_duration(forward.elapsed());
-                    METRICS.steps_total.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
-                    for (job, outcome) in group.drain(..).zip(outcomes) {
-                        let StepJob { session, agent, seq, reply, .. } = job;
-                        let answer = StepReply {
-                            outcome,
-                            seq,
-                            steps: agent.steps,
-                            rollouts: agent.rollouts,
-                            finished: agent.finished,
-                        };
-                        complete_step(&session, agent);
-                        // Let go of the session before answering: a client that closes it
-                        // right after must find nothing else holding it.
-                        drop(session);
-                        let _ = reply.send(Ok(answer));
-                    }
+        step_jobs(self.backend(generation, group.len()), group);
+    }
+}
+
+/// One forward pass for steps of one model generation; each session's new state is written
+/// back and each step answered. A step the core refuses (validation makes this unexpected) is
+/// answered alone and the others run without it.
+fn step_jobs(model: &dyn StepModel, mut group: Vec<StepJob>) {
+    while !group.is_empty() {
+        let forward = Instant::now();
+        match run_group(model, &mut group) {
+            Ok(outcomes) => {
+                METRICS.forward.observe_duration(forward.elapsed());
+                METRICS.steps_total.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
+                for (job, outcome) in group.drain(..).zip(outcomes) {
+                    let StepJob { session, agent, seq, reply, .. } = job;
+                    let answer = StepReply {
+                        outcome,
+                        seq,
+                        steps: agent.steps,
+                        rollouts: agent.rollouts,
+                        finished: agent.finished,
+                    };
+                    complete_step(&session, agent);
+                    // Let go of the session before answering: a client that closes it
+                    // right after must find nothing else holding it.
+                    drop(session);
+                    let _ = reply.send(Ok(answer));
                 }
-                Err((i, error)) => {
-                    let job = group.remove(i);
-                    abort_step(&job.session);
-                    let _ = job.reply.send(Err(error));
-                }
+            }
+            Err((i, error)) => {
+                let job = group.remove(i);
+                abort_step(&job.session);
+                let _ = job.reply.send(Err(error));
             }
         }
     }

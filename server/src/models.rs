@@ -1,12 +1,13 @@
-//! The model registry. Weights live on the inference thread (libtorch tensors are not `Sync`);
-//! everywhere else a loaded checkpoint is an `Arc<ModelMeta>`: its id, sha256, manifest and
-//! sizes. A session holds the `Arc` of the generation it started with, and the inference thread
+//! The model registry. libtorch weights live on the inference thread (its tensors are not
+//! `Sync`); everywhere else a loaded checkpoint is an `Arc<ModelMeta>`: its id, sha256, manifest,
+//! sizes and the dense copy of its acting weights. A session holds the `Arc` of the generation it started with, and the inference thread
 //! keeps a generation's weights while any `Arc` to it lives, so reloading a model swaps the
 //! registry's `Arc` and never disturbs open sessions (of that model or any other).
 
 use crate::errors::ApiError;
 use crate::proto;
 use sdvt_core::checkpoint::Manifest;
+use sdvt_core::protocol::DenseModel;
 use sdvt_core::Dims;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -27,6 +28,9 @@ pub struct ModelMeta {
     pub hidden_size: usize,
     pub num_subtasks: usize,
     pub latent_dim: usize,
+    /// The acting weights for small CPU batches (None on other devices or when disabled);
+    /// shared with the inference thread, and used on the caller's thread at rest.
+    pub dense: Option<Arc<DenseModel>>,
 }
 
 /// One served model: its checkpoint directory and the generation new sessions get.

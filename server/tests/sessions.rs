@@ -194,7 +194,8 @@ async fn snapshots_restore_on_a_second_server_and_stale_epochs_are_refused() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn duplicate_out_of_order_and_concurrent_steps_are_refused() {
     let (_tmp, ckpt) = small_checkpoint();
-    // Every batch waits 300 ms, so a second step arrives while the first is in flight.
+    // Every batch waits 300 ms, so a second step arrives while the first is in flight. Without
+    // the dense copy no step runs at once on the caller's thread.
     let server = Server::start(&[
         "--model",
         &format!("m={}", ckpt.display()),
@@ -202,6 +203,8 @@ async fn duplicate_out_of_order_and_concurrent_steps_are_refused() {
         "false",
         "--max-wait-us",
         "300000",
+        "--dense-max-batch",
+        "0",
     ]);
     let mut client = server.client().await;
     let id = create(&mut client, 5, false).await.session_id;
