@@ -1,14 +1,15 @@
 //! Cost of one protocol step (`sdvt_core::protocol::step`) against its bare counterpart: the
 //! same networks (GRU cell, latent heads, policy mean) on tensors that are already built, in
 //! the same run. The difference is what the protocol adds: validation, noise draws, moving rows
-//! between the agents' vectors and tensors, and the state updates. The last column is the same
-//! step on the model's dense copy (`DenseModel`, the server's engine for small CPU batches).
+//! between the agents' vectors and tensors, and the state updates. The last columns are the same
+//! step on the model's dense copy (`DenseModel`, the server's engine for small CPU batches),
+//! alone and with its helper thread (as the server runs a step at rest).
 //!
 //!     cargo run --release -p sdvt-core --example step_bench [-- BATCH...]   (default: 1 16 256)
 
 use sdvt_core::config::{BenchmarkSpec, Config};
 use sdvt_core::model::Dims;
-use sdvt_core::protocol::{step, AgentState, DenseModel, StepRequest};
+use sdvt_core::protocol::{step, AgentState, DenseModel, StepModel, StepRequest};
 use sdvt_core::SdvtModel;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -36,7 +37,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (k, l, hd) = (model.encoder.num_subtasks, model.encoder.latent_dim, model.encoder.hidden_size);
     println!("SDVT-LW paper model (K = {k}, L = {l}, GRU {hd}, S = 40, A = 4), one libtorch thread");
     let dense = DenseModel::new(&model);
-    println!("{:>6} {:>14} {:>14} {:>7} {:>15}", "batch", "step us/call", "bare us/call", "ratio", "dense us/call");
+    println!(
+        "{:>6} {:>14} {:>14} {:>7} {:>15} {:>15}",
+        "batch", "step us/call", "bare us/call", "ratio", "dense us/call", "+helper us/call"
+    );
     for &n in &batches {
         let mut agents: Vec<AgentState> = (0..n).map(|i| AgentState::new(&model, i as u64, false)).collect();
         let obs = vec![0.1f32; 39];
@@ -54,13 +58,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             1.0,
         );
         let mut copies = agents.clone();
-        let dense_step = time_per_call(
-            || {
-                let mut refs: Vec<&mut AgentState> = copies.iter_mut().collect();
-                step(&dense, &mut refs, &requests, false).expect("valid steps");
-            },
-            1.0,
-        );
+        let mut dense_time = |model: &dyn StepModel| {
+            time_per_call(
+                || {
+                    let mut refs: Vec<&mut AgentState> = copies.iter_mut().collect();
+                    step(model, &mut refs, &requests, false).expect("valid steps");
+                },
+                1.0,
+            )
+        };
+        let (alone, helped) = (dense_time(&dense), dense_time(&dense.with_helper()));
         let f = |shape: &[i64]| Tensor::rand(shape, (Kind::Float, Device::Cpu));
         let (hidden, action, state, reward) =
             (f(&[n as i64, hd as i64]), f(&[n as i64, 4]), f(&[n as i64, 40]), f(&[n as i64, 1]));
@@ -78,11 +85,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             1.0,
         );
         println!(
-            "{n:>6} {:>14.1} {:>14.1} {:>7.2} {:>15.1}",
+            "{n:>6} {:>14.1} {:>14.1} {:>7.2} {:>15.1} {:>15.1}",
             protocol * 1e6,
             bare * 1e6,
             protocol / bare,
-            dense_step * 1e6
+            alone * 1e6,
+            helped * 1e6
         );
     }
     Ok(())

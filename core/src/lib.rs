@@ -17,6 +17,7 @@ pub mod model;
 pub mod nets;
 pub mod noise;
 pub mod normaliser;
+mod panel_pool;
 pub mod policy;
 pub mod protocol;
 pub mod test_hooks;

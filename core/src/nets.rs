@@ -1,5 +1,6 @@
 //! Small building blocks shared by the encoder, the decoders and the policy.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
 use tch::nn::{self, Module};
 use tch::Tensor;
 
@@ -174,73 +175,116 @@ impl DenseLinear {
     }
 }
 
-/// out[r] = sum_i x[r][i] * column_i for up to [`ROWS`] rows, panel by panel, vectorised with
-/// AVX-512 or AVX2 + FMA where the CPU has them.
+/// out[r] = sum_i x[r][i] * column_i for up to [`ROWS`] rows, panel by panel: shared with the
+/// helper thread of [`crate::panel_pool`] when it is free and the product is large, else all on
+/// the caller's thread.
 fn matmul_panels(panels: &[f32], x: &[f32], input: usize, padded: usize, out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::is_x86_feature_detected as has;
-        if has!("avx512f") {
-            // SAFETY: the CPU supports the features the function is compiled for (checked above).
-            return unsafe { matmul_avx512(panels, x, input, padded, out) };
-        }
-        if has!("avx2") && has!("fma") {
-            // SAFETY: as above.
-            return unsafe { matmul_avx2(panels, x, input, padded, out) };
-        }
-    }
-    matmul_rows::<false>(panels, x, input, padded, out)
+    let job = PanelJob {
+        panels,
+        x,
+        input,
+        padded,
+        out: out.as_mut_ptr(),
+        out_len: out.len(),
+        next: AtomicUsize::new(0),
+        total: panels.len() / (input * PANEL).max(1),
+    };
+    crate::panel_pool::share(&job);
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn matmul_avx512(panels: &[f32], x: &[f32], input: usize, padded: usize, out: &mut [f32]) {
-    matmul_rows::<true>(panels, x, input, padded, out)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn matmul_avx2(panels: &[f32], x: &[f32], input: usize, padded: usize, out: &mut [f32]) {
-    matmul_rows::<true>(panels, x, input, padded, out)
-}
-
-#[inline(always)]
-fn matmul_rows<const FMA: bool>(panels: &[f32], x: &[f32], input: usize, padded: usize, out: &mut [f32]) {
-    match x.len() / input.max(1) {
-        1 => panel_rows::<1, FMA>(panels, x, input, padded, out),
-        2 => panel_rows::<2, FMA>(panels, x, input, padded, out),
-        3 => panel_rows::<3, FMA>(panels, x, input, padded, out),
-        4 => panel_rows::<4, FMA>(panels, x, input, padded, out),
-        5 => panel_rows::<5, FMA>(panels, x, input, padded, out),
-        6 => panel_rows::<6, FMA>(panels, x, input, padded, out),
-        7 => panel_rows::<7, FMA>(panels, x, input, padded, out),
-        _ => panel_rows::<ROWS, FMA>(panels, x, input, padded, out),
-    }
-}
-
-/// `R` rows at a time; `FMA` fuses each multiply-add (only where the CPU has FMA: elsewhere it
-/// would be a libm call).
-#[inline(always)]
-fn panel_rows<const R: usize, const FMA: bool>(
-    panels: &[f32],
-    x: &[f32],
+/// One matrix product whose panels two threads may claim, one at a time.
+pub(crate) struct PanelJob<'a> {
+    panels: &'a [f32],
+    x: &'a [f32],
     input: usize,
     padded: usize,
-    out: &mut [f32],
-) {
-    for (p, panel) in panels.chunks_exact(input * PANEL).enumerate() {
+    /// The output rows (`out_len` floats); each panel's columns are written by whichever
+    /// thread claimed the panel, so the writes never overlap.
+    out: *mut f32,
+    out_len: usize,
+    next: AtomicUsize,
+    pub(crate) total: usize,
+}
+
+// SAFETY: the job is only shared while its owner waits for the helper (see `panel_pool`), and
+// every panel's outputs are written by exactly one thread.
+unsafe impl Sync for PanelJob<'_> {}
+
+impl PanelJob<'_> {
+    /// Claim and compute panels until none is left.
+    pub(crate) fn work(&self) {
+        loop {
+            let p = self.next.fetch_add(1, Ordering::Relaxed);
+            if p >= self.total {
+                return;
+            }
+            self.panel(p);
+        }
+    }
+
+    fn panel(&self, p: usize) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx512f") {
+                // SAFETY: the CPU supports the features the function is compiled for.
+                return unsafe { self.panel_avx512(p) };
+            }
+            if has!("avx2") && has!("fma") {
+                // SAFETY: as above.
+                return unsafe { self.panel_avx2(p) };
+            }
+        }
+        self.panel_rows::<false>(p)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn panel_avx512(&self, p: usize) {
+        self.panel_rows::<true>(p)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn panel_avx2(&self, p: usize) {
+        self.panel_rows::<true>(p)
+    }
+
+    #[inline(always)]
+    fn panel_rows<const FMA: bool>(&self, p: usize) {
+        match self.x.len() / self.input.max(1) {
+            1 => self.panel_of::<1, FMA>(p),
+            2 => self.panel_of::<2, FMA>(p),
+            3 => self.panel_of::<3, FMA>(p),
+            4 => self.panel_of::<4, FMA>(p),
+            5 => self.panel_of::<5, FMA>(p),
+            6 => self.panel_of::<6, FMA>(p),
+            7 => self.panel_of::<7, FMA>(p),
+            _ => self.panel_of::<ROWS, FMA>(p),
+        }
+    }
+
+    /// Panel `p` for `R` rows, its accumulators in registers; `FMA` fuses each multiply-add
+    /// (only where the CPU has FMA: elsewhere it would be a libm call).
+    #[inline(always)]
+    fn panel_of<const R: usize, const FMA: bool>(&self, p: usize) {
+        let input = self.input;
+        let panel = &self.panels[p * input * PANEL..(p + 1) * input * PANEL];
         let mut acc = [[0.0f32; PANEL]; R];
         for (i, column) in panel.chunks_exact(PANEL).enumerate() {
             let column: &[f32; PANEL] = column.try_into().expect("a full panel");
             for (r, acc) in acc.iter_mut().enumerate() {
-                let xi = x[r * input + i];
+                let xi = self.x[r * input + i];
                 for (a, w) in acc.iter_mut().zip(column) {
                     *a = if FMA { w.mul_add(xi, *a) } else { *a + w * xi };
                 }
             }
         }
         for (r, acc) in acc.iter().enumerate() {
-            out[r * padded + p * PANEL..][..PANEL].copy_from_slice(acc);
+            let start = r * self.padded + p * PANEL;
+            assert!(start + PANEL <= self.out_len, "panel inside the output");
+            // SAFETY: in bounds (checked above); panel p's columns belong to this call alone.
+            unsafe { std::ptr::copy_nonoverlapping(acc.as_ptr(), self.out.add(start), PANEL) };
         }
     }
 }

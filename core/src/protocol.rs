@@ -395,6 +395,27 @@ impl DenseModel {
     pub fn new(model: &SdvtModel) -> Self {
         Self { shape: model.shape(), encoder: model.encoder.dense(), policy: model.policy.dense() }
     }
+
+    /// This copy with a helper thread taking a share of each large product: for a step while
+    /// another CPU is idle (the helper spins for the length of the forward). The results are
+    /// the same bit for bit.
+    pub fn with_helper(&self) -> WithHelper<'_> {
+        WithHelper(self)
+    }
+}
+
+/// See [`DenseModel::with_helper`].
+pub struct WithHelper<'a>(&'a DenseModel);
+
+impl StepModel for WithHelper<'_> {
+    fn shape(&self) -> StepShape {
+        self.0.shape
+    }
+
+    fn forward_rows(&self, input: &PackedRows) -> Vec<f32> {
+        let _helper = crate::panel_pool::engage();
+        self.0.forward_rows(input)
+    }
 }
 
 impl StepModel for DenseModel {

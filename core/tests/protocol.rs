@@ -320,7 +320,11 @@ fn dense_copy_computes_the_libtorch_step() {
                 let expected = pick(&mut torch);
                 let mut refs: Vec<&mut AgentState> =
                     copy.iter_mut().enumerate().filter(|(i, _)| rows.contains(i)).map(|(_, a)| a).collect();
-                let got = step(&dense, &mut refs, &requests, true).unwrap();
+                let got = if n % 2 == 1 {
+                    step(&dense.with_helper(), &mut refs, &requests, true).unwrap()
+                } else {
+                    step(&dense, &mut refs, &requests, true).unwrap()
+                };
                 for (row, (e, g)) in expected.iter().zip(&got).enumerate() {
                     let what = format!("{preset} batch {n} step {t} row {row}");
                     assert_eq!(e.action.is_some(), g.action.is_some(), "{what}");
@@ -341,5 +345,44 @@ fn dense_copy_computes_the_libtorch_step() {
                 }
             }
         }
+    }
+}
+
+/// The dense copy's helper thread (which takes a share of the large products of whichever
+/// caller has it) changes nothing: steps from several threads at once, some with the helper and
+/// some without, give bit for bit what the same steps give one after another.
+#[test]
+fn dense_steps_from_many_threads_match_sequential_ones() {
+    use sdvt_core::protocol::{DenseModel, StepModel};
+    let m = model("sdvt-lw", "paper", &[]);
+    let dense = DenseModel::new(&m);
+    let run = |seed: u64, helped: bool| -> Vec<f32> {
+        let with_helper = dense.with_helper();
+        let model: &dyn StepModel = if helped { &with_helper } else { &dense };
+        let mut env = NoiseStream::new(seed);
+        let mut agent = AgentState::new(model, seed, seed.is_multiple_of(2));
+        let mut out = Vec::new();
+        let first = random_obs(&mut env);
+        step(model, &mut [&mut agent], &[StepRequest::First { obs: &first }], false).unwrap();
+        for _ in 0..150 {
+            let obs = random_obs(&mut env);
+            let o =
+                step(model, &mut [&mut agent], &[StepRequest::Ordinary { obs: &obs, reward: env.uniform() }], false)
+                    .unwrap()
+                    .remove(0);
+            out.extend(o.action.unwrap());
+            out.extend(o.belief.omega);
+            out.extend(o.belief.mu);
+        }
+        out.extend(agent.hidden);
+        out
+    };
+    let sequential: Vec<Vec<f32>> = (0..4).map(|seed| run(seed, false)).collect();
+    let concurrent: Vec<Vec<f32>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..4).map(|seed| s.spawn(move || run(seed, seed < 2))).collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (seed, (a, b)) in sequential.iter().zip(&concurrent).enumerate() {
+        assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()), "agent {seed} differs");
     }
 }

@@ -223,7 +223,8 @@ impl Engine {
             {
                 METRICS.queue_wait.observe_duration(job.enqueued.elapsed());
                 METRICS.batch_size.observe(1.0);
-                step_jobs(dense.as_ref(), vec![job]);
+                // The other CPUs are idle at rest: a helper thread takes half of the products.
+                step_jobs(&dense.with_helper(), vec![job]);
                 self.clock.done(session);
                 self.pending.fetch_sub(1, Ordering::AcqRel);
                 return Ok(());

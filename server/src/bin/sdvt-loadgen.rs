@@ -335,9 +335,12 @@ fn raw_forward(checkpoint: &Path, batch: usize, seconds: f64, threads: i32, dens
     tch::set_num_threads(threads);
     let torch = checkpoint::load(checkpoint, tch::Device::Cpu)?.model;
     let dense = dense.then(|| DenseModel::new(&torch));
-    let model: &dyn StepModel = match &dense {
-        Some(dense) => dense,
-        None => &torch,
+    let with_helper = dense.as_ref().map(DenseModel::with_helper);
+    // One agent: the dense copy with its helper, as the server steps one session at rest.
+    let model: &dyn StepModel = match (&dense, &with_helper) {
+        (_, Some(helped)) if batch == 1 => helped,
+        (Some(dense), _) => dense,
+        _ => &torch,
     };
     let mut agents: Vec<AgentState> = (0..batch).map(|i| AgentState::new(model, i as u64, false)).collect();
     let obs: Vec<Vec<f32>> = (0..batch as u64).map(obs_for).collect();
@@ -458,8 +461,11 @@ async fn main() -> anyhow::Result<()> {
         let (threads, dense) = (args.torch_threads, |rows| rows <= args.dense_max_batch);
         let raw = tokio::task::block_in_place(|| raw_forward(&checkpoint, 256, args.seconds, threads, dense(256)))?;
         let single = tokio::task::block_in_place(|| raw_forward(&checkpoint, 1, 1.0, threads, dense(1)))?;
-        let engine =
-            |rows| if dense(rows) { "dense copy".to_owned() } else { format!("libtorch, {threads} thread(s)") };
+        let engine = |rows| match rows {
+            1 if dense(1) => "dense copy with its helper thread".to_owned(),
+            _ if dense(rows) => "dense copy".to_owned(),
+            _ => format!("libtorch, {threads} thread(s)"),
+        };
         println!("raw forward of 1 agent ({}): {:.3} ms per step", engine(1), 1e3 / single);
         figures.insert("raw_forward_1_ms".into(), (1e3 / single).into());
         println!("raw batched forward (core::protocol::step, 256 agents, {}): {raw:.0} steps/s", engine(256));
