@@ -57,6 +57,11 @@ def archive_run(run_dir: Path, archive: Path) -> None:
         shutil.copy(run_dir / inside, archive / name)
 
 
+# The cpu profile's values the archived study ran with (the profile has since moved to 64 slots
+# and 2 PPO epochs), so that resuming or extending it stays comparable.
+STUDY_PROFILE = ["--set", "num_processes=32", "--set", "ppo_num_epochs=4"]
+
+
 def run_one(run_dir: Path, method: str, seed: int, frames: int, archive: Path | None) -> tuple[str, float]:
     """Train (or resume) one run; returns its status and wall seconds."""
     if archive is not None and restore_from_archive(run_dir, archive):
@@ -69,7 +74,7 @@ def run_one(run_dir: Path, method: str, seed: int, frames: int, archive: Path | 
         args = base + ["resume", str(run_dir)] + common
     else:
         args = base + ["--preset", method, "--benchmark", "native", "--profile", "cpu", "--out", str(run_dir)]
-        args += ["--set", f"seed={seed}", "--set", f"num_frames={frames}"] + common
+        args += ["--set", f"seed={seed}", "--set", f"num_frames={frames}"] + STUDY_PROFILE + common
     start = time.time()
     log = run_dir.parent / f"{run_dir.name}.log"
     run_dir.parent.mkdir(parents=True, exist_ok=True)
