@@ -18,7 +18,7 @@ cleanup() {
 trap cleanup EXIT
 "$bin/sdvt-train" init --obs-dim 39 --action-dim 4 --preset sdvt-lw --profile paper --out "$work/paper" >&2
 
-# The server's defaults: batches of at most 8 steps on the dense copy, larger ones on libtorch
+# The server's defaults: batches of at most 16 steps on the dense copy, larger ones on libtorch
 # with one thread.
 echo "== sdvt-server" >&2
 "$bin/sdvt-loadgen" --checkpoint "$work/paper" --json "$work/rust.json" "$@"
