@@ -8,7 +8,9 @@
 //! * Gaussian (VariBAD, LDM, RL2): mu, logvar = Linear(h); z = mu + exp(logvar / 2) * eps; K = 1.
 
 use crate::config::Config;
-use crate::nets::{linear, to_vec, Activation, DenseEmbedding, DenseLinear, DenseMlp, Embedding, Mlp};
+use crate::nets::{
+    linear, sigmoid_slice, tanh_slice, to_vec, Activation, DenseEmbedding, DenseLinear, DenseMlp, Embedding, Mlp,
+};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
@@ -310,12 +312,13 @@ impl DenseEncoder {
         let (gi, gh) = (self.input_gates.forward(&x), self.hidden_gates.forward(hidden));
         let mut next = Vec::with_capacity(rows * hd);
         for ((gi, gh), h) in gi.chunks_exact(3 * hd).zip(gh.chunks_exact(3 * hd)).zip(hidden.chunks_exact(hd)) {
-            for j in 0..hd {
-                let r = sigmoid(gi[j] + gh[j]);
-                let z = sigmoid(gi[hd + j] + gh[hd + j]);
-                let n = (gi[2 * hd + j] + r * gh[2 * hd + j]).tanh();
-                next.push((1.0 - z) * n + z * h[j]);
-            }
+            // [r | z] = sigmoid(gi + gh) over the first two gates at once.
+            let mut rz: Vec<f32> = gi[..2 * hd].iter().zip(&gh[..2 * hd]).map(|(a, b)| a + b).collect();
+            sigmoid_slice(&mut rz);
+            let (r, z) = rz.split_at(hd);
+            let mut n: Vec<f32> = (0..hd).map(|j| gi[2 * hd + j] + r[j] * gh[2 * hd + j]).collect();
+            tanh_slice(&mut n);
+            next.extend((0..hd).map(|j| (1.0 - z[j]) * n[j] + z[j] * h[j]));
         }
         next
     }
@@ -353,10 +356,6 @@ pub fn concat_rows(rows: usize, blocks: &[Vec<f32>]) -> Vec<f32> {
         }
     }
     out
-}
-
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
 }
 
 /// PyTorch's softplus (beta 1, threshold 20).

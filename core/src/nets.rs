@@ -293,9 +293,65 @@ impl Activation {
     pub fn apply_slice(self, x: &mut [f32]) {
         match self {
             Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
-            Activation::Tanh => x.iter_mut().for_each(|v| *v = v.tanh()),
+            Activation::Tanh => tanh_slice(x),
         }
     }
+}
+
+/// tanh in place, in vector registers (libm's is one call per value, a fifth of a dense step
+/// at 8 rows). Absolute error below 2e-7.
+pub fn tanh_slice(x: &mut [f32]) {
+    elementwise(x, |v| {
+        // tanh |v| = 1 - 2 / (e^{2|v|} + 1): accurate in absolute terms, which is what the
+        // next layer sees.
+        let t = 1.0 - 2.0 / (exp_approx(2.0 * v.abs()) + 1.0);
+        t.copysign(v)
+    })
+}
+
+/// The logistic sigmoid 1 / (1 + e^-v) in place, in vector registers.
+pub fn sigmoid_slice(x: &mut [f32]) {
+    elementwise(x, |v| 1.0 / (1.0 + exp_approx(-v)))
+}
+
+/// Apply `f` to every value, compiled for AVX-512 or AVX2 where the CPU has them so that the
+/// loop is vectorised.
+#[inline(always)]
+fn elementwise(x: &mut [f32], f: impl Fn(f32) -> f32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        #[target_feature(enable = "avx512f")]
+        unsafe fn avx512(x: &mut [f32], f: impl Fn(f32) -> f32) {
+            x.iter_mut().for_each(|v| *v = f(*v));
+        }
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2(x: &mut [f32], f: impl Fn(f32) -> f32) {
+            x.iter_mut().for_each(|v| *v = f(*v));
+        }
+        if has!("avx512f") {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return unsafe { avx512(x, f) };
+        }
+        if has!("avx2") && has!("fma") {
+            // SAFETY: as above.
+            return unsafe { avx2(x, f) };
+        }
+    }
+    x.iter_mut().for_each(|v| *v = f(*v));
+}
+
+/// e^v for f32 without a libm call: v = n ln 2 + r with |r| <= ln 2 / 2, e^r by its degree-6
+/// Taylor polynomial, times 2^n built in the exponent bits. Relative error about 2e-7; inputs
+/// are clamped to the finite range.
+#[inline(always)]
+fn exp_approx(v: f32) -> f32 {
+    let v = v.clamp(-87.0, 88.0);
+    let n = (v * std::f32::consts::LOG2_E).round_ties_even();
+    // ln 2 in two parts, so that v - n ln 2 stays exact.
+    let r = v - n * 0.693_145_75 - n * 1.428_606_8e-6;
+    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
 }
 
 /// [`Mlp`] with its weights copied out (see [`DenseLinear`]).
@@ -344,4 +400,25 @@ impl DenseEmbedding {
 pub fn to_vec(t: &Tensor) -> Vec<f32> {
     let t = t.detach().to_kind(tch::Kind::Float).to_device(tch::Device::Cpu).contiguous();
     Vec::<f32>::try_from(t.flatten(0, -1)).expect("a float tensor")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vectorised_tanh_and_sigmoid_match_libm() {
+        let xs: Vec<f32> = (-40_000..=40_000).map(|i| i as f32 * 5e-4).chain([-100.0, 100.0, 0.0, -0.0]).collect();
+        let (mut tanh, mut sigmoid) = (xs.clone(), xs.clone());
+        tanh_slice(&mut tanh);
+        sigmoid_slice(&mut sigmoid);
+        for ((x, t), s) in xs.iter().zip(&tanh).zip(&sigmoid) {
+            assert!((t - x.tanh()).abs() < 2e-7, "tanh({x}) = {t}, libm {}", x.tanh());
+            let exact = 1.0 / (1.0 + (-x).exp());
+            assert!((s - exact).abs() < 2e-7, "sigmoid({x}) = {s}, libm {exact}");
+        }
+        let mut nan = vec![f32::NAN];
+        tanh_slice(&mut nan);
+        assert!(nan[0].is_nan());
+    }
 }
