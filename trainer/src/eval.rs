@@ -48,8 +48,10 @@ pub struct TaskResult {
     pub episodes: Vec<EpisodeResult>,
 }
 
+/// What every evaluation report names first: the protocol, benchmark, agent and frame budget
+/// that produced it (flattened into the report's JSON).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EvalReport {
+pub struct ReportHeader {
     pub protocol: String,
     pub benchmark: String,
     pub benchmark_seed: u64,
@@ -59,6 +61,59 @@ pub struct EvalReport {
     pub deterministic: bool,
     pub seed: u64,
     pub max_episode_steps: usize,
+}
+
+impl ReportHeader {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        protocol: &str,
+        benchmark: &sdvt_core::checkpoint::BenchmarkRecord,
+        preset: &str,
+        frames: u64,
+        deterministic: bool,
+        seed: u64,
+        max_episode_steps: usize,
+    ) -> Self {
+        Self {
+            protocol: protocol.into(),
+            benchmark: benchmark.name.clone(),
+            benchmark_seed: benchmark.seed,
+            versions: benchmark.versions.clone(),
+            preset: preset.into(),
+            frames,
+            deterministic,
+            seed,
+            max_episode_steps,
+        }
+    }
+
+    /// The report's first markdown line.
+    pub fn title(&self) -> String {
+        format!(
+            "Evaluation of a {} agent after {} frames on {} (seed {}).",
+            self.preset, self.frames, self.benchmark, self.benchmark_seed
+        )
+    }
+
+    pub fn actions(&self) -> &'static str {
+        if self.deterministic {
+            "deterministic"
+        } else {
+            "stochastic"
+        }
+    }
+
+    /// The title of the report's composition heatmap; `protocol_note` names a protocol other
+    /// than the paper's.
+    pub fn heatmap_title(&self, protocol_note: &str) -> String {
+        format!("terminal omega per task{protocol_note}, {} after {} frames", self.preset, self.frames)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    #[serde(flatten)]
+    pub header: ReportHeader,
     pub max_rollouts_per_task: usize,
     pub tasks: Vec<TaskResult>,
     /// Means over the tasks of each split.
@@ -120,7 +175,7 @@ impl Observer for EvalObserver {
     }
 }
 
-fn mean(values: impl Iterator<Item = f64>) -> f64 {
+pub(crate) fn mean(values: impl Iterator<Item = f64>) -> f64 {
     let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     if n == 0 {
         0.0
@@ -211,15 +266,15 @@ pub fn evaluate(
         ));
     }
     Ok(EvalReport {
-        protocol: PAPER_PROTOCOL.into(),
-        benchmark: benchmark.record.name.clone(),
-        benchmark_seed: benchmark.record.seed,
-        versions: benchmark.record.versions.clone(),
-        preset: options.preset.clone(),
-        frames: options.frames,
-        deterministic: options.deterministic,
-        seed: options.seed,
-        max_episode_steps: c.max_episode_steps,
+        header: ReportHeader::new(
+            PAPER_PROTOCOL,
+            &benchmark.record,
+            &options.preset,
+            options.frames,
+            options.deterministic,
+            options.seed,
+            c.max_episode_steps,
+        ),
         max_rollouts_per_task: c.max_rollouts_per_task,
         tasks,
         split_means,
@@ -230,23 +285,20 @@ impl EvalReport {
     /// The results as a markdown table (per task SF, S, R, RF; split means), with a header that
     /// says which protocol, benchmark and frame budget produced them.
     pub fn markdown(&self) -> String {
+        let h = &self.header;
         let mut out = String::new();
-        let _ = writeln!(
-            out,
-            "Evaluation of a {} agent after {} frames on {} (seed {}).",
-            self.preset, self.frames, self.benchmark, self.benchmark_seed
-        );
+        let _ = writeln!(out, "{}", h.title());
         let _ = writeln!(
             out,
             "Protocol: {}; {} rollouts x {} steps; {} actions; session seed index {}.",
-            self.protocol,
+            h.protocol,
             self.max_rollouts_per_task,
-            self.max_episode_steps,
-            if self.deterministic { "deterministic" } else { "stochastic" },
-            self.seed
+            h.max_episode_steps,
+            h.actions(),
+            h.seed
         );
-        if !self.versions.is_empty() {
-            let versions: Vec<String> = self.versions.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        if !h.versions.is_empty() {
+            let versions: Vec<String> = h.versions.iter().map(|(k, v)| format!("{k} {v}")).collect();
             let _ = writeln!(out, "Versions: {}.", versions.join(", "));
         }
         let _ = writeln!(

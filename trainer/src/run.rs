@@ -63,14 +63,25 @@ impl EvalTable for EvalReport {
     }
 
     fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize) {
-        let names = self.tasks.iter().map(|t| format!("{} ({})", t.task, t.split)).collect();
-        let values = self.tasks.iter().map(|t| t.composition.clone()).collect();
-        (names, values, self.tasks.iter().filter(|t| t.split == "train").count())
+        composition_rows(self.tasks.iter().map(|t| (&t.task, &t.split, &t.composition)))
     }
 
     fn heatmap_title(&self) -> String {
-        format!("terminal omega per task, {} after {} frames", self.preset, self.frames)
+        self.header.heatmap_title("")
     }
+}
+
+/// Heatmap rows of (task, split, terminal omega) triples, train tasks first.
+pub fn composition_rows<'a>(
+    tasks: impl Iterator<Item = (&'a String, &'a String, &'a Vec<f64>)>,
+) -> (Vec<String>, Vec<Vec<f64>>, usize) {
+    let (mut names, mut values, mut train) = (Vec::new(), Vec::new(), 0);
+    for (task, split, composition) in tasks {
+        names.push(format!("{task} ({split})"));
+        values.push(composition.clone());
+        train += usize::from(split == "train");
+    }
+    (names, values, train)
 }
 
 /// Write an evaluation's JSON, markdown table and composition heatmap into `dir`.

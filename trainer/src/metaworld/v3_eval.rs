@@ -14,6 +14,7 @@
 //! reproduces that count for comparison.
 
 use crate::env::{EnvPool, TaskInstance};
+use crate::eval::{mean, ReportHeader};
 use sdvt_core::noise::session_seed;
 use sdvt_core::protocol::{step, AgentState, StepRequest};
 use sdvt_core::SdvtModel;
@@ -69,30 +70,14 @@ pub struct V3TaskResult {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct V3Report {
-    pub protocol: String,
-    pub benchmark: String,
-    pub benchmark_seed: u64,
-    pub versions: std::collections::BTreeMap<String, String>,
-    pub preset: String,
-    pub frames: u64,
-    pub deterministic: bool,
-    pub seed: u64,
-    pub max_episode_steps: usize,
+    #[serde(flatten)]
+    pub header: ReportHeader,
     pub adaptation_episodes: usize,
     pub evaluation_episodes: usize,
     pub variants: u32,
     pub tasks: Vec<V3TaskResult>,
     /// (split, success rate, evaluation return): means over the split's tasks.
     pub split_means: Vec<(String, f64, f64)>,
-}
-
-fn mean(values: impl Iterator<Item = f64>) -> f64 {
-    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
-    if n == 0 {
-        0.0
-    } else {
-        sum / n as f64
-    }
 }
 
 #[derive(Default, Clone)]
@@ -307,15 +292,15 @@ pub fn evaluate_v3(
         ));
     }
     Ok(V3Report {
-        protocol: V3_PROTOCOL.into(),
-        benchmark: benchmark.record.name.clone(),
-        benchmark_seed: benchmark.record.seed,
-        versions: benchmark.record.versions.clone(),
-        preset: options.preset.clone(),
-        frames: options.frames,
-        deterministic: options.deterministic,
-        seed: options.seed,
-        max_episode_steps: horizon,
+        header: ReportHeader::new(
+            V3_PROTOCOL,
+            &benchmark.record,
+            &options.preset,
+            options.frames,
+            options.deterministic,
+            options.seed,
+            horizon,
+        ),
         adaptation_episodes: options.adaptation_episodes,
         evaluation_episodes: options.evaluation_episodes,
         variants: options.variants,
@@ -327,25 +312,22 @@ pub fn evaluate_v3(
 impl V3Report {
     /// A markdown table that names the protocol, versions and frame budget.
     pub fn markdown(&self) -> String {
+        let h = &self.header;
         let mut out = String::new();
-        let _ = writeln!(
-            out,
-            "Evaluation of a {} agent after {} frames on {} (seed {}).",
-            self.preset, self.frames, self.benchmark, self.benchmark_seed
-        );
+        let _ = writeln!(out, "{}", h.title());
         let _ = writeln!(
             out,
             "Protocol: {}; {} goal variants per task; {} adaptation episodes then {} evaluation episodes of at most {} \
              steps; {} actions; session seed index {}.",
-            self.protocol,
+            h.protocol,
             self.variants,
             self.adaptation_episodes,
             self.evaluation_episodes,
-            self.max_episode_steps,
-            if self.deterministic { "deterministic" } else { "stochastic" },
-            self.seed
+            h.max_episode_steps,
+            h.actions(),
+            h.seed
         );
-        let get = |k: &str| self.versions.get(k).map_or("?", String::as_str);
+        let get = |k: &str| h.versions.get(k).map_or("?", String::as_str);
         let _ = writeln!(
             out,
             "Meta-World {}, MuJoCo {}, reward version {}.",
@@ -378,12 +360,10 @@ impl crate::run::EvalTable for V3Report {
     }
 
     fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize) {
-        let names = self.tasks.iter().map(|t| format!("{} ({})", t.task, t.split)).collect();
-        let values = self.tasks.iter().map(|t| t.composition.clone()).collect();
-        (names, values, self.tasks.iter().filter(|t| t.split == "train").count())
+        crate::run::composition_rows(self.tasks.iter().map(|t| (&t.task, &t.split, &t.composition)))
     }
 
     fn heatmap_title(&self) -> String {
-        format!("terminal omega per task (metaworld-v3 protocol), {} after {} frames", self.preset, self.frames)
+        self.header.heatmap_title(" (metaworld-v3 protocol)")
     }
 }
