@@ -1,5 +1,6 @@
 //! The `sdvt-train` binary: errors, `init`, `eval`, and a run killed while writing a
 //! checkpoint (held at a test-only pause point, so the kill cannot miss).
+mod common;
 use sdvt_core::checkpoint;
 use sdvt_core::ParamGroup;
 use std::path::Path;
@@ -18,40 +19,8 @@ fn stderr(out: &Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
-const TINY: &[&str] = &[
-    "--set",
-    "num_processes=2",
-    "--set",
-    "max_episode_steps=6",
-    "--set",
-    "max_rollouts_per_task=2",
-    "--set",
-    "vae_subsample_elbos=3",
-    "--set",
-    "vae_subsample_decodes=3",
-    "--set",
-    "num_vae_updates=1",
-    "--set",
-    "vae_batch_num_trajs=2",
-    "--set",
-    "ppo_num_minibatch=2",
-    "--set",
-    "ppo_num_epochs=1",
-    "--set",
-    "encoder_gru_hidden_size=8",
-    "--set",
-    "encoder_mixture_layers=[8]",
-    "--set",
-    "dispersion_layers=[8]",
-    "--set",
-    "policy_layers=[8]",
-    "--set",
-    "num_frames=120",
-    "--set",
-    "eval_interval=0",
-    "--set",
-    "save_interval=1",
-];
+/// The shared tiny configuration with rollouts of 6 steps.
+const EXTRA: &[&str] = &["max_episode_steps=6", "num_vae_updates=1", "ppo_num_epochs=1", "num_frames=120"];
 
 #[test]
 fn bad_input_is_a_clear_error() {
@@ -134,7 +103,8 @@ fn a_run_killed_while_saving_resumes_from_the_previous_checkpoint() {
         let run_dir = dir.path().join("run");
         let marker = dir.path().join("paused");
         let mut args = vec!["--preset", "sdvt", "--no-progress", "--out", run_dir.to_str().unwrap()];
-        args.extend_from_slice(TINY);
+        let tiny = common::tiny_args(EXTRA);
+        args.extend(tiny.iter().map(String::as_str));
         let mut child = bin()
             .args(&args)
             .env("SDVT_TEST_PAUSE_AT", point)

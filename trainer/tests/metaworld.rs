@@ -1,6 +1,7 @@
 //! The Meta-World v3 backend against real metaworld 3.1.1 / MuJoCo 3.3.0: short runs, parity
 //! with a direct Python loop, seeding, worker failures, and both evaluation protocols. Budgets
 //! are tiny (H = 20, two rollouts, a few slots) so the tests fit 2 cores.
+mod common;
 use sdvt_core::config::{BenchmarkSpec, Config};
 use sdvt_core::{Dims, SdvtModel};
 use sdvt_trainer::env::{Benchmark, EnvPool, TaskInstance};
@@ -12,28 +13,8 @@ use std::process::{Command, Output};
 use tch::Device;
 
 const ML1: &str = "metaworld:ML1/reach-v3";
-const TINY: &[&str] = &[
-    "num_processes=2",
-    "max_episode_steps=20",
-    "max_rollouts_per_task=2",
-    "vae_subsample_elbos=4",
-    "vae_subsample_decodes=4",
-    "num_vae_updates=1",
-    "vae_batch_num_trajs=2",
-    "ppo_num_minibatch=2",
-    "ppo_num_epochs=1",
-    "encoder_gru_hidden_size=16",
-    "encoder_mixture_layers=[16]",
-    "dispersion_layers=[16]",
-    "policy_layers=[16]",
-    "reward_decoder_layers=[8]",
-    "state_decoder_layers=[8]",
-    "tbptt_stepsize=5",
-    "precollect_len=0",
-    "num_frames=100000",
-    "eval_interval=0",
-    "save_interval=1",
-];
+/// The shared tiny configuration with rollouts of 20 steps.
+const EXTRA: &[&str] = &["max_episode_steps=20", "num_vae_updates=1", "ppo_num_epochs=1", "num_frames=100000"];
 
 fn exe() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_sdvt-train"))
@@ -57,10 +38,7 @@ fn train(out: &Path, extra_env: &[(&str, &str)], args: &[&str]) -> Output {
 fn train_args() -> Vec<String> {
     let mut args: Vec<String> =
         ["--preset", "sdvt-lw", "--benchmark", ML1, "--profile", "cpu"].map(String::from).to_vec();
-    for s in TINY {
-        args.push("--set".into());
-        args.push(s.to_string());
-    }
+    args.extend(common::tiny_args(EXTRA));
     args.push("--max-iterations".into());
     args.push("2".into());
     args
@@ -83,7 +61,7 @@ fn returns_of(run: &Path) -> Vec<(u64, f64)> {
 
 fn tiny_model(benchmark: &str, num_train_tasks: usize, dims: Dims) -> SdvtModel {
     let spec = BenchmarkSpec { name: benchmark.into(), num_train_tasks };
-    let sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
+    let sets: Vec<String> = common::tiny(EXTRA);
     let (config, _) = Config::resolve("sdvt-lw", Some("cpu"), &spec, &sets).unwrap();
     SdvtModel::new(&config, dims, Device::Cpu, 3)
 }

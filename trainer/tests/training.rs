@@ -1,5 +1,6 @@
 //! Meta-training on the native benchmark with real libtorch: which parameters each phase
 //! changes, virtual iterations, and exact resume.
+mod common;
 use sdvt_core::config::{BenchmarkSpec, Config, METHOD_PRESETS};
 use sdvt_core::{Dims, ParamGroup, SdvtModel};
 use sdvt_trainer::env::{EnvPool, NativePool};
@@ -9,34 +10,13 @@ use sdvt_trainer::train::Trainer;
 use std::collections::HashMap;
 use tch::{Device, Tensor};
 
-/// A tiny configuration: two slots, rollouts of 8 steps, small networks.
-pub const TINY: &[&str] = &[
-    "num_processes=2",
-    "max_episode_steps=8",
-    "max_rollouts_per_task=2",
-    "vae_subsample_elbos=4",
-    "vae_subsample_decodes=4",
-    "num_vae_updates=2",
-    "vae_batch_num_trajs=2",
-    "ppo_num_minibatch=2",
-    "ppo_num_epochs=2",
-    "encoder_gru_hidden_size=16",
-    "encoder_mixture_layers=[16]",
-    "dispersion_layers=[16]",
-    "policy_layers=[16]",
-    "reward_decoder_layers=[8]",
-    "state_decoder_layers=[8]",
-    "tbptt_stepsize=5",
-    "precollect_len=0",
-    "num_frames=160",
-    "eval_interval=0",
-    "save_interval=1",
-];
+/// The shared tiny configuration with rollouts of 8 steps.
+const EXTRA: &[&str] = &["max_episode_steps=8", "num_vae_updates=2", "ppo_num_epochs=2", "num_frames=160"];
 
 fn info(preset: &str, extra: &[&str]) -> RunInfo {
     let split = sdvt_trainer::native::Split::default_split().unwrap();
     let spec = BenchmarkSpec { name: "native".into(), num_train_tasks: split.train.len() };
-    let sets: Vec<String> = TINY.iter().chain(extra).map(|s| s.to_string()).collect();
+    let sets: Vec<String> = common::tiny(&[EXTRA, extra].concat());
     let (config, source) = Config::resolve(preset, Some("cpu"), &spec, &sets).unwrap();
     let pool = NativePool::default_benchmark(config.seed, 1).unwrap();
     let b = pool.benchmark().clone();
