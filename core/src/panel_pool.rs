@@ -102,7 +102,7 @@ impl Drop for Leave<'_> {
 
 /// Has the helper for as long as it lives (when the helper is free).
 pub(crate) struct Engaged {
-    _owner: Option<MutexGuard<'static, ()>>,
+    owner: Option<MutexGuard<'static, ()>>,
 }
 
 /// Engage the helper for the forward that follows (until the returned guard drops).
@@ -114,12 +114,12 @@ pub(crate) fn engage() -> Engaged {
         ENGAGED.with(|e| e.set(true));
         Some(guard)
     });
-    Engaged { _owner: owner }
+    Engaged { owner }
 }
 
 impl Drop for Engaged {
     fn drop(&mut self) {
-        if self._owner.is_some() {
+        if self.owner.is_some() {
             ENGAGED.with(|e| e.set(false));
             if let Some(pool) = pool() {
                 pool.active.store(false, Ordering::Release);
