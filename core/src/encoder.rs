@@ -9,7 +9,8 @@
 
 use crate::config::Config;
 use crate::nets::{
-    linear, sigmoid_slice, tanh_slice, to_vec, Activation, DenseEmbedding, DenseLinear, DenseMlp, Embedding, Mlp,
+    concat_rows, linear, sigmoid_slice, tanh_slice, to_vec, Activation, DenseEmbedding, DenseLinear, DenseMlp,
+    Embedding, Mlp,
 };
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
@@ -308,7 +309,7 @@ impl DenseEncoder {
             self.state_embedding.forward(next_state),
             self.reward_embedding.forward(reward),
         ];
-        let x = concat_rows(rows, &embedded);
+        let x = concat_rows(rows, &embedded.each_ref().map(Vec::as_slice));
         let (gi, gh) = (self.input_gates.forward(&x), self.hidden_gates.forward(hidden));
         let mut next = Vec::with_capacity(rows * hd);
         for ((gi, gh), h) in gi.chunks_exact(3 * hd).zip(gh.chunks_exact(3 * hd)).zip(hidden.chunks_exact(hd)) {
@@ -334,7 +335,7 @@ impl DenseEncoder {
                 omega.chunks_exact_mut(k).for_each(softmax);
                 let mut y: Vec<f32> = logits.iter().zip(gumbel).map(|(l, g)| (l + g) / temperature).collect();
                 y.chunks_exact_mut(k).for_each(softmax);
-                let q = qz.forward(&concat_rows(rows, &[hidden.to_vec(), y]));
+                let q = qz.forward(&concat_rows(rows, &[hidden, &y]));
                 let mu = mu.forward(&q);
                 let logvar = var.forward(&q).into_iter().map(|v| (softplus(v) + 1e-20).ln()).collect();
                 DenseBelief { omega, mu, logvar }
@@ -344,18 +345,6 @@ impl DenseEncoder {
             }
         }
     }
-}
-
-/// Row-wise concatenation of row-major blocks that all have `rows` rows.
-pub fn concat_rows(rows: usize, blocks: &[Vec<f32>]) -> Vec<f32> {
-    let widths: Vec<usize> = blocks.iter().map(|b| b.len() / rows.max(1)).collect();
-    let mut out = Vec::with_capacity(blocks.iter().map(Vec::len).sum());
-    for r in 0..rows {
-        for (block, &w) in blocks.iter().zip(&widths) {
-            out.extend_from_slice(&block[r * w..(r + 1) * w]);
-        }
-    }
-    out
 }
 
 /// PyTorch's softplus (beta 1, threshold 20).

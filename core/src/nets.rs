@@ -387,13 +387,21 @@ impl DenseEmbedding {
         Self { linear: DenseLinear::new(&embedding.linear), activation: embedding.activation }
     }
 
-    pub fn output_width(&self) -> usize {
-        self.linear.output_width()
-    }
-
     pub fn forward(&self, x: &[f32]) -> Vec<f32> {
         self.linear.forward_with(x, self.activation)
     }
+}
+
+/// Row-wise concatenation of row-major blocks that all have `rows` rows.
+pub fn concat_rows(rows: usize, blocks: &[&[f32]]) -> Vec<f32> {
+    let widths: Vec<usize> = blocks.iter().map(|b| b.len() / rows.max(1)).collect();
+    let mut out = Vec::with_capacity(blocks.iter().map(|b| b.len()).sum());
+    for r in 0..rows {
+        for (block, &w) in blocks.iter().zip(&widths) {
+            out.extend_from_slice(&block[r * w..(r + 1) * w]);
+        }
+    }
+    out
 }
 
 /// A float tensor's values, row-major.

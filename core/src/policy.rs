@@ -6,8 +6,9 @@
 //! tanh. std = exp(softclip(logstd)) in (policy_min_std, policy_max_std), state-independent.
 
 use crate::config::Config;
-use crate::encoder::concat_rows;
-use crate::nets::{linear, normc_, to_vec, Activation, DenseEmbedding, DenseLinear, DenseMlp, Embedding, Mlp};
+use crate::nets::{
+    concat_rows, linear, normc_, to_vec, Activation, DenseEmbedding, DenseLinear, DenseMlp, Embedding, Mlp,
+};
 use crate::normaliser::RunningMeanStd;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
@@ -246,7 +247,7 @@ impl DensePolicy {
                 embedding.forward(&normalised)
             })
             .collect();
-        concat_rows(rows, &blocks)
+        concat_rows(rows, &blocks.iter().map(Vec::as_slice).collect::<Vec<_>>())
     }
 
     /// [`Policy::action_mean`] and, with `with_value`, [`Policy::value`].

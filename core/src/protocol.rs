@@ -11,8 +11,9 @@
 //! Every step consumes the same amount of noise from the agent's own stream (K Gumbel, L and A
 //! normals), so a row's result never depends on the rest of its batch.
 
-use crate::encoder::{concat_rows, DenseEncoder};
+use crate::encoder::DenseEncoder;
 use crate::model::SdvtModel;
+use crate::nets::concat_rows;
 use crate::noise::{NoiseStream, StepNoise};
 use crate::policy::DensePolicy;
 use serde::{Deserialize, Serialize};
@@ -438,7 +439,7 @@ impl StepModel for DenseModel {
             }
         }
         let belief = self.encoder.heads(&hidden, &input.group(4, all));
-        let latent = concat_rows(n, &[belief.mu.clone(), belief.logvar.clone()]);
+        let latent = concat_rows(n, &[&belief.mu, &belief.logvar]);
         let (mean, value) = self.policy.forward(n, &input.group(7, all), &latent, &belief.omega, input.with_value);
         let action_noise = input.group(6, all);
         let mut out = Vec::with_capacity(n * shape.output_widths(input.with_value).iter().sum::<usize>());
