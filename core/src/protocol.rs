@@ -380,6 +380,17 @@ impl StepModel for SdvtModel {
     }
 }
 
+/// A shared model steps as the model itself.
+impl<M: StepModel + ?Sized> StepModel for std::sync::Arc<M> {
+    fn shape(&self) -> StepShape {
+        (**self).shape()
+    }
+
+    fn forward_rows(&self, input: &PackedRows) -> Vec<f32> {
+        (**self).forward_rows(input)
+    }
+}
+
 /// The acting part of a model (encoder and policy) copied out of libtorch, for CPU batches of
 /// a few rows. There a libtorch step costs a hundred calls of about 3 µs of overhead each,
 /// more than its arithmetic; this copy computes the same values (to float rounding) in plain

@@ -15,8 +15,9 @@
 //!   It writes each session's new state back itself, so a client that goes away mid-step never
 //!   leaves its session stuck; steps whose client left before their batch ran are dropped.
 //! * The replay thread runs `sdvt_core::protocol::replay` for posted trajectories (long jobs
-//!   that must not stall step batches), on its own copy of each generation's weights (the
-//!   dense one on the CPU: a replay steps one row at a time).
+//!   that must not stall step batches), on each generation's dense copy on the CPU (a replay
+//!   steps one row at a time; the copy is read-only and shared), else on its own copy of the
+//!   libtorch weights.
 //!
 //! Results go back on oneshot channels.
 
@@ -395,9 +396,10 @@ impl Batcher {
             })?;
             let dense = (self.config.device == tch::Device::Cpu && self.config.dense_max_batch > 0)
                 .then(|| Arc::new(DenseModel::new(&loaded.model)));
-            // A replay steps one row at a time: the dense copy where there is one.
+            // A replay steps one row at a time: the dense copy where there is one (read-only, so
+            // shared with this thread); libtorch's tensors need a copy of their own.
             let replica: Box<dyn StepModel + Send> = match &dense {
-                Some(dense) => Box::new(dense.as_ref().clone()),
+                Some(dense) => Box::new(dense.clone()),
                 None => Box::new(copy_model(&loaded.model)?),
             };
             let meta = Arc::new(ModelMeta {
