@@ -211,7 +211,6 @@ impl Settings {
         if let Some(pair) = names.windows(2).find(|w| w[0] == w[1]) {
             bail!("model `{}` is given twice", pair[0]);
         }
-        let inference_cpu = cli.inference_cpu.or(file.inference_cpu);
         let settings = Settings {
             grpc_addr: cli.grpc_addr.or(file.grpc_addr).unwrap_or_else(|| DEFAULT_GRPC_ADDR.parse().expect("valid")),
             http_addr: cli.http_addr.or(file.http_addr).unwrap_or_else(|| DEFAULT_HTTP_ADDR.parse().expect("valid")),
@@ -222,7 +221,7 @@ impl Settings {
             adaptive_wait: cli.adaptive_wait.or(file.adaptive_wait).unwrap_or(true),
             torch_threads: cli.torch_threads.or(file.torch_threads).unwrap_or(1),
             dense_max_batch: cli.dense_max_batch.or(file.dense_max_batch).unwrap_or(DEFAULT_DENSE_MAX_BATCH),
-            inference_cpu,
+            inference_cpu: cli.inference_cpu.or(file.inference_cpu),
             io_threads: cli.io_threads.or(file.io_threads),
             session_ttl: Duration::from_millis(cli.session_ttl_ms.or(file.session_ttl_ms).unwrap_or(600_000)),
             max_sessions: cli.max_sessions.or(file.max_sessions).unwrap_or(100_000),

@@ -1,8 +1,9 @@
 //! The model registry. libtorch weights live on the inference thread (its tensors are not
 //! `Sync`); everywhere else a loaded checkpoint is an `Arc<ModelMeta>`: its id, sha256, manifest,
-//! sizes and the dense copy of its acting weights. A session holds the `Arc` of the generation it started with, and the inference thread
-//! keeps a generation's weights while any `Arc` to it lives, so reloading a model swaps the
-//! registry's `Arc` and never disturbs open sessions (of that model or any other).
+//! sizes and the dense copy of its acting weights. A session holds the `Arc` of the generation
+//! it started with, and the inference thread keeps a generation's weights while any `Arc` to it
+//! lives, so reloading a model swaps the registry's `Arc` and never disturbs open sessions (of
+//! that model or any other).
 
 use crate::errors::ApiError;
 use crate::proto;
