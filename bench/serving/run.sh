@@ -2,8 +2,9 @@
 # The serving benchmark (ARCHITECTURE.md, "Budgets"): sdvt-server and the Python baseline
 # (grpc.aio + PyTorch, bench/serving/baseline_server.py) serve the same untrained SDVT-LW
 # `paper` checkpoint (obs 39, action 4) and are measured by the same load generator
-# (sdvt-loadgen); compare.py prints the figures against the budgets. Extra arguments go to both
-# sdvt-loadgen runs (e.g. --seconds 5, --sessions 1,16,256).
+# (sdvt-loadgen) in one run, alternating between the two servers round by round; compare.py
+# prints the figures against the budgets. Extra arguments go to sdvt-loadgen (e.g. --seconds 5,
+# --rounds 5, --sessions 1,16,256).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 . tools/env.sh
@@ -18,11 +19,6 @@ cleanup() {
 trap cleanup EXIT
 "$bin/sdvt-train" init --obs-dim 39 --action-dim 4 --preset sdvt-lw --profile paper --out "$work/paper" >&2
 
-# The server's defaults: batches of at most 16 steps on the dense copy, larger ones on libtorch
-# with one thread.
-echo "== sdvt-server" >&2
-"$bin/sdvt-loadgen" --checkpoint "$work/paper" --json "$work/rust.json" "$@"
-
 echo "== Python baseline" >&2
 python bench/serving/baseline_server.py --checkpoint "$work/paper" >"$work/baseline.out" 2>"$work/baseline.err" &
 py_pid=$!
@@ -32,7 +28,12 @@ for _ in $(seq 1 300); do
   sleep 0.1
 done
 addr="$(sed -n 's/.*grpc=\([^ ]*\).*/\1/p' "$work/baseline.out" | head -1)"
-"$bin/sdvt-loadgen" --target "$addr" --pid "$py_pid" --label python-baseline --checkpoint "$work/paper" \
-  --skip-raw --json "$work/python.json" "$@"
 
-python bench/serving/compare.py "$work/rust.json" "$work/python.json"
+# sdvt-loadgen starts sdvt-server with its defaults (batches of at most 16 steps on the dense
+# copy, larger ones on libtorch with one thread) and measures it and the baseline in
+# alternating rounds.
+echo "== sdvt-server and the Python baseline" >&2
+"$bin/sdvt-loadgen" --checkpoint "$work/paper" --baseline "$addr" --baseline-pid "$py_pid" \
+  --json "$work/figures.json" "$@"
+
+python bench/serving/compare.py "$work/figures.json"

@@ -9,8 +9,12 @@
 //!   idle, and the raw forward of 1 agent (on the dense copy, as the server runs it);
 //! * the RSS the server gains from 10,000 idle sessions (/proc/<pid>/status VmRSS).
 //!
-//! `--target HOST:PORT --pid PID` measures another server (the Python baseline of
-//! bench/serving) the same way; `--json FILE` writes the figures.
+//! `--target HOST:PORT --pid PID` measures another server instead. `--baseline HOST:PORT`
+//! measures a second server (the Python baseline of bench/serving) in the same run: every
+//! figure is taken `--rounds` times, alternating between the two servers (and the raw forward
+//! right after each round at 256 sessions), and a ratio is the median of the rounds' ratios.
+//! Before measuring, both servers' first-step belief on the same observation must agree.
+//! `--json FILE` writes the figures.
 
 use anyhow::{bail, Context};
 use clap::Parser;
@@ -38,6 +42,20 @@ struct Args {
     /// Pid of the target server (for its RSS).
     #[arg(long)]
     pid: Option<u32>,
+    /// gRPC address of a second server measured in the same run (the Python baseline): each
+    /// figure is taken from both servers in alternating rounds, so that the drift of a shared
+    /// machine enters both sides of a ratio alike.
+    #[arg(long)]
+    baseline: Option<String>,
+    /// Pid of the baseline server (for its RSS).
+    #[arg(long)]
+    baseline_pid: Option<u32>,
+    #[arg(long, default_value = "python-baseline")]
+    baseline_label: String,
+    /// Rounds of every measurement: a figure is the median over rounds, a ratio the median of
+    /// the rounds' ratios.
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
     /// Checkpoint to serve and to run the raw forward on (default: a fresh SDVT-LW paper one).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
@@ -68,6 +86,9 @@ struct Args {
     /// The server's --dense-max-batch: raw batches up to this size run on the dense copy, as there.
     #[arg(long, default_value_t = sdvt_server::config::DEFAULT_DENSE_MAX_BATCH)]
     dense_max_batch: usize,
+    /// Worker threads of this load generator's async runtime.
+    #[arg(long, default_value_t = 2)]
+    client_threads: usize,
     /// Skip the raw forward measurement.
     #[arg(long)]
     skip_raw: bool,
@@ -145,7 +166,7 @@ fn obs_for(t: u64) -> Vec<f32> {
 }
 
 /// Step `t` of an endless meta-episode (a rollout end every HORIZON steps, never final).
-fn request(id: &str, t: u64) -> proto::StepRequest {
+fn request_of(id: &str, t: u64) -> proto::StepRequest {
     let mut r =
         proto::StepRequest { session_id: id.to_owned(), epoch: 1, seq: t, obs: obs_for(t), ..Default::default() };
     if t == 0 {
@@ -179,14 +200,14 @@ impl Streamer {
     async fn open(client: &mut Client, seed: u64) -> anyhow::Result<Self> {
         let id = new_session(client, seed).await?;
         let (tx, requests) = mpsc::channel(4);
-        tx.send(request(&id, 0)).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
+        tx.send(request_of(&id, 0)).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
         let rx = client.step_stream(ReceiverStream::new(requests)).await?.into_inner();
         Ok(Self { tx, rx, id, t: 0 })
     }
 
     async fn step(&mut self) -> anyhow::Result<()> {
         if self.t > 0 {
-            self.tx.send(request(&self.id, self.t)).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
+            self.tx.send(request_of(&self.id, self.t)).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
         }
         match self.rx.message().await? {
             Some(_) => {
@@ -220,7 +241,7 @@ async fn latency(client: &mut Client, streaming: bool, n: usize) -> anyhow::Resu
         let id = new_session(client, 2).await?;
         for t in 0..(warmup + n) as u64 {
             let start = Instant::now();
-            client.step(request(&id, t)).await?;
+            client.step(request_of(&id, t)).await?;
             if t as usize >= warmup {
                 times.push(start.elapsed().as_secs_f64() * 1e3);
             }
@@ -246,7 +267,7 @@ async fn mux_loop(
     let mut next = vec![0u64; ids.len()];
     let (tx, requests) = mpsc::channel(2 * ids.len() + 4);
     for id in &ids {
-        tx.send(request(id, 0)).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
+        tx.send(request_of(id, 0)).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
     }
     let mut responses = client.step_stream(ReceiverStream::new(requests)).await?.into_inner();
     let mut outstanding = ids.len();
@@ -258,7 +279,7 @@ async fn mux_loop(
         if stop.load(Ordering::Relaxed) {
             outstanding -= 1;
         } else {
-            tx.send(request(&ids[i], next[i])).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
+            tx.send(request_of(&ids[i], next[i])).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
         }
     }
     Ok(())
@@ -311,7 +332,7 @@ async fn throughput(clients: &[Client], sessions: usize, mode: Mode, seconds: f6
                 let id = new_session(&mut client, i as u64).await?;
                 let mut t = 0;
                 while !stop.load(Ordering::Relaxed) {
-                    client.step(request(&id, t)).await?;
+                    client.step(request_of(&id, t)).await?;
                     t += 1;
                     done.fetch_add(1, Ordering::Relaxed);
                 }
@@ -393,9 +414,77 @@ async fn idle_memory(clients: &[Client], pid: u32, n: usize) -> anyhow::Result<f
     Ok((after as f64 - before as f64) * 1024.0 / 1e6)
 }
 
-#[tokio::main(flavor = "multi_thread")]
-async fn main() -> anyhow::Result<()> {
+fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(args.client_threads.max(1))
+        .enable_all()
+        .build()?
+        .block_on(run(args))
+}
+
+/// A server under measurement and its figures.
+struct Target {
+    label: String,
+    pid: Option<u32>,
+    /// For the latency and idle-memory figures.
+    control: Client,
+    /// One connection per `--sessions-per-connection` sessions.
+    clients: Vec<Client>,
+    figures: serde_json::Map<String, serde_json::Value>,
+}
+
+impl Target {
+    async fn connect(label: &str, addr: &str, pid: Option<u32>, connections: usize) -> anyhow::Result<Self> {
+        let mut clients = Vec::new();
+        for _ in 0..connections {
+            clients.push(connect(addr).await?);
+        }
+        let control = connect(addr).await?;
+        Ok(Self { label: label.to_owned(), pid, control, clients, figures: serde_json::Map::new() })
+    }
+
+    /// Record the rounds of one figure and their median.
+    fn record(&mut self, key: &str, rounds: &[f64]) -> f64 {
+        let m = median(rounds);
+        self.figures.insert(key.to_owned(), m.into());
+        self.figures.insert(format!("{key}_rounds"), rounds.to_vec().into());
+        m
+    }
+}
+
+fn median(values: &[f64]) -> f64 {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    match sorted.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => sorted[n / 2],
+        n => 0.5 * (sorted[n / 2 - 1] + sorted[n / 2]),
+    }
+}
+
+/// The first step's omega_y of a fresh deterministic session.
+async fn first_belief(client: &mut Client) -> anyhow::Result<Vec<f32>> {
+    let request = CreateSessionRequest { model: String::new(), seed: 7, deterministic: true };
+    let id = client.create_session(request).await?.into_inner().session_id;
+    let response = client.step(request_of(&id, 0)).await?.into_inner();
+    let belief = response.belief.context("a step response without a belief")?;
+    Ok(belief.omega_y)
+}
+
+/// The two servers must compute the same model. The first step's omega_y carries no noise (z
+/// does: its head reads the sampled y).
+async fn check_agreement(ours: &mut Target, theirs: &mut Target) -> anyhow::Result<()> {
+    let (a, b) = (first_belief(&mut ours.control).await?, first_belief(&mut theirs.control).await?);
+    let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    if a.len() != b.len() || worst > 1e-4 {
+        bail!("{} and {} disagree on the first omega_y (largest difference {worst:e})", ours.label, theirs.label);
+    }
+    println!("agreement: the first omega_y of {} and {} differs by at most {worst:.1e}", ours.label, theirs.label);
+    Ok(())
+}
+
+async fn run(args: Args) -> anyhow::Result<()> {
     let tmp = std::env::temp_dir().join(format!("sdvt-loadgen-{}", std::process::id()));
     let checkpoint = match &args.checkpoint {
         Some(c) => c.clone(),
@@ -404,19 +493,6 @@ async fn main() -> anyhow::Result<()> {
             paper_checkpoint(&tmp)?
         }
     };
-    let mut spawned = None;
-    let (target, pid) = match &args.target {
-        Some(t) => (t.clone(), args.pid),
-        None => {
-            let (server, grpc) = start_server(&checkpoint, &args.server_args)?;
-            let pid = server.child.id();
-            spawned = Some(server);
-            (grpc, Some(pid))
-        }
-    };
-    println!("sdvt-loadgen: {} at {target} (pid {pid:?}), checkpoint {}", args.label, checkpoint.display());
-    let mut figures = serde_json::Map::new();
-    figures.insert("label".into(), args.label.clone().into());
     let mut modes = Vec::new();
     for m in &args.mode {
         modes.push(match m.as_str() {
@@ -426,40 +502,99 @@ async fn main() -> anyhow::Result<()> {
             other => bail!("--mode {other}: unary, stream or mux"),
         });
     }
-    let mut client = connect(&target).await?;
-    let max_sessions = args.sessions.iter().copied().max().unwrap_or(1);
-    let connections = max_sessions.div_ceil(args.sessions_per_connection.max(1)).max(1);
-    let mut clients = Vec::new();
-    for _ in 0..connections {
-        clients.push(connect(&target).await?);
+    let rounds = args.rounds.max(1);
+    let mut spawned = None;
+    let (addr, pid) = match &args.target {
+        Some(t) => (t.clone(), args.pid),
+        None => {
+            let (server, grpc) = start_server(&checkpoint, &args.server_args)?;
+            let pid = server.child.id();
+            spawned = Some(server);
+            (grpc, Some(pid))
+        }
+    };
+    let per_connection = args.sessions_per_connection.max(1);
+    let connections = args.sessions.iter().copied().max().unwrap_or(1).div_ceil(per_connection).max(1);
+    let mut targets = vec![Target::connect(&args.label, &addr, pid, connections).await?];
+    println!("sdvt-loadgen: {} at {addr} (pid {pid:?}), checkpoint {}", args.label, checkpoint.display());
+    if let Some(baseline) = &args.baseline {
+        targets.push(Target::connect(&args.baseline_label, baseline, args.baseline_pid, connections).await?);
+        println!("sdvt-loadgen: {} at {baseline} (pid {:?})", args.baseline_label, args.baseline_pid);
+        let (ours, theirs) = targets.split_at_mut(1);
+        check_agreement(&mut ours[0], &mut theirs[0]).await?;
     }
-    // Memory first, on a server that has only been warmed up by one short session.
-    latency(&mut client, false, 100).await?;
-    if let (Some(pid), true) = (pid, args.idle_sessions > 0) {
-        let mb = idle_memory(&clients, pid, args.idle_sessions).await?;
-        println!("memory: {} idle sessions add {mb:.1} MB RSS", args.idle_sessions);
-        figures.insert("idle_sessions".into(), args.idle_sessions.into());
-        figures.insert("idle_rss_mb".into(), mb.into());
+    // Memory first, on servers that have only been warmed up by one short session.
+    for target in &mut targets {
+        latency(&mut target.control, false, 100).await?;
+        if let (Some(pid), true) = (target.pid, args.idle_sessions > 0) {
+            let mb = idle_memory(&target.clients, pid, args.idle_sessions).await?;
+            println!("memory {}: {} idle sessions add {mb:.1} MB RSS", target.label, args.idle_sessions);
+            target.figures.insert("idle_sessions".into(), args.idle_sessions.into());
+            target.figures.insert("idle_rss_mb".into(), mb.into());
+        }
     }
     for &mode in modes.iter().filter(|&&m| m != Mode::Mux) {
         let (name, streaming) = (mode.name(), mode == Mode::Stream);
-        let (p50, p99) = latency(&mut client, streaming, args.latency_steps).await?;
-        println!("latency {name:6} 1 session: p50 {p50:.3} ms, p99 {p99:.3} ms ({} round trips)", args.latency_steps);
-        figures.insert(format!("latency_{name}_p50_ms"), p50.into());
-        figures.insert(format!("latency_{name}_p99_ms"), p99.into());
+        let mut p50s = vec![Vec::new(); targets.len()];
+        let mut p99s = vec![Vec::new(); targets.len()];
+        for _ in 0..rounds {
+            for (k, target) in targets.iter_mut().enumerate() {
+                let (p50, p99) = latency(&mut target.control, streaming, args.latency_steps).await?;
+                p50s[k].push(p50);
+                p99s[k].push(p99);
+            }
+        }
+        for (k, target) in targets.iter_mut().enumerate() {
+            let p50 = target.record(&format!("latency_{name}_p50_ms"), &p50s[k]);
+            let p99 = target.record(&format!("latency_{name}_p99_ms"), &p99s[k]);
+            println!(
+                "latency {name:6} 1 session, {}: p50 {p50:.3} ms, p99 {p99:.3} ms (median of {rounds} x {} round trips)",
+                target.label, args.latency_steps
+            );
+        }
     }
+    let (threads, dense) = (args.torch_threads, |rows| rows <= args.dense_max_batch);
+    let mut ratios = serde_json::Map::new();
     for &mode in &modes {
         let name = mode.name();
         for &n in &args.sessions {
-            let used = n.div_ceil(args.sessions_per_connection.max(1)).max(1);
-            let rate = throughput(&clients[..used], n, mode, args.seconds).await?;
-            println!("throughput {name:6} {n:4} sessions: {rate:9.0} steps/s");
-            figures.insert(format!("throughput_{name}_{n}"), rate.into());
+            let used = n.div_ceil(per_connection).max(1);
+            let with_raw = n == 256 && !args.skip_raw;
+            let mut rates = vec![Vec::new(); targets.len()];
+            let mut raws = Vec::new();
+            for _ in 0..rounds {
+                for (k, target) in targets.iter().enumerate() {
+                    rates[k].push(throughput(&target.clients[..used], n, mode, args.seconds).await?);
+                }
+                if with_raw {
+                    let raw = tokio::task::block_in_place(|| {
+                        raw_forward(&checkpoint, 256, args.seconds, threads, dense(256))
+                    })?;
+                    raws.push(raw);
+                }
+            }
+            for (k, target) in targets.iter_mut().enumerate() {
+                let rate = target.record(&format!("throughput_{name}_{n}"), &rates[k]);
+                println!("throughput {name:6} {n:4} sessions, {}: {rate:9.0} steps/s", target.label);
+            }
+            if let Some(theirs) = rates.get(1) {
+                let per_round: Vec<f64> = rates[0].iter().zip(theirs).map(|(a, b)| a / b).collect();
+                let ratio = median(&per_round);
+                println!("ratio {name} {n} sessions, {} / {}: {ratio:.2}", targets[0].label, targets[1].label);
+                ratios.insert(format!("throughput_{name}_{n}_vs_baseline"), ratio.into());
+                ratios.insert(format!("throughput_{name}_{n}_vs_baseline_rounds"), per_round.into());
+            }
+            if with_raw {
+                let per_round: Vec<f64> = rates[0].iter().zip(&raws).map(|(a, b)| a / b).collect();
+                let ratio = median(&per_round);
+                targets[0].record(&format!("raw_forward_256_{name}"), &raws);
+                println!("ratio {name} 256 sessions / raw forward: {ratio:.2} (raw {:.0} steps/s)", median(&raws));
+                ratios.insert(format!("ratio_{name}_256_to_raw"), ratio.into());
+                ratios.insert(format!("ratio_{name}_256_to_raw_rounds"), per_round.into());
+            }
         }
     }
     if !args.skip_raw {
-        let (threads, dense) = (args.torch_threads, |rows| rows <= args.dense_max_batch);
-        let raw = tokio::task::block_in_place(|| raw_forward(&checkpoint, 256, args.seconds, threads, dense(256)))?;
         let single = tokio::task::block_in_place(|| raw_forward(&checkpoint, 1, 1.0, threads, dense(1)))?;
         let engine = |rows| match rows {
             1 if dense(1) => "dense copy with its helper thread".to_owned(),
@@ -467,19 +602,18 @@ async fn main() -> anyhow::Result<()> {
             _ => format!("libtorch, {threads} thread(s)"),
         };
         println!("raw forward of 1 agent ({}): {:.3} ms per step", engine(1), 1e3 / single);
-        figures.insert("raw_forward_1_ms".into(), (1e3 / single).into());
-        println!("raw batched forward (core::protocol::step, 256 agents, {}): {raw:.0} steps/s", engine(256));
-        figures.insert("raw_forward_256".into(), raw.into());
-        for &mode in &modes {
-            let name = mode.name();
-            if let Some(rate) = figures.get(&format!("throughput_{name}_256")).and_then(|v| v.as_f64()) {
-                println!("ratio {name} 256 sessions / raw forward: {:.2}", rate / raw);
-                figures.insert(format!("ratio_{name}_256_to_raw"), (rate / raw).into());
-            }
-        }
+        println!("raw batched forward: core::protocol::step on 256 agents, {}", engine(256));
+        targets[0].figures.insert("raw_forward_1_ms".into(), (1e3 / single).into());
     }
     if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&serde_json::Value::Object(figures))?)?;
+        let mut out = serde_json::Map::new();
+        out.insert("rounds".into(), rounds.into());
+        out.insert("targets".into(), targets.iter().map(|t| t.label.clone()).collect::<Vec<_>>().into());
+        for target in &targets {
+            out.insert(target.label.clone(), serde_json::Value::Object(target.figures.clone()));
+        }
+        out.insert("ratios".into(), serde_json::Value::Object(ratios));
+        std::fs::write(path, serde_json::to_string_pretty(&serde_json::Value::Object(out))?)?;
     }
     drop(spawned);
     let _ = std::fs::remove_dir_all(&tmp);
