@@ -33,7 +33,10 @@ addr="$(sed -n 's/.*grpc=\([^ ]*\).*/\1/p' "$work/baseline.out" | head -1)"
 # copy, larger ones on libtorch with one thread) and measures it and the baseline in
 # alternating rounds.
 echo "== sdvt-server and the Python baseline" >&2
+figures="$CARGO_TARGET_DIR/bench/serving-$(date +%Y%m%d-%H%M%S).json"
+mkdir -p "$(dirname "$figures")"
 "$bin/sdvt-loadgen" --checkpoint "$work/paper" --baseline "$addr" --baseline-pid "$py_pid" \
-  --json "$work/figures.json" "$@"
+  --json "$figures" "$@"
 
-python bench/serving/compare.py "$work/figures.json"
+python bench/serving/compare.py "$figures"
+echo "figures of every round: $figures"

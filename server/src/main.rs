@@ -3,6 +3,11 @@ use clap::Parser;
 use sdvt_server::config::{Cli, Settings};
 use std::process::ExitCode;
 
+// Small allocations on the transport path (h2 frames, protobuf messages) are frequent and
+// cross threads; glibc malloc spends measurably more time on them.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> ExitCode {
     let settings = match Settings::resolve(Cli::parse()) {
         Ok(settings) => settings,

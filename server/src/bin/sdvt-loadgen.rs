@@ -33,6 +33,11 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 
+// Small allocations on the transport path (h2 frames, protobuf messages) are frequent and
+// cross threads; glibc malloc spends measurably more time on them.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Debug, Parser)]
 #[command(name = "sdvt-loadgen", about = "Benchmark an sdvt.v1 server: latency, throughput, idle memory")]
 struct Args {
