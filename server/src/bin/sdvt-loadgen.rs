@@ -13,7 +13,7 @@
 //! measures a second server (the Python baseline of bench/serving) in the same run: every
 //! figure is taken `--rounds` times, alternating between the two servers (and the raw forward
 //! right after each round at 256 sessions), and a ratio is the median of the rounds' ratios.
-//! Before measuring, both servers' first-step belief on the same observation must agree.
+//! Before measuring, both servers must give the same first-step omega_y (it carries no noise).
 //! `--json FILE` writes the figures.
 
 use anyhow::{bail, Context};
