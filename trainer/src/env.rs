@@ -103,6 +103,19 @@ impl NativePool {
     pub fn default_benchmark(seed: u64, slots: usize) -> anyhow::Result<Self> {
         Self::new(World::default_world()?, Split::default_split()?, seed, slots)
     }
+
+    /// The default world with the tasks a benchmark record lists (the split a run was trained
+    /// with, default or not); the record is kept as it is, split name and hash included.
+    pub fn for_record(record: &BenchmarkRecord, slots: usize) -> anyhow::Result<Self> {
+        let split_name = record.versions.get("native_split").map_or("recorded", String::as_str);
+        let split = Split::from_lists(split_name, &record.train_tasks, &record.test_tasks)?;
+        let mut pool = Self::new(World::default_world()?, split, record.seed, slots)?;
+        if pool.benchmark.record.versions.get("native_world_sha256") != record.versions.get("native_world_sha256") {
+            eprintln!("warning: the native world file differs from the one this model was trained on");
+        }
+        pool.benchmark.record = record.clone();
+        Ok(pool)
+    }
 }
 
 impl EnvPool for NativePool {
@@ -147,20 +160,7 @@ impl EnvPool for NativePool {
 /// manifest), so evaluation uses exactly the tasks and variants the model was trained on.
 pub fn pool_for(benchmark: &BenchmarkRecord, slots: usize) -> anyhow::Result<Box<dyn EnvPool>> {
     match benchmark.name.as_str() {
-        "native" => {
-            let pool = NativePool::default_benchmark(benchmark.seed, slots)?;
-            let ours = &pool.benchmark().record;
-            anyhow::ensure!(
-                ours.train_tasks == benchmark.train_tasks && ours.test_tasks == benchmark.test_tasks,
-                "the native benchmark's default split differs from the recorded one ({:?} / {:?})",
-                benchmark.train_tasks,
-                benchmark.test_tasks
-            );
-            if ours.versions.get("native_world_sha256") != benchmark.versions.get("native_world_sha256") {
-                eprintln!("warning: the native world file differs from the one this model was trained on");
-            }
-            Ok(Box::new(pool))
-        }
+        "native" => Ok(Box::new(NativePool::for_record(benchmark, slots)?)),
         name if crate::metaworld::parse_name(name).is_some() => {
             Ok(Box::new(crate::metaworld::MetaWorldPool::for_record(benchmark, slots)?))
         }

@@ -52,6 +52,11 @@ struct TrainArgs {
     /// The new run directory.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// native: a split file (train and test task lists, as trainer/data/native/splits/default.toml)
+    /// instead of the default split. Recorded in the run and its checkpoints, so resume and eval
+    /// use the same tasks.
+    #[arg(long, value_name = "FILE")]
+    split: Option<PathBuf>,
     #[command(flatten)]
     run: RunFlags,
 }
@@ -206,6 +211,10 @@ fn main() -> anyhow::Result<()> {
             metaworld::set_default_workers(args.run.workers.unwrap_or(0));
             let (config, source, benchmark, prebuilt): (_, _, _, Option<Box<dyn EnvPool>>) =
                 if metaworld::parse_name(benchmark_name).is_some() {
+                    anyhow::ensure!(
+                        args.split.is_none(),
+                        "--split is for the native benchmark; Meta-World's splits are its own"
+                    );
                     let spec = BenchmarkSpec {
                         name: benchmark_name.into(),
                         num_train_tasks: metaworld::num_train_tasks(benchmark_name)?,
@@ -228,7 +237,10 @@ fn main() -> anyhow::Result<()> {
                         "unknown benchmark `{benchmark_name}` (native, metaworld:ML1/<task>, metaworld:ML10, \
                          metaworld:ML45)"
                     );
-                    let split = Split::default_split()?;
+                    let split = match &args.split {
+                        Some(path) => Split::from_file(path)?,
+                        None => Split::default_split()?,
+                    };
                     let spec = BenchmarkSpec { name: benchmark_name.into(), num_train_tasks: split.train.len() };
                     let (config, source) =
                         Config::resolve(&args.preset, args.profile.as_deref(), &spec, &args.overrides)?;

@@ -1,4 +1,4 @@
-//! The `sdvt-train` binary: errors, `init`, `eval`, and a run killed while writing a
+//! The `sdvt-train` binary: errors, `init`, `eval`, split files, and a run killed while writing a
 //! checkpoint (held at a test-only pause point, so the kill cannot miss).
 mod common;
 use sdvt_core::checkpoint;
@@ -133,4 +133,54 @@ fn a_run_killed_while_saving_resumes_from_the_previous_checkpoint() {
         assert!(table.contains("test mean") && table.contains("deterministic"), "{table}");
         assert!(run_dir.join("eval").join("eval-test-deterministic-seed0-composition.png").exists());
     }
+}
+
+#[test]
+fn a_split_file_is_trained_resumed_and_evaluated_on_its_own_tasks() {
+    let dir = tempfile::tempdir().unwrap();
+    let split = dir.path().join("two-tasks.toml");
+    let text = "train = [\"reach\", \"press\"]\ntest = [\"press-reach\"]\n";
+    std::fs::write(&split, text).unwrap();
+    let run_dir = dir.path().join("run");
+    let mut args = vec!["--preset", "sdvt", "--no-progress", "--max-iterations", "2"];
+    args.extend(["--split", split.to_str().unwrap(), "--out", run_dir.to_str().unwrap()]);
+    let tiny = common::tiny_args(EXTRA);
+    args.extend(tiny.iter().map(String::as_str));
+    let out = run(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let ckpt = |i: u32| run_dir.join("checkpoints").join(format!("iter-{i:06}"));
+    let manifest = checkpoint::load(&ckpt(2), tch::Device::Cpu).unwrap().manifest;
+    let benchmark = &manifest.info.benchmark;
+    assert_eq!(benchmark.train_tasks, ["reach", "press"]);
+    assert_eq!(benchmark.test_tasks, ["press-reach"]);
+    assert_eq!(benchmark.versions["native_split"], "two-tasks");
+    let sha = {
+        use sha2::Digest;
+        hex::encode(sha2::Sha256::digest(text.as_bytes()))
+    };
+    assert_eq!(benchmark.versions["native_split_sha256"], sha);
+    // SDVT's K is the number of train tasks of the split.
+    assert_eq!(manifest.num_subtasks, 2);
+
+    // Resume and eval rebuild the split from the record, not from the default split.
+    let out = run(&["resume", run_dir.to_str().unwrap(), "--no-progress"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let out = run(&["eval", ckpt(5).to_str().unwrap(), "--variants", "2"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let table = String::from_utf8_lossy(&out.stdout);
+    for task in ["| reach | train", "| press | train", "| press-reach | test"] {
+        assert!(table.contains(task), "{task} missing from\n{table}");
+    }
+    assert!(!table.contains("grasp-place"), "{table}");
+
+    // Bad split files and misuse are clear errors.
+    let out = run(&["--split", "/nonexistent/split.toml", "--out", dir.path().join("a").to_str().unwrap()]);
+    assert!(!out.status.success() && stderr(&out).contains("/nonexistent/split.toml"), "{}", stderr(&out));
+    let seen = dir.path().join("seen.toml");
+    std::fs::write(&seen, "train = [\"reach\"]\ntest = [\"reach\"]\n").unwrap();
+    let out = run(&["--split", seen.to_str().unwrap(), "--out", dir.path().join("b").to_str().unwrap()]);
+    assert!(!out.status.success() && stderr(&out).contains("`reach` is also a train task"), "{}", stderr(&out));
+    let mw = ["--benchmark", "metaworld:ML10", "--split", seen.to_str().unwrap()];
+    let out = run(&[&mw[..], &["--out", dir.path().join("c").to_str().unwrap()]].concat());
+    assert!(!out.status.success() && stderr(&out).contains("--split is for the native benchmark"), "{}", stderr(&out));
 }

@@ -3,7 +3,7 @@
 
 use std::fmt;
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::{NativeError, MAX_SUBTASKS};
@@ -113,7 +113,7 @@ pub struct Split {
     text: String,
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 struct RawSplit {
     train: Vec<String>,
@@ -124,6 +124,24 @@ impl Split {
     /// The default split compiled into the binary (`trainer/data/native/splits/default.toml`).
     pub fn default_split() -> Result<Split, NativeError> {
         Split::from_toml("default", DEFAULT_SPLIT)
+    }
+
+    /// Reads and validates a split file; the split is named by the file's stem.
+    pub fn from_file(path: &std::path::Path) -> Result<Split, NativeError> {
+        let name = path.file_stem().map_or_else(|| "split".into(), |s| s.to_string_lossy().into_owned());
+        let text = std::fs::read_to_string(path).map_err(|e| NativeError::Split {
+            split: path.display().to_string(),
+            key: "-".into(),
+            message: format!("cannot read the split file: {e}"),
+        })?;
+        Split::from_toml(&name, &text)
+    }
+
+    /// The split whose task lists a benchmark record holds (as a split file would list them).
+    pub fn from_lists(name: &str, train: &[String], test: &[String]) -> Result<Split, NativeError> {
+        let text = toml::to_string(&RawSplit { train: train.to_vec(), test: test.to_vec() })
+            .map_err(|e| NativeError::Split { split: name.into(), key: "-".into(), message: e.to_string() })?;
+        Split::from_toml(name, &text)
     }
 
     /// Parses and validates a split file; `name` labels the split (and its errors).
