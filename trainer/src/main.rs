@@ -56,7 +56,7 @@ struct TrainArgs {
     /// instead of the default split. Recorded in the run and its checkpoints, so resume and eval
     /// use the same tasks.
     #[arg(long, value_name = "FILE")]
-    split: Option<PathBuf>,
+    split_file: Option<PathBuf>,
     #[command(flatten)]
     run: RunFlags,
 }
@@ -212,8 +212,8 @@ fn main() -> anyhow::Result<()> {
             let (config, source, benchmark, prebuilt): (_, _, _, Option<Box<dyn EnvPool>>) =
                 if metaworld::parse_name(benchmark_name).is_some() {
                     anyhow::ensure!(
-                        args.split.is_none(),
-                        "--split is for the native benchmark; Meta-World's splits are its own"
+                        args.split_file.is_none(),
+                        "--split-file is for the native benchmark; Meta-World's splits are its own"
                     );
                     let spec = BenchmarkSpec {
                         name: benchmark_name.into(),
@@ -237,7 +237,7 @@ fn main() -> anyhow::Result<()> {
                         "unknown benchmark `{benchmark_name}` (native, metaworld:ML1/<task>, metaworld:ML10, \
                          metaworld:ML45)"
                     );
-                    let split = match &args.split {
+                    let split = match &args.split_file {
                         Some(path) => Split::from_file(path)?,
                         None => Split::default_split()?,
                     };

@@ -143,7 +143,7 @@ fn a_split_file_is_trained_resumed_and_evaluated_on_its_own_tasks() {
     std::fs::write(&split, text).unwrap();
     let run_dir = dir.path().join("run");
     let mut args = vec!["--preset", "sdvt", "--no-progress", "--max-iterations", "2"];
-    args.extend(["--split", split.to_str().unwrap(), "--out", run_dir.to_str().unwrap()]);
+    args.extend(["--split-file", split.to_str().unwrap(), "--out", run_dir.to_str().unwrap()]);
     let tiny = common::tiny_args(EXTRA);
     args.extend(tiny.iter().map(String::as_str));
     let out = run(&args);
@@ -174,13 +174,17 @@ fn a_split_file_is_trained_resumed_and_evaluated_on_its_own_tasks() {
     assert!(!table.contains("grasp-place"), "{table}");
 
     // Bad split files and misuse are clear errors.
-    let out = run(&["--split", "/nonexistent/split.toml", "--out", dir.path().join("a").to_str().unwrap()]);
+    let out = run(&["--split-file", "/nonexistent/split.toml", "--out", dir.path().join("a").to_str().unwrap()]);
     assert!(!out.status.success() && stderr(&out).contains("/nonexistent/split.toml"), "{}", stderr(&out));
     let seen = dir.path().join("seen.toml");
     std::fs::write(&seen, "train = [\"reach\"]\ntest = [\"reach\"]\n").unwrap();
-    let out = run(&["--split", seen.to_str().unwrap(), "--out", dir.path().join("b").to_str().unwrap()]);
+    let out = run(&["--split-file", seen.to_str().unwrap(), "--out", dir.path().join("b").to_str().unwrap()]);
     assert!(!out.status.success() && stderr(&out).contains("`reach` is also a train task"), "{}", stderr(&out));
-    let mw = ["--benchmark", "metaworld:ML10", "--split", seen.to_str().unwrap()];
+    let mw = ["--benchmark", "metaworld:ML10", "--split-file", seen.to_str().unwrap()];
     let out = run(&[&mw[..], &["--out", dir.path().join("c").to_str().unwrap()]].concat());
-    assert!(!out.status.success() && stderr(&out).contains("--split is for the native benchmark"), "{}", stderr(&out));
+    assert!(
+        !out.status.success() && stderr(&out).contains("--split-file is for the native benchmark"),
+        "{}",
+        stderr(&out)
+    );
 }
