@@ -36,6 +36,10 @@ fn emit_git_commit() {
     if let Some(branch) = std::fs::read_to_string(&head).ok().and_then(|h| h.strip_prefix("ref: ").map(str::to_owned)) {
         println!("cargo:rerun-if-changed={git_dir}/{}", branch.trim());
     }
+    // Checkouts that share a target directory share this script's output, and cargo checks
+    // only the files the last run named (another checkout's HEAD): a build started from
+    // another directory runs it again.
+    println!("cargo:rerun-if-env-changed=PWD");
     println!("cargo:rustc-env=SDVT_GIT_COMMIT={commit}");
 }
 
