@@ -357,16 +357,13 @@ async fn throughput(clients: &[Client], sessions: usize, mode: Mode, seconds: f6
 }
 
 /// Steps/s of core::protocol::step on `batch` agents in this process.
-fn raw_forward(checkpoint: &Path, batch: usize, seconds: f64, threads: i32, dense: bool) -> anyhow::Result<f64> {
-    tch::set_num_threads(threads);
-    let torch = checkpoint::load(checkpoint, tch::Device::Cpu)?.model;
-    let dense = dense.then(|| DenseModel::new(&torch));
-    let with_helper = dense.as_ref().map(DenseModel::with_helper);
+fn raw_forward(torch: &SdvtModel, dense: Option<&DenseModel>, batch: usize, seconds: f64) -> anyhow::Result<f64> {
+    let with_helper = dense.map(DenseModel::with_helper);
     // One agent: the dense copy with its helper, as the server steps one session at rest.
-    let model: &dyn StepModel = match (&dense, &with_helper) {
+    let model: &dyn StepModel = match (dense, &with_helper) {
         (_, Some(helped)) if batch == 1 => helped,
         (Some(dense), _) => dense,
-        _ => &torch,
+        _ => torch,
     };
     let mut agents: Vec<AgentState> = (0..batch).map(|i| AgentState::new(model, i as u64, false)).collect();
     let obs: Vec<Vec<f32>> = (0..batch as u64).map(obs_for).collect();
@@ -456,6 +453,20 @@ impl Target {
         self.figures.insert(format!("{key}_rounds"), rounds.to_vec().into());
         m
     }
+}
+
+/// Record the per-round ratios `ours / theirs` under `key` and their median, which it returns.
+fn record_ratio(
+    ratios: &mut serde_json::Map<String, serde_json::Value>,
+    key: &str,
+    ours: &[f64],
+    theirs: &[f64],
+) -> f64 {
+    let per_round: Vec<f64> = ours.iter().zip(theirs).map(|(a, b)| a / b).collect();
+    let ratio = median(&per_round);
+    ratios.insert(key.to_owned(), ratio.into());
+    ratios.insert(format!("{key}_rounds"), per_round.into());
+    ratio
 }
 
 fn median(values: &[f64]) -> f64 {
@@ -559,12 +570,26 @@ async fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     let (threads, dense) = (args.torch_threads, |rows| rows <= args.dense_max_batch);
+    // The raw forward's model, loaded once: libtorch with the server's threads, and its dense
+    // copy for the batches the server runs on one.
+    let raw_model = if args.skip_raw {
+        None
+    } else {
+        tch::set_num_threads(threads);
+        let torch = checkpoint::load(&checkpoint, tch::Device::Cpu)?.model;
+        let copy = DenseModel::new(&torch);
+        Some((torch, copy))
+    };
+    let raw = |batch: usize, seconds: f64| -> anyhow::Result<f64> {
+        let (torch, copy) = raw_model.as_ref().context("the raw forward is skipped")?;
+        tokio::task::block_in_place(|| raw_forward(torch, dense(batch).then_some(copy), batch, seconds))
+    };
     let mut ratios = serde_json::Map::new();
     for &mode in &modes {
         let name = mode.name();
         for &n in &args.sessions {
             let used = n.div_ceil(per_connection).max(1);
-            let with_raw = n == 256 && !args.skip_raw;
+            let with_raw = n == 256 && raw_model.is_some();
             let mut rates = vec![Vec::new(); targets.len()];
             let mut raws = Vec::new();
             for _ in 0..rounds {
@@ -572,10 +597,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
                     rates[k].push(throughput(&target.clients[..used], n, mode, args.seconds).await?);
                 }
                 if with_raw {
-                    let raw = tokio::task::block_in_place(|| {
-                        raw_forward(&checkpoint, 256, args.seconds, threads, dense(256))
-                    })?;
-                    raws.push(raw);
+                    raws.push(raw(256, args.seconds)?);
                 }
             }
             for (k, target) in targets.iter_mut().enumerate() {
@@ -583,24 +605,18 @@ async fn run(args: Args) -> anyhow::Result<()> {
                 println!("throughput {name:6} {n:4} sessions, {}: {rate:9.0} steps/s", target.label);
             }
             if let Some(theirs) = rates.get(1) {
-                let per_round: Vec<f64> = rates[0].iter().zip(theirs).map(|(a, b)| a / b).collect();
-                let ratio = median(&per_round);
+                let ratio = record_ratio(&mut ratios, &format!("throughput_{name}_{n}_vs_baseline"), &rates[0], theirs);
                 println!("ratio {name} {n} sessions, {} / {}: {ratio:.2}", targets[0].label, targets[1].label);
-                ratios.insert(format!("throughput_{name}_{n}_vs_baseline"), ratio.into());
-                ratios.insert(format!("throughput_{name}_{n}_vs_baseline_rounds"), per_round.into());
             }
             if with_raw {
-                let per_round: Vec<f64> = rates[0].iter().zip(&raws).map(|(a, b)| a / b).collect();
-                let ratio = median(&per_round);
-                targets[0].record(&format!("raw_forward_256_{name}"), &raws);
-                println!("ratio {name} 256 sessions / raw forward: {ratio:.2} (raw {:.0} steps/s)", median(&raws));
-                ratios.insert(format!("ratio_{name}_256_to_raw"), ratio.into());
-                ratios.insert(format!("ratio_{name}_256_to_raw_rounds"), per_round.into());
+                let ratio = record_ratio(&mut ratios, &format!("ratio_{name}_256_to_raw"), &rates[0], &raws);
+                let raw = targets[0].record(&format!("raw_forward_256_{name}"), &raws);
+                println!("ratio {name} 256 sessions / raw forward: {ratio:.2} (raw {raw:.0} steps/s)");
             }
         }
     }
-    if !args.skip_raw {
-        let single = tokio::task::block_in_place(|| raw_forward(&checkpoint, 1, 1.0, threads, dense(1)))?;
+    if raw_model.is_some() {
+        let single = raw(1, 1.0)?;
         let engine = |rows| match rows {
             1 if dense(1) => "dense copy with its helper thread".to_owned(),
             _ if dense(rows) => "dense copy".to_owned(),
