@@ -4,7 +4,8 @@ use sdvt_server::config::{Cli, Settings};
 use std::process::ExitCode;
 
 // Small allocations on the transport path (h2 frames, protobuf messages) are frequent and
-// cross threads; glibc malloc spends measurably more time on them.
+// cross threads: with glibc, malloc and free took about 6% of the transport thread at 256
+// streaming sessions (an A/B of the whole benchmark stayed within this machine's noise).
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
