@@ -57,6 +57,11 @@ struct TrainArgs {
     /// use the same tasks.
     #[arg(long, value_name = "FILE")]
     split_file: Option<PathBuf>,
+    /// native: the observation also holds the hidden goal and the task's subtasks in order (a
+    /// one-hot per position). Not a method: an upper bound on what inferring the task from
+    /// rewards can reach (the VariBAD paper's Oracle). Recorded like the split.
+    #[arg(long)]
+    oracle: bool,
     #[command(flatten)]
     run: RunFlags,
 }
@@ -215,6 +220,7 @@ fn main() -> anyhow::Result<()> {
                         args.split_file.is_none(),
                         "--split-file is for the native benchmark; Meta-World's splits are its own"
                     );
+                    anyhow::ensure!(!args.oracle, "--oracle is for the native benchmark");
                     let spec = BenchmarkSpec {
                         name: benchmark_name.into(),
                         num_train_tasks: metaworld::num_train_tasks(benchmark_name)?,
@@ -244,7 +250,8 @@ fn main() -> anyhow::Result<()> {
                     let spec = BenchmarkSpec { name: benchmark_name.into(), num_train_tasks: split.train.len() };
                     let (config, source) =
                         Config::resolve(&args.preset, args.profile.as_deref(), &spec, &args.overrides)?;
-                    let pool = NativePool::new(World::default_world()?, split, config.seed, 1)?;
+                    let pool =
+                        NativePool::with_observation(World::default_world()?, split, config.seed, 1, args.oracle)?;
                     let benchmark = pool.benchmark().clone();
                     (config, source, benchmark, None)
                 };

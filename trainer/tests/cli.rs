@@ -188,3 +188,29 @@ fn a_split_file_is_trained_resumed_and_evaluated_on_its_own_tasks() {
         stderr(&out)
     );
 }
+
+#[test]
+fn an_oracle_run_records_its_observation_and_is_evaluated_with_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let split = dir.path().join("two-tasks.toml");
+    std::fs::write(&split, "train = [\"reach\", \"press-reach\"]\ntest = [\"reach-press\"]\n").unwrap();
+    let run_dir = dir.path().join("run");
+    let mut args = vec!["--preset", "varibad", "--oracle", "--no-progress", "--max-iterations", "2"];
+    args.extend(["--split-file", split.to_str().unwrap(), "--out", run_dir.to_str().unwrap()]);
+    let tiny = common::tiny_args(EXTRA);
+    args.extend(tiny.iter().map(String::as_str));
+    let out = run(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let ckpt = run_dir.join("checkpoints").join("iter-000002");
+    let manifest = checkpoint::load(&ckpt, tch::Device::Cpu).unwrap().manifest;
+    assert_eq!(manifest.info.benchmark.versions["native_oracle"], "goal+subtasks");
+    // The 10 arena floats, the goal, and two positions of six subtasks.
+    assert_eq!(manifest.dims.obs_dim, 10 + 2 + 2 * 6);
+    let out = run(&["eval", ckpt.to_str().unwrap(), "--variants", "2"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("| reach-press | test"));
+
+    let elsewhere = dir.path().join("c");
+    let out = run(&["--benchmark", "metaworld:ML10", "--oracle", "--out", elsewhere.to_str().unwrap()]);
+    assert!(!out.status.success() && stderr(&out).contains("--oracle is for the native benchmark"), "{}", stderr(&out));
+}
