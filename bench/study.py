@@ -2,7 +2,7 @@
 to unseen compositions?).
 
 Trains every method preset on the native benchmark's default split with equal frames per
-run, several seeds each, two runs at a time (one libtorch thread each); resumable: finished
+run, several seeds each, and an oracle (SDVT-LW told the goal and the task) as an upper bound, two runs at a time (one libtorch thread each); resumable: finished
 runs are skipped and unfinished ones resumed with `sdvt-train resume`. Then writes a results
 table like the paper's Table 1 (final-rollout success on train and test, mean and 95% CI over
 seeds; returns), learning curves, and a composition heatmap per method.
@@ -24,7 +24,10 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-METHODS = ["sdvt", "sdvt-lw", "sd", "sd-lw", "ldm", "varibad", "rl2"]
+METHODS = ["sdvt", "sdvt-lw", "sd", "sd-lw", "ldm", "varibad", "rl2", "oracle"]
+# The trainer arguments of each method: its preset, except the oracle, an upper bound rather than
+# a method: SDVT-LW told the hidden goal and the task's subtasks in its observation.
+METHOD_ARGS = {"oracle": ["--preset", "sdvt-lw", "--oracle"]}
 # Two-sided 95% Student t quantiles by degrees of freedom.
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
@@ -73,7 +76,8 @@ def run_one(run_dir: Path, method: str, seed: int, frames: int, archive: Path | 
     if (run_dir / "run.json").exists():
         args = base + ["resume", str(run_dir)] + common
     else:
-        args = base + ["--preset", method, "--benchmark", "native", "--profile", "cpu", "--out", str(run_dir)]
+        method_args = METHOD_ARGS.get(method, ["--preset", method])
+        args = base + method_args + ["--benchmark", "native", "--profile", "cpu", "--out", str(run_dir)]
         args += ["--set", f"seed={seed}", "--set", f"num_frames={frames}"] + STUDY_PROFILE + common
     start = time.time()
     log = run_dir.parent / f"{run_dir.name}.log"
