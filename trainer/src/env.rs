@@ -75,8 +75,8 @@ pub struct NativePool {
     world: World,
     tasks: Vec<Task>,
     envs: Vec<NativeEnv>,
-    /// Per task, what an oracle observation appends after the goal (empty without an oracle).
-    task_codes: Vec<Vec<f32>>,
+    /// With an oracle observation: per task, what it appends after the goal ([`task_code`]).
+    oracle_codes: Option<Vec<Vec<f32>>>,
     /// The task index each slot runs.
     slot_tasks: Vec<usize>,
 }
@@ -116,14 +116,12 @@ impl NativePool {
         };
         let tasks: Vec<Task> = split.train.into_iter().chain(split.test).collect();
         anyhow::ensure!(!tasks.is_empty(), "the split has no tasks");
-        let task_codes: Vec<Vec<f32>> = if oracle {
+        let oracle_codes = oracle.then(|| {
             record.versions.insert(ORACLE_KEY.to_string(), ORACLE_VALUE.to_string());
             let positions = tasks.iter().map(|t| t.subtasks().len()).max().unwrap_or(0);
-            tasks.iter().map(|t| task_code(t, positions)).collect()
-        } else {
-            vec![Vec::new(); tasks.len()]
-        };
-        let oracle_dim = if oracle { 2 + task_codes[0].len() } else { 0 };
+            tasks.iter().map(|t| task_code(t, positions)).collect::<Vec<_>>()
+        });
+        let oracle_dim = oracle_codes.as_ref().map_or(0, |codes| 2 + codes[0].len());
         let envs = (0..slots).map(|_| NativeEnv::new(&world, &tasks[0], 0, seed)).collect();
         let benchmark = Benchmark {
             record,
@@ -131,19 +129,17 @@ impl NativePool {
             action_dim: native::ACTION_DIM,
             num_variants: native::NUM_VARIANTS,
         };
-        Ok(Self { benchmark, world, tasks, envs, task_codes, slot_tasks: vec![0; slots] })
+        Ok(Self { benchmark, world, tasks, envs, oracle_codes, slot_tasks: vec![0; slots] })
     }
 
     /// Writes what an oracle observation appends (the goal, then the task code) after the
     /// environment's own `OBS_DIM` floats; nothing without an oracle.
     fn write_oracle(&self, slot: usize, obs: &mut [f32]) {
-        if self.benchmark.obs_dim == native::OBS_DIM {
-            return;
+        if let Some(codes) = &self.oracle_codes {
+            let extra = &mut obs[native::OBS_DIM..];
+            extra[..2].copy_from_slice(&self.envs[slot].goal());
+            extra[2..].copy_from_slice(&codes[self.slot_tasks[slot]]);
         }
-        let code = &self.task_codes[self.slot_tasks[slot]];
-        let extra = &mut obs[native::OBS_DIM..];
-        extra[..2].copy_from_slice(&self.envs[slot].goal());
-        extra[2..].copy_from_slice(code);
     }
 
     /// The default world and split.
