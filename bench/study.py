@@ -155,7 +155,7 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
                 continue
             xs = [curves[0][i][0] for i in range(common)]
             ys = [sum(c[i][column] for c in curves) / len(curves) for i in range(common)]
-            ax.plot(xs, ys, label=method)
+            ax.plot(xs, ys, label=method, linestyle="--" if method in METHOD_ARGS else "-")
         _heatmap(plt, reports, figures / f"composition-{method}.png", method)
     for ax, title in zip(axes, ["train tasks", "test tasks (unseen compositions)"]):
         ax.set_title(title)
