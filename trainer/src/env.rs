@@ -86,8 +86,7 @@ pub struct NativePool {
 fn task_code(task: &Task, positions: usize) -> Vec<f32> {
     let mut code = vec![0.0; positions * Subtask::ALL.len()];
     for (position, subtask) in task.subtasks().iter().enumerate() {
-        let index = Subtask::ALL.iter().position(|s| s == subtask).expect("every subtask is in ALL");
-        code[position * Subtask::ALL.len() + index] = 1.0;
+        code[position * Subtask::ALL.len() + subtask.index()] = 1.0;
     }
     code
 }
@@ -268,8 +267,7 @@ mod tests {
         // Slot 1 runs press-reach: press at position 0, reach at position 1, nothing after.
         let code = &oo[d + native::OBS_DIM + 2..2 * d];
         let hot: Vec<usize> = (0..code.len()).filter(|&i| code[i] == 1.0).collect();
-        let at =
-            |position: usize, subtask: Subtask| position * 6 + Subtask::ALL.iter().position(|s| *s == subtask).unwrap();
+        let at = |position: usize, subtask: Subtask| position * 6 + subtask.index();
         assert_eq!(hot, [at(0, Subtask::Press), at(1, Subtask::Reach)]);
         assert_eq!(code.iter().sum::<f32>(), 2.0);
 

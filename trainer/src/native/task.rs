@@ -33,6 +33,11 @@ impl Subtask {
     pub const ALL: [Subtask; 6] =
         [Subtask::Reach, Subtask::Grasp, Subtask::Place, Subtask::Push, Subtask::Press, Subtask::Home];
 
+    /// The position in [`Subtask::ALL`] (the variants are declared in that order).
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
     /// The name used in task names and split files.
     pub fn name(self) -> &'static str {
         match self {

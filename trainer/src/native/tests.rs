@@ -471,8 +471,9 @@ fn task_names_parse_strictly() {
     let t = Task::parse("press-grasp-place").unwrap();
     assert_eq!(t.name, "press-grasp-place");
     assert_eq!(t.subtasks(), [Subtask::Press, Subtask::Grasp, Subtask::Place]);
-    for s in Subtask::ALL {
+    for (i, s) in Subtask::ALL.into_iter().enumerate() {
         assert_eq!(Task::parse(s.name()).unwrap().subtasks(), [s]);
+        assert_eq!(s.index(), i, "{s} is declared out of ALL's order");
     }
     let err = Task::parse("press-jump-place").unwrap_err().to_string();
     assert!(err.contains("`press-jump-place`") && err.contains("unknown subtask `jump`"), "{err}");
