@@ -1,9 +1,10 @@
 """The native-benchmark study (issue: do subtask decomposition and virtual training generalise
 to unseen compositions?).
 
-Trains every method preset on the native benchmark's default split with equal frames per
-run, several seeds each, and an oracle (SDVT-LW told the goal and the task) as an upper bound, two runs at a time (one libtorch thread each); resumable: finished
-runs are skipped and unfinished ones resumed with `sdvt-train resume`. Then writes a results
+Trains every method preset, and an oracle (SDVT-LW told the goal and the task) as an upper
+bound, on the native benchmark's default split with equal frames per run, several seeds each,
+two runs at a time (one libtorch thread each); resumable: finished runs are skipped and
+unfinished ones resumed with `sdvt-train resume`. Then writes a results
 table like the paper's Table 1 (final-rollout success on train and test, mean and 95% CI over
 seeds; returns), learning curves, and a composition heatmap per method.
 

@@ -135,19 +135,27 @@ fn a_run_killed_while_saving_resumes_from_the_previous_checkpoint() {
     }
 }
 
+/// Writes `split_text` to `dir/two-tasks.toml` and trains two tiny iterations on it with
+/// `args` into `dir/run`, which it returns.
+fn train_two_iterations_on_split(dir: &Path, split_text: &str, args: &[&str]) -> std::path::PathBuf {
+    let split = dir.join("two-tasks.toml");
+    std::fs::write(&split, split_text).unwrap();
+    let run_dir = dir.join("run");
+    let mut all = args.to_vec();
+    all.extend(["--no-progress", "--max-iterations", "2"]);
+    all.extend(["--split-file", split.to_str().unwrap(), "--out", run_dir.to_str().unwrap()]);
+    let tiny = common::tiny_args(EXTRA);
+    all.extend(tiny.iter().map(String::as_str));
+    let out = run(&all);
+    assert!(out.status.success(), "{}", stderr(&out));
+    run_dir
+}
+
 #[test]
 fn a_split_file_is_trained_resumed_and_evaluated_on_its_own_tasks() {
     let dir = tempfile::tempdir().unwrap();
-    let split = dir.path().join("two-tasks.toml");
     let text = "train = [\"reach\", \"press\"]\ntest = [\"press-reach\"]\n";
-    std::fs::write(&split, text).unwrap();
-    let run_dir = dir.path().join("run");
-    let mut args = vec!["--preset", "sdvt", "--no-progress", "--max-iterations", "2"];
-    args.extend(["--split-file", split.to_str().unwrap(), "--out", run_dir.to_str().unwrap()]);
-    let tiny = common::tiny_args(EXTRA);
-    args.extend(tiny.iter().map(String::as_str));
-    let out = run(&args);
-    assert!(out.status.success(), "{}", stderr(&out));
+    let run_dir = train_two_iterations_on_split(dir.path(), text, &["--preset", "sdvt"]);
     let ckpt = |i: u32| run_dir.join("checkpoints").join(format!("iter-{i:06}"));
     let manifest = checkpoint::load(&ckpt(2), tch::Device::Cpu).unwrap().manifest;
     let benchmark = &manifest.info.benchmark;
@@ -192,15 +200,8 @@ fn a_split_file_is_trained_resumed_and_evaluated_on_its_own_tasks() {
 #[test]
 fn an_oracle_run_records_its_observation_and_is_evaluated_with_it() {
     let dir = tempfile::tempdir().unwrap();
-    let split = dir.path().join("two-tasks.toml");
-    std::fs::write(&split, "train = [\"reach\", \"press-reach\"]\ntest = [\"reach-press\"]\n").unwrap();
-    let run_dir = dir.path().join("run");
-    let mut args = vec!["--preset", "varibad", "--oracle", "--no-progress", "--max-iterations", "2"];
-    args.extend(["--split-file", split.to_str().unwrap(), "--out", run_dir.to_str().unwrap()]);
-    let tiny = common::tiny_args(EXTRA);
-    args.extend(tiny.iter().map(String::as_str));
-    let out = run(&args);
-    assert!(out.status.success(), "{}", stderr(&out));
+    let text = "train = [\"reach\", \"press-reach\"]\ntest = [\"reach-press\"]\n";
+    let run_dir = train_two_iterations_on_split(dir.path(), text, &["--preset", "varibad", "--oracle"]);
     let ckpt = run_dir.join("checkpoints").join("iter-000002");
     let manifest = checkpoint::load(&ckpt, tch::Device::Cpu).unwrap().manifest;
     assert_eq!(manifest.info.benchmark.versions["native_oracle"], "goal+subtasks");
