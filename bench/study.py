@@ -1,5 +1,6 @@
-"""The native-benchmark study (issue: do subtask decomposition and virtual training generalise
-to unseen compositions?).
+"""The native-benchmark study on world v1 (issue: do subtask decomposition and virtual training
+generalise to unseen compositions?). It reproduces the archived v1 results; world v2 is the
+default of `sdvt-train` and has its own calibration (docs/native-benchmark.md).
 
 Trains every method preset, and an oracle (SDVT-LW told the goal and the task) as an upper
 bound, on the native benchmark's default split with equal frames per run, several seeds each,
@@ -61,9 +62,10 @@ def archive_run(run_dir: Path, archive: Path) -> None:
         shutil.copy(run_dir / inside, archive / name)
 
 
-# The cpu profile's values the archived study ran with (the profile has since moved to 64 slots
-# and 2 PPO epochs), so that resuming or extending it stays comparable.
-STUDY_PROFILE = ["--set", "num_processes=32", "--set", "ppo_num_epochs=4"]
+# The world and the cpu profile's values the archived study ran with (world v1, before v2 became
+# the default; the profile has since moved to 64 slots and 2 PPO epochs), so that resuming or
+# extending it stays comparable. The study on world v2 is its own issue (docs/native-benchmark.md).
+STUDY_PROFILE = ["--native-world", "v1", "--set", "num_processes=32", "--set", "ppo_num_epochs=4"]
 
 
 def run_one(run_dir: Path, method: str, seed: int, frames: int, archive: Path | None) -> tuple[str, float]:

@@ -6,12 +6,12 @@ use clap::{Args, Parser, Subcommand};
 use sdvt_core::checkpoint::{self, BenchmarkRecord, CheckpointInfo};
 use sdvt_core::config::{BenchmarkSpec, Config, METHOD_PRESETS};
 use sdvt_core::{Dims, SdvtModel};
-use sdvt_trainer::env::{pool_for, recorded_num_variants, EnvPool, NativePool};
+use sdvt_trainer::env::{pool_for, recorded_num_variants, EnvPool, NativePool, Oracle};
 use sdvt_trainer::eval::{evaluate, EvalOptions};
 use sdvt_trainer::logging::Progress;
 use sdvt_trainer::metaworld::v3_eval::{evaluate_v3, V3Options};
 use sdvt_trainer::metaworld::{self, MetaWorldPool, PoolOptions};
-use sdvt_trainer::native::{Split, World};
+use sdvt_trainer::native::{Split, World, WorldVersion};
 use sdvt_trainer::run::{run_training, write_eval, EvalTable, RunOptions};
 use sdvt_trainer::run_dir::{RunDir, RunInfo};
 use sdvt_trainer::train::Trainer;
@@ -52,16 +52,21 @@ struct TrainArgs {
     /// The new run directory.
     #[arg(long)]
     out: Option<PathBuf>,
-    /// native: a split file (train and test task lists, as trainer/data/native/splits/default.toml)
+    /// native: a split file (train and test task lists, as trainer/data/native/v2/splits/default.toml)
     /// instead of the default split. Recorded in the run and its checkpoints, so resume and eval
     /// use the same tasks.
     #[arg(long, value_name = "FILE")]
     split_file: Option<PathBuf>,
-    /// native: the observation also holds the hidden goal and the task's subtasks in order (a
-    /// one-hot per position). Not a method: an upper bound on what inferring the task from
-    /// rewards can reach (the VariBAD paper's Oracle). Recorded like the split.
-    #[arg(long)]
-    oracle: bool,
+    /// native: the world version, v1 or v2 (docs/native-benchmark.md). Its default split is
+    /// used unless --split-file names another. Recorded in the run and its checkpoints.
+    #[arg(long, value_name = "VERSION")]
+    native_world: Option<String>,
+    /// native, calibration only: the observation also holds the hidden goal and either the
+    /// task's subtasks in order (`full`, a one-hot per position; the default when no value is
+    /// given) or only the subtask due now (`current`). Not methods: they calibrate the world
+    /// (docs/native-benchmark.md). Recorded like the split.
+    #[arg(long, value_name = "MODE", num_args = 0..=1, default_missing_value = "full")]
+    oracle: Option<String>,
     #[command(flatten)]
     run: RunFlags,
 }
@@ -220,7 +225,8 @@ fn main() -> anyhow::Result<()> {
                         args.split_file.is_none(),
                         "--split-file is for the native benchmark; Meta-World's splits are its own"
                     );
-                    anyhow::ensure!(!args.oracle, "--oracle is for the native benchmark");
+                    anyhow::ensure!(args.oracle.is_none(), "--oracle is for the native benchmark");
+                    anyhow::ensure!(args.native_world.is_none(), "--native-world is for the native benchmark");
                     let spec = BenchmarkSpec {
                         name: benchmark_name.into(),
                         num_train_tasks: metaworld::num_train_tasks(benchmark_name)?,
@@ -243,15 +249,19 @@ fn main() -> anyhow::Result<()> {
                         "unknown benchmark `{benchmark_name}` (native, metaworld:ML1/<task>, metaworld:ML10, \
                          metaworld:ML45)"
                     );
+                    let version = match &args.native_world {
+                        Some(name) => WorldVersion::from_name(name)?,
+                        None => WorldVersion::DEFAULT,
+                    };
                     let split = match &args.split_file {
                         Some(path) => Split::from_file(path)?,
-                        None => Split::default_split()?,
+                        None => Split::default_for(version)?,
                     };
+                    let oracle = args.oracle.as_deref().map(Oracle::from_cli).transpose()?;
                     let spec = BenchmarkSpec { name: benchmark_name.into(), num_train_tasks: split.train.len() };
                     let (config, source) =
                         Config::resolve(&args.preset, args.profile.as_deref(), &spec, &args.overrides)?;
-                    let pool =
-                        NativePool::with_observation(World::default_world()?, split, config.seed, 1, args.oracle)?;
+                    let pool = NativePool::with_observation(World::builtin(version)?, split, config.seed, 1, oracle)?;
                     let benchmark = pool.benchmark().clone();
                     (config, source, benchmark, None)
                 };

@@ -205,11 +205,36 @@ fn an_oracle_run_records_its_observation_and_is_evaluated_with_it() {
     let ckpt = run_dir.join("checkpoints").join("iter-000002");
     let manifest = checkpoint::load(&ckpt, tch::Device::Cpu).unwrap().manifest;
     assert_eq!(manifest.info.benchmark.versions["native_oracle"], "goal+subtasks");
-    // The 10 arena floats, the goal, and two positions of six subtasks.
-    assert_eq!(manifest.dims.obs_dim, 10 + 2 + 2 * 6);
+    assert_eq!(manifest.info.benchmark.versions["native_world"], "v2");
+    // v2's 15 world floats (10 arena, held, 4 lamps), the goal, and two positions of six subtasks.
+    assert_eq!(manifest.dims.obs_dim, 15 + 2 + 2 * 6);
     let out = run(&["eval", ckpt.to_str().unwrap(), "--variants", "2"]);
     assert!(out.status.success(), "{}", stderr(&out));
     assert!(String::from_utf8_lossy(&out.stdout).contains("| reach-press | test"));
+
+    // The current-subtask oracle, on world v1: recorded, and rebuilt by eval.
+    let current = tempfile::tempdir().unwrap();
+    let args = ["--preset", "varibad", "--oracle", "current", "--native-world", "v1"];
+    let run_dir = train_two_iterations_on_split(current.path(), text, &args);
+    let ckpt = run_dir.join("checkpoints").join("iter-000002");
+    let benchmark = checkpoint::load(&ckpt, tch::Device::Cpu).unwrap().manifest.info;
+    assert_eq!(benchmark.benchmark.versions["native_oracle"], "goal+current-subtask");
+    assert_eq!(benchmark.benchmark.versions["native_world"], "v1");
+    // v1's 10 arena floats, the goal, and a one-hot of the six subtasks.
+    assert_eq!(benchmark.dims.obs_dim, 10 + 2 + 6);
+    let out = run(&["eval", ckpt.to_str().unwrap(), "--variants", "2"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+
+    let misuse: [(&[&str], &str); 3] = [
+        (&["--oracle", "goal"], "unknown --oracle `goal` (full or current)"),
+        (&["--native-world", "v9"], "unknown native world `v9` (known: v1, v2)"),
+        (&["--benchmark", "metaworld:ML10", "--native-world", "v1"], "--native-world is for the native benchmark"),
+    ];
+    for (k, (args, expected)) in misuse.into_iter().enumerate() {
+        let out_dir = dir.path().join(format!("misuse-{k}"));
+        let out = run(&[args, &["--out", out_dir.to_str().unwrap()]].concat());
+        assert!(!out.status.success() && stderr(&out).contains(expected), "{args:?}: {}", stderr(&out));
+    }
 
     let elsewhere = dir.path().join("c");
     let out = run(&["--benchmark", "metaworld:ML10", "--oracle", "--out", elsewhere.to_str().unwrap()]);

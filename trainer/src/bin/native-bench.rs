@@ -10,7 +10,7 @@
 //! share of each part.
 //!
 //! Usage: `cargo run --release -p sdvt-trainer --bin native-bench [-- --seconds S] [--iterations N]
-//! [--set KEY=VALUE ...]` (`--set` overrides the `cpu` profile as in `sdvt-train`).
+//! [--native-world v1|v2] [--set KEY=VALUE ...]` (`--set` overrides the `cpu` profile as in `sdvt-train`).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::hint::black_box;
@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use sdvt_trainer::native::{NativeEnv, Split, Task, World, ACTION_DIM, NUM_VARIANTS, OBS_DIM};
+use sdvt_trainer::native::{NativeEnv, Split, Task, World, WorldVersion, ACTION_DIM, MAX_OBS_DIM, NUM_VARIANTS};
 
 /// The system allocator, counting allocations.
 struct Counting;
@@ -63,7 +63,7 @@ struct Pass {
 /// One meta-episode (ROLLOUTS rollouts of H steps) on every variant of `task`, creating
 /// the environment with `NativeEnv::new` each time.
 fn pass(world: &World, task: &Task, actions: &[f32], cursor: &mut usize) -> Pass {
-    let mut obs = [0.0f32; OBS_DIM];
+    let mut obs = [0.0f32; MAX_OBS_DIM];
     let mut steps = 0u64;
     let mut successes = 0u64;
     let mut checksum = 0.0f64;
@@ -91,6 +91,7 @@ fn main() -> anyhow::Result<()> {
     let mut seconds = 3.0f64;
     let mut iterations = 8u64;
     let mut sets = Vec::new();
+    let mut version = WorldVersion::DEFAULT;
     let mut args = std::env::args().skip(1);
     while let Some(arg) = args.next() {
         match arg.as_str() {
@@ -101,17 +102,29 @@ fn main() -> anyhow::Result<()> {
                 iterations = args.next().ok_or_else(|| anyhow::anyhow!("--iterations needs a value"))?.parse()?;
             }
             "--set" => sets.push(args.next().ok_or_else(|| anyhow::anyhow!("--set needs KEY=VALUE"))?),
+            "--native-world" => {
+                version = WorldVersion::from_name(
+                    &args.next().ok_or_else(|| anyhow::anyhow!("--native-world needs v1 or v2"))?,
+                )?;
+            }
             other => anyhow::bail!(
-                "unknown argument `{other}` (usage: native-bench [--seconds S] [--iterations N] [--set KEY=VALUE])"
+                "unknown argument `{other}` (usage: native-bench [--seconds S] [--iterations N] [--native-world v1|v2] \
+                 [--set KEY=VALUE])"
             ),
         }
     }
 
-    let world = World::default_world()?;
-    let split = Split::default_split()?;
+    let world = World::builtin(version)?;
+    let split = Split::default_for(version)?;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let actions: Vec<f32> = (0..ACTION_POOL * ACTION_DIM).map(|_| rng.random_range(-1.0f32..=1.0)).collect();
-    println!("native benchmark: world {}, split {} {}", &world.sha256()[..12], split.name, &split.sha256()[..12]);
+    println!(
+        "native benchmark: world {} {}, split {} {}",
+        world.version(),
+        &world.sha256()[..12],
+        split.name,
+        &split.sha256()[..12]
+    );
     println!(
         "{} train tasks x {NUM_VARIANTS} variants x {ROLLOUTS} rollouts x H = {H}, random actions, one thread",
         split.train.len()
@@ -160,7 +173,7 @@ fn main() -> anyhow::Result<()> {
 
     // Stepping alone: one environment, no creations in the window, must allocate nothing.
     let mut env = NativeEnv::new(&world, &split.train[0], 0, 0);
-    let mut obs = [0.0f32; OBS_DIM];
+    let mut obs = [0.0f32; MAX_OBS_DIM];
     let before = ALLOCATIONS.load(Ordering::Relaxed);
     for rollout in 0..10_000usize {
         env.reset(&mut obs);
@@ -172,19 +185,24 @@ fn main() -> anyhow::Result<()> {
     let stepping_allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
     println!("allocations in 1,000,000 steps and 10,000 resets: {stepping_allocations}");
     anyhow::ensure!(stepping_allocations == 0, "stepping allocated");
-    trainer_end_to_end(iterations, total_steps as f64 / total_time, &sets)
+    trainer_end_to_end(version, iterations, total_steps as f64 / total_time, &sets)
 }
 
 /// Meta-training iterations of SDVT-LW (`cpu` profile) on one thread, after one warm-up
 /// iteration (which only collects).
-fn trainer_end_to_end(iterations: u64, raw_steps_per_s: f64, sets: &[String]) -> anyhow::Result<()> {
+fn trainer_end_to_end(
+    version: WorldVersion,
+    iterations: u64,
+    raw_steps_per_s: f64,
+    sets: &[String],
+) -> anyhow::Result<()> {
     use sdvt_core::config::{BenchmarkSpec, Config};
     use sdvt_trainer::env::{EnvPool, NativePool};
     tch::set_num_threads(1);
-    let split = Split::default_split()?;
+    let split = Split::default_for(version)?;
     let spec = BenchmarkSpec { name: "native".into(), num_train_tasks: split.train.len() };
     let (config, _) = Config::resolve("sdvt-lw", Some("cpu"), &spec, sets)?;
-    let pool = NativePool::new(World::default_world()?, split, config.seed, config.num_processes)?;
+    let pool = NativePool::new(World::builtin(version)?, split, config.seed, config.num_processes)?;
     let dims = sdvt_core::Dims { obs_dim: pool.benchmark().obs_dim, action_dim: pool.benchmark().action_dim };
     let model = sdvt_core::SdvtModel::new(&config, dims, tch::Device::Cpu, config.seed);
     let mut trainer = sdvt_trainer::train::Trainer::new(model, Box::new(pool));

@@ -2,8 +2,8 @@
 
 use sha2::{Digest, Sha256};
 
-use super::world::{Params, BUTTON, GOAL, GRIPPER, HOME, PUCK};
-use super::{Subtask, Task, World, ACTION_DIM, NUM_VARIANTS, OBS_DIM};
+use super::world::{Params, WorldVersion, BUTTON, GOAL, GRIPPER, HOME, PUCK};
+use super::{Subtask, Task, World, ACTION_DIM, NUM_VARIANTS, V1_OBS_DIM};
 
 /// Everything that changes within a rollout, plus the hidden goal. `Copy`, so `reset` is a
 /// plain assignment of the variant's initial state.
@@ -131,9 +131,13 @@ impl NativeEnv {
     /// of `task`.
     ///
     /// # Panics
-    /// If `variant >= NUM_VARIANTS`.
+    /// If `variant >= NUM_VARIANTS`, or if `world` cannot show the task's stages
+    /// ([`World::check_task`], which pools call first to report it as an error).
     pub fn new(world: &World, task: &Task, variant: u32, benchmark_seed: u64) -> NativeEnv {
         assert!(variant < NUM_VARIANTS, "native benchmark variant {variant} out of range 0..{NUM_VARIANTS}");
+        if let Err(e) = world.check_task(task) {
+            panic!("{e}");
+        }
         let params = world.params;
         let layout = params.sample_layout(variant_seed(benchmark_seed, &task.name, variant));
         let init = State {
@@ -150,7 +154,8 @@ impl NativeEnv {
         NativeEnv { params, task: task.clone(), variant, init, state: init }
     }
 
-    /// Returns to the variant's initial state and writes its observation (`OBS_DIM` floats).
+    /// Returns to the variant's initial state and writes its observation
+    /// ([`World::obs_dim`] floats).
     pub fn reset(&mut self, obs: &mut [f32]) {
         self.state = self.init;
         self.write_obs(obs);
@@ -241,6 +246,13 @@ impl NativeEnv {
         self.state.stage
     }
 
+    /// The subtask due now: the first not yet completed, or the last once all are (it must
+    /// keep holding). For the current-subtask oracle and diagnostics.
+    pub fn current_subtask(&self) -> Subtask {
+        let subtasks = self.task.subtasks();
+        subtasks[self.state.stage.min(subtasks.len() - 1)]
+    }
+
     pub(crate) fn params(&self) -> &Params {
         &self.params
     }
@@ -249,11 +261,21 @@ impl NativeEnv {
         &self.state
     }
 
-    /// Gripper xy, gripper closed (0/1), puck xy, button xy, button pressed (0/1), home xy.
+    /// Gripper xy, gripper closed (0/1), puck xy, button xy, button pressed (0/1), home xy;
+    /// from version 2 also puck held (0/1) and the progress lamps (lamp j is 1 once more than
+    /// j subtasks are done), so that the reward is a function of what is observed and the
+    /// hidden task (docs/native-benchmark.md, "The Markov property").
     #[inline]
     fn write_obs(&self, obs: &mut [f32]) {
         let s = &self.state;
-        let obs = &mut obs[..OBS_DIM];
+        if self.params.version != WorldVersion::V1 {
+            let extra = &mut obs[V1_OBS_DIM..V1_OBS_DIM + 1 + self.params.progress_lamps];
+            extra[0] = if s.held { 1.0 } else { 0.0 };
+            for (j, lamp) in extra[1..].iter_mut().enumerate() {
+                *lamp = if s.stage > j { 1.0 } else { 0.0 };
+            }
+        }
+        let obs = &mut obs[..V1_OBS_DIM];
         obs[0] = s.gripper[0];
         obs[1] = s.gripper[1];
         obs[2] = if s.closed { 1.0 } else { 0.0 };

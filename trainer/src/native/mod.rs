@@ -99,11 +99,15 @@ mod tests;
 pub use env::NativeEnv;
 pub use scripted::scripted_action;
 pub use task::{Split, Subtask, Task};
-pub use world::World;
+pub use world::{World, WorldVersion};
 
-/// Floats per observation: gripper xy, gripper closed, puck xy, button xy, button pressed,
-/// home xy.
-pub const OBS_DIM: usize = 10;
+/// Floats per observation in world version 1: gripper xy, gripper closed, puck xy, button xy,
+/// button pressed, home xy. Version 2 appends the held flag and the progress lamps
+/// ([`World::obs_dim`]).
+pub const V1_OBS_DIM: usize = 10;
+/// The longest observation any world writes (version 2 with a lamp per possible subtask), for
+/// buffers sized before the world is known.
+pub const MAX_OBS_DIM: usize = V1_OBS_DIM + 1 + MAX_SUBTASKS;
 /// Floats per action: dx, dy, grip.
 pub const ACTION_DIM: usize = 3;
 /// Parametric variants per task.
@@ -117,6 +121,9 @@ pub enum NativeError {
     /// A world file that is not valid TOML or lacks / misspells a key.
     #[error("{file}: {message}")]
     Toml { file: String, message: String },
+    /// A world version name that is not one of [`WorldVersion::ALL`].
+    #[error("unknown native world `{name}` (known: v1, v2)")]
+    UnknownWorld { name: String },
     /// A world file value out of its allowed range.
     #[error("{file}: key `{key}`: {message}")]
     WorldValue { file: String, key: String, message: String },

@@ -6,9 +6,11 @@ use std::fmt;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::{NativeError, MAX_SUBTASKS};
+use super::{NativeError, WorldVersion, MAX_SUBTASKS};
 
-const DEFAULT_SPLIT: &str = include_str!("../../data/native/splits/default.toml");
+/// The default split of each world version, compiled in.
+const DEFAULT_SPLIT_V1: &str = include_str!("../../data/native/v1/splits/default.toml");
+const DEFAULT_SPLIT_V2: &str = include_str!("../../data/native/v2/splits/default.toml");
 
 /// The six elementary subtasks. Their names and meanings are fixed by the benchmark's
 /// definition, so splits stay comparable; only the world around them is tunable (in data).
@@ -126,9 +128,19 @@ struct RawSplit {
 }
 
 impl Split {
-    /// The default split compiled into the binary (`trainer/data/native/splits/default.toml`).
+    /// The default split of the default world version.
     pub fn default_split() -> Result<Split, NativeError> {
-        Split::from_toml("default", DEFAULT_SPLIT)
+        Split::default_for(WorldVersion::DEFAULT)
+    }
+
+    /// The default split of `version`, compiled into the binary
+    /// (`trainer/data/native/<version>/splits/default.toml`).
+    pub fn default_for(version: WorldVersion) -> Result<Split, NativeError> {
+        let text = match version {
+            WorldVersion::V1 => DEFAULT_SPLIT_V1,
+            WorldVersion::V2 => DEFAULT_SPLIT_V2,
+        };
+        Split::from_toml("default", text)
     }
 
     /// Reads and validates a split file; the split is named by the file's stem.

@@ -4,6 +4,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use super::env::dist;
 use super::*;
 
 const H: usize = 100;
@@ -19,7 +20,12 @@ fn split() -> Split {
 
 /// Every task of the default split with its part ("train" or "test").
 fn all_tasks() -> Vec<(Task, &'static str)> {
-    let split = split();
+    tasks_of(WorldVersion::DEFAULT)
+}
+
+/// Every task of a version's default split with its part ("train" or "test").
+fn tasks_of(version: WorldVersion) -> Vec<(Task, &'static str)> {
+    let split = Split::default_for(version).expect("the default split parses");
     let mut tasks: Vec<(Task, &'static str)> = split.train.into_iter().map(|t| (t, "train")).collect();
     tasks.extend(split.test.into_iter().map(|t| (t, "test")));
     tasks
@@ -29,7 +35,7 @@ fn all_tasks() -> Vec<(Task, &'static str)> {
 /// [0, 10], that the stage never decreases and that the reward never drops below the floor
 /// of the completed stages. Returns the first step (1-based) that succeeds.
 fn scripted_rollout(env: &mut NativeEnv) -> Option<usize> {
-    let mut obs = [0.0f32; OBS_DIM];
+    let mut obs = [0.0f32; MAX_OBS_DIM];
     env.reset(&mut obs);
     let n = env.task().subtasks().len() as f32;
     let mut first = None;
@@ -57,7 +63,7 @@ fn random_action(rng: &mut ChaCha8Rng) -> [f32; 3] {
 
 /// Success rate of uniform random actions over `rollouts` rollouts of each variant.
 fn random_success_rate(world: &World, task: &Task, rollouts: usize, rng: &mut ChaCha8Rng) -> f64 {
-    let mut obs = [0.0f32; OBS_DIM];
+    let mut obs = [0.0f32; MAX_OBS_DIM];
     let mut successes = 0;
     for v in 0..NUM_VARIANTS {
         let mut env = NativeEnv::new(world, task, v, SEED);
@@ -75,21 +81,24 @@ fn random_success_rate(world: &World, task: &Task, rollouts: usize, rng: &mut Ch
 
 #[test]
 fn scripted_policy_solves_every_task() {
-    let world = world();
-    println!("| task | split | scripted success | mean first-success step |");
-    for (task, part) in all_tasks() {
-        let mut steps = Vec::new();
-        for v in 0..NUM_VARIANTS {
-            let mut env = NativeEnv::new(&world, &task, v, SEED);
-            match scripted_rollout(&mut env) {
-                Some(t) => steps.push(t),
-                None => panic!("scripted policy fails {task} variant {v} within {H} steps"),
+    for version in WorldVersion::ALL {
+        let world = World::builtin(version).unwrap();
+        println!("world {version} ({}):", world.sha256());
+        println!("| task | split | scripted success | mean first-success step |");
+        for (task, part) in tasks_of(version) {
+            let mut steps = Vec::new();
+            for v in 0..NUM_VARIANTS {
+                let mut env = NativeEnv::new(&world, &task, v, SEED);
+                match scripted_rollout(&mut env) {
+                    Some(t) => steps.push(t),
+                    None => panic!("{version}: scripted policy fails {task} variant {v} within {H} steps"),
+                }
             }
+            let mean = steps.iter().sum::<usize>() as f64 / steps.len() as f64;
+            let max = steps.iter().max().unwrap();
+            println!("| {task} | {part} | {:.0}% | {mean:.1} (max {max}) |", 100.0 * steps.len() as f64 / 50.0);
+            assert!(*max <= 75, "{version} {task}: the scripted policy needs {max} of {H} steps, too tight a horizon");
         }
-        let mean = steps.iter().sum::<usize>() as f64 / steps.len() as f64;
-        let max = steps.iter().max().unwrap();
-        println!("| {task} | {part} | {:.0}% | {mean:.1} (max {max}) |", 100.0 * steps.len() as f64 / 50.0);
-        assert!(*max <= 75, "{task}: the scripted policy needs {max} of {H} steps, too tight a horizon");
     }
 }
 
@@ -116,7 +125,7 @@ fn random_policy_rarely_succeeds() {
     for (task, part) in &tasks {
         let rate = random_success_rate(&world, task, 4, &mut rng);
         println!("| {task} | {part} | random success {:.1}% |", 100.0 * rate);
-        let bound = if task.subtasks().len() == 1 { 0.15 } else { 0.05 };
+        let bound = if task.subtasks().len() == 1 { 0.25 } else { 0.05 };
         assert!(rate <= bound, "{task}: random actions succeed in {:.1}% of rollouts", 100.0 * rate);
         total += rate;
     }
@@ -129,7 +138,7 @@ fn random_policy_rarely_succeeds() {
 fn rewards_stay_in_range_for_any_actions() {
     let world = world();
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    let mut obs = [0.0f32; OBS_DIM];
+    let mut obs = [0.0f32; MAX_OBS_DIM];
     let odd = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 5.0, -7.0, 0.0, 1e30];
     for (task, _) in all_tasks() {
         for v in 0..NUM_VARIANTS {
@@ -162,7 +171,7 @@ fn same_seed_task_variant_and_actions_give_identical_episodes() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let actions: Vec<[f32; 3]> = (0..H).map(|_| random_action(&mut rng)).collect();
     let run = |env: &mut NativeEnv| -> Vec<u32> {
-        let mut obs = [0.0f32; OBS_DIM];
+        let mut obs = [0.0f32; MAX_OBS_DIM];
         env.reset(&mut obs);
         let mut trace: Vec<u32> = obs.iter().map(|x| x.to_bits()).collect();
         for a in &actions {
@@ -190,7 +199,7 @@ fn variants_seeds_and_tasks_change_the_layout() {
     let task = Task::parse("reach").unwrap();
     let initial = |task: &Task, v: u32, seed: u64| {
         let mut env = NativeEnv::new(&world, task, v, seed);
-        let mut obs = [0.0f32; OBS_DIM];
+        let mut obs = [0.0f32; MAX_OBS_DIM];
         env.reset(&mut obs);
         (obs, env.goal())
     };
@@ -235,17 +244,22 @@ fn goal_is_not_in_the_observation() {
         let mut b = a.clone();
         let g = a.goal();
         b.set_goal([-g[0], g[1] + 0.1]);
-        let (mut oa, mut ob) = ([0.0f32; OBS_DIM], [0.0f32; OBS_DIM]);
+        let (mut oa, mut ob) = ([0.0f32; MAX_OBS_DIM], [0.0f32; MAX_OBS_DIM]);
         a.reset(&mut oa);
         b.reset(&mut ob);
         assert_eq!(oa, ob);
         let mut rewards_differ = false;
+        // The physical part (everything but the progress lamps) never depends on the goal;
+        // the lamps show the stage, which differs only once one run has completed a subtask
+        // the other has not (as its reward says too).
+        let physical = V1_OBS_DIM + 1;
         for _ in 0..H {
             // Drive with a's scripted policy so the gripper and puck move about.
             let action = if rng.random_bool(0.5) { scripted_action(&a) } else { random_action(&mut rng) };
             let (ra, _) = a.step(&action, &mut oa);
             let (rb, _) = b.step(&action, &mut ob);
-            assert_eq!(oa, ob, "{name}: the observation depends on the goal");
+            assert_eq!(oa[..physical], ob[..physical], "{name}: the observation depends on the goal");
+            assert_eq!(oa[physical..] == ob[physical..], a.stage() == b.stage(), "{name}: lamps and stages disagree");
             rewards_differ |= ra != rb;
         }
         assert!(rewards_differ, "{name}: the reward does not depend on the goal");
@@ -257,7 +271,7 @@ fn success_needs_the_last_subtask_to_hold() {
     let world = world();
     let task = Task::parse("press-reach").unwrap();
     let mut env = NativeEnv::new(&world, &task, 8, SEED);
-    let mut obs = [0.0f32; OBS_DIM];
+    let mut obs = [0.0f32; MAX_OBS_DIM];
     env.reset(&mut obs);
     let mut succeeded = false;
     for _ in 0..H {
@@ -288,7 +302,7 @@ fn success_needs_the_last_subtask_to_hold() {
 fn a_step_can_complete_several_stages() {
     let world = world();
     let mut env = NativeEnv::new(&world, &Task::parse("reach-press").unwrap(), 0, SEED);
-    let mut obs = [0.0f32; OBS_DIM];
+    let mut obs = [0.0f32; MAX_OBS_DIM];
     env.reset(&mut obs);
     // Press first (out of order): stage 0 (reach) is still pending.
     let button = env.state().button;
@@ -307,7 +321,7 @@ fn grasp_needs_an_open_gripper_closing_near_the_puck() {
     let world = world();
     let p = world.params;
     let mut env = NativeEnv::new(&world, &Task::parse("grasp").unwrap(), 1, SEED);
-    let mut obs = [0.0f32; OBS_DIM];
+    let mut obs = [0.0f32; MAX_OBS_DIM];
     env.reset(&mut obs);
     let puck = env.state().puck;
     // Closed and then moved within range: no grasp (already closed).
@@ -340,7 +354,7 @@ fn open_gripper_pushes_and_closed_gripper_passes_over() {
     let world = world();
     let p = world.params;
     let mut env = NativeEnv::new(&world, &Task::parse("push").unwrap(), 2, SEED);
-    let mut obs = [0.0f32; OBS_DIM];
+    let mut obs = [0.0f32; MAX_OBS_DIM];
     env.reset(&mut obs);
     env.state_mut().puck = [0.0, 0.0];
     env.state_mut().gripper = [-0.2, 0.0];
@@ -352,7 +366,7 @@ fn open_gripper_pushes_and_closed_gripper_passes_over() {
     assert!((g[0] - 0.1).abs() < 1e-5);
     assert!((puck[0] - (g[0] + p.r_contact)).abs() < 1e-5 && puck[1] == 0.0, "puck {puck:?} gripper {g:?}");
     // Closed (and the grip acts before the move, so no grasp from far): passes through.
-    env.state_mut().gripper = [puck[0] - 0.15, 0.0];
+    env.state_mut().gripper = [puck[0] - p.r_grasp - 0.05, 0.0];
     for _ in 0..6 {
         env.step(&[1.0, 0.0, 1.0], &mut obs);
     }
@@ -372,7 +386,7 @@ fn button_press_latches_for_the_rollout() {
     let world = world();
     let task = Task::parse("press").unwrap();
     let mut env = NativeEnv::new(&world, &task, 4, SEED);
-    let mut obs = [0.0f32; OBS_DIM];
+    let mut obs = [0.0f32; MAX_OBS_DIM];
     env.reset(&mut obs);
     assert_eq!(obs[7], 0.0);
     let button = env.state().button;
@@ -400,7 +414,7 @@ fn tasks_are_distinguishable_from_rewards() {
                 // Same layout, same actions (a's scripted policy), different reward functions.
                 let mut ea = base.clone();
                 let mut eb = base.with_task(b);
-                let (mut oa, mut ob) = ([0.0f32; OBS_DIM], [0.0f32; OBS_DIM]);
+                let (mut oa, mut ob) = ([0.0f32; MAX_OBS_DIM], [0.0f32; MAX_OBS_DIM]);
                 ea.reset(&mut oa);
                 eb.reset(&mut ob);
                 let mut first_differ = None;
@@ -423,29 +437,150 @@ fn tasks_are_distinguishable_from_rewards() {
 fn default_split_tests_unseen_compositions_of_trained_subtasks() {
     let split = split();
     assert_eq!(split.name, "default");
-    assert!(split.train.len() >= 6 && split.test.len() >= 3);
+    assert!((8..=10).contains(&split.train.len()) && (4..=5).contains(&split.test.len()), "about ML10's shape");
     for t in &split.test {
         assert!(!split.train.contains(t), "{t} is in both");
-        for s in t.subtasks() {
-            assert!(split.train.iter().any(|tr| tr.subtasks().contains(s)), "{t}: {s} not trained");
+        // Each subtask of a test task is trained at the same position (the number of subtasks
+        // done before it, which the progress lamps show), so a test task is a new combination
+        // of (subtask, position) pairs that training covers (docs/native-benchmark.md).
+        for (position, s) in t.subtasks().iter().enumerate() {
+            assert!(
+                split.train.iter().any(|tr| tr.subtasks().get(position) == Some(s)),
+                "{t}: {s} is never trained at position {position}"
+            );
         }
     }
     for s in Subtask::ALL {
         assert!(split.train.iter().any(|t| t.subtasks().contains(&s)), "{s} never trained");
     }
-    let names: Vec<&str> = split.train.iter().map(|t| t.name.as_str()).collect();
+    let names = |tasks: &[Task]| tasks.iter().map(|t| t.name.clone()).collect::<Vec<_>>();
     assert_eq!(
-        names,
+        names(&split.train),
         [
             "reach",
             "push",
-            "grasp-place",
             "press",
+            "grasp-place",
             "press-reach",
+            "reach-press",
+            "reach-push",
+            "press-home",
             "press-grasp-place",
-            "grasp-place-home",
-            "reach-press"
+            "grasp-place-home"
         ]
+    );
+    assert_eq!(names(&split.test), ["press-push", "reach-home", "push-home", "push-press", "press-reach-home"]);
+    // Version 1's split is unchanged, so its archived results stay reproducible.
+    let v1 = Split::default_for(WorldVersion::V1).unwrap();
+    assert_eq!(v1.sha256(), "b26c29b2999070a97d5b51fe663f92713ac4c78bd60d84b1cdd8962e1ff948c4");
+    assert_eq!(
+        World::builtin(WorldVersion::V1).unwrap().sha256(),
+        "e8cb3fecc03cbea13a9eb6a527ce6dd8c731baecf6654aea0dba8ab69a1c9f1c"
+    );
+}
+
+/// Quantised to 1e-5, so that positions reached along different paths of the same lattice
+/// moves (which differ in their last bits) group together.
+fn key_of(values: &[f32]) -> impl Iterator<Item = i64> + '_ {
+    values.iter().map(|v| (*v as f64 * 1e5).round() as i64)
+}
+
+/// Whether some distance a done predicate or a contact compares with its radius is within
+/// 1e-4 of it (ten times the quantisation of [`key_of`]).
+fn near_a_boundary(env: &NativeEnv) -> bool {
+    let (p, s) = (env.params(), env.state());
+    [
+        (dist(s.gripper, s.goal), p.r_goal),
+        (dist(s.puck, s.goal), p.r_goal),
+        (dist(s.gripper, s.puck), p.r_grasp),
+        (dist(s.gripper, s.puck), p.r_contact),
+        (dist(s.gripper, s.button), p.r_button),
+        (dist(s.gripper, s.home), p.r_home),
+    ]
+    .iter()
+    .any(|(d, r)| (d - r).abs() < 1e-4)
+}
+
+/// Checks the Markov property of every task of `version`'s default split on random histories:
+/// per variant, rollouts that follow the scripted policy (told the task) for a number of steps
+/// and then take random lattice actions ({-1, 0, 1}^2 moves, grip open or closed), so that
+/// different histories meet in the same observations. Transitions are grouped by (task,
+/// goal, observation before, action, observation after); returns the number of groups met
+/// more than once and the descriptions of groups with more than one reward (beyond 1e-2: the
+/// quantisation moves a shaped reward by far less, a stage by at least 10 / 4) or success.
+fn markov_check(version: WorldVersion) -> (usize, Vec<String>) {
+    use std::collections::HashMap;
+    let world = World::builtin(version).unwrap();
+    let d = world.obs_dim();
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let mut repeated = 0;
+    let mut violations = Vec::new();
+    for (task, _) in tasks_of(version) {
+        let mut seen: HashMap<Vec<i64>, (f32, bool, u32)> = HashMap::new();
+        for v in 0..3 {
+            let mut env = NativeEnv::new(&world, &task, v, SEED);
+            let (mut before, mut after) = ([0.0f32; MAX_OBS_DIM], [0.0f32; MAX_OBS_DIM]);
+            for prefix in [0, 8, 16, 24, 32, 40] {
+                for _ in 0..30 {
+                    env.reset(&mut before);
+                    for t in 0..H {
+                        let action = if t < prefix {
+                            scripted_action(&env)
+                        } else {
+                            let step = |rng: &mut ChaCha8Rng| rng.random_range(-1..=1) as f32;
+                            [step(&mut rng), step(&mut rng), if rng.random_bool(0.5) { 1.0 } else { -1.0 }]
+                        };
+                        let near_before = near_a_boundary(&env);
+                        let (reward, success) = env.step(&action, &mut after);
+                        if near_before || near_a_boundary(&env) {
+                            // Within the quantisation of a radius, two members of one group
+                            // can lie on both sides of it: not a hidden variable.
+                            before = after;
+                            continue;
+                        }
+                        let key: Vec<i64> = key_of(&env.goal())
+                            .chain(key_of(&before[..d]))
+                            .chain(key_of(&action))
+                            .chain(key_of(&after[..d]))
+                            .collect();
+                        let entry = seen.entry(key).or_insert((reward, success, 0));
+                        entry.2 += 1;
+                        if entry.2 == 2 {
+                            repeated += 1;
+                        }
+                        if (entry.0 - reward).abs() > 1e-2 || entry.1 != success {
+                            if violations.len() < 5 || !violations.iter().any(|m: &String| m.starts_with(&task.name)) {
+                                violations.push(format!(
+                                    "{task} variant {v}: the same transition gave reward {} (success {}) and {reward} \
+                                     (success {success})",
+                                    entry.0, entry.1
+                                ));
+                            }
+                            entry.0 = reward;
+                            entry.1 = success;
+                        }
+                        before = after;
+                    }
+                }
+            }
+        }
+    }
+    (repeated, violations)
+}
+
+#[test]
+fn every_task_is_markov_given_the_task_in_v2_and_not_in_v1() {
+    let (repeated, violations) = markov_check(WorldVersion::V2);
+    println!("v2: {repeated} transitions met more than once, {} violations", violations.len());
+    assert!(repeated > 10_000, "too few repeated transitions ({repeated}) for the check to mean anything");
+    assert!(violations.is_empty(), "v2 is not Markov given the task:\n{}", violations.join("\n"));
+    // Version 1 hides the stage (and whether the puck is held): the same check must catch it.
+    let (repeated, violations) = markov_check(WorldVersion::V1);
+    println!("v1: {repeated} repeated, violations:\n{}", violations.join("\n"));
+    assert!(repeated > 10_000);
+    assert!(
+        violations.iter().any(|m| m.starts_with("reach-press ")),
+        "v1's hidden stage went unnoticed: {violations:?}"
     );
 }
 
@@ -509,7 +644,7 @@ fn malformed_split_files_are_rejected_with_the_reason() {
 
 #[test]
 fn malformed_world_files_are_rejected_with_the_key() {
-    let good = world().text().to_string();
+    let good = World::builtin(WorldVersion::V1).unwrap().text().to_string();
     assert!(World::from_toml(&good).is_ok());
     let cases: [(&str, &str, &[&str]); 8] = [
         ("contact = 0.08", "contact = 0.06", &["key `radii.contact`", "jump through the puck"]),
@@ -530,6 +665,23 @@ fn malformed_world_files_are_rejected_with_the_key() {
     }
     let err = World::from_toml("[arena\nhalf_extent = 0.6").unwrap_err().to_string();
     assert!(err.starts_with("world file"), "{err}");
+    // The version and the progress display.
+    let v2 = world().text().to_string();
+    assert_eq!(World::from_toml(&v2).unwrap().version(), WorldVersion::V2);
+    let cases: [(&str, &str, &[&str]); 4] = [
+        ("version = 2", "version = 3", &["key `version`", "unknown world version 3"]),
+        ("lamps = 4", "lamps = 0", &["key `progress.lamps`", "1..=8"]),
+        ("[progress]", "[unused]", &["world file", "unknown field `unused`"]),
+        ("version = 2", "version = 1", &["key `progress`", "version 1 has no progress display"]),
+    ];
+    for (from, to, expected) in cases {
+        let cut = v2.find(from).unwrap_or_else(|| panic!("{from:?} not in the v2 world file"));
+        let edited = format!("{}{to}{}", &v2[..cut], &v2[cut + from.len()..]);
+        let err = World::from_toml(&edited).unwrap_err().to_string();
+        for e in expected {
+            assert!(err.contains(e), "{to:?}: expected {e:?} in {err:?}");
+        }
+    }
 }
 
 #[test]

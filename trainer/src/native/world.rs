@@ -1,5 +1,6 @@
-//! The world file: arena, radii, spawn boxes and reward shaping constants, parsed from TOML
-//! into [`World`] and checked so that every variant it can produce is well posed.
+//! The world file: its version, arena, radii, spawn boxes, reward shaping constants and (from
+//! version 2) the progress display, parsed from TOML into [`World`] and checked so that every
+//! variant it can produce is well posed.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -8,9 +9,9 @@ use sha2::{Digest, Sha256};
 
 use super::NativeError;
 
-/// The world file compiled into the binary (`trainer/data/native/world.toml`).
-const DEFAULT_WORLD: &str = include_str!("../../data/native/world.toml");
-const DEFAULT_WORLD_LABEL: &str = "world file trainer/data/native/world.toml";
+/// The world files compiled into the binary, one per version.
+const WORLD_V1: &str = include_str!("../../data/native/v1/world.toml");
+const WORLD_V2: &str = include_str!("../../data/native/v2/world.toml");
 
 /// Draws per variant before the sampler gives up on `min_separation` and keeps the last draw.
 /// [`World::from_toml`] rejects worlds where that could plausibly happen (see `check_spawn`).
@@ -23,6 +24,60 @@ pub(crate) const BUTTON: usize = 2;
 pub(crate) const HOME: usize = 3;
 pub(crate) const GOAL: usize = 4;
 const OBJECT_KEYS: [&str; 5] = ["gripper", "puck", "button", "home", "goal"];
+
+/// A version of the world (docs/native-benchmark.md, "Versions"). Each has its own world file
+/// and default split, compiled in; every run records which it used.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum WorldVersion {
+    /// The first world: the stage reached within a rollout is not observed, so tasks are not
+    /// Markov given the task. Kept so archived results can be reproduced.
+    V1,
+    /// The stage is shown by a progress bar, the held puck by a flag, and tolerances are
+    /// wider: Markov given the task, calibrated for learnability and recombination.
+    V2,
+}
+
+impl WorldVersion {
+    /// Every version, oldest first.
+    pub const ALL: [WorldVersion; 2] = [WorldVersion::V1, WorldVersion::V2];
+    /// The version used when none is named.
+    pub const DEFAULT: WorldVersion = WorldVersion::V2;
+
+    /// The name used on the command line and in run records: `v1`, `v2`.
+    pub fn name(self) -> &'static str {
+        match self {
+            WorldVersion::V1 => "v1",
+            WorldVersion::V2 => "v2",
+        }
+    }
+
+    /// The version with this name.
+    pub fn from_name(name: &str) -> Result<WorldVersion, NativeError> {
+        WorldVersion::ALL
+            .into_iter()
+            .find(|v| v.name() == name)
+            .ok_or_else(|| NativeError::UnknownWorld { name: name.to_string() })
+    }
+
+    /// The number a world file gives in its `version` key (absent means 1).
+    fn number(self) -> u32 {
+        match self {
+            WorldVersion::V1 => 1,
+            WorldVersion::V2 => 2,
+        }
+    }
+
+    /// The directory of this version's data under `trainer/data/native/`.
+    pub(crate) fn data_dir(self) -> &'static str {
+        self.name()
+    }
+}
+
+impl std::fmt::Display for WorldVersion {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
 
 /// A parsed and validated world file. Cheap to clone; environments copy its parameters.
 #[derive(Clone, Debug)]
@@ -41,6 +96,9 @@ pub(crate) struct SpawnBox {
 /// The numbers the simulation uses, in `f32` and all `Copy`, so an environment holds its own.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub(crate) struct Params {
+    pub version: WorldVersion,
+    /// Lamps of the progress bar (0 in version 1, which has none).
+    pub progress_lamps: usize,
     pub half_extent: f32,
     pub max_step: f32,
     pub r_goal: f32,
@@ -61,10 +119,20 @@ pub(crate) struct Params {
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RawWorld {
+    /// Absent in version 1's file.
+    version: Option<u32>,
     arena: RawArena,
     radii: RawRadii,
     spawn: RawSpawn,
     shaping: RawShaping,
+    /// Version 2 and later.
+    progress: Option<RawProgress>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawProgress {
+    lamps: u32,
 }
 
 #[derive(Deserialize)]
@@ -113,9 +181,61 @@ struct RawShaping {
 }
 
 impl World {
-    /// The world compiled into the binary from `trainer/data/native/world.toml`.
+    /// The world of the default version ([`WorldVersion::DEFAULT`]).
     pub fn default_world() -> Result<World, NativeError> {
-        World::parse_labeled(DEFAULT_WORLD, DEFAULT_WORLD_LABEL)
+        World::builtin(WorldVersion::DEFAULT)
+    }
+
+    /// The world file of `version` compiled into the binary
+    /// (`trainer/data/native/<version>/world.toml`).
+    pub fn builtin(version: WorldVersion) -> Result<World, NativeError> {
+        let text = match version {
+            WorldVersion::V1 => WORLD_V1,
+            WorldVersion::V2 => WORLD_V2,
+        };
+        let label = format!("world file trainer/data/native/{}/world.toml", version.data_dir());
+        let world = World::parse_labeled(text, &label)?;
+        debug_assert_eq!(world.version(), version);
+        Ok(world)
+    }
+
+    /// The version this world file declares.
+    pub fn version(&self) -> WorldVersion {
+        self.params.version
+    }
+
+    /// Floats per observation in this world (before any oracle extension): 10 in version 1;
+    /// version 2 adds the held flag and the progress lamps.
+    pub fn obs_dim(&self) -> usize {
+        match self.params.version {
+            WorldVersion::V1 => super::V1_OBS_DIM,
+            WorldVersion::V2 => super::V1_OBS_DIM + 1 + self.params.progress_lamps,
+        }
+    }
+
+    /// The most subtasks a task may have in this world: version 2's progress bar must be able
+    /// to show every stage.
+    pub fn max_subtasks(&self) -> usize {
+        match self.params.version {
+            WorldVersion::V1 => super::MAX_SUBTASKS,
+            WorldVersion::V2 => self.params.progress_lamps,
+        }
+    }
+
+    /// Refuses a task this world cannot run (more subtasks than its progress bar shows).
+    pub fn check_task(&self, task: &super::Task) -> Result<(), NativeError> {
+        let n = task.subtasks().len();
+        if n > self.max_subtasks() {
+            return Err(NativeError::BadTask {
+                task: task.name.clone(),
+                message: format!(
+                    "{n} subtasks, but world {} shows at most {} (progress.lamps)",
+                    self.version(),
+                    self.max_subtasks()
+                ),
+            });
+        }
+        Ok(())
     }
 
     /// Parses and validates a world file's text.
@@ -163,6 +283,32 @@ fn unit(label: &str, key: &str, value: f64) -> Result<f32, NativeError> {
 
 impl Params {
     fn from_raw(raw: &RawWorld, label: &str) -> Result<Params, NativeError> {
+        let version = match raw.version {
+            None | Some(1) => WorldVersion::V1,
+            Some(2) => WorldVersion::V2,
+            Some(other) => return Err(bad(label, "version", format!("unknown world version {other} (known: 1, 2)"))),
+        };
+        let progress_lamps = match (version, &raw.progress) {
+            (WorldVersion::V1, None) => 0,
+            (WorldVersion::V1, Some(_)) => {
+                return Err(bad(label, "progress", "version 1 has no progress display (set version = 2)".into()))
+            }
+            (_, None) => {
+                return Err(bad(
+                    label,
+                    "progress",
+                    format!("missing: version {} needs [progress] lamps", version.number()),
+                ))
+            }
+            (_, Some(p)) if !(1..=super::MAX_SUBTASKS as u32).contains(&p.lamps) => {
+                return Err(bad(
+                    label,
+                    "progress.lamps",
+                    format!("must be in 1..={}, got {}", super::MAX_SUBTASKS, p.lamps),
+                ))
+            }
+            (_, Some(p)) => p.lamps as usize,
+        };
         let half_extent = above(label, "arena.half_extent", raw.arena.half_extent, 0.0, "0")?;
         let max_step = above(label, "arena.max_step", raw.arena.max_step, 0.0, "0")?;
         if max_step >= half_extent {
@@ -223,6 +369,8 @@ impl Params {
 
         let sh = &raw.shaping;
         let params = Params {
+            version,
+            progress_lamps,
             half_extent,
             max_step,
             r_goal,
