@@ -2,7 +2,7 @@
 
 use sha2::{Digest, Sha256};
 
-use super::world::{Params, WorldVersion, BUTTON, GOAL, GRIPPER, HOME, PUCK};
+use super::world::{Params, PushRule, WorldVersion, BUTTON, GOAL, GRIPPER, HOME, PUCK};
 use super::{Subtask, Task, World, ACTION_DIM, NUM_VARIANTS, V1_OBS_DIM};
 
 /// Everything that changes within a rollout, plus the hidden goal. `Copy`, so `reset` is a
@@ -125,6 +125,23 @@ fn shaped(p: &Params, s: &State, subtask: Subtask) -> f32 {
     }
 }
 
+/// The radial push: the puck out to the contact radius along the line from the gripper through
+/// it. The contact radius exceeds the largest step, so a gripper coming from outside cannot have
+/// passed the puck's centre. Landing exactly on it (only possible from inside, after a
+/// release), push along the move instead.
+fn push_out(p: &Params, s: &mut State, from: [f32; 2], after: f32) {
+    let h = p.half_extent;
+    let (ux, uy) = if after > 1e-6 {
+        ((s.puck[0] - s.gripper[0]) / after, (s.puck[1] - s.gripper[1]) / after)
+    } else {
+        let (mx, my) = (s.gripper[0] - from[0], s.gripper[1] - from[1]);
+        let m = (mx * mx + my * my).sqrt();
+        (mx / m, my / m)
+    };
+    s.puck[0] = (s.gripper[0] + ux * p.r_contact).clamp(-h, h);
+    s.puck[1] = (s.gripper[1] + uy * p.r_contact).clamp(-h, h);
+}
+
 impl NativeEnv {
     /// Variant `variant` (< [`NUM_VARIANTS`]) of `task` in `world`, for `benchmark_seed`. Its
     /// initial positions depend only on (seed, task name, variant). Allocates only the clone
@@ -168,7 +185,8 @@ impl NativeEnv {
     /// Order within a step: the grip acts first at the current position (closing an open
     /// gripper within the grasp radius grasps the puck; opening releases it), then the
     /// gripper moves (clamped to the arena), a held puck follows it, and an open gripper that
-    /// moved closer to a free puck than the contact radius pushes it out to that radius.
+    /// moved closer to a free puck than the contact radius pushes it by the world's push rule
+    /// (out to that radius in v1, along the gripper's move in v2).
     pub fn step(&mut self, action: &[f32], obs: &mut [f32]) -> (f32, bool) {
         let action = &action[..ACTION_DIM];
         let p = &self.params;
@@ -192,19 +210,16 @@ impl NativeEnv {
         } else if !s.closed {
             let after = dist(s.gripper, s.puck);
             if after < p.r_contact && after < before {
-                // Push the puck out along the line from the gripper through it. The contact
-                // radius exceeds the largest step, so a gripper coming from outside cannot
-                // have passed the puck's centre. Landing exactly on it (only possible from
-                // inside, after a release), push along the move instead.
-                let (ux, uy) = if after > 1e-6 {
-                    ((s.puck[0] - s.gripper[0]) / after, (s.puck[1] - s.gripper[1]) / after)
-                } else {
-                    let (mx, my) = (s.gripper[0] - from[0], s.gripper[1] - from[1]);
-                    let m = (mx * mx + my * my).sqrt();
-                    (mx / m, my / m)
-                };
-                s.puck[0] = (s.gripper[0] + ux * p.r_contact).clamp(-h, h);
-                s.puck[1] = (s.gripper[1] + uy * p.r_contact).clamp(-h, h);
+                match p.push {
+                    PushRule::Radial => push_out(p, s, from, after),
+                    PushRule::AlongMove => {
+                        // The puck moves with the gripper, so their distance stays what it
+                        // was before the move (at least the contact radius, unless a wall
+                        // stops the puck).
+                        s.puck[0] = (s.puck[0] + s.gripper[0] - from[0]).clamp(-h, h);
+                        s.puck[1] = (s.puck[1] + s.gripper[1] - from[1]).clamp(-h, h);
+                    }
+                }
             }
         }
         if !s.pressed && dist(s.gripper, s.button) <= p.r_button {

@@ -351,7 +351,8 @@ fn grasp_needs_an_open_gripper_closing_near_the_puck() {
 
 #[test]
 fn open_gripper_pushes_and_closed_gripper_passes_over() {
-    let world = world();
+    // v1's radial push rule (v2's is checked in a_push_follows_the_line_of_centres_...).
+    let world = World::builtin(WorldVersion::V1).unwrap();
     let p = world.params;
     let mut env = NativeEnv::new(&world, &Task::parse("push").unwrap(), 2, SEED);
     let mut obs = [0.0f32; MAX_OBS_DIM];
@@ -379,6 +380,34 @@ fn open_gripper_pushes_and_closed_gripper_passes_over() {
         env.step(&[1.0, 0.0, -1.0], &mut obs);
     }
     assert!(env.state().puck[0] <= p.half_extent && env.state().gripper[0] <= p.half_extent);
+}
+
+#[test]
+fn a_push_follows_the_line_of_centres_in_v1_and_the_gripper_in_v2() {
+    let task = Task::parse("push").unwrap();
+    for version in WorldVersion::ALL {
+        let world = World::builtin(version).unwrap();
+        let mut env = NativeEnv::new(&world, &task, 0, SEED);
+        let mut obs = [0.0f32; MAX_OBS_DIM];
+        env.reset(&mut obs);
+        let p = *env.params();
+        // An open gripper below and to the left of the puck moves straight up into it.
+        env.state_mut().puck = [0.0, 0.0];
+        env.state_mut().gripper = [-0.04, -p.r_contact - 0.01];
+        env.step(&[0.0, 1.0, -1.0], &mut obs);
+        let (g, puck) = (env.state().gripper, env.state().puck);
+        match version {
+            // Radial: out along the line from the gripper through the puck, to the right.
+            WorldVersion::V1 => {
+                assert!((dist(g, puck) - p.r_contact).abs() < 1e-5 && puck[0] > 0.0, "{puck:?}");
+            }
+            // Along the move: straight up by the gripper's displacement.
+            WorldVersion::V2 => assert_eq!(puck, [0.0, p.max_step]),
+        }
+        // Moving away never drags the puck.
+        env.step(&[0.0, -1.0, -1.0], &mut obs);
+        assert_eq!(env.state().puck, puck, "{version}");
+    }
 }
 
 #[test]

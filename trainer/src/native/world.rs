@@ -101,6 +101,7 @@ pub(crate) struct Params {
     pub progress_lamps: usize,
     pub half_extent: f32,
     pub max_step: f32,
+    pub push: PushRule,
     pub r_goal: f32,
     pub r_grasp: f32,
     pub r_contact: f32,
@@ -140,6 +141,19 @@ struct RawProgress {
 struct RawArena {
     half_extent: f64,
     max_step: f64,
+    /// Absent in version 1's file (radial).
+    push: Option<String>,
+}
+
+/// How an open gripper that moves into contact with a free puck moves it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum PushRule {
+    /// Out to the contact radius along the line from the gripper through the puck (v1): the
+    /// puck goes where the contact point sends it, so pushing straight needs alignment.
+    Radial,
+    /// By the gripper's own displacement, as a flat paddle would: the puck goes the way the
+    /// gripper moves (v2).
+    AlongMove,
 }
 
 #[derive(Deserialize)]
@@ -314,6 +328,13 @@ impl Params {
         if max_step >= half_extent {
             return Err(bad(label, "arena.max_step", format!("must be below arena.half_extent ({half_extent})")));
         }
+        let push = match raw.arena.push.as_deref() {
+            None | Some("radial") => PushRule::Radial,
+            Some("along-move") => PushRule::AlongMove,
+            Some(other) => {
+                return Err(bad(label, "arena.push", format!("must be \"radial\" or \"along-move\", got \"{other}\"")))
+            }
+        };
         let r = &raw.radii;
         let r_goal = above(label, "radii.goal", r.goal, 0.0, "0")?;
         let r_button = above(label, "radii.button", r.button, 0.0, "0")?;
@@ -373,6 +394,7 @@ impl Params {
             progress_lamps,
             half_extent,
             max_step,
+            push,
             r_goal,
             r_grasp,
             r_contact,
