@@ -353,11 +353,11 @@ mod tests {
         let seen = step_press_reach(&mut [&mut plain, &mut full, &mut current], 60);
         let goal = full.envs[1].goal();
         let at = |position: usize, subtask: Subtask| position * 6 + subtask.index();
-        for t in 0..60 {
-            assert_eq!(seen[1][t][w..w + 2], goal);
-            assert_eq!(seen[2][t][w..w + 2], goal);
+        for (full_obs, current_obs) in seen[1].iter().zip(&seen[2]) {
+            assert_eq!(full_obs[w..w + 2], goal);
+            assert_eq!(current_obs[w..w + 2], goal);
             // The full code: press at position 0, reach at position 1, nothing after.
-            let code = &seen[1][t][w + 2..];
+            let code = &full_obs[w + 2..];
             let hot: Vec<usize> = (0..code.len()).filter(|&i| code[i] == 1.0).collect();
             assert_eq!(hot, [at(0, Subtask::Press), at(1, Subtask::Reach)]);
         }

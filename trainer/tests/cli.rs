@@ -217,11 +217,11 @@ fn an_oracle_run_records_its_observation_and_is_evaluated_with_it() {
     let args = ["--preset", "varibad", "--oracle", "current", "--native-world", "v1"];
     let run_dir = train_two_iterations_on_split(current.path(), text, &args);
     let ckpt = run_dir.join("checkpoints").join("iter-000002");
-    let benchmark = checkpoint::load(&ckpt, tch::Device::Cpu).unwrap().manifest.info;
-    assert_eq!(benchmark.benchmark.versions["native_oracle"], "goal+current-subtask");
-    assert_eq!(benchmark.benchmark.versions["native_world"], "v1");
+    let manifest = checkpoint::load(&ckpt, tch::Device::Cpu).unwrap().manifest;
+    assert_eq!(manifest.info.benchmark.versions["native_oracle"], "goal+current-subtask");
+    assert_eq!(manifest.info.benchmark.versions["native_world"], "v1");
     // v1's 10 arena floats, the goal, and a one-hot of the six subtasks.
-    assert_eq!(benchmark.dims.obs_dim, 10 + 2 + 6);
+    assert_eq!(manifest.dims.obs_dim, 10 + 2 + 6);
     let out = run(&["eval", ckpt.to_str().unwrap(), "--variants", "2"]);
     assert!(out.status.success(), "{}", stderr(&out));
 

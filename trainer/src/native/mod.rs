@@ -2,30 +2,30 @@
 //!
 //! It keeps Meta-World ML's structure (one world and one observation/action space for every
 //! task; tasks differ in reward and success functions and in 50 parametric variants each; a
-//! hidden goal) while stepping millions of times per second in pure Rust. The requirements
-//! are in `shared/design/native-benchmark.md`.
+//! hidden goal) while stepping millions of times per second in pure Rust. Its design, both
+//! world versions, the Markov property, the default splits and the calibration gates (with
+//! every attempt and its figures) are in `docs/native-benchmark.md`.
 //!
-//! # The world (`trainer/data/native/world.toml`)
+//! # The world (`trainer/data/native/<version>/world.toml`)
 //! A point gripper (xy, open or closed), one puck, one button, a home pad and a hidden goal,
 //! in the arena [-0.6, 0.6]^2. An action is `[dx, dy, grip]`, each clipped to [-1, 1]; the
 //! gripper moves by at most 0.05 per axis per step and `grip > 0` closes it.
-//! - Grasp: closing an open gripper within 0.10 of the puck grasps it; a held puck sits at
-//!   the gripper; opening releases it where it is. The grip acts before the move.
-//! - Push: an open gripper that moves closer than 0.08 to a free puck pushes it out to 0.08
-//!   along the line through both. A closed gripper passes over a free puck (it is lifted), so
-//!   moving with the gripper closed never disturbs the puck. 0.08 exceeds the largest step
-//!   (0.05 * sqrt 2), so the gripper cannot jump through the puck.
-//! - Button: pressed once the gripper comes within 0.05 of it; it stays pressed for the rest
-//!   of the rollout. Home: the gripper within 0.06 of the home pad.
-//! - Observation ([`OBS_DIM`] = 10): gripper xy, gripper closed (0/1), puck xy, button xy,
-//!   button pressed (0/1), home xy. The goal is not in it; the step protocol appends the
-//!   rollout-end flag.
+//! - Grasp: closing an open gripper within the grasp radius of the puck grasps it; a held
+//!   puck sits at the gripper; opening releases it where it is. The grip acts before the move.
+//! - Push: an open gripper that moves closer than the contact radius to a free puck pushes it
+//!   (v1: out to that radius along the line through both; v2: by the gripper's own move). A
+//!   closed gripper passes over a free puck (it is lifted). The contact radius exceeds the
+//!   largest step (0.05 * sqrt 2), so the gripper cannot jump through the puck.
+//! - Button: pressed once the gripper comes within its radius; it stays pressed for the rest
+//!   of the rollout. Home: the gripper within the home radius of the pad.
+//! - Observation ([`World::obs_dim`]): gripper xy, gripper closed (0/1), puck xy, button xy,
+//!   button pressed (0/1), home xy ([`V1_OBS_DIM`] = 10 floats, all of v1's); v2 adds puck
+//!   held (0/1) and a progress bar of 4 lamps, lamp j lit once more than j subtasks are done.
+//!   The goal is not in it; the step protocol appends the rollout-end flag.
 //!
 //! Positions are drawn per variant in [-0.45, 0.45]^2 with every pair of the five objects at
 //! least 0.2 apart, so no subtask is done at reset and each leg of a task takes at most 18
-//! steps: four subtasks fit in H = 100 with room to spare, while a random walk seldom hits a
-//! 0.05 target. The margin to the walls keeps the push approach point behind the puck inside
-//! the arena. These numbers live in the world file, not in code.
+//! steps. These numbers live in the world file, not in code.
 //!
 //! # Tasks and rewards
 //! The subtasks ([`Subtask`]): `reach` (gripper at the goal), `grasp` (puck held), `place`
@@ -40,53 +40,25 @@
 //! completing a subtask raises the floor for the later ones; once all are done the last
 //! one's shaped reward keeps being paid, which makes the reward 10 exactly while it holds. A
 //! step succeeds when every subtask has been completed and the last one holds at that step.
-//! The trainer applies Meta-World semantics (a rollout succeeds if any step does).
+//! The trainer applies Meta-World semantics (a rollout succeeds if any step does). In v1 the
+//! stage is not observed, so a task is not Markov given the task; v2's progress lamps show it.
 //!
 //! Variant `v` of a task is fixed by (benchmark seed, task name, `v`): SHA-256 of those seeds
 //! a ChaCha8 stream that draws the initial positions of gripper, puck, button, home pad and
 //! goal. [`NativeEnv::reset`] always returns that initial state, bit for bit.
 //!
-//! # The default split (`trainer/data/native/splits/default.toml`)
-//! Train: `reach`, `push`, `grasp-place`, `press`, `press-reach`, `press-grasp-place`,
-//! `grasp-place-home`, `reach-press`. Test: `press-push`, `reach-home`, `push-home`,
-//! `press-grasp-place-home`.
+//! # Default splits (`trainer/data/native/<version>/splits/default.toml`)
+//! v2: train `reach`, `push`, `press`, `grasp-place`, `press-reach`, `reach-press`,
+//! `reach-push`, `press-home`, `press-grasp-place`, `grasp-place-home`; test `press-push`,
+//! `reach-home`, `push-home`, `push-press`, `press-reach-home`. Every subtask of a test task is
+//! trained at the position it has there. v1: train `reach`, `push`, `grasp-place`, `press`,
+//! `press-reach`, `press-grasp-place`, `grasp-place-home`, `reach-press`; test `press-push`,
+//! `reach-home`, `push-home`, `press-grasp-place-home`.
 //!
-//! This is the suggested split, kept because it tests the right things: every subtask is
-//! trained, each test task recombines trained subtasks in an order never trained (press then
-//! push, reach or push then home, and a four-subtask chain longer than any trained one), and
-//! training holds both `press-reach` and `reach-press`, so the order of subtasks has to be
-//! inferred from rewards rather than assumed. Tasks are told apart from rewards alone: the reward
-//! scale 10 / n reveals the number of subtasks at the first step, and the shaped terms differ
-//! by which object distance they follow (checked by a test on shared layouts).
-//!
-//! # Difficulty calibration (H = 100, benchmark seed 0, all 50 variants)
-//! Measured by the tests in `tests.rs` (`scripted_policy_solves_every_task`,
-//! `random_policy_rarely_succeeds`; run with `--nocapture` to print the table). Random: 4
-//! rollouts per variant of uniform actions in [-1, 1]^3.
-//!
-//! | task                     | split | scripted success | first success: mean (max) | random success |
-//! |--------------------------|-------|------------------|---------------------------|----------------|
-//! | `reach`                  | train | 100%             |  9.0 (17)                 | 7.5%           |
-//! | `push`                   | train | 100%             | 23.0 (36)                 | 0.5%           |
-//! | `grasp-place`            | train | 100%             | 17.5 (26)                 | 0.0%           |
-//! | `press`                  | train | 100%             |  8.5 (17)                 | 7.0%           |
-//! | `press-reach`            | train | 100%             | 17.6 (29)                 | 0.5%           |
-//! | `press-grasp-place`      | train | 100%             | 26.9 (43)                 | 0.0%           |
-//! | `grasp-place-home`       | train | 100%             | 25.3 (43)                 | 0.0%           |
-//! | `reach-press`            | train | 100%             | 17.1 (29)                 | 1.0%           |
-//! | `press-push`             | test  | 100%             | 31.5 (50)                 | 0.0%           |
-//! | `reach-home`             | test  | 100%             | 17.1 (27)                 | 0.0%           |
-//! | `push-home`              | test  | 100%             | 30.5 (51)                 | 0.0%           |
-//! | `press-grasp-place-home` | test  | 100%             | 35.5 (48)                 | 0.0%           |
-//!
-//! Random success averages 1.4% over the twelve tasks (single-subtask tasks 0.5-7.5%,
-//! compositions at most 1%). The scripted policy also solves every variant of every task for
-//! benchmark seeds 1-20 within 75 steps (`scripted_policy_solves_every_task_for_other_seeds_too`),
-//! so even the slowest variant leaves a learner 25 steps of slack, and no task's mean first
-//! success comes later than step 36.
-//!
-//! The benchmark binary `native-bench` measures raw steps per second (random actions, one
-//! core, all train tasks).
+//! The calibration tables (scripted and random policies on every task) are printed by the
+//! tests in `tests.rs` (`scripted_policy_solves_every_task`, `random_policy_rarely_succeeds`;
+//! run with `--nocapture`) and recorded in `docs/native-benchmark.md`. The benchmark binary
+//! `native-bench` measures raw steps per second (random actions, one core, all train tasks).
 
 mod env;
 mod scripted;
