@@ -347,8 +347,8 @@ mod tests {
     fn oracle_observations_append_the_goal_and_what_they_tell_to_the_same_steps() {
         let (mut plain, mut full, mut current) = (pool(None), pool(Some(Oracle::Full)), pool(Some(Oracle::Current)));
         let w = World::default_world().unwrap().obs_dim();
-        // Three positions (the longest default task has three subtasks) of six subtasks each.
-        let (df, dc) = (w + 2 + 3 * 6, w + 2 + 6);
+        // Two positions (the longest default task has two subtasks) of six subtasks each.
+        let (df, dc) = (w + 2 + 2 * 6, w + 2 + 6);
         assert_eq!([plain.benchmark().obs_dim, full.benchmark().obs_dim, current.benchmark().obs_dim], [w, df, dc]);
         let seen = step_press_reach(&mut [&mut plain, &mut full, &mut current], 60);
         let goal = full.envs[1].goal();

@@ -2,7 +2,7 @@
 
 use sha2::{Digest, Sha256};
 
-use super::world::{Params, PushRule, WorldVersion, BUTTON, GOAL, GRIPPER, HOME, PUCK};
+use super::world::{Params, PushApproach, PushRule, WorldVersion, BUTTON, GOAL, GRIPPER, HOME, PUCK};
 use super::{Subtask, Task, World, ACTION_DIM, NUM_VARIANTS, V1_OBS_DIM};
 
 /// Everything that changes within a rollout, plus the hidden goal. `Copy`, so `reset` is a
@@ -104,7 +104,11 @@ fn shaped(p: &Params, s: &State, subtask: Subtask) -> f32 {
             if done(p, s, Subtask::Push) {
                 1.0
             } else {
-                let approach = tolerance(dist(s.gripper, s.puck), p.r_contact, k);
+                let target = match p.push_approach_to {
+                    PushApproach::Puck => s.puck,
+                    PushApproach::Behind => behind_puck(p, s),
+                };
+                let approach = tolerance(dist(s.gripper, target), p.r_contact, k);
                 let progress = tolerance(dist(s.puck, s.goal), p.r_goal, k);
                 let value = p.push_approach * approach + (1.0 - p.push_approach) * progress;
                 if s.closed {
@@ -123,6 +127,18 @@ fn shaped(p: &Params, s: &State, subtask: Subtask) -> f32 {
         }
         Subtask::Home => tolerance(dist(s.gripper, s.home), p.r_home, k),
     }
+}
+
+/// The point one contact radius behind the puck on the far side from the goal (the puck itself
+/// when it sits on the goal).
+#[inline]
+fn behind_puck(p: &Params, s: &State) -> [f32; 2] {
+    let d = dist(s.goal, s.puck);
+    if d < 1e-6 {
+        return s.puck;
+    }
+    let k = p.r_contact / d;
+    [s.puck[0] - (s.goal[0] - s.puck[0]) * k, s.puck[1] - (s.goal[1] - s.puck[1]) * k]
 }
 
 /// The radial push: the puck out to the contact radius along the line from the gripper through

@@ -411,6 +411,35 @@ fn a_push_follows_the_line_of_centres_in_v1_and_the_gripper_in_v2() {
 }
 
 #[test]
+fn the_push_reward_leads_behind_the_puck_in_v2() {
+    let task = Task::parse("push").unwrap();
+    for version in WorldVersion::ALL {
+        let world = World::builtin(version).unwrap();
+        let mut env = NativeEnv::new(&world, &task, 0, SEED);
+        env.set_goal([0.4, 0.0]);
+        let mut obs = [0.0f32; MAX_OBS_DIM];
+        env.reset(&mut obs);
+        // The gripper 0.2 from the puck, behind it (away from the goal) or in front of it,
+        // and open; a null action keeps every position.
+        let reward_with_gripper_at = |env: &mut NativeEnv, x: f32, obs: &mut [f32]| {
+            env.state_mut().puck = [0.0, 0.0];
+            env.state_mut().gripper = [x, 0.0];
+            env.step(&[0.0, 0.0, -1.0], obs).0
+        };
+        let behind = reward_with_gripper_at(&mut env, -0.2, &mut obs);
+        let in_front = reward_with_gripper_at(&mut env, 0.2, &mut obs);
+        match version {
+            WorldVersion::V1 => assert_eq!(behind, in_front),
+            WorldVersion::V2 => assert!(behind > in_front + 0.1, "behind {behind}, in front {in_front}"),
+        }
+        // v2 pays a closed gripper as much as an open one until the push is done.
+        env.state_mut().gripper = [-0.2, 0.0];
+        let closed = env.step(&[0.0, 0.0, 1.0], &mut obs).0;
+        assert_eq!(closed == behind, version == WorldVersion::V2, "{version}: closed {closed}, open {behind}");
+    }
+}
+
+#[test]
 fn button_press_latches_for_the_rollout() {
     let world = world();
     let task = Task::parse("press").unwrap();
@@ -485,20 +514,9 @@ fn default_split_tests_unseen_compositions_of_trained_subtasks() {
     let names = |tasks: &[Task]| tasks.iter().map(|t| t.name.clone()).collect::<Vec<_>>();
     assert_eq!(
         names(&split.train),
-        [
-            "reach",
-            "push",
-            "press",
-            "grasp-place",
-            "press-reach",
-            "reach-press",
-            "reach-push",
-            "press-home",
-            "press-grasp-place",
-            "grasp-place-home"
-        ]
+        ["reach", "push", "press", "grasp-place", "press-reach", "reach-press", "reach-push", "press-home"]
     );
-    assert_eq!(names(&split.test), ["press-push", "reach-home", "push-home", "push-press", "press-reach-home"]);
+    assert_eq!(names(&split.test), ["press-push", "reach-home", "push-home", "push-press"]);
     // Version 1's split is unchanged, so its archived results stay reproducible.
     let v1 = Split::default_for(WorldVersion::V1).unwrap();
     assert_eq!(v1.sha256(), "b26c29b2999070a97d5b51fe663f92713ac4c78bd60d84b1cdd8962e1ff948c4");

@@ -114,6 +114,7 @@ pub(crate) struct Params {
     pub grasp_approach: f32,
     pub place_hold: f32,
     pub push_approach: f32,
+    pub push_approach_to: PushApproach,
     pub push_closed: f32,
 }
 
@@ -143,6 +144,16 @@ struct RawArena {
     max_step: f64,
     /// Absent in version 1's file (radial).
     push: Option<String>,
+}
+
+/// What the approach term of the push reward measures the gripper's distance to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum PushApproach {
+    /// The puck (v1): being next to the puck on any side pays the same.
+    Puck,
+    /// The point behind the puck, one contact radius from its centre on the far side from the
+    /// goal (v2): where a push towards the goal starts.
+    Behind,
 }
 
 /// How an open gripper that moves into contact with a free puck moves it.
@@ -191,6 +202,8 @@ struct RawShaping {
     grasp_approach: f64,
     place_hold: f64,
     push_approach: f64,
+    /// Absent in version 1's file (the puck).
+    push_approach_to: Option<String>,
     push_closed: f64,
 }
 
@@ -406,6 +419,17 @@ impl Params {
             grasp_approach: unit(label, "shaping.grasp_approach", sh.grasp_approach)?,
             place_hold: unit(label, "shaping.place_hold", sh.place_hold)?,
             push_approach: unit(label, "shaping.push_approach", sh.push_approach)?,
+            push_approach_to: match sh.push_approach_to.as_deref() {
+                None | Some("puck") => PushApproach::Puck,
+                Some("behind") => PushApproach::Behind,
+                Some(other) => {
+                    return Err(bad(
+                        label,
+                        "shaping.push_approach_to",
+                        format!("must be \"puck\" or \"behind\", got \"{other}\""),
+                    ))
+                }
+            },
             push_closed: unit(label, "shaping.push_closed", sh.push_closed)?,
         };
         params.check_spawn(label)?;
