@@ -2,7 +2,7 @@
 
 use sha2::{Digest, Sha256};
 
-use super::world::{Params, PushApproach, PushRule, WorldVersion, BUTTON, GOAL, GRIPPER, HOME, PUCK};
+use super::world::{GraspRule, Params, PushApproach, PushRule, WorldVersion, BUTTON, GOAL, GRIPPER, HOME, PUCK};
 use super::{Subtask, Task, World, ACTION_DIM, NUM_VARIANTS, V1_OBS_DIM};
 
 /// Everything that changes within a rollout, plus the hidden goal. `Copy`, so `reset` is a
@@ -198,8 +198,9 @@ impl NativeEnv {
     /// as 0), writes the next observation, and returns the stage-structured reward in [0, 10]
     /// and whether the task is succeeded at this step.
     ///
-    /// Order within a step: the grip acts first at the current position (closing an open
-    /// gripper within the grasp radius grasps the puck; opening releases it), then the
+    /// Order within a step: the grip acts first at the current position (closing within the
+    /// grasp radius grasps the puck: in v1 only from open, in v2 also when already closed;
+    /// opening releases it), then the
     /// gripper moves (clamped to the arena), a held puck follows it, and an open gripper that
     /// moved closer to a free puck than the contact radius pushes it by the world's push rule
     /// (out to that radius in v1, along the gripper's move in v2).
@@ -211,7 +212,7 @@ impl NativeEnv {
         let closing = clip(action[2]) > 0.0;
         if !closing {
             s.held = false;
-        } else if !s.closed && dist(s.gripper, s.puck) <= p.r_grasp {
+        } else if (p.grasp == GraspRule::Closed || !s.closed) && dist(s.gripper, s.puck) <= p.r_grasp {
             s.held = true;
         }
         s.closed = closing;

@@ -3,7 +3,7 @@
 //! within the horizon (the difficulty calibration in the module docs), never to train on.
 
 use super::env::{dist, State};
-use super::world::Params;
+use super::world::{GraspRule, Params};
 use super::{NativeEnv, Subtask};
 
 const OPEN: f32 = -1.0;
@@ -14,9 +14,11 @@ const CLOSE: f32 = 1.0;
 /// - reach, press, home: move straight to the goal, button or home pad with the gripper
 ///   closed (a closed gripper passes over a free puck without touching it).
 /// - grasp: move to the puck open; within the grasp radius, close (opening first if closed).
+///   Where a closed gripper grasps (v2), move to the puck closed.
 /// - place: grasp if the puck is not held, else carry it to the goal.
 /// - push: travel closed to a point just behind the puck on the goal's far side, open, then
-///   push towards the goal, re-aligning whenever the puck drifts off the line.
+///   push towards the goal, re-aligning whenever the puck drifts off the line. Where a closed
+///   gripper grasps (v2), carry the puck to the goal and open there.
 ///
 /// Once every subtask is done it keeps doing the last one, so the success keeps holding.
 pub fn scripted_action(env: &NativeEnv) -> [f32; 3] {
@@ -56,6 +58,10 @@ fn grasp(p: &Params, s: &State) -> [f32; 3] {
     if s.held {
         return [0.0, 0.0, CLOSE];
     }
+    if p.grasp == GraspRule::Closed {
+        // A closed gripper picks the puck up as soon as it is within the grasp radius.
+        return travel(p, s.gripper, s.puck, CLOSE);
+    }
     if dist(s.gripper, s.puck) <= p.r_grasp {
         // The grip acts before the move: close from open to grasp, else open first.
         return [0.0, 0.0, if s.closed { OPEN } else { CLOSE }];
@@ -65,6 +71,17 @@ fn grasp(p: &Params, s: &State) -> [f32; 3] {
 }
 
 fn push(p: &Params, s: &State) -> [f32; 3] {
+    if p.grasp == GraspRule::Closed {
+        // Travelling closed over the puck would pick it up, so carry it instead: to the goal,
+        // then let go (the puck stays where it is released).
+        if !s.held {
+            return grasp(p, s);
+        }
+        if dist(s.puck, s.goal) <= 0.5 * p.r_goal {
+            return [0.0, 0.0, OPEN];
+        }
+        return travel(p, s.gripper, s.goal, CLOSE);
+    }
     if s.held {
         return [0.0, 0.0, OPEN];
     }

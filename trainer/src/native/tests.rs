@@ -318,7 +318,8 @@ fn a_step_can_complete_several_stages() {
 
 #[test]
 fn grasp_needs_an_open_gripper_closing_near_the_puck() {
-    let world = world();
+    // v1's grasp rule (v2's is checked in a_closed_gripper_picks_up_the_puck_in_v2_only).
+    let world = World::builtin(WorldVersion::V1).unwrap();
     let p = world.params;
     let mut env = NativeEnv::new(&world, &Task::parse("grasp").unwrap(), 1, SEED);
     let mut obs = [0.0f32; MAX_OBS_DIM];
@@ -407,6 +408,33 @@ fn a_push_follows_the_line_of_centres_in_v1_and_the_gripper_in_v2() {
         // Moving away never drags the puck.
         env.step(&[0.0, -1.0, -1.0], &mut obs);
         assert_eq!(env.state().puck, puck, "{version}");
+    }
+}
+
+#[test]
+fn a_closed_gripper_picks_up_the_puck_in_v2_only() {
+    let task = Task::parse("grasp").unwrap();
+    for version in WorldVersion::ALL {
+        let world = World::builtin(version).unwrap();
+        let mut env = NativeEnv::new(&world, &task, 0, SEED);
+        let mut obs = [0.0f32; MAX_OBS_DIM];
+        env.reset(&mut obs);
+        let r_grasp = env.params().r_grasp;
+        // A closed gripper just outside the grasp radius moves onto the puck, then stays
+        // closed there.
+        env.state_mut().puck = [0.0, 0.0];
+        env.state_mut().gripper = [-r_grasp - 0.01, 0.0];
+        env.step(&[1.0, 0.0, 1.0], &mut obs);
+        env.step(&[0.0, 0.0, 1.0], &mut obs);
+        assert_eq!(env.state().held, version == WorldVersion::V2, "{version}");
+        if version == WorldVersion::V2 {
+            assert_eq!(obs[V1_OBS_DIM], 1.0, "the held flag");
+            // Held, the puck follows the gripper; opening lets go where it is.
+            env.step(&[0.0, 1.0, 1.0], &mut obs);
+            assert_eq!(env.state().puck, env.state().gripper);
+            env.step(&[0.0, 0.0, -1.0], &mut obs);
+            assert!(!env.state().held && obs[V1_OBS_DIM] == 0.0);
+        }
     }
 }
 

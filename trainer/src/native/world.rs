@@ -102,6 +102,7 @@ pub(crate) struct Params {
     pub half_extent: f32,
     pub max_step: f32,
     pub push: PushRule,
+    pub grasp: GraspRule,
     pub r_goal: f32,
     pub r_grasp: f32,
     pub r_contact: f32,
@@ -144,6 +145,18 @@ struct RawArena {
     max_step: f64,
     /// Absent in version 1's file (radial).
     push: Option<String>,
+    /// Absent in version 1's file (closing).
+    grasp: Option<String>,
+}
+
+/// When a gripper within the grasp radius of a free puck takes hold of it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum GraspRule {
+    /// Only on closing, from open (v1): a grasp is an open-then-close at the right moment, and a
+    /// closed gripper passes over a free puck.
+    Closing,
+    /// Whenever it is closed there (v2): a closed gripper that comes to the puck picks it up.
+    Closed,
 }
 
 /// What the approach term of the push reward measures the gripper's distance to.
@@ -348,6 +361,13 @@ impl Params {
                 return Err(bad(label, "arena.push", format!("must be \"radial\" or \"along-move\", got \"{other}\"")))
             }
         };
+        let grasp = match raw.arena.grasp.as_deref() {
+            None | Some("closing") => GraspRule::Closing,
+            Some("closed") => GraspRule::Closed,
+            Some(other) => {
+                return Err(bad(label, "arena.grasp", format!("must be \"closing\" or \"closed\", got \"{other}\"")))
+            }
+        };
         let r = &raw.radii;
         let r_goal = above(label, "radii.goal", r.goal, 0.0, "0")?;
         let r_button = above(label, "radii.button", r.button, 0.0, "0")?;
@@ -408,6 +428,7 @@ impl Params {
             half_extent,
             max_step,
             push,
+            grasp,
             r_goal,
             r_grasp,
             r_contact,
