@@ -195,7 +195,8 @@ impl NativeEnv {
     }
 
     /// Applies `action` (`ACTION_DIM` floats: dx, dy, grip; each clipped to [-1, 1], NaN read
-    /// as 0), writes the next observation, and returns the stage-structured reward in [0, 10]
+    /// as 0; with a grip hysteresis `h`, a grip within [-h, h] keeps the gripper as it is),
+    /// writes the next observation, and returns the stage-structured reward in [0, 10]
     /// and whether the task is succeeded at this step.
     ///
     /// Order within a step: the grip acts first at the current position (closing within the
@@ -209,7 +210,14 @@ impl NativeEnv {
         let p = &self.params;
         let s = &mut self.state;
 
-        let closing = clip(action[2]) > 0.0;
+        let grip = clip(action[2]);
+        let closing = if p.grip_hysteresis == 0.0 {
+            grip > 0.0
+        } else if s.closed {
+            grip >= -p.grip_hysteresis
+        } else {
+            grip > p.grip_hysteresis
+        };
         if !closing {
             s.held = false;
         } else if (p.grasp == GraspRule::Closed || !s.closed) && dist(s.gripper, s.puck) <= p.r_grasp {

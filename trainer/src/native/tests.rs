@@ -412,6 +412,29 @@ fn a_push_follows_the_line_of_centres_in_v1_and_the_gripper_in_v2() {
 }
 
 #[test]
+fn a_grip_within_the_dead_band_keeps_the_gripper_in_v2() {
+    let task = Task::parse("reach").unwrap();
+    for version in WorldVersion::ALL {
+        let world = World::builtin(version).unwrap();
+        let mut env = NativeEnv::new(&world, &task, 0, SEED);
+        let mut obs = [0.0f32; MAX_OBS_DIM];
+        env.reset(&mut obs);
+        let closed_after = |env: &mut NativeEnv, grip: f32, obs: &mut [f32]| {
+            env.step(&[0.0, 0.0, grip], obs);
+            env.state().closed
+        };
+        // From open: +0.3 closes in v1 only, +0.6 closes in both.
+        assert_eq!(closed_after(&mut env, 0.3, &mut obs), version == WorldVersion::V1);
+        assert!(closed_after(&mut env, 0.6, &mut obs));
+        // From closed: -0.3 opens in v1 only (v2 keeps it closed), -0.6 opens in both.
+        assert_eq!(closed_after(&mut env, -0.3, &mut obs), version == WorldVersion::V2);
+        assert!(!closed_after(&mut env, -0.6, &mut obs));
+        // NaN reads as 0: open in v1, kept (open here) in v2.
+        assert!(!closed_after(&mut env, f32::NAN, &mut obs));
+    }
+}
+
+#[test]
 fn a_closed_gripper_picks_up_the_puck_in_v2_only() {
     let task = Task::parse("grasp").unwrap();
     for version in WorldVersion::ALL {

@@ -103,6 +103,9 @@ pub(crate) struct Params {
     pub max_step: f32,
     pub push: PushRule,
     pub grasp: GraspRule,
+    /// 0: `grip > 0` closes, else opens (v1). Above 0: `grip > h` closes, `grip < -h` opens,
+    /// anything between keeps the gripper as it is.
+    pub grip_hysteresis: f32,
     pub r_goal: f32,
     pub r_grasp: f32,
     pub r_contact: f32,
@@ -147,6 +150,8 @@ struct RawArena {
     push: Option<String>,
     /// Absent in version 1's file (closing).
     grasp: Option<String>,
+    /// Absent in version 1's file (0).
+    grip_hysteresis: Option<f64>,
 }
 
 /// When a gripper within the grasp radius of a free puck takes hold of it.
@@ -429,6 +434,11 @@ impl Params {
             max_step,
             push,
             grasp,
+            grip_hysteresis: match raw.arena.grip_hysteresis {
+                None => 0.0,
+                Some(h) if h.is_finite() && (0.0..1.0).contains(&h) => h as f32,
+                Some(h) => return Err(bad(label, "arena.grip_hysteresis", format!("must be in [0, 1), got {h}"))),
+            },
             r_goal,
             r_grasp,
             r_contact,
