@@ -412,6 +412,47 @@ fn a_push_follows_the_line_of_centres_in_v1_and_the_gripper_in_v2() {
 }
 
 #[test]
+fn a_full_shaped_reward_means_the_subtask_is_done() {
+    // On random states of both worlds: no subtask pays its full shaped reward (1) unless it is
+    // done, so that completing it is always worth more than hovering short of it.
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    for version in WorldVersion::ALL {
+        let world = World::builtin(version).unwrap();
+        for subtask in Subtask::ALL {
+            let task = Task::parse(subtask.name()).unwrap();
+            let mut env = NativeEnv::new(&world, &task, 0, SEED);
+            let mut obs = [0.0f32; MAX_OBS_DIM];
+            let mut full = 0;
+            for _ in 0..20_000 {
+                env.reset(&mut obs);
+                let near = |rng: &mut ChaCha8Rng, to: [f32; 2]| {
+                    [to[0] + rng.random_range(-0.2..0.2), to[1] + rng.random_range(-0.2..0.2)]
+                };
+                let goal = env.goal();
+                let s = env.state_mut();
+                s.puck = near(&mut rng, goal);
+                let targets = [s.puck, s.button, s.home, goal];
+                let target = targets[rng.random_range(0..targets.len())];
+                s.gripper = near(&mut rng, target);
+                s.closed = rng.random_bool(0.5);
+                s.held = s.closed && rng.random_bool(0.5);
+                if s.held {
+                    s.puck = s.gripper;
+                }
+                // Keep the grip as it is and do not move.
+                let grip = if env.state().closed { 1.0 } else { -1.0 };
+                let (reward, success) = env.step(&[0.0, 0.0, grip], &mut obs);
+                if reward == 10.0 {
+                    full += 1;
+                    assert!(success, "{version} {subtask}: reward 10 without success in {:?}", env.state());
+                }
+            }
+            assert!(full > 0, "{version} {subtask}: no sampled state completed it");
+        }
+    }
+}
+
+#[test]
 fn a_grip_within_the_dead_band_keeps_the_gripper_in_v2() {
     let task = Task::parse("reach").unwrap();
     for version in WorldVersion::ALL {
@@ -483,10 +524,11 @@ fn the_push_reward_leads_behind_the_puck_in_v2() {
             WorldVersion::V1 => assert_eq!(behind, in_front),
             WorldVersion::V2 => assert!(behind > in_front + 0.1, "behind {behind}, in front {in_front}"),
         }
-        // v2 pays a closed gripper as much as an open one until the push is done.
+        // A closed gripper is paid half (else holding the puck on the goal would pay as much
+        // as the done push).
         env.state_mut().gripper = [-0.2, 0.0];
         let closed = env.step(&[0.0, 0.0, 1.0], &mut obs).0;
-        assert_eq!(closed == behind, version == WorldVersion::V2, "{version}: closed {closed}, open {behind}");
+        assert!((closed - 0.5 * behind).abs() < 1e-5, "{version}: closed {closed}, open {behind}");
     }
 }
 
