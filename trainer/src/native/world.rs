@@ -66,11 +66,6 @@ impl WorldVersion {
             WorldVersion::V2 => 2,
         }
     }
-
-    /// The directory of this version's data under `trainer/data/native/`.
-    pub(crate) fn data_dir(self) -> &'static str {
-        self.name()
-    }
 }
 
 impl std::fmt::Display for WorldVersion {
@@ -238,7 +233,7 @@ impl World {
             WorldVersion::V1 => WORLD_V1,
             WorldVersion::V2 => WORLD_V2,
         };
-        let label = format!("world file trainer/data/native/{}/world.toml", version.data_dir());
+        let label = format!("world file trainer/data/native/{}/world.toml", version.name());
         let world = World::parse_labeled(text, &label)?;
         debug_assert_eq!(world.version(), version);
         Ok(world)
