@@ -118,6 +118,9 @@ pub struct EvalReport {
     pub tasks: Vec<TaskResult>,
     /// Means over the tasks of each split.
     pub split_means: Vec<(String, Scores)>,
+    /// Every step, when [`EvalOptions::trace`] asked for it (written apart, as CSV).
+    #[serde(skip)]
+    pub trace: Vec<TraceStep>,
 }
 
 pub struct EvalOptions<'a> {
@@ -127,6 +130,24 @@ pub struct EvalOptions<'a> {
     pub seed: u64,
     pub preset: String,
     pub frames: u64,
+    /// Keep every step in [`EvalReport::trace`].
+    pub trace: bool,
+}
+
+/// One environment step of an evaluation, for looking at what a policy does.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TraceStep {
+    pub task: String,
+    pub variant: u32,
+    pub rollout: usize,
+    /// Step within the rollout, 0..H.
+    pub step: usize,
+    /// The observation acted on (what the policy saw, oracle features included).
+    pub obs: Vec<f32>,
+    /// The sampled action before clipping.
+    pub action: Vec<f32>,
+    pub reward: f32,
+    pub success: bool,
 }
 
 #[derive(Default)]
@@ -136,6 +157,10 @@ struct EvalObserver {
     current_return: Vec<f64>,
     current_success: Vec<bool>,
     final_omega: Vec<Vec<f32>>,
+    /// With tracing on: every step of every slot, with the task name left to the caller.
+    trace: Option<Vec<TraceStep>>,
+    /// H, to split the meta-episode's step index into (rollout, step).
+    horizon: usize,
 }
 
 impl Observer for EvalObserver {
@@ -147,11 +172,32 @@ impl Observer for EvalObserver {
             current_return: vec![0.0; n],
             current_success: vec![false; n],
             final_omega: vec![Vec::new(); n],
+            trace: self.trace.take().map(|_| Vec::new()),
+            horizon: self.horizon,
         };
     }
 
     fn transition(&mut self, _model: &SdvtModel, tr: &Transition, _encoded_rewards: &mut [f32]) {
-        for i in 0..tr.env_rewards.len() {
+        let slots = tr.env_rewards.len();
+        if let Some(trace) = &mut self.trace {
+            // The states carry the rollout-end flag as their last column: not part of the
+            // observation.
+            let (state_dim, action_dim) = (tr.prev_states.len() / slots, tr.actions.len() / slots);
+            let (rollout, step) = (self.returns[0].len(), tr.t - self.returns[0].len() * self.horizon);
+            for i in 0..slots {
+                trace.push(TraceStep {
+                    task: String::new(),
+                    variant: i as u32,
+                    rollout,
+                    step,
+                    obs: tr.prev_states[i * state_dim..(i + 1) * state_dim - 1].to_vec(),
+                    action: tr.actions[i * action_dim..(i + 1) * action_dim].to_vec(),
+                    reward: tr.env_rewards[i],
+                    success: tr.success[i],
+                });
+            }
+        }
+        for i in 0..slots {
             self.current_return[i] += tr.env_rewards[i] as f64;
             self.current_success[i] |= tr.success[i];
             if tr.rollout_end {
@@ -213,6 +259,7 @@ pub fn evaluate(
     let c = &model.config;
     let mut tasks = Vec::new();
     let mut split_means = Vec::new();
+    let mut trace = Vec::new();
     for &split in options.splits {
         let range = benchmark.split_indices(split)?;
         let first = tasks.len();
@@ -223,7 +270,11 @@ pub fn evaluate(
                 let seed = session_seed(benchmark.record.seed, &names[task], variant, options.seed);
                 agents.push(AgentState::new(model, seed, options.deterministic));
             }
-            let mut observer = EvalObserver::default();
+            let mut observer = EvalObserver {
+                trace: options.trace.then(Vec::new),
+                horizon: c.max_episode_steps,
+                ..Default::default()
+            };
             run_meta_episodes(
                 model,
                 pool.as_mut(),
@@ -252,6 +303,10 @@ pub fn evaluate(
             };
             on_task(&result);
             tasks.push(result);
+            for mut step in observer.trace.into_iter().flatten() {
+                step.task.clone_from(&names[task]);
+                trace.push(step);
+            }
         }
         let split_tasks = &tasks[first..];
         let avg = |f: fn(&Scores) -> f64| mean(split_tasks.iter().map(|t| f(&t.scores)));
@@ -278,7 +333,28 @@ pub fn evaluate(
         max_rollouts_per_task: c.max_rollouts_per_task,
         tasks,
         split_means,
+        trace,
     })
+}
+
+/// Writes `steps` as CSV, one row per step: task, variant, rollout, step, obs_0.., action_0..,
+/// reward, success (0/1). pandas reads it with `pd.read_csv(path)`.
+pub fn write_trace_csv(steps: &[TraceStep], path: &std::path::Path) -> anyhow::Result<()> {
+    let mut out = csv::Writer::from_path(path)?;
+    let (obs_dim, action_dim) = steps.first().map_or((0, 0), |s| (s.obs.len(), s.action.len()));
+    let mut header: Vec<String> = ["task", "variant", "rollout", "step"].map(String::from).into();
+    header.extend((0..obs_dim).map(|j| format!("obs_{j}")));
+    header.extend((0..action_dim).map(|j| format!("action_{j}")));
+    header.extend(["reward", "success"].map(String::from));
+    out.write_record(&header)?;
+    for s in steps {
+        let mut row = vec![s.task.clone(), s.variant.to_string(), s.rollout.to_string(), s.step.to_string()];
+        row.extend(s.obs.iter().chain(&s.action).map(f32::to_string));
+        row.extend([s.reward.to_string(), u8::from(s.success).to_string()]);
+        out.write_record(&row)?;
+    }
+    out.flush()?;
+    Ok(())
 }
 
 impl EvalReport {

@@ -7,7 +7,7 @@ use sdvt_core::checkpoint::{self, BenchmarkRecord, CheckpointInfo};
 use sdvt_core::config::{BenchmarkSpec, Config, METHOD_PRESETS};
 use sdvt_core::{Dims, SdvtModel};
 use sdvt_trainer::env::{pool_for, recorded_num_variants, EnvPool, NativePool, Oracle};
-use sdvt_trainer::eval::{evaluate, EvalOptions};
+use sdvt_trainer::eval::{evaluate, write_trace_csv, EvalOptions};
 use sdvt_trainer::logging::Progress;
 use sdvt_trainer::metaworld::v3_eval::{evaluate_v3, V3Options};
 use sdvt_trainer::metaworld::{self, MetaWorldPool, PoolOptions};
@@ -134,6 +134,10 @@ enum Command {
         out: Option<PathBuf>,
         #[arg(long, default_value_t = 1)]
         threads: i32,
+        /// paper protocol: also write every step (observation, action, reward, success) as
+        /// `<name>-trace.csv`, to see what the policy does.
+        #[arg(long)]
+        trace: bool,
     },
     /// Write an untrained checkpoint of any shape (serving tests and benchmarks).
     Init {
@@ -306,6 +310,7 @@ fn main() -> anyhow::Result<()> {
             variants,
             out,
             threads,
+            trace,
         }) => {
             tch::set_num_threads(threads);
             metaworld::set_default_workers(workers.unwrap_or(0));
@@ -333,6 +338,7 @@ fn main() -> anyhow::Result<()> {
                 out.unwrap_or_else(|| checkpoint.parent().and_then(|p| p.parent()).unwrap_or(&checkpoint).join("eval"));
             let mode = if deterministic { "deterministic" } else { "stochastic" };
             if protocol == "metaworld-v3" {
+                anyhow::ensure!(!trace, "--trace is for the paper protocol");
                 let report = evaluate_v3(
                     &loaded.model,
                     &|slots| pool_for(&benchmark, slots),
@@ -361,11 +367,18 @@ fn main() -> anyhow::Result<()> {
                     seed,
                     preset: loaded.manifest.info.source.preset.clone(),
                     frames: loaded.manifest.info.frames,
+                    trace,
                 },
                 &mut |_| progress.inc(1),
             )?;
             progress.finish();
-            publish_eval(&report, &out, &format!("eval-{split}-{mode}-seed{seed}"))?;
+            let stem = format!("eval-{split}-{mode}-seed{seed}");
+            publish_eval(&report, &out, &stem)?;
+            if trace {
+                let path = out.join(format!("{stem}-trace.csv"));
+                write_trace_csv(&report.trace, &path)?;
+                println!("wrote {}", path.display());
+            }
         }
         Some(Command::Init { obs_dim, action_dim, preset, profile, benchmark, overrides, out }) => {
             let num_train_tasks =

@@ -131,6 +131,7 @@ pub fn run_training(
                     seed: 0,
                     preset: info.source.preset.clone(),
                     frames: trainer.state.frames,
+                    trace: false,
                 },
                 &mut |_| {},
             )?;
@@ -171,6 +172,7 @@ pub fn run_training(
             seed: 0,
             preset: info.source.preset.clone(),
             frames: trainer.state.frames,
+            trace: false,
         },
         &mut |_| eval_progress.inc(1),
     )?;

@@ -152,6 +152,53 @@ fn train_two_iterations_on_split(dir: &Path, split_text: &str, args: &[&str]) ->
 }
 
 #[test]
+fn an_evaluation_trace_holds_every_step_and_adds_up_to_the_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = "train = [\"reach\", \"press\"]\ntest = [\"press-reach\"]\n";
+    let run_dir = train_two_iterations_on_split(dir.path(), text, &["--preset", "sdvt-lw", "--oracle"]);
+    let ckpt = run_dir.join("checkpoints").join("iter-000002");
+    let out = run(&["eval", ckpt.to_str().unwrap(), "--variants", "2", "--trace"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run_dir.join("eval").join("eval-all-stochastic-seed0.json")).unwrap())
+            .unwrap();
+    let csv = std::fs::read_to_string(run_dir.join("eval").join("eval-all-stochastic-seed0-trace.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    // v2's 15 observation floats, the oracle's goal (2) and its one-hot of the subtask at each
+    // position of the split's longest task (2 x 6).
+    let obs_dim = 15 + 2 + 2 * 6;
+    assert_eq!(header.len(), 4 + obs_dim + 3 + 2, "{header:?}");
+    assert_eq!(&header[..5], ["task", "variant", "rollout", "step", "obs_0"]);
+    assert_eq!(&header[header.len() - 3..], ["action_2", "reward", "success"]);
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    // 3 tasks x 2 variants x 2 rollouts x 6 steps.
+    assert_eq!(rows.len(), 3 * 2 * 2 * 6);
+    for task in report["tasks"].as_array().unwrap() {
+        for episode in task["episodes"].as_array().unwrap() {
+            for (rollout, expected) in episode["rollout_returns"].as_array().unwrap().iter().enumerate() {
+                let steps: Vec<&Vec<&str>> = rows
+                    .iter()
+                    .filter(|r| {
+                        r[0] == task["task"].as_str().unwrap()
+                            && r[1] == episode["variant"].to_string()
+                            && r[2] == rollout.to_string()
+                    })
+                    .collect();
+                let in_order: Vec<String> = (0..6).map(|t| t.to_string()).collect();
+                assert_eq!(steps.iter().map(|r| r[3].to_owned()).collect::<Vec<_>>(), in_order);
+                let total: f64 = steps.iter().map(|r| r[r.len() - 2].parse::<f32>().unwrap() as f64).sum();
+                assert!((total - expected.as_f64().unwrap()).abs() < 1e-3, "{total} against {expected}");
+                let succeeded = steps.iter().any(|r| r[r.len() - 1] == "1");
+                assert_eq!(succeeded, episode["rollout_success"][rollout].as_bool().unwrap());
+            }
+        }
+    }
+    let out = run(&["eval", ckpt.to_str().unwrap(), "--protocol", "metaworld-v3", "--trace"]);
+    assert!(!out.status.success() && stderr(&out).contains("--trace is for the paper protocol"), "{}", stderr(&out));
+}
+
+#[test]
 fn a_split_file_is_trained_resumed_and_evaluated_on_its_own_tasks() {
     let dir = tempfile::tempdir().unwrap();
     let text = "train = [\"reach\", \"press\"]\ntest = [\"press-reach\"]\n";

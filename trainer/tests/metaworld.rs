@@ -227,6 +227,7 @@ fn both_protocols_count_episodes_per_task_and_variant() {
             seed: 0,
             preset: "sdvt-lw".into(),
             frames: 0,
+            trace: false,
         },
         &mut |_| {},
     )

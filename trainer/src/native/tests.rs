@@ -524,11 +524,12 @@ fn the_push_reward_leads_behind_the_puck_in_v2() {
             WorldVersion::V1 => assert_eq!(behind, in_front),
             WorldVersion::V2 => assert!(behind > in_front + 0.1, "behind {behind}, in front {in_front}"),
         }
-        // A closed gripper is paid half (else holding the puck on the goal would pay as much
-        // as the done push).
+        // A closed gripper is paid less (half in v1, 0.9 in v2; else holding the puck on the
+        // goal would pay as much as the done push).
         env.state_mut().gripper = [-0.2, 0.0];
         let closed = env.step(&[0.0, 0.0, 1.0], &mut obs).0;
-        assert!((closed - 0.5 * behind).abs() < 1e-5, "{version}: closed {closed}, open {behind}");
+        let factor = if version == WorldVersion::V1 { 0.5 } else { 0.9 };
+        assert!((closed - factor * behind).abs() < 1e-5, "{version}: closed {closed}, open {behind}");
     }
 }
 
