@@ -135,6 +135,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthenticated" }
         "404": { $ref: "#/components/responses/NotFound" }
         "413": { $ref: "#/components/responses/PayloadTooLarge" }
+        "500": { $ref: "#/components/responses/Internal" }
   /v1/sessions:
     post:
       operationId: createSession
@@ -228,6 +229,7 @@ paths:
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/FailedPrecondition" }
         "413": { $ref: "#/components/responses/PayloadTooLarge" }
+        "500": { $ref: "#/components/responses/Internal" }
   /v1/sessions/{id}/snapshot:
     post:
       operationId: snapshotSession
@@ -262,7 +264,7 @@ components:
       schema: { type: string }
   responses:
     InvalidArgument:
-      description: INVALID_ARGUMENT (bad shapes, NaN/Inf, bad step fields, unknown JSON fields, malformed JSON).
+      description: INVALID_ARGUMENT (bad shapes, NaN/Inf, values beyond the server's --max-abs-obs / --max-abs-reward (default 1e6; the field names the index, e.g. obs[4]), bad step fields, unknown JSON fields, malformed JSON, a model name that is not 1-128 of [A-Za-z0-9._-]).
       content:
         application/json:
           schema: { $ref: "#/components/schemas/Error" }
@@ -283,6 +285,11 @@ components:
           schema: { $ref: "#/components/schemas/Error" }
     PayloadTooLarge:
       description: RESOURCE_EXHAUSTED (the body is over the size limit).
+      content:
+        application/json:
+          schema: { $ref: "#/components/schemas/Error" }
+    Internal:
+      description: INTERNAL (e.g. the model's output for this step is not finite; the session keeps its previous state and still expects the same seq).
       content:
         application/json:
           schema: { $ref: "#/components/schemas/Error" }

@@ -191,6 +191,17 @@ pub struct Belief {
     pub logvar: Vec<f32>,
 }
 
+impl Belief {
+    /// Every value is finite.
+    pub fn is_finite(&self) -> bool {
+        all_finite(&self.omega) && all_finite(&self.mu) && all_finite(&self.logvar)
+    }
+}
+
+fn all_finite(values: &[f32]) -> bool {
+    values.iter().all(|v| v.is_finite())
+}
+
 /// Everything one agent (a session, or an environment slot of the trainer) carries between steps.
 #[derive(Debug, Clone)]
 pub struct AgentState {
@@ -211,6 +222,12 @@ pub struct AgentState {
 }
 
 impl AgentState {
+    /// The hidden state, the last action and the cached belief are finite: what a server
+    /// checks before keeping a step's new state.
+    pub fn is_finite(&self) -> bool {
+        all_finite(&self.hidden) && all_finite(&self.last_action) && self.belief.as_ref().is_none_or(Belief::is_finite)
+    }
+
     pub fn new<M: StepModel + ?Sized>(model: &M, seed: u64, deterministic: bool) -> Self {
         let shape = model.shape();
         Self {
@@ -252,6 +269,16 @@ pub struct StepOutcome {
     pub value: Option<f32>,
     /// The noise this step consumed (replays and tests).
     pub noise: StepNoise,
+}
+
+impl StepOutcome {
+    /// The actions, the belief and the value (when present) are finite.
+    pub fn is_finite(&self) -> bool {
+        self.action.as_deref().is_none_or(all_finite)
+            && self.action_clipped.as_deref().is_none_or(all_finite)
+            && self.belief.is_finite()
+            && self.value.is_none_or(f32::is_finite)
+    }
 }
 
 /// Choose per row between two tensors by a flag, skipping the choice when every row agrees.

@@ -53,6 +53,7 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         Registry::new(models),
         SessionStore::new(settings.session_ttl, settings.max_sessions),
         engine,
+        settings.limits,
     ));
 
     let incoming = TcpIncoming::bind(settings.grpc_addr)

@@ -492,6 +492,14 @@ fn step_jobs(model: &dyn StepModel, mut group: Vec<StepJob>) {
                 METRICS.steps_total.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
                 for (job, outcome) in group.drain(..).zip(outcomes) {
                     let StepJob { session, agent, seq, reply, .. } = job;
+                    if !(outcome.is_finite() && agent.is_finite()) {
+                        // Keep the session's previous state: it can retry or close.
+                        abort_step(&session);
+                        drop(session);
+                        METRICS.steps_non_finite_total.fetch_add(1, Ordering::Relaxed);
+                        let _ = reply.send(Err(ApiError::non_finite(seq)));
+                        continue;
+                    }
                     let answer = StepReply {
                         outcome,
                         seq,
@@ -556,7 +564,15 @@ fn replay_loop(rx: mpsc::Receiver<ReplayJob>, threads: i32) {
                 let result = match models.get(&job.model.key) {
                     None => Err(ApiError::new(Code::Internal, "the model's replay copy is missing")),
                     Some((_, model)) => protocol::replay(model.as_ref(), &job.records, job.seed)
-                        .map_err(|(i, e)| ApiError::protocol(&e, &format!("{}[{i}]", job.field))),
+                        .map_err(|(i, e)| ApiError::protocol(&e, &format!("{}[{i}]", job.field)))
+                        .and_then(|beliefs| match beliefs.iter().position(|b| !b.is_finite()) {
+                            Some(i) => Err(ApiError::internal(format!(
+                                "the model's belief after {}[{i}] is not finite",
+                                job.field
+                            ))
+                            .with_field(format!("{}[{i}]", job.field))),
+                            None => Ok(beliefs),
+                        }),
                 };
                 let _ = job.reply.send(result);
             }

@@ -2,6 +2,7 @@
 //! (`--config`). Precedence: flag > environment > file > built-in default. File keys are the
 //! flag names with `_` for `-`; relative paths in the file are relative to the file.
 
+use crate::validation::InputLimits;
 use anyhow::{bail, Context};
 use clap::Parser;
 use serde::Deserialize;
@@ -82,6 +83,13 @@ pub struct Cli {
     /// HTTP/2 keepalive ping interval in seconds (gRPC port; 0 disables) [default: 30]
     #[arg(long, env = "SDVT_KEEPALIVE_S")]
     pub keepalive_s: Option<u64>,
+    /// Largest magnitude of an observation value a step or trajectory may carry; beyond it,
+    /// INVALID_ARGUMENT naming the field and index [default: 1e6]
+    #[arg(long, env = "SDVT_MAX_ABS_OBS")]
+    pub max_abs_obs: Option<f32>,
+    /// Largest magnitude of a reward [default: 1e6]
+    #[arg(long, env = "SDVT_MAX_ABS_REWARD")]
+    pub max_abs_reward: Option<f32>,
 }
 
 /// The TOML configuration file.
@@ -107,6 +115,8 @@ pub struct FileConfig {
     pub token: Option<String>,
     pub log: Option<String>,
     pub keepalive_s: Option<u64>,
+    pub max_abs_obs: Option<f32>,
+    pub max_abs_reward: Option<f32>,
 }
 
 /// One model to serve.
@@ -137,6 +147,7 @@ pub struct Settings {
     pub token: Option<String>,
     pub log: String,
     pub keepalive: Option<Duration>,
+    pub limits: InputLimits,
 }
 
 /// Model names appear in URLs: letters, digits, `.`, `_` and `-`.
@@ -226,11 +237,15 @@ impl Settings {
             session_ttl: Duration::from_millis(cli.session_ttl_ms.or(file.session_ttl_ms).unwrap_or(600_000)),
             max_sessions: cli.max_sessions.or(file.max_sessions).unwrap_or(100_000),
             max_message_bytes: cli.max_message_bytes.or(file.max_message_bytes).unwrap_or(DEFAULT_MAX_MESSAGE_BYTES),
-            token: cli.token.or(file.token).filter(|t| !t.is_empty()),
+            token: cli.token.or(file.token),
             log: cli.log.or(file.log).unwrap_or_else(|| "info".into()),
             keepalive: Some(cli.keepalive_s.or(file.keepalive_s).unwrap_or(30))
                 .filter(|&s| s > 0)
                 .map(Duration::from_secs),
+            limits: InputLimits {
+                max_abs_obs: cli.max_abs_obs.or(file.max_abs_obs).unwrap_or(InputLimits::DEFAULT_MAX_ABS),
+                max_abs_reward: cli.max_abs_reward.or(file.max_abs_reward).unwrap_or(InputLimits::DEFAULT_MAX_ABS),
+            },
         };
         settings.validate()?;
         Ok(settings)
@@ -258,7 +273,17 @@ impl Settings {
         if self.max_message_bytes < 1024 {
             bail!("--max-message-bytes must be at least 1024");
         }
+        for (flag, bound) in
+            [("--max-abs-obs", self.limits.max_abs_obs), ("--max-abs-reward", self.limits.max_abs_reward)]
+        {
+            if !(bound > 0.0 && bound.is_finite()) {
+                bail!("{flag} must be a positive finite number (got {bound})");
+            }
+        }
         if let Some(token) = &self.token {
+            if token.is_empty() {
+                bail!("--token (or SDVT_TOKEN, or the file's `token`) is empty: give a token, or leave it out to serve without authentication");
+            }
             if !token.bytes().all(|b| b.is_ascii_graphic()) {
                 bail!("--token must be printable ASCII without spaces");
             }
@@ -304,6 +329,12 @@ mod tests {
         std::fs::write(&file, "model = [\"a=x\"]\nunknown_key = 1\n").unwrap();
         let err = Settings::resolve(cli(&["--config", file.to_str().unwrap()])).unwrap_err();
         assert!(format!("{err:#}").contains("unknown_key"), "{err:#}");
+        let err = Settings::resolve(cli(&["--model", "a=x", "--token", ""])).unwrap_err();
+        assert!(format!("{err:#}").contains("is empty"), "{err:#}");
+        assert!(Settings::resolve(cli(&["--model", "a=x", "--max-abs-obs", "0"])).is_err());
+        assert!(Settings::resolve(cli(&["--model", "a=x", "--max-abs-reward", "inf"])).is_err());
+        let s = Settings::resolve(cli(&["--model", "a=x", "--max-abs-reward", "20"])).unwrap();
+        assert_eq!(s.limits, InputLimits { max_abs_obs: 1e6, max_abs_reward: 20.0 });
         let pinned = ["--model", "a=x", "--inference-cpu", "0", "--torch-threads", "2"];
         let err = Settings::resolve(cli(&pinned)).unwrap_err();
         assert!(format!("{err:#}").contains("--torch-threads 1"), "{err:#}");

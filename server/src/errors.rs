@@ -83,6 +83,17 @@ impl Code {
 /// The gRPC metadata key that carries the offending field (the message names it too).
 pub const FIELD_METADATA_KEY: &str = "sdvt-error-field";
 
+/// Client input as error messages quote it: whole up to 64 characters, else its first 64
+/// and its length, so that no message grows with the request (a status that outgrows the
+/// metadata limit reaches the client as another error).
+pub fn quoted(input: &str) -> String {
+    const MAX_CHARS: usize = 64;
+    match input.char_indices().nth(MAX_CHARS) {
+        None => input.to_owned(),
+        Some((end, _)) => format!("{}... ({} bytes)", &input[..end], input.len()),
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ApiError {
     pub code: Code,
@@ -132,6 +143,18 @@ impl ApiError {
 
     pub fn internal(message: impl Into<String>) -> Self {
         Self::new(Code::Internal, message)
+    }
+
+    /// A step whose result (action, belief or new hidden state) is not finite; the session
+    /// keeps its previous state, still expecting `seq`.
+    pub fn non_finite(seq: u64) -> Self {
+        Self::new(
+            Code::Internal,
+            format!(
+                "the model's output for step seq {seq} is not finite; the session is unchanged (send seq {seq} \
+                 again with other inputs, or close it)"
+            ),
+        )
     }
 
     pub fn unavailable() -> Self {
@@ -208,6 +231,15 @@ mod tests {
             assert_eq!(code.grpc(), grpc);
             assert_eq!(code.http().as_u16(), http);
         }
+    }
+
+    #[test]
+    fn quoted_input_is_bounded() {
+        assert_eq!(quoted("abc"), "abc");
+        let long = "é".repeat(100_000);
+        let q = quoted(&long);
+        assert!(q.len() < 200 && q.ends_with("... (200000 bytes)"), "{q}");
+        assert_eq!(quoted(&"x".repeat(64)), "x".repeat(64));
     }
 
     #[test]

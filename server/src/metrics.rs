@@ -67,6 +67,8 @@ const SECONDS_BOUNDS: &[f64] =
 
 pub struct Metrics {
     pub steps_total: AtomicU64,
+    /// Steps refused because their result was not finite (the session kept its state).
+    pub steps_non_finite_total: AtomicU64,
     pub sessions_created_total: AtomicU64,
     pub sessions_restored_total: AtomicU64,
     pub sessions_closed_total: AtomicU64,
@@ -87,6 +89,7 @@ impl Metrics {
     fn new() -> Self {
         Self {
             steps_total: AtomicU64::new(0),
+            steps_non_finite_total: AtomicU64::new(0),
             sessions_created_total: AtomicU64::new(0),
             sessions_restored_total: AtomicU64::new(0),
             sessions_closed_total: AtomicU64::new(0),
@@ -123,6 +126,12 @@ impl Metrics {
         );
         let load = |a: &AtomicU64| a.load(Ordering::Relaxed);
         counter(&mut out, "sdvt_steps_total", "Steps answered.", load(&self.steps_total));
+        counter(
+            &mut out,
+            "sdvt_steps_non_finite_total",
+            "Steps refused because the model's output was not finite (the session kept its state).",
+            load(&self.steps_non_finite_total),
+        );
         counter(&mut out, "sdvt_sessions_created_total", "Sessions created.", load(&self.sessions_created_total));
         counter(&mut out, "sdvt_sessions_restored_total", "Sessions restored.", load(&self.sessions_restored_total));
         counter(&mut out, "sdvt_sessions_closed_total", "Sessions closed.", load(&self.sessions_closed_total));

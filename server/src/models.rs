@@ -5,7 +5,8 @@
 //! lives, so reloading a model swaps the registry's `Arc` and never disturbs open sessions (of
 //! that model or any other).
 
-use crate::errors::ApiError;
+use crate::config::valid_model_name;
+use crate::errors::{quoted, ApiError};
 use crate::proto;
 use sdvt_core::checkpoint::Manifest;
 use sdvt_core::protocol::DenseModel;
@@ -141,9 +142,15 @@ impl Registry {
                 n => Err(ApiError::invalid(field, format!("`{field}` is required: this server serves {n} models"))),
             };
         }
+        if !valid_model_name(id) {
+            return Err(ApiError::invalid(
+                field,
+                format!("`{field}` must be 1-128 letters, digits, `.`, `_` or `-`; got `{}`", quoted(id)),
+            ));
+        }
         self.entries.get(id).cloned().ok_or_else(|| {
             let known: Vec<&str> = self.entries.keys().map(String::as_str).collect();
-            ApiError::not_found(field, format!("unknown model `{id}` (served: {})", known.join(", ")))
+            ApiError::not_found(field, format!("unknown model `{}` (served: {})", quoted(id), known.join(", ")))
         })
     }
 }

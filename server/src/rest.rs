@@ -4,7 +4,7 @@
 //! `{"error": {"code", "message", "field"}}`.
 
 use crate::auth::Auth;
-use crate::errors::{ApiError, Code};
+use crate::errors::{quoted, ApiError, Code};
 use crate::logging::RequestIdLayer;
 use crate::metrics::METRICS;
 use crate::proto;
@@ -329,7 +329,7 @@ async fn model_action(State(state): State<AppState>, Path(segment): Path<String>
         Some((id, "reload")) => Ok(Json(state.service.reload_model(id).await?.into())),
         _ => Err(ApiError::new(
             Code::NotFound,
-            format!("no endpoint POST /v1/models/{segment}; use POST /v1/models/{{id}}:reload"),
+            format!("no endpoint POST /v1/models/{}; use POST /v1/models/{{id}}:reload", quoted(&segment)),
         )),
     }
 }
@@ -420,7 +420,7 @@ async fn close_session(State(state): State<AppState>, Path(id): Path<String>) ->
 }
 
 async fn not_found(request: Request) -> ApiError {
-    ApiError::new(Code::NotFound, format!("no endpoint {} {}", request.method(), request.uri().path()))
+    ApiError::new(Code::NotFound, format!("no endpoint {} {}", request.method(), quoted(request.uri().path())))
 }
 
 async fn require_token(State(state): State<AppState>, request: Request, next: Next) -> Response {

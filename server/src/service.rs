@@ -2,13 +2,13 @@
 //! only convert messages. Results are the wire messages of `proto/sdvt/v1/policy.proto`.
 
 use crate::batcher::{Engine, StepJob};
-use crate::errors::ApiError;
+use crate::errors::{quoted, ApiError};
 use crate::metrics::METRICS;
 use crate::models::{model_info, Registry, SessionModel};
 use crate::proto;
 use crate::sessions::{abort_step, lock, new_session_id, Session, SessionStore};
 use crate::snapshot::SnapshotV1;
-use crate::validation::{check_step, StepInput};
+use crate::validation::{check_step, InputLimits, StepInput};
 use sdvt_core::protocol::{Belief, StepRecord};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -21,6 +21,7 @@ pub struct Service {
     pub registry: Registry,
     pub sessions: SessionStore,
     pub engine: Engine,
+    pub limits: InputLimits,
     ready: AtomicBool,
 }
 
@@ -37,8 +38,8 @@ pub struct Composition {
 }
 
 impl Service {
-    pub fn new(registry: Registry, sessions: SessionStore, engine: Engine) -> Self {
-        Self { registry, sessions, engine, ready: AtomicBool::new(true) }
+    pub fn new(registry: Registry, sessions: SessionStore, engine: Engine, limits: InputLimits) -> Self {
+        Self { registry, sessions, engine, limits, ready: AtomicBool::new(true) }
     }
 
     pub fn ready(&self) -> bool {
@@ -89,7 +90,7 @@ impl Service {
         let (reply, rx) = oneshot::channel();
         let job = {
             let mut session = lock(&cell);
-            check_step(&session, epoch, seq, &input)?;
+            check_step(&session, epoch, seq, &input, &self.limits)?;
             session.in_flight = true;
             session.last_active = received;
             StepJob {
@@ -159,7 +160,10 @@ impl Service {
             if e.code == crate::errors::Code::InvalidArgument {
                 ApiError::invalid("snapshot", "the snapshot names no model")
             } else {
-                ApiError::not_found("snapshot", format!("the snapshot's model `{}` is not served here", snap.model))
+                ApiError::not_found(
+                    "snapshot",
+                    format!("the snapshot's model `{}` is not served here", quoted(&snap.model)),
+                )
             }
         })?;
         let meta = entry.find(&snap.checkpoint_sha256).ok_or_else(|| {
@@ -167,8 +171,8 @@ impl Service {
                 "snapshot",
                 format!(
                     "the snapshot was taken with checkpoint {} of model `{}`; this server has {}",
-                    snap.checkpoint_sha256,
-                    snap.model,
+                    quoted(&snap.checkpoint_sha256),
+                    quoted(&snap.model),
                     entry.current().sha256
                 ),
             )
@@ -227,6 +231,7 @@ impl Service {
         if records.is_empty() {
             return Err(ApiError::invalid(field, format!("`{field}` holds no step records")));
         }
+        self.limits.check_records(&records, field)?;
         let beliefs = self.engine.compose(entry.current(), records, seed, field).await?;
         let composition = beliefs.last().map(|b| b.omega.clone()).unwrap_or_default();
         let mut top_list: Vec<(u32, f32)> = composition.iter().enumerate().map(|(i, &w)| (i as u32, w)).collect();

@@ -3,7 +3,7 @@
 //! tombstone for one TTL (FAILED_PRECONDITION), then NOT_FOUND. Lock order: a shard, then a
 //! session, never the other way round.
 
-use crate::errors::{ApiError, Code};
+use crate::errors::{quoted, ApiError, Code};
 use crate::metrics::METRICS;
 use crate::models::SessionModel;
 use rand::Rng;
@@ -77,7 +77,7 @@ fn shard_index(id: &str) -> usize {
 fn not_found(id: &str) -> ApiError {
     ApiError::not_found(
         "session_id",
-        format!("unknown session_id `{id}` (never created here, expired, or closed over one TTL ago)"),
+        format!("unknown session_id `{}` (never created here, expired, or closed over one TTL ago)", quoted(id)),
     )
 }
 
@@ -172,7 +172,10 @@ impl SessionStore {
                     shard.remove(id);
                     Err(not_found(id))
                 } else {
-                    Err(ApiError::precondition("session_id", format!("session_id `{id}` names a closed session")))
+                    Err(ApiError::precondition(
+                        "session_id",
+                        format!("session_id `{}` names a closed session", quoted(id)),
+                    ))
                 }
             }
             Some(Slot::Live(cell)) => {

@@ -1,10 +1,72 @@
 //! Request validation that happens before anything is queued, so one bad request never
 //! reaches (or delays) a batch: the session's epoch, in-flight flag and sequence number, then
-//! the step's fields through the core's `StepRequest::from_fields` and `AgentState::check`.
+//! the step's fields through the core's `StepRequest::from_fields` and `AgentState::check`,
+//! then their ranges (docs/serving.md, "Numeric ranges").
 
 use crate::errors::ApiError;
 use crate::sessions::Session;
-use sdvt_core::protocol::{ProtocolError, StepRequest};
+use sdvt_core::protocol::{ProtocolError, StepRecord, StepRequest};
+
+/// The largest magnitudes a step may carry. Far above any simulator's observations and
+/// rewards, and far enough below `f32::MAX` that the networks' first layers (a few hundred
+/// inputs of weights below 1) cannot overflow to infinity (docs/serving.md, "Numeric ranges").
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InputLimits {
+    pub max_abs_obs: f32,
+    pub max_abs_reward: f32,
+}
+
+impl InputLimits {
+    pub const DEFAULT_MAX_ABS: f32 = 1e6;
+
+    /// Each observation value and the reward within their bounds; `prefix` locates a record
+    /// (`trajectory[3].`), empty for steps. Errors name the field and the index.
+    pub fn check(
+        &self,
+        obs: Option<&[f32]>,
+        reward: Option<f32>,
+        terminal_obs: Option<&[f32]>,
+        prefix: &str,
+    ) -> Result<(), ApiError> {
+        for (field, values) in [("obs", obs), ("terminal_obs", terminal_obs)] {
+            let outside = values.and_then(|v| v.iter().position(|x| x.abs() > self.max_abs_obs));
+            if let Some(i) = outside {
+                let value = values.map_or(0.0, |v| v[i]);
+                return Err(ApiError::invalid(
+                    format!("{prefix}{field}[{i}]"),
+                    format!(
+                        "{prefix}{field}[{i}] = {value:e} is outside [-{m:e}, {m:e}] (the server's --max-abs-obs)",
+                        m = self.max_abs_obs
+                    ),
+                ));
+            }
+        }
+        match reward {
+            Some(r) if r.abs() > self.max_abs_reward => Err(ApiError::invalid(
+                format!("{prefix}reward"),
+                format!(
+                    "{prefix}reward = {r:e} is outside [-{m:e}, {m:e}] (the server's --max-abs-reward)",
+                    m = self.max_abs_reward
+                ),
+            )),
+            _ => Ok(()),
+        }
+    }
+
+    /// [`Self::check`] for every record of a trajectory named `field`.
+    pub fn check_records(&self, records: &[StepRecord], field: &str) -> Result<(), ApiError> {
+        for (i, r) in records.iter().enumerate() {
+            self.check(r.obs.as_deref(), r.reward, r.terminal_obs.as_deref(), &format!("{field}[{i}]."))?;
+        }
+        Ok(())
+    }
+}
+
+impl Default for InputLimits {
+    fn default() -> Self {
+        Self { max_abs_obs: Self::DEFAULT_MAX_ABS, max_abs_reward: Self::DEFAULT_MAX_ABS }
+    }
+}
 
 /// The fields of one step, owned (they travel to the inference thread).
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -32,8 +94,14 @@ impl StepInput {
 }
 
 /// Check a step against its session. Order: epoch, a step in flight, sequence number, a
-/// finished meta-episode, then the fields.
-pub fn check_step(session: &Session, epoch: u64, seq: u64, input: &StepInput) -> Result<(), ApiError> {
+/// finished meta-episode, then the fields, then their ranges.
+pub fn check_step(
+    session: &Session,
+    epoch: u64,
+    seq: u64,
+    input: &StepInput,
+    limits: &InputLimits,
+) -> Result<(), ApiError> {
     let id = &session.id;
     if epoch == 0 {
         return Err(ApiError::invalid(
@@ -76,5 +144,6 @@ pub fn check_step(session: &Session, epoch: u64, seq: u64, input: &StepInput) ->
     let request = input
         .request(session.agent.started, session.model.meta.dims.obs_dim)
         .map_err(|e| ApiError::protocol(&e, ""))?;
-    session.agent.check(&request).map_err(|e| ApiError::protocol(&e, ""))
+    session.agent.check(&request).map_err(|e| ApiError::protocol(&e, ""))?;
+    limits.check(input.obs.as_deref(), input.reward, input.terminal_obs.as_deref(), "")
 }

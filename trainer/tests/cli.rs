@@ -181,8 +181,8 @@ fn an_evaluation_trace_holds_every_step_and_adds_up_to_the_report() {
                     .iter()
                     .filter(|r| {
                         r[0] == task["task"].as_str().unwrap()
-                            && r[1] == episode["variant"].to_string()
-                            && r[2] == rollout.to_string()
+                            && r[1].parse::<u64>().ok() == episode["variant"].as_u64()
+                            && r[2].parse::<usize>() == Ok(rollout)
                     })
                     .collect();
                 let in_order: Vec<String> = (0..6).map(|t| t.to_string()).collect();

@@ -1,0 +1,132 @@
+//! Inputs an outside client may send to break a session or the server (docs/serving.md,
+//! "Numeric ranges" and "Error messages"): values beyond the documented ranges, a result that
+//! is not finite, client strings of any length echoed in errors, and an empty token.
+mod common;
+
+use common::*;
+use sdvt_server::proto;
+use serde_json::{json, Value};
+use tonic::Code;
+
+fn serve(extra: &[&str]) -> (tempfile::TempDir, Server) {
+    let (tmp, ckpt) = small_checkpoint();
+    let model = format!("m={}", ckpt.display());
+    let mut args = vec!["--model", model.as_str()];
+    args.extend(extra);
+    let server = Server::start(&args);
+    (tmp, server)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn values_beyond_the_ranges_are_refused_naming_field_and_index() {
+    let (_tmp, server) = serve(&["--max-abs-reward", "100"]);
+    let mut c = server.client().await;
+    let id = create(&mut c, 1, false).await.session_id;
+    let mut huge = obs(6, 0);
+    huge[4] = 1e38;
+    expect_error(c.step(first(&id, 1, huge.clone())).await, Code::InvalidArgument, Some("obs[4]"));
+    c.step(first(&id, 1, obs(6, 0))).await.expect("the session is usable after the refusal");
+    let status =
+        expect_error(c.step(ordinary(&id, 1, 1, obs(6, 1), 3.4e38)).await, Code::InvalidArgument, Some("reward"));
+    assert!(status.message().contains("--max-abs-reward"), "{status:?}");
+    // The configured bound, not the default: 101 is refused, 100 taken.
+    expect_error(c.step(ordinary(&id, 1, 1, obs(6, 1), -101.0)).await, Code::InvalidArgument, Some("reward"));
+    let ok = c.step(ordinary(&id, 1, 1, obs(6, 1), 100.0)).await.unwrap().into_inner();
+    assert!(ok.action.iter().all(|a| a.is_finite()));
+    expect_error(
+        c.step(rollout_end(&id, 1, 2, obs(6, 2), 0.0, huge.clone())).await,
+        Code::InvalidArgument,
+        Some("terminal_obs[4]"),
+    );
+
+    // A recorded trajectory: the record and the value are named.
+    let good = proto::StepRecord { obs: obs(6, 0), episode_start: true, action: vec![0.0; 2], ..Default::default() };
+    let far = proto::StepRecord { obs: huge.clone(), reward: Some(0.0), action: vec![0.0; 2], ..Default::default() };
+    let request = proto::ComputeCompositionRequest { model: "m".into(), steps: vec![good, far], seed: 0, top: 0 };
+    expect_error(c.compute_composition(request).await, Code::InvalidArgument, Some("steps[1].obs[4]"));
+
+    // REST says the same in its JSON error body.
+    let http = reqwest::Client::new();
+    let created: Value =
+        http.post(server.url("/v1/sessions")).json(&json!({"seed": 2})).send().await.unwrap().json().await.unwrap();
+    let steps = format!("/v1/sessions/{}/steps", created["session_id"].as_str().unwrap());
+    let r = http
+        .post(server.url(&steps))
+        .json(&json!({"epoch": 1, "seq": 0, "obs": huge, "episode_start": true}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 400);
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["field"], "obs[4]", "{body}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_result_that_is_not_finite_leaves_the_session_as_it_was() {
+    // Bounds as wide as f32 allows, so that the networks overflow.
+    let (_tmp, server) = serve(&["--max-abs-obs", "3e38", "--max-abs-reward", "3e38"]);
+    let mut c = server.client().await;
+    let (id, twin) = (create(&mut c, 7, false).await.session_id, create(&mut c, 7, false).await.session_id);
+    for session in [&id, &twin] {
+        c.step(first(session, 1, obs(6, 0))).await.unwrap();
+    }
+    let status = expect_error(c.step(ordinary(&id, 1, 1, vec![3e38; 6], 0.0)).await, Code::Internal, None);
+    assert!(status.message().contains("not finite") && status.message().contains("seq 1"), "{status:?}");
+    expect_error(c.step(ordinary(&id, 1, 1, obs(6, 1), 3e38)).await, Code::Internal, None);
+    // The refused steps changed nothing: the session goes on exactly as its twin.
+    for t in 1..5u64 {
+        let a = c.step(ordinary(&id, 1, t, obs(6, t as usize), 0.5)).await.unwrap().into_inner();
+        let b = c.step(ordinary(&twin, 1, t, obs(6, t as usize), 0.5)).await.unwrap().into_inner();
+        assert_eq!((a.action_raw, a.belief, a.steps), (b.action_raw, b.belief, b.steps), "step {t}");
+    }
+    let snapshot = c
+        .snapshot_session(proto::SnapshotSessionRequest { session_id: id.clone() })
+        .await
+        .unwrap()
+        .into_inner()
+        .snapshot;
+    c.restore_session(proto::RestoreSessionRequest { snapshot }).await.expect("its snapshot restores");
+    let metrics = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert_eq!(metric(&metrics, "sdvt_steps_non_finite_total"), Some(2.0), "{metrics}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn errors_quote_client_strings_briefly() {
+    let (_tmp, server) = serve(&[]);
+    let mut c = server.client().await;
+    let long = "q".repeat(100_000);
+    // A name of 100 KB: refused as a name, not as an oversized status.
+    let request = proto::CreateSessionRequest { model: long.clone(), seed: 0, deterministic: false };
+    let status = expect_error(c.create_session(request).await, Code::InvalidArgument, Some("model"));
+    assert!(status.message().len() < 300 && status.message().contains("(100000 bytes)"), "{status:?}");
+    let status = expect_error(c.step(ordinary(&long, 1, 1, obs(6, 1), 0.0)).await, Code::NotFound, Some("session_id"));
+    assert!(status.message().len() < 300, "{}", status.message().len());
+    let status = expect_error(
+        c.get_model(proto::GetModelRequest { model: "no/such model".into() }).await,
+        Code::InvalidArgument,
+        Some("model"),
+    );
+    assert!(status.message().contains("no/such model"), "{status:?}");
+    // URLs are shorter (clients refuse 64 KB), but still far beyond what a message quotes.
+    let r = reqwest::get(server.url(&format!("/v1/sessions/{}", &long[..2000]))).await.unwrap();
+    assert_eq!(r.status().as_u16(), 404);
+    let body: Value = r.json().await.unwrap();
+    assert!(body["error"]["message"].as_str().unwrap().len() < 300, "{body}");
+}
+
+#[test]
+fn an_empty_token_is_refused_at_start() {
+    let (_tmp, ckpt) = small_checkpoint();
+    for env in [vec![], vec![("SDVT_TOKEN", "")]] {
+        let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_sdvt-server"));
+        command.args(["--model", &format!("m={}", ckpt.display()), "--grpc-addr", "127.0.0.1:0"]);
+        command.args(["--http-addr", "127.0.0.1:0"]);
+        if env.is_empty() {
+            command.args(["--token", ""]);
+        }
+        let out = command.envs(env).output().unwrap();
+        assert!(!out.status.success());
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains("is empty"), "{stderr}");
+    }
+}
