@@ -456,7 +456,7 @@ components:
       additionalProperties: false
       required: [snapshot, epoch]
       properties:
-        snapshot: { type: string, contentEncoding: base64, description: Versioned snapshot bytes (SDVTSNAP format 1). }
+        snapshot: { type: string, contentEncoding: base64, description: Versioned snapshot bytes (SDVTSNAP format 2, signed with the server's --snapshot-key; docs/serving.md). }
         epoch: { type: integer, minimum: 1 }
     RestoreRequest:
       type: object

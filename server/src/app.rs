@@ -8,6 +8,7 @@ use crate::config::Settings;
 use crate::models::Registry;
 use crate::service::{reaper, Service};
 use crate::sessions::SessionStore;
+use crate::snapshot::SnapshotKey;
 use crate::{grpc, rest};
 use anyhow::Context;
 use std::io::Write;
@@ -54,7 +55,13 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         SessionStore::new(settings.session_ttl, settings.max_sessions),
         engine,
         settings.limits,
+        SnapshotKey::new(settings.snapshot_key.as_deref()),
     ));
+    if service.snapshot_key.generated {
+        tracing::info!(
+            "no --snapshot-key: snapshots are signed with a key drawn at start and restore only on this process"
+        );
+    }
 
     let incoming = TcpIncoming::bind(settings.grpc_addr)
         .map_err(|e| anyhow::anyhow!("--grpc-addr {}: {e}", settings.grpc_addr))?

@@ -2,6 +2,7 @@
 //! (`--config`). Precedence: flag > environment > file > built-in default. File keys are the
 //! flag names with `_` for `-`; relative paths in the file are relative to the file.
 
+use crate::snapshot::SnapshotKey;
 use crate::validation::InputLimits;
 use anyhow::{bail, Context};
 use clap::Parser;
@@ -90,6 +91,10 @@ pub struct Cli {
     /// Largest magnitude of a reward [default: 1e6]
     #[arg(long, env = "SDVT_MAX_ABS_REWARD")]
     pub max_abs_reward: Option<f32>,
+    /// The key that signs session snapshots (at least 16 bytes); servers that share it restore
+    /// each other's snapshots [default: drawn at start, so snapshots restore only on this process]
+    #[arg(long, env = "SDVT_SNAPSHOT_KEY", hide_env_values = true)]
+    pub snapshot_key: Option<String>,
 }
 
 /// The TOML configuration file.
@@ -117,6 +122,7 @@ pub struct FileConfig {
     pub keepalive_s: Option<u64>,
     pub max_abs_obs: Option<f32>,
     pub max_abs_reward: Option<f32>,
+    pub snapshot_key: Option<String>,
 }
 
 /// One model to serve.
@@ -148,6 +154,7 @@ pub struct Settings {
     pub log: String,
     pub keepalive: Option<Duration>,
     pub limits: InputLimits,
+    pub snapshot_key: Option<String>,
 }
 
 /// Model names appear in URLs: letters, digits, `.`, `_` and `-`.
@@ -246,6 +253,7 @@ impl Settings {
                 max_abs_obs: cli.max_abs_obs.or(file.max_abs_obs).unwrap_or(InputLimits::DEFAULT_MAX_ABS),
                 max_abs_reward: cli.max_abs_reward.or(file.max_abs_reward).unwrap_or(InputLimits::DEFAULT_MAX_ABS),
             },
+            snapshot_key: cli.snapshot_key.or(file.snapshot_key),
         };
         settings.validate()?;
         Ok(settings)
@@ -279,6 +287,9 @@ impl Settings {
             if !(bound > 0.0 && bound.is_finite()) {
                 bail!("{flag} must be a positive finite number (got {bound})");
             }
+        }
+        if self.snapshot_key.as_ref().is_some_and(|k| k.len() < SnapshotKey::MIN_BYTES) {
+            bail!("--snapshot-key must be at least {} bytes", SnapshotKey::MIN_BYTES);
         }
         if let Some(token) = &self.token {
             if token.is_empty() {

@@ -7,7 +7,7 @@ use crate::metrics::METRICS;
 use crate::models::{model_info, Registry, SessionModel};
 use crate::proto;
 use crate::sessions::{abort_step, lock, new_session_id, Session, SessionStore};
-use crate::snapshot::SnapshotV1;
+use crate::snapshot::{SnapshotKey, SnapshotV1};
 use crate::validation::{check_step, InputLimits, StepInput};
 use sdvt_core::protocol::{Belief, StepRecord};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -22,6 +22,7 @@ pub struct Service {
     pub sessions: SessionStore,
     pub engine: Engine,
     pub limits: InputLimits,
+    pub snapshot_key: SnapshotKey,
     ready: AtomicBool,
 }
 
@@ -38,8 +39,14 @@ pub struct Composition {
 }
 
 impl Service {
-    pub fn new(registry: Registry, sessions: SessionStore, engine: Engine, limits: InputLimits) -> Self {
-        Self { registry, sessions, engine, limits, ready: AtomicBool::new(true) }
+    pub fn new(
+        registry: Registry,
+        sessions: SessionStore,
+        engine: Engine,
+        limits: InputLimits,
+        snapshot_key: SnapshotKey,
+    ) -> Self {
+        Self { registry, sessions, engine, limits, snapshot_key, ready: AtomicBool::new(true) }
     }
 
     pub fn ready(&self) -> bool {
@@ -146,13 +153,13 @@ impl Service {
         let cell = self.sessions.get(session_id)?;
         let s = lock(&cell);
         let snapshot = SnapshotV1::capture(&s.id, &s.model.meta, &s.agent, s.epoch, s.next_seq);
-        Ok(proto::SnapshotSessionResponse { snapshot: snapshot.encode(), epoch: s.epoch })
+        Ok(proto::SnapshotSessionResponse { snapshot: snapshot.encode(&self.snapshot_key), epoch: s.epoch })
     }
 
     /// Recreate a session from a snapshot under its id, at an epoch above both the snapshot's
     /// and that of any open session with the id (whose clients are then stale).
     pub fn restore(&self, bytes: &[u8]) -> Result<proto::RestoreSessionResponse, ApiError> {
-        let snap = SnapshotV1::decode(bytes)?;
+        let snap = SnapshotV1::decode(bytes, &self.snapshot_key)?;
         if snap.session_id.is_empty() || snap.session_id.len() > 128 {
             return Err(ApiError::invalid("snapshot", "the snapshot's session id is malformed"));
         }

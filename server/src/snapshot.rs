@@ -1,26 +1,65 @@
-//! Session snapshots as versioned bytes:
+//! Session snapshots as versioned, authenticated bytes:
 //!
 //! ```text
-//! "SDVTSNAP" | format version (u32 LE) | payload length (u32 LE) | payload | sha256 of all before
+//! "SDVTSNAP" | format version (u32 LE) | payload length (u32 LE) | payload | HMAC-SHA256 of all before
 //! ```
 //!
-//! Version 1's payload is JSON ([`SnapshotV1`]): the session id, model id and checkpoint
-//! sha256, epoch, next sequence number, and the whole agent state (GRU hidden state, last raw
-//! action, cached belief, noise stream position, counters and flags). Floats survive exactly
-//! (shortest round-trip formatting). The trailing hash makes corruption an INVALID_ARGUMENT
-//! instead of a silently different session.
+//! The payload is JSON ([`SnapshotV1`]): the session id, model id and checkpoint sha256, epoch,
+//! next sequence number, and the whole agent state (GRU hidden state, last raw action, cached
+//! belief, noise stream position, counters and flags). Floats survive exactly (shortest
+//! round-trip formatting). The trailer is an HMAC under the server's snapshot key
+//! (docs/serving.md, "Snapshots"), so that only bytes a server with the same key wrote restore:
+//! a checksum anyone can recompute would let a client restore any state under any id.
+//! Format 1 ended in a plain sha256 and is refused.
 
 use crate::errors::ApiError;
 use crate::models::ModelMeta;
+use hmac::{Hmac, Mac};
+use rand::RngCore;
 use sdvt_core::noise::{NoiseStream, StreamPosition};
 use sdvt_core::protocol::{AgentState, Belief};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
+use sha2::Sha256;
 
 pub const MAGIC: &[u8; 8] = b"SDVTSNAP";
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 const HEADER: usize = 16;
-const HASH: usize = 32;
+const TAG: usize = 32;
+
+/// The key that signs and verifies snapshots. Servers that share it accept each other's.
+#[derive(Clone)]
+pub struct SnapshotKey {
+    key: Vec<u8>,
+    /// Drawn at start: snapshots then restore only on this process.
+    pub generated: bool,
+}
+
+impl std::fmt::Debug for SnapshotKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SnapshotKey").field("generated", &self.generated).finish_non_exhaustive()
+    }
+}
+
+impl SnapshotKey {
+    /// Shortest configured key, in bytes.
+    pub const MIN_BYTES: usize = 16;
+
+    /// The configured key, or 32 random bytes when there is none.
+    pub fn new(configured: Option<&str>) -> Self {
+        match configured {
+            Some(k) => Self { key: k.as_bytes().to_vec(), generated: false },
+            None => {
+                let mut key = vec![0u8; 32];
+                rand::rng().fill_bytes(&mut key);
+                Self { key, generated: true }
+            }
+        }
+    }
+
+    fn mac(&self) -> Hmac<Sha256> {
+        Hmac::<Sha256>::new_from_slice(&self.key).expect("HMAC takes keys of any length")
+    }
+}
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -61,21 +100,22 @@ impl SnapshotV1 {
         }
     }
 
-    pub fn encode(&self) -> Vec<u8> {
+    pub fn encode(&self, key: &SnapshotKey) -> Vec<u8> {
         let payload = serde_json::to_vec(self).expect("a snapshot always serialises");
-        let mut out = Vec::with_capacity(HEADER + payload.len() + HASH);
+        let mut out = Vec::with_capacity(HEADER + payload.len() + TAG);
         out.extend_from_slice(MAGIC);
         out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
         out.extend_from_slice(&(payload.len() as u32).to_le_bytes());
         out.extend_from_slice(&payload);
-        let hash = Sha256::digest(&out);
-        out.extend_from_slice(&hash);
+        let mut mac = key.mac();
+        mac.update(&out);
+        out.extend_from_slice(&mac.finalize().into_bytes());
         out
     }
 
-    pub fn decode(bytes: &[u8]) -> Result<Self, ApiError> {
+    pub fn decode(bytes: &[u8], key: &SnapshotKey) -> Result<Self, ApiError> {
         let bad = |reason: &str| ApiError::invalid("snapshot", format!("not a valid session snapshot: {reason}"));
-        if bytes.len() < HEADER + HASH || &bytes[..8] != MAGIC {
+        if bytes.len() < HEADER + TAG || &bytes[..8] != MAGIC {
             return Err(bad("it does not start with the SDVTSNAP header"));
         }
         let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
@@ -83,12 +123,16 @@ impl SnapshotV1 {
             return Err(bad(&format!("format version {version}, this server reads version {FORMAT_VERSION}")));
         }
         let len = u32::from_le_bytes(bytes[12..16].try_into().expect("4 bytes")) as usize;
-        if bytes.len() != HEADER + len + HASH {
+        if bytes.len() != HEADER + len + TAG {
             return Err(bad("truncated or padded"));
         }
-        let (body, hash) = bytes.split_at(HEADER + len);
-        if Sha256::digest(body).as_slice() != hash {
-            return Err(bad("checksum mismatch (corrupted)"));
+        let (body, tag) = bytes.split_at(HEADER + len);
+        let mut mac = key.mac();
+        mac.update(body);
+        if mac.verify_slice(tag).is_err() {
+            return Err(bad(
+                "its signature does not verify: it was altered, or written by a server with another --snapshot-key",
+            ));
         }
         serde_json::from_slice(&body[HEADER..]).map_err(|e| bad(&e.to_string()))
     }
@@ -162,23 +206,38 @@ mod tests {
         }
     }
 
-    #[test]
-    fn snapshots_round_trip_exactly() {
-        let s = sample();
-        assert_eq!(SnapshotV1::decode(&s.encode()).unwrap(), s);
+    fn key() -> SnapshotKey {
+        SnapshotKey::new(Some("a key of at least sixteen bytes"))
     }
 
     #[test]
-    fn corrupt_truncated_and_foreign_bytes_are_refused() {
-        let bytes = sample().encode();
+    fn snapshots_round_trip_exactly() {
+        let s = sample();
+        assert_eq!(SnapshotV1::decode(&s.encode(&key()), &key()).unwrap(), s);
+    }
+
+    #[test]
+    fn corrupt_truncated_foreign_and_forged_bytes_are_refused() {
+        let bytes = sample().encode(&key());
         let mut flipped = bytes.clone();
         flipped[HEADER + 5] ^= 1;
         for bad in [&bytes[..bytes.len() - 1], &flipped[..], b"hello world, not a snapshot at all..............", &[]] {
-            let err = SnapshotV1::decode(bad).unwrap_err();
+            let err = SnapshotV1::decode(bad, &key()).unwrap_err();
             assert_eq!(err.field.as_deref(), Some("snapshot"));
         }
         let mut future = bytes.clone();
-        future[8] = 2;
-        assert!(SnapshotV1::decode(&future).unwrap_err().message.contains("version 2"));
+        future[8] = 3;
+        assert!(SnapshotV1::decode(&future, &key()).unwrap_err().message.contains("version 3"));
+        // Another key (another deployment, or a generated one) does not verify.
+        let err = SnapshotV1::decode(&bytes, &SnapshotKey::new(None)).unwrap_err();
+        assert!(err.message.contains("--snapshot-key"), "{}", err.message);
+        // A forged payload with a recomputed plain sha256 (format 1's trailer) does not either.
+        let mut forged = sample();
+        forged.hidden = vec![9.0; 3];
+        let mut bytes = forged.encode(&key());
+        let body = bytes.len() - TAG;
+        let digest = <Sha256 as sha2::Digest>::digest(&bytes[..body]);
+        bytes[body..].copy_from_slice(&digest);
+        assert!(SnapshotV1::decode(&bytes, &key()).is_err());
     }
 }

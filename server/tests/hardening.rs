@@ -114,6 +114,59 @@ async fn errors_quote_client_strings_briefly() {
     assert!(body["error"]["message"].as_str().unwrap().len() < 300, "{body}");
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn snapshots_restore_only_where_the_key_is_shared() {
+    let (tmp, ckpt) = small_checkpoint();
+    let model = format!("m={}", ckpt.display());
+    let keyed = |key: &str| Server::start(&["--model", &model, "--snapshot-key", key]);
+    let (one, same, other) =
+        (keyed("sixteen or more bytes"), keyed("sixteen or more bytes"), keyed("another key, 16+ bytes"));
+    let unkeyed = Server::start(&["--model", &model]);
+    let logged = |s: &Server| s.stderr().contains("restore only on this process");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while !logged(&unkeyed) && std::time::Instant::now() < deadline {
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    assert!(logged(&unkeyed), "{}", unkeyed.stderr());
+    assert!(!logged(&one), "a configured key is not announced as drawn");
+    let mut a = one.client().await;
+    let id = create(&mut a, 5, false).await.session_id;
+    a.step(first(&id, 1, obs(6, 0))).await.unwrap();
+    let snapshot = a
+        .snapshot_session(proto::SnapshotSessionRequest { session_id: id.clone() })
+        .await
+        .unwrap()
+        .into_inner()
+        .snapshot;
+    let restore = |server: &Server, snapshot: Vec<u8>| {
+        let grpc = server.grpc;
+        async move {
+            let channel =
+                tonic::transport::Channel::from_shared(format!("http://{grpc}")).unwrap().connect().await.unwrap();
+            let mut c = proto::policy_service_client::PolicyServiceClient::new(channel);
+            c.restore_session(proto::RestoreSessionRequest { snapshot }).await
+        }
+    };
+    restore(&same, snapshot.clone()).await.expect("the same key restores");
+    for server in [&other, &unkeyed] {
+        let status = expect_error(restore(server, snapshot.clone()).await, Code::InvalidArgument, Some("snapshot"));
+        assert!(status.message().contains("--snapshot-key"), "{status:?}");
+    }
+    // A snapshot edited to another session id and re-hashed (anyone can compute a sha256)
+    // does not restore: the trailer is a keyed MAC.
+    let text = String::from_utf8_lossy(&snapshot).replace(&id, &"0".repeat(32)).into_bytes();
+    let mut forged = text[..text.len() - 32].to_vec();
+    let digest = <sha2::Sha256 as sha2::Digest>::digest(&forged);
+    forged.extend_from_slice(&digest);
+    expect_error(restore(&same, forged).await, Code::InvalidArgument, Some("snapshot"));
+    let err = std::process::Command::new(env!("CARGO_BIN_EXE_sdvt-server"))
+        .args(["--model", &model, "--snapshot-key", "short"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&err.stderr).contains("at least 16 bytes"));
+    drop(tmp);
+}
+
 #[test]
 fn an_empty_token_is_refused_at_start() {
     let (_tmp, ckpt) = small_checkpoint();

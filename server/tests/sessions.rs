@@ -128,7 +128,9 @@ async fn the_session_cap_is_enforced() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn snapshots_restore_on_a_second_server_and_stale_epochs_are_refused() {
     let (_tmp, ckpt) = small_checkpoint();
-    let args = ["--model".to_string(), format!("m={}", ckpt.display())];
+    // Servers that share a snapshot key accept each other's snapshots.
+    let key = ["--snapshot-key", "a key the test servers share"];
+    let args = ["--model".to_string(), format!("m={}", ckpt.display()), key[0].into(), key[1].into()];
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let (one, two) = (Server::start(&args), Server::start(&args));
     let (mut a, mut b) = (one.client().await, two.client().await);
@@ -175,14 +177,14 @@ async fn snapshots_restore_on_a_second_server_and_stale_epochs_are_refused() {
     );
     let tmp = tempfile::tempdir().unwrap();
     write_checkpoint(&tmp.path().join("m"), DIMS, 2, SMALL);
-    let other = Server::start(&["--model", &format!("m={}", tmp.path().join("m").display())]);
+    let other = Server::start(&[&["--model", &format!("m={}", tmp.path().join("m").display())][..], &key].concat());
     let mut c = other.client().await;
     expect_error(
         c.restore_session(proto::RestoreSessionRequest { snapshot: snap.snapshot.clone() }).await,
         Code::FailedPrecondition,
         Some("snapshot"),
     );
-    let renamed = Server::start(&["--model", &format!("n={}", ckpt.display())]);
+    let renamed = Server::start(&[&["--model", &format!("n={}", ckpt.display())][..], &key].concat());
     let mut d = renamed.client().await;
     expect_error(
         d.restore_session(proto::RestoreSessionRequest { snapshot: snap.snapshot }).await,

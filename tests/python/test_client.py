@@ -224,11 +224,16 @@ def test_server_errors_are_exceptions_with_the_servers_code(metaworld_server):
 
 
 @pytest.fixture
-def pendulum_server(start_server, tmp_path):
+def pendulum_checkpoint(tmp_path):
     ckpt = tmp_path / "pendulum"
     cmd = [str(TRAIN_BIN), "init", "--obs-dim", "3", "--action-dim", "1", "--profile", "cpu", *SMALL]
     subprocess.run([*cmd, "--out", str(ckpt)], check=True, capture_output=True)
-    return start_server("--model", f"pendulum={ckpt}")
+    return ckpt
+
+
+@pytest.fixture
+def pendulum_server(start_server, pendulum_checkpoint):
+    return start_server("--model", f"pendulum={pendulum_checkpoint}")
 
 
 def test_rollout_of_a_gymnasium_env(pendulum_server):
@@ -293,12 +298,13 @@ def test_the_shipped_checkpoint_is_served_as_its_provenance_says(start_server):
     assert (info.obs_dim, info.action_dim, info.max_episode_steps) == (39, 4, 500)
 
 
-def test_a_session_snapshot_continues_on_another_server(pendulum_server, start_server, tmp_path):
-    """Half a trial on one server, snapshot, the rest on a second one: the same actions and
-    beliefs as the uninterrupted session with the same seed."""
+def test_a_session_snapshot_continues_on_another_server(pendulum_checkpoint, start_server):
+    """Half a trial on one server, snapshot, the rest on a second one with the same snapshot
+    key: the same actions and beliefs as the uninterrupted session with the same seed."""
     rng = np.random.default_rng(0)
     observations = rng.normal(size=(12, 3)).astype(np.float32)
-    other = start_server("--model", f"pendulum={tmp_path / 'pendulum'}")
+    args = ("--model", f"pendulum={pendulum_checkpoint}", "--snapshot-key", "shared by both test servers")
+    pendulum_server, other = start_server(*args), start_server(*args)
 
     def play(session, start, stop):
         out = []
