@@ -608,7 +608,7 @@ fn default_split_tests_unseen_compositions_of_trained_subtasks() {
     let names = |tasks: &[Task]| tasks.iter().map(|t| t.name.clone()).collect::<Vec<_>>();
     assert_eq!(
         names(&split.train),
-        ["reach", "push", "press", "grasp-place", "press-reach", "reach-press", "reach-push", "press-home"]
+        ["push", "grasp-place", "press-reach", "reach-press", "reach-push", "press-home", "home-push", "grasp-home"]
     );
     assert_eq!(names(&split.test), ["press-push", "reach-home", "push-home", "push-press"]);
     // Version 1's split is unchanged, so its archived results stay reproducible.
