@@ -18,10 +18,12 @@ pub enum Code {
     /// The server is shutting down.
     Unavailable,
     Internal,
+    /// REST only: the path exists, the method does not (HTTP 405 with an Allow header).
+    MethodNotAllowed,
 }
 
 impl Code {
-    pub const ALL: [Code; 8] = [
+    pub const ALL: [Code; 9] = [
         Code::InvalidArgument,
         Code::NotFound,
         Code::FailedPrecondition,
@@ -30,6 +32,7 @@ impl Code {
         Code::Unauthenticated,
         Code::Unavailable,
         Code::Internal,
+        Code::MethodNotAllowed,
     ];
 
     /// The gRPC code name, which is also the `code` of REST error bodies.
@@ -42,6 +45,7 @@ impl Code {
             Code::Unauthenticated => "UNAUTHENTICATED",
             Code::Unavailable => "UNAVAILABLE",
             Code::Internal => "INTERNAL",
+            Code::MethodNotAllowed => "UNIMPLEMENTED",
         }
     }
 
@@ -62,6 +66,7 @@ impl Code {
             Code::Unauthenticated => tonic::Code::Unauthenticated,
             Code::Unavailable => tonic::Code::Unavailable,
             Code::Internal => tonic::Code::Internal,
+            Code::MethodNotAllowed => tonic::Code::Unimplemented,
         }
     }
 
@@ -76,6 +81,7 @@ impl Code {
             Code::Unauthenticated => S::UNAUTHORIZED,
             Code::Unavailable => S::SERVICE_UNAVAILABLE,
             Code::Internal => S::INTERNAL_SERVER_ERROR,
+            Code::MethodNotAllowed => S::METHOD_NOT_ALLOWED,
         }
     }
 }

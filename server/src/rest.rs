@@ -12,7 +12,7 @@ use crate::service::Service;
 use crate::validation::StepInput;
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, FromRequest, Path, Request, State};
-use axum::http::{header, HeaderValue, StatusCode};
+use axum::http::{header, HeaderValue, Method, StatusCode, Uri};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -319,19 +319,52 @@ async fn list_models(State(state): State<AppState>) -> Json<ModelsJson> {
     Json(ModelsJson { models: state.service.list_models().models.into_iter().map(ModelJson::from).collect() })
 }
 
-async fn get_model(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<ModelJson> {
-    Ok(Json(state.service.get_model(&id)?.into()))
+/// A 405 in the JSON error format, with the methods the path does allow.
+fn method_not_allowed(method: &Method, path: &str, allow: &'static str) -> Response {
+    let message = format!("{method} is not allowed on {}; allowed: {allow}", quoted(path));
+    let mut response = ApiError::new(Code::MethodNotAllowed, message).into_response();
+    response.headers_mut().insert(header::ALLOW, HeaderValue::from_static(allow));
+    response
+}
+
+/// `GET /v1/models/{id}`; `{id}:reload` is an action, for POST only.
+async fn get_model(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    uri: Uri,
+) -> Result<Json<ModelJson>, Response> {
+    if id.ends_with(":reload") {
+        return Err(method_not_allowed(&Method::GET, uri.path(), "POST"));
+    }
+    Ok(Json(state.service.get_model(&id).map_err(IntoResponse::into_response)?.into()))
 }
 
 /// `POST /v1/models/{id}:reload` (the `:reload` suffix is part of the path segment).
-async fn model_action(State(state): State<AppState>, Path(segment): Path<String>) -> ApiResult<ModelJson> {
+async fn model_action(
+    State(state): State<AppState>,
+    Path(segment): Path<String>,
+    uri: Uri,
+) -> Result<Json<ModelJson>, Response> {
     match segment.rsplit_once(':') {
-        Some((id, "reload")) => Ok(Json(state.service.reload_model(id).await?.into())),
-        _ => Err(ApiError::new(
+        Some((id, "reload")) => {
+            Ok(Json(state.service.reload_model(id).await.map_err(IntoResponse::into_response)?.into()))
+        }
+        // A model itself takes only GET.
+        None => Err(method_not_allowed(&Method::POST, uri.path(), "GET,HEAD")),
+        Some(_) => Err(ApiError::new(
             Code::NotFound,
             format!("no endpoint POST /v1/models/{}; use POST /v1/models/{{id}}:reload", quoted(&segment)),
-        )),
+        )
+        .into_response()),
     }
+}
+
+/// Any other method on a path that exists (axum adds the path's Allow header).
+async fn other_method(method: Method, uri: Uri) -> ApiError {
+    ApiError::new(
+        Code::MethodNotAllowed,
+        format!("{method} is not allowed on {}; the Allow header lists what is", quoted(uri.path())),
+    )
 }
 
 async fn compositions(
@@ -448,6 +481,7 @@ pub fn router(state: AppState) -> Router {
         .route("/readyz", get(readyz))
         .merge(protected)
         .fallback(not_found)
+        .method_not_allowed_fallback(other_method)
         .layer(DefaultBodyLimit::max(state.max_body_bytes))
         .layer(RequestIdLayer { transport: "rest" })
         .with_state(state)

@@ -167,6 +167,34 @@ async fn snapshots_restore_only_where_the_key_is_shared() {
     drop(tmp);
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_wrong_method_is_a_json_405_with_a_true_allow_header() {
+    let (_tmp, server) = serve(&[]);
+    let http = reqwest::Client::new();
+    for (method, path, allow) in [
+        ("PUT", "/v1/sessions", "POST"),
+        ("DELETE", "/v1/compositions", "POST"),
+        ("POST", "/v1/models", "GET,HEAD"),
+        ("PATCH", "/v1/sessions/0123/steps", "POST"),
+        // The model path takes GET only; its `:reload` action takes POST only.
+        ("POST", "/v1/models/m", "GET,HEAD"),
+        ("GET", "/v1/models/m:reload", "POST"),
+    ] {
+        let method = reqwest::Method::from_bytes(method.as_bytes()).unwrap();
+        let r = http.request(method.clone(), server.url(path)).send().await.unwrap();
+        assert_eq!(r.status().as_u16(), 405, "{method} {path}");
+        assert_eq!(r.headers().get("allow").unwrap(), allow, "{method} {path}");
+        let body: Value = r.json().await.unwrap_or_else(|e| panic!("{method} {path}: not JSON: {e}"));
+        assert_eq!(body["error"]["code"], "UNIMPLEMENTED", "{body}");
+        assert!(body["error"]["message"].as_str().unwrap().contains(method.as_str()), "{body}");
+    }
+    // The methods an Allow header names do work.
+    let r = http.get(server.url("/v1/models/m")).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let r = http.post(server.url("/v1/models/m:reload")).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+}
+
 #[test]
 fn an_empty_token_is_refused_at_start() {
     let (_tmp, ckpt) = small_checkpoint();
