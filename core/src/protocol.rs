@@ -600,10 +600,24 @@ pub fn replay<M: StepModel + ?Sized>(
     records: &[StepRecord],
     seed: u64,
 ) -> Result<Vec<Belief>, (usize, ProtocolError)> {
+    replay_while(model, records, seed, |_| true).map(|beliefs| beliefs.expect("never stopped"))
+}
+
+/// [`replay`], asking `go_on(i)` before record `i`; `Ok(None)` once it says no (a server
+/// stops the work of a request whose client has gone).
+pub fn replay_while<M: StepModel + ?Sized>(
+    model: &M,
+    records: &[StepRecord],
+    seed: u64,
+    mut go_on: impl FnMut(usize) -> bool,
+) -> Result<Option<Vec<Belief>>, (usize, ProtocolError)> {
     let shape = model.shape();
     let mut agent = AgentState::new(model, seed, true);
     let mut beliefs = Vec::with_capacity(records.len());
     for (i, record) in records.iter().enumerate() {
+        if !go_on(i) {
+            return Ok(None);
+        }
         let request = StepRequest::from_record(record, agent.started, shape.obs_dim).map_err(|e| (i, e))?;
         let acts = request.acted_on().is_some();
         match (&record.action, acts) {
@@ -618,5 +632,5 @@ pub fn replay<M: StepModel + ?Sized>(
         }
         beliefs.extend(outcome.into_iter().map(|o| o.belief));
     }
-    Ok(beliefs)
+    Ok(Some(beliefs))
 }

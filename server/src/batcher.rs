@@ -484,6 +484,15 @@ impl Batcher {
 /// back and each step answered. A step the core refuses (validation makes this unexpected) is
 /// answered alone and the others run without it.
 fn step_jobs(model: &dyn StepModel, mut group: Vec<StepJob>) {
+    // Steps whose client has gone are not computed; their sessions stay as they were.
+    group.retain(|job| {
+        let gone = job.reply.is_closed();
+        if gone {
+            abort_step(&job.session);
+            METRICS.steps_cancelled_total.fetch_add(1, Ordering::Relaxed);
+        }
+        !gone
+    });
     while !group.is_empty() {
         let forward = Instant::now();
         match run_group(model, &mut group) {
@@ -520,6 +529,18 @@ fn step_jobs(model: &dyn StepModel, mut group: Vec<StepJob>) {
                 let _ = job.reply.send(Err(error));
             }
         }
+    }
+}
+
+/// Records replayed between two checks that the client of a composition still waits.
+const COMPOSE_CHUNK: usize = 256;
+
+/// The beliefs of a composition, or an error naming the first record whose belief is not finite.
+fn finite_beliefs(beliefs: Vec<Belief>, field: &str) -> Result<Vec<Belief>, ApiError> {
+    match beliefs.iter().position(|b| !b.is_finite()) {
+        Some(i) => Err(ApiError::internal(format!("the model's belief after {field}[{i}] is not finite"))
+            .with_field(format!("{field}[{i}]"))),
+        None => Ok(beliefs),
     }
 }
 
@@ -561,20 +582,26 @@ fn replay_loop(rx: mpsc::Receiver<ReplayJob>, threads: i32) {
                 models.insert(key, (meta, model));
             }
             ReplayJob::Compose(job) => {
+                // A request whose client has gone (cancelled, past its deadline) is not
+                // computed, and one that goes mid-way stops at the next chunk, so abandoned
+                // work never holds up the compositions queued behind it.
+                let client_waits = |i: usize| i % COMPOSE_CHUNK != 0 || !job.reply.is_closed();
                 let result = match models.get(&job.model.key) {
                     None => Err(ApiError::new(Code::Internal, "the model's replay copy is missing")),
-                    Some((_, model)) => protocol::replay(model.as_ref(), &job.records, job.seed)
-                        .map_err(|(i, e)| ApiError::protocol(&e, &format!("{}[{i}]", job.field)))
-                        .and_then(|beliefs| match beliefs.iter().position(|b| !b.is_finite()) {
-                            Some(i) => Err(ApiError::internal(format!(
-                                "the model's belief after {}[{i}] is not finite",
-                                job.field
-                            ))
-                            .with_field(format!("{}[{i}]", job.field))),
-                            None => Ok(beliefs),
-                        }),
+                    Some((_, model)) => protocol::replay_while(model.as_ref(), &job.records, job.seed, client_waits)
+                        .map_err(|(i, e)| ApiError::protocol(&e, &format!("{}[{i}]", job.field))),
                 };
-                let _ = job.reply.send(result);
+                match result {
+                    Ok(None) => {
+                        METRICS.compositions_cancelled_total.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Ok(Some(beliefs)) => {
+                        let _ = job.reply.send(finite_beliefs(beliefs, job.field));
+                    }
+                    Err(e) => {
+                        let _ = job.reply.send(Err(e));
+                    }
+                }
             }
         }
     }

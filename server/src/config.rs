@@ -91,6 +91,10 @@ pub struct Cli {
     /// Largest magnitude of a reward [default: 1e6]
     #[arg(long, env = "SDVT_MAX_ABS_REWARD")]
     pub max_abs_reward: Option<f32>,
+    /// Most step records in one ComputeComposition / POST /v1/compositions request
+    /// [default: 20000]
+    #[arg(long, env = "SDVT_MAX_TRAJECTORY_STEPS")]
+    pub max_trajectory_steps: Option<usize>,
     /// The key that signs session snapshots (at least 16 bytes); servers that share it restore
     /// each other's snapshots [default: drawn at start, so snapshots restore only on this process]
     #[arg(long, env = "SDVT_SNAPSHOT_KEY", hide_env_values = true)]
@@ -122,6 +126,7 @@ pub struct FileConfig {
     pub keepalive_s: Option<u64>,
     pub max_abs_obs: Option<f32>,
     pub max_abs_reward: Option<f32>,
+    pub max_trajectory_steps: Option<usize>,
     pub snapshot_key: Option<String>,
 }
 
@@ -252,6 +257,10 @@ impl Settings {
             limits: InputLimits {
                 max_abs_obs: cli.max_abs_obs.or(file.max_abs_obs).unwrap_or(InputLimits::DEFAULT_MAX_ABS),
                 max_abs_reward: cli.max_abs_reward.or(file.max_abs_reward).unwrap_or(InputLimits::DEFAULT_MAX_ABS),
+                max_trajectory_steps: cli
+                    .max_trajectory_steps
+                    .or(file.max_trajectory_steps)
+                    .unwrap_or(InputLimits::DEFAULT_MAX_TRAJECTORY_STEPS),
             },
             snapshot_key: cli.snapshot_key.or(file.snapshot_key),
         };
@@ -287,6 +296,9 @@ impl Settings {
             if !(bound > 0.0 && bound.is_finite()) {
                 bail!("{flag} must be a positive finite number (got {bound})");
             }
+        }
+        if self.limits.max_trajectory_steps == 0 {
+            bail!("--max-trajectory-steps must be at least 1");
         }
         if self.snapshot_key.as_ref().is_some_and(|k| k.len() < SnapshotKey::MIN_BYTES) {
             bail!("--snapshot-key must be at least {} bytes", SnapshotKey::MIN_BYTES);
@@ -345,7 +357,8 @@ mod tests {
         assert!(Settings::resolve(cli(&["--model", "a=x", "--max-abs-obs", "0"])).is_err());
         assert!(Settings::resolve(cli(&["--model", "a=x", "--max-abs-reward", "inf"])).is_err());
         let s = Settings::resolve(cli(&["--model", "a=x", "--max-abs-reward", "20"])).unwrap();
-        assert_eq!(s.limits, InputLimits { max_abs_obs: 1e6, max_abs_reward: 20.0 });
+        assert_eq!(s.limits, InputLimits { max_abs_reward: 20.0, ..InputLimits::default() });
+        assert!(Settings::resolve(cli(&["--model", "a=x", "--max-trajectory-steps", "0"])).is_err());
         let pinned = ["--model", "a=x", "--inference-cpu", "0", "--torch-threads", "2"];
         let err = Settings::resolve(cli(&pinned)).unwrap_err();
         assert!(format!("{err:#}").contains("--torch-threads 1"), "{err:#}");

@@ -69,6 +69,10 @@ pub struct Metrics {
     pub steps_total: AtomicU64,
     /// Steps refused because their result was not finite (the session kept its state).
     pub steps_non_finite_total: AtomicU64,
+    /// Steps left uncomputed because their client had gone (the session kept its state).
+    pub steps_cancelled_total: AtomicU64,
+    /// Compositions left uncomputed (or stopped) because their client had gone.
+    pub compositions_cancelled_total: AtomicU64,
     pub sessions_created_total: AtomicU64,
     pub sessions_restored_total: AtomicU64,
     pub sessions_closed_total: AtomicU64,
@@ -90,6 +94,8 @@ impl Metrics {
         Self {
             steps_total: AtomicU64::new(0),
             steps_non_finite_total: AtomicU64::new(0),
+            compositions_cancelled_total: AtomicU64::new(0),
+            steps_cancelled_total: AtomicU64::new(0),
             sessions_created_total: AtomicU64::new(0),
             sessions_restored_total: AtomicU64::new(0),
             sessions_closed_total: AtomicU64::new(0),
@@ -131,6 +137,18 @@ impl Metrics {
             "sdvt_steps_non_finite_total",
             "Steps refused because the model's output was not finite (the session kept its state).",
             load(&self.steps_non_finite_total),
+        );
+        counter(
+            &mut out,
+            "sdvt_steps_cancelled_total",
+            "Steps not computed because their client had gone (the session kept its state).",
+            load(&self.steps_cancelled_total),
+        );
+        counter(
+            &mut out,
+            "sdvt_compositions_cancelled_total",
+            "Compositions not computed, or stopped, because their client had gone.",
+            load(&self.compositions_cancelled_total),
         );
         counter(&mut out, "sdvt_sessions_created_total", "Sessions created.", load(&self.sessions_created_total));
         counter(&mut out, "sdvt_sessions_restored_total", "Sessions restored.", load(&self.sessions_restored_total));

@@ -14,10 +14,15 @@ use sdvt_core::protocol::{ProtocolError, StepRecord, StepRequest};
 pub struct InputLimits {
     pub max_abs_obs: f32,
     pub max_abs_reward: f32,
+    /// Most step records in one composition request.
+    pub max_trajectory_steps: usize,
 }
 
 impl InputLimits {
     pub const DEFAULT_MAX_ABS: f32 = 1e6;
+    /// A meta-episode of the paper's protocol has at most n_roll x H = 10 x 500 = 5,000 records;
+    /// 20,000 leave room for longer ones while bounding the replay thread's work per request.
+    pub const DEFAULT_MAX_TRAJECTORY_STEPS: usize = 20_000;
 
     /// Each observation value and the reward within their bounds; `prefix` locates a record
     /// (`trajectory[3].`), empty for steps. Errors name the field and the index.
@@ -53,8 +58,18 @@ impl InputLimits {
         }
     }
 
-    /// [`Self::check`] for every record of a trajectory named `field`.
+    /// The trajectory's length, then [`Self::check`] for every record (`field` names the list).
     pub fn check_records(&self, records: &[StepRecord], field: &str) -> Result<(), ApiError> {
+        if records.len() > self.max_trajectory_steps {
+            return Err(ApiError::invalid(
+                field,
+                format!(
+                    "`{field}` holds {} step records, more than the server's --max-trajectory-steps ({})",
+                    records.len(),
+                    self.max_trajectory_steps
+                ),
+            ));
+        }
         for (i, r) in records.iter().enumerate() {
             self.check(r.obs.as_deref(), r.reward, r.terminal_obs.as_deref(), &format!("{field}[{i}]."))?;
         }
@@ -64,7 +79,11 @@ impl InputLimits {
 
 impl Default for InputLimits {
     fn default() -> Self {
-        Self { max_abs_obs: Self::DEFAULT_MAX_ABS, max_abs_reward: Self::DEFAULT_MAX_ABS }
+        Self {
+            max_abs_obs: Self::DEFAULT_MAX_ABS,
+            max_abs_reward: Self::DEFAULT_MAX_ABS,
+            max_trajectory_steps: Self::DEFAULT_MAX_TRAJECTORY_STEPS,
+        }
     }
 }
 

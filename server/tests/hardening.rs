@@ -195,6 +195,48 @@ async fn a_wrong_method_is_a_json_405_with_a_true_allow_header() {
     assert_eq!(r.status().as_u16(), 200);
 }
 
+/// A trajectory of `n` records (a first step, then ordinary ones).
+fn trajectory(n: usize) -> Vec<proto::StepRecord> {
+    (0..n)
+        .map(|t| proto::StepRecord {
+            obs: obs(6, t),
+            reward: (t > 0).then_some(0.1),
+            episode_start: t == 0,
+            action: vec![0.1, -0.1],
+            ..Default::default()
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn compositions_whose_client_has_gone_are_not_computed() {
+    let (_tmp, server) = serve(&["--max-trajectory-steps", "20000"]);
+    let mut c = server.client().await;
+    let compose = |steps| proto::ComputeCompositionRequest { model: "m".into(), steps, seed: 0, top: 0 };
+    expect_error(c.compute_composition(compose(trajectory(20_001))).await, Code::InvalidArgument, Some("steps"));
+    // Six long requests abandoned at once (a 200 ms deadline each; one takes about 0.9 s on a
+    // 2-core machine), then a short one.
+    let mut abandoned = Vec::new();
+    for _ in 0..6 {
+        let mut client = c.clone();
+        let mut request = tonic::Request::new(compose(trajectory(20_000)));
+        request.set_timeout(std::time::Duration::from_millis(200));
+        abandoned.push(tokio::spawn(async move { client.compute_composition(request).await }));
+    }
+    for task in abandoned {
+        let status = task.await.unwrap().expect_err("past its deadline");
+        assert!(matches!(status.code(), Code::DeadlineExceeded | Code::Cancelled), "{status:?}");
+    }
+    let short = c.compute_composition(compose(trajectory(2))).await.unwrap().into_inner();
+    assert_eq!(short.beliefs.len(), 2);
+    // Those that reached the replay thread before their deadline were skipped or stopped there
+    // (the others were dropped before they were queued): the short one, queued behind them, was
+    // answered once the thread had passed them all.
+    let metrics = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
+    let cancelled = metric(&metrics, "sdvt_compositions_cancelled_total").unwrap();
+    assert!((1.0..=6.0).contains(&cancelled), "{metrics}");
+}
+
 #[test]
 fn an_empty_token_is_refused_at_start() {
     let (_tmp, ckpt) = small_checkpoint();
