@@ -585,7 +585,7 @@ fn replay_loop(rx: mpsc::Receiver<ReplayJob>, threads: i32) {
                 // A request whose client has gone (cancelled, past its deadline) is not
                 // computed, and one that goes mid-way stops at the next chunk, so abandoned
                 // work never holds up the compositions queued behind it.
-                let client_waits = |i: usize| i % COMPOSE_CHUNK != 0 || !job.reply.is_closed();
+                let client_waits = |i: usize| !i.is_multiple_of(COMPOSE_CHUNK) || !job.reply.is_closed();
                 let result = match models.get(&job.model.key) {
                     None => Err(ApiError::new(Code::Internal, "the model's replay copy is missing")),
                     Some((_, model)) => protocol::replay_while(model.as_ref(), &job.records, job.seed, client_waits)
