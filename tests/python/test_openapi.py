@@ -17,8 +17,14 @@ from conftest import OBS_DIM, REPO, make_checkpoint
 SPEC = yaml.safe_load((REPO / "openapi.yaml").read_text())
 TOKEN = "test-token"
 LIMIT = 65536
+# Snapshots are signed: the servers of a test share the key, as replicas would.
+SNAPSHOT_KEY = ("--snapshot-key", "shared by the servers of this test")
 # (path, method, status) pairs that a test cannot provoke, with the reason.
-NOT_EXERCISED = {("/readyz", "get", "503"): "only while the server is shutting down, when it no longer accepts"}
+NOT_EXERCISED = {
+    ("/readyz", "get", "503"): "only while the server is shutting down, when it no longer accepts",
+    ("/v1/compositions", "post", "500"): "beliefs that are not finite: the encoder saturates on every input "
+    "f32 allows (every value 3e38 still gives finite beliefs), unlike the policy, whose 500 is exercised",
+}
 
 
 def node_ref_parts(ref: str) -> list[str]:
@@ -91,11 +97,23 @@ def servers(start_server, checkpoint, tmp_path):
     own.mkdir()
     shutil.copytree(checkpoint, own / "m")
     main = start_server(
-        "--model", f"m={own / 'm'}", "--token", TOKEN, "--max-sessions", "3", "--max-message-bytes", str(LIMIT)
+        "--model",
+        f"m={own / 'm'}",
+        "--token",
+        TOKEN,
+        "--max-sessions",
+        "3",
+        "--max-message-bytes",
+        str(LIMIT),
+        *SNAPSHOT_KEY,
     )
     other_weights = make_checkpoint(tmp_path / "m-other", seed=1)
-    helper = start_server("--model", f"m={other_weights}", "--model", f"other={checkpoint}")
-    return main, helper, own / "m"
+    helper = start_server("--model", f"m={other_weights}", "--model", f"other={checkpoint}", *SNAPSHOT_KEY)
+    # Bounds as wide as f32 allows, so that inputs can overflow the networks (the 500s).
+    wide = start_server(
+        "--model", f"m={checkpoint}", "--token", TOKEN, "--max-abs-obs", "3e38", "--max-abs-reward", "3e38"
+    )
+    return main, helper, own / "m", wide
 
 
 def _snapshot_on(helper, model: str) -> str:
@@ -109,7 +127,7 @@ def _snapshot_on(helper, model: str) -> str:
 
 
 def test_every_operation_matches_openapi(servers):
-    main, helper, model_dir = servers
+    main, helper, model_dir, wide = servers
     api = Api(main.base)
     obs = [0.1] * OBS_DIM
 
@@ -208,6 +226,16 @@ def test_every_operation_matches_openapi(servers):
     err = api.call("POST", "/v1/models/{id}:reload", "/v1/models/m:reload", expect=409).json()
     assert "model.safetensors" in err["error"]["message"]
     api.call("POST", tmpl, steps, json={"epoch": 2, "seq": 2, "obs": obs, "reward": 0.0}, expect=200)
+
+    # 500: a result that is not finite (the session keeps its state).
+    overflowing = Api(wide.base)
+    sid = overflowing.call("POST", "/v1/sessions", json={"seed": 1}, expect=200).json()["session_id"]
+    steps = f"/v1/sessions/{sid}/steps"
+    overflowing.call("POST", tmpl, steps, json=_step_body(0, obs=obs, episode_start=True), expect=200)
+    err = overflowing.call("POST", tmpl, steps, json=_step_body(1, obs=[3e38] * OBS_DIM, reward=3e38), expect=500)
+    assert err.json()["error"]["code"] == "INTERNAL"
+    overflowing.call("POST", tmpl, steps, json=_step_body(1, obs=obs, reward=0.0), expect=200)
+    api.seen |= overflowing.seen
 
     documented = {
         (path, method, status)
