@@ -33,7 +33,7 @@ from .seeds import session_seed
 PAPER = "paper"
 METAWORLD_V3 = "metaworld-v3"
 PROTOCOL_TEXT = {
-    PAPER: "paper (SDVT spec section 7: all variants, n_roll x H steps, no early termination, final-rollout success)",
+    PAPER: "paper (section 5.1 of the SDVT paper: all variants, n_roll x H steps, no early termination, final-rollout success)",
     METAWORLD_V3: "metaworld-v3 (metalearning_evaluation: held-out goals, adaptation episodes, then evaluation "
     "episodes that end on success; tallied per environment instance)",
 }

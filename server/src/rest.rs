@@ -319,10 +319,14 @@ async fn list_models(State(state): State<AppState>) -> Json<ModelsJson> {
     Json(ModelsJson { models: state.service.list_models().models.into_iter().map(ModelJson::from).collect() })
 }
 
+/// The 405 error: `method` is not taken on `path`; `hint` says what is.
+fn wrong_method(method: &Method, path: &str, hint: &str) -> ApiError {
+    ApiError::new(Code::MethodNotAllowed, format!("{method} is not allowed on {}; {hint}", quoted(path)))
+}
+
 /// A 405 in the JSON error format, with the methods the path does allow.
 fn method_not_allowed(method: &Method, path: &str, allow: &'static str) -> Response {
-    let message = format!("{method} is not allowed on {}; allowed: {allow}", quoted(path));
-    let mut response = ApiError::new(Code::MethodNotAllowed, message).into_response();
+    let mut response = wrong_method(method, path, &format!("allowed: {allow}")).into_response();
     response.headers_mut().insert(header::ALLOW, HeaderValue::from_static(allow));
     response
 }
@@ -361,10 +365,7 @@ async fn model_action(
 
 /// Any other method on a path that exists (axum adds the path's Allow header).
 async fn other_method(method: Method, uri: Uri) -> ApiError {
-    ApiError::new(
-        Code::MethodNotAllowed,
-        format!("{method} is not allowed on {}; the Allow header lists what is", quoted(uri.path())),
-    )
+    wrong_method(&method, uri.path(), "the Allow header lists what is")
 }
 
 async fn compositions(

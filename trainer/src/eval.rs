@@ -1,4 +1,4 @@
-//! Evaluation under the paper's protocol (spec section 7): every task of a split x its
+//! Evaluation under the paper's protocol (its section 5.1, "Evaluation metric"): every task of a split x its
 //! variants, one meta-episode of n_roll rollouts of H steps each from the prior belief, no early
 //! termination, stochastic actions unless `deterministic`. Per task, averaged over variants:
 //! SF (success of the last rollout, what the paper reports), S (mean rollout success), R (mean
@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 
 pub const PAPER_PROTOCOL: &str =
-    "paper (SDVT spec section 7: all variants, n_roll x H steps, no early termination, final-rollout success)";
+    "paper (section 5.1 of the SDVT paper: all variants, n_roll x H steps, no early termination, final-rollout success)";
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeResult {
