@@ -2,7 +2,9 @@
 
 use sha2::{Digest, Sha256};
 
-use super::world::{GraspRule, Params, PushApproach, PushRule, WorldVersion, BUTTON, GOAL, GRIPPER, HOME, PUCK};
+use super::world::{
+    GraspRule, Params, PushApproach, PushDone, PushRule, WorldVersion, BUTTON, GOAL, GRIPPER, HOME, PUCK,
+};
 use super::{Subtask, Task, World, ACTION_DIM, NUM_VARIANTS, V1_OBS_DIM};
 
 /// Everything that changes within a rollout, plus the hidden goal. `Copy`, so `reset` is a
@@ -78,7 +80,13 @@ pub(crate) fn done(p: &Params, s: &State, subtask: Subtask) -> bool {
         Subtask::Reach => dist(s.gripper, s.goal) <= p.r_goal,
         Subtask::Grasp => s.held,
         Subtask::Place => s.held && dist(s.puck, s.goal) <= p.r_goal,
-        Subtask::Push => !s.closed && dist(s.puck, s.goal) <= p.r_goal,
+        Subtask::Push => {
+            let grip_allows = match p.push_done {
+                PushDone::Open => !s.closed,
+                PushDone::OnGoal => true,
+            };
+            grip_allows && dist(s.puck, s.goal) <= p.r_goal
+        }
         Subtask::Press => s.pressed,
         Subtask::Home => dist(s.gripper, s.home) <= p.r_home,
     }

@@ -524,12 +524,34 @@ fn the_push_reward_leads_behind_the_puck_in_v2() {
             WorldVersion::V1 => assert_eq!(behind, in_front),
             WorldVersion::V2 => assert!(behind > in_front + 0.1, "behind {behind}, in front {in_front}"),
         }
-        // A closed gripper is paid less (half in v1, 0.9 in v2; else holding the puck on the
-        // goal would pay as much as the done push).
+        // A closed gripper is paid half in v1 (where holding the puck on the goal is not a
+        // push) and the same in v2 (where it is: a_carried_puck_on_the_goal_is_a_push_in_v2_only).
         env.state_mut().gripper = [-0.2, 0.0];
         let closed = env.step(&[0.0, 0.0, 1.0], &mut obs).0;
-        let factor = if version == WorldVersion::V1 { 0.5 } else { 0.9 };
+        let factor = if version == WorldVersion::V1 { 0.5 } else { 1.0 };
         assert!((closed - factor * behind).abs() < 1e-5, "{version}: closed {closed}, open {behind}");
+    }
+}
+
+#[test]
+fn a_carried_puck_on_the_goal_is_a_push_in_v2_only() {
+    let task = Task::parse("push").unwrap();
+    for version in WorldVersion::ALL {
+        let world = World::builtin(version).unwrap();
+        let mut env = NativeEnv::new(&world, &task, 0, SEED);
+        env.set_goal([0.4, 0.0]);
+        let mut obs = [0.0f32; MAX_OBS_DIM];
+        env.reset(&mut obs);
+        // The gripper closed on the puck, one step (0.05) away from the goal's centre, moves
+        // onto it (within both versions' goal radius).
+        let state = env.state_mut();
+        (state.gripper, state.puck, state.closed, state.held) = ([0.35, 0.0], [0.35, 0.0], true, true);
+        let (reward, success) = env.step(&[1.0, 0.0, 1.0], &mut obs);
+        assert!(env.state().held, "{version}: the puck is still held");
+        assert_eq!(success, version == WorldVersion::V2, "{version}: reward {reward}");
+        // Letting go on the goal is a push in both.
+        let (_, success) = env.step(&[0.0, 0.0, -1.0], &mut obs);
+        assert!(success, "{version}: released on the goal");
     }
 }
 

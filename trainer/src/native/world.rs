@@ -98,6 +98,7 @@ pub(crate) struct Params {
     pub max_step: f32,
     pub push: PushRule,
     pub grasp: GraspRule,
+    pub push_done: PushDone,
     /// 0: `grip > 0` closes, else opens (v1). Above 0: `grip > h` closes, `grip < -h` opens,
     /// anything between keeps the gripper as it is.
     pub grip_hysteresis: f32,
@@ -128,6 +129,24 @@ struct RawWorld {
     shaping: RawShaping,
     /// Version 2 and later.
     progress: Option<RawProgress>,
+    /// Absent in version 1's file (a push is done with the gripper open).
+    success: Option<RawSuccess>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSuccess {
+    push: Option<String>,
+}
+
+/// When `push` is done.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum PushDone {
+    /// The puck on the goal with the gripper open (v1): a puck carried there must be let go.
+    Open,
+    /// The puck on the goal, held or not (v2 from calibration attempt 9): the push is about
+    /// where the puck ends up, so carrying it there counts.
+    OnGoal,
 }
 
 #[derive(Deserialize)]
@@ -368,6 +387,13 @@ impl Params {
                 return Err(bad(label, "arena.grasp", format!("must be \"closing\" or \"closed\", got \"{other}\"")))
             }
         };
+        let push_done = match raw.success.as_ref().and_then(|s| s.push.as_deref()) {
+            None | Some("open") => PushDone::Open,
+            Some("on-goal") => PushDone::OnGoal,
+            Some(other) => {
+                return Err(bad(label, "success.push", format!("must be \"open\" or \"on-goal\", got \"{other}\"")))
+            }
+        };
         let r = &raw.radii;
         let r_goal = above(label, "radii.goal", r.goal, 0.0, "0")?;
         let r_button = above(label, "radii.button", r.button, 0.0, "0")?;
@@ -429,6 +455,7 @@ impl Params {
             max_step,
             push,
             grasp,
+            push_done,
             grip_hysteresis: match raw.arena.grip_hysteresis {
                 None => 0.0,
                 Some(h) if h.is_finite() && (0.0..1.0).contains(&h) => h as f32,
