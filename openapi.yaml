@@ -134,6 +134,7 @@ paths:
         "400": { $ref: "#/components/responses/InvalidArgument" }
         "401": { $ref: "#/components/responses/Unauthenticated" }
         "404": { $ref: "#/components/responses/NotFound" }
+        "408": { $ref: "#/components/responses/RequestTimeout" }
         "413": { $ref: "#/components/responses/PayloadTooLarge" }
         "500": { $ref: "#/components/responses/Internal" }
   /v1/sessions:
@@ -154,6 +155,7 @@ paths:
         "400": { $ref: "#/components/responses/InvalidArgument" }
         "401": { $ref: "#/components/responses/Unauthenticated" }
         "404": { $ref: "#/components/responses/NotFound" }
+        "408": { $ref: "#/components/responses/RequestTimeout" }
         "429": { $ref: "#/components/responses/TooManySessions" }
   /v1/sessions:restore:
     post:
@@ -176,6 +178,7 @@ paths:
         "400": { $ref: "#/components/responses/InvalidArgument" }
         "401": { $ref: "#/components/responses/Unauthenticated" }
         "404": { $ref: "#/components/responses/NotFound" }
+        "408": { $ref: "#/components/responses/RequestTimeout" }
         "409": { $ref: "#/components/responses/FailedPrecondition" }
         "429": { $ref: "#/components/responses/TooManySessions" }
   /v1/sessions/{id}:
@@ -227,6 +230,7 @@ paths:
         "400": { $ref: "#/components/responses/InvalidArgument" }
         "401": { $ref: "#/components/responses/Unauthenticated" }
         "404": { $ref: "#/components/responses/NotFound" }
+        "408": { $ref: "#/components/responses/RequestTimeout" }
         "409": { $ref: "#/components/responses/FailedPrecondition" }
         "413": { $ref: "#/components/responses/PayloadTooLarge" }
         "500": { $ref: "#/components/responses/Internal" }
@@ -278,6 +282,11 @@ components:
       content:
         application/json:
           schema: { $ref: "#/components/schemas/Error" }
+    RequestTimeout:
+      description: DEADLINE_EXCEEDED (the request body stopped arriving for longer than the server's --body-timeout-ms, default 30 s).
+      content:
+        application/json:
+          schema: { $ref: "#/components/schemas/Error" }
     TooManySessions:
       description: RESOURCE_EXHAUSTED (the session cap).
       content:
@@ -314,7 +323,7 @@ components:
           properties:
             code:
               type: string
-              enum: [INVALID_ARGUMENT, NOT_FOUND, FAILED_PRECONDITION, RESOURCE_EXHAUSTED, UNAUTHENTICATED, UNAVAILABLE, INTERNAL]
+              enum: [INVALID_ARGUMENT, NOT_FOUND, FAILED_PRECONDITION, RESOURCE_EXHAUSTED, UNAUTHENTICATED, UNAVAILABLE, INTERNAL, UNIMPLEMENTED, DEADLINE_EXCEEDED]
             message: { type: string, minLength: 1 }
             field:
               description: The request field the error is about (`obs`, `seq`, `trajectory[3].obs`, ...), or null.

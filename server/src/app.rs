@@ -5,6 +5,7 @@
 use crate::auth::Auth;
 use crate::batcher::{BatchConfig, Engine};
 use crate::config::Settings;
+use crate::connections::{self, Gate, Port};
 use crate::models::Registry;
 use crate::service::{reaper, Service};
 use crate::sessions::SessionStore;
@@ -14,7 +15,6 @@ use anyhow::Context;
 use std::io::Write;
 use std::sync::Arc;
 use std::time::Duration;
-use tonic::transport::server::TcpIncoming;
 
 async fn terminated() {
     let ctrl_c = tokio::signal::ctrl_c();
@@ -32,6 +32,21 @@ async fn terminated() {
 }
 
 pub async fn run(settings: Settings) -> anyhow::Result<()> {
+    let max_connections = match connections::raise_descriptor_limit() {
+        Ok(room) if (room as usize) < settings.max_connections => {
+            tracing::warn!(
+                max_connections = room,
+                configured = settings.max_connections,
+                "--max-connections lowered to what the descriptor limit leaves room for"
+            );
+            (room as usize).max(1)
+        }
+        Ok(_) => settings.max_connections,
+        Err(e) => {
+            tracing::warn!(error = %e, "cannot read the descriptor limit");
+            settings.max_connections
+        }
+    };
     let device = sdvt_core::device::parse_device(&settings.device).context("--device")?;
     tch::set_num_threads(settings.torch_threads);
     let engine = Engine::start(BatchConfig {
@@ -63,14 +78,15 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         );
     }
 
-    let incoming = TcpIncoming::bind(settings.grpc_addr)
-        .map_err(|e| anyhow::anyhow!("--grpc-addr {}: {e}", settings.grpc_addr))?
-        .with_nodelay(Some(true));
-    let grpc_addr = incoming.local_addr()?;
-    let listener = tokio::net::TcpListener::bind(settings.http_addr)
+    let grpc_listener = tokio::net::TcpListener::bind(settings.grpc_addr)
+        .await
+        .with_context(|| format!("--grpc-addr {}", settings.grpc_addr))?;
+    let grpc_addr = grpc_listener.local_addr()?;
+    let http_listener = tokio::net::TcpListener::bind(settings.http_addr)
         .await
         .with_context(|| format!("--http-addr {}", settings.http_addr))?;
-    let http_addr = listener.local_addr()?;
+    let http_addr = http_listener.local_addr()?;
+    let gate = Gate::new(max_connections, settings.header_timeout);
 
     let (stop, stopped) = tokio::sync::watch::channel(false);
     let until_stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
@@ -82,9 +98,18 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         keepalive: settings.keepalive,
         auth: auth.clone(),
     };
-    let mut grpc_task = tokio::spawn(grpc::serve(service.clone(), incoming, options, until_stopped(stopped.clone())));
-    let state = rest::AppState { service: service.clone(), auth, max_body_bytes: settings.max_message_bytes };
-    let mut rest_task = tokio::spawn(rest::serve(state, listener, until_stopped(stopped.clone())));
+    let grpc_incoming = connections::admit(grpc_listener, gate.clone(), Port::Grpc);
+    let mut grpc_task =
+        tokio::spawn(grpc::serve(service.clone(), grpc_incoming, options, until_stopped(stopped.clone())));
+    let state = rest::AppState {
+        service: service.clone(),
+        auth,
+        max_body_bytes: settings.max_message_bytes,
+        body_timeout: settings.body_timeout,
+    };
+    let http = rest::HttpOptions { header_timeout: settings.header_timeout, keepalive: settings.keepalive };
+    let http_incoming = connections::admit(http_listener, gate, Port::Http);
+    let mut rest_task = tokio::spawn(rest::serve(state, http_incoming, http, until_stopped(stopped.clone())));
     let reaper_task = tokio::spawn(reaper(service.clone()));
 
     println!("sdvt-server listening grpc={grpc_addr} http={http_addr}");

@@ -81,9 +81,21 @@ pub struct Cli {
     /// Log filter (tracing EnvFilter syntax), JSON lines on stderr [default: info]
     #[arg(long, env = "SDVT_LOG")]
     pub log: Option<String>,
-    /// HTTP/2 keepalive ping interval in seconds (gRPC port; 0 disables) [default: 30]
+    /// HTTP/2 keepalive ping interval in seconds (both ports; 0 disables) [default: 30]
     #[arg(long, env = "SDVT_KEEPALIVE_S")]
     pub keepalive_s: Option<u64>,
+    /// Most open connections, both ports together; more are closed at once (capped by the
+    /// descriptor limit) [default: 10000]
+    #[arg(long, env = "SDVT_MAX_CONNECTIONS")]
+    pub max_connections: Option<usize>,
+    /// A new connection must send its first bytes, and a REST request its head (also the next
+    /// one on a kept-alive connection), within this many milliseconds [default: 10000]
+    #[arg(long, env = "SDVT_HEADER_TIMEOUT_MS")]
+    pub header_timeout_ms: Option<u64>,
+    /// A REST request body may pause at most this many milliseconds between two pieces;
+    /// beyond it, HTTP 408 [default: 30000]
+    #[arg(long, env = "SDVT_BODY_TIMEOUT_MS")]
+    pub body_timeout_ms: Option<u64>,
     /// Largest magnitude of an observation value a step or trajectory may carry; beyond it,
     /// INVALID_ARGUMENT naming the field and index [default: 1e6]
     #[arg(long, env = "SDVT_MAX_ABS_OBS")]
@@ -124,6 +136,9 @@ pub struct FileConfig {
     pub token: Option<String>,
     pub log: Option<String>,
     pub keepalive_s: Option<u64>,
+    pub max_connections: Option<usize>,
+    pub header_timeout_ms: Option<u64>,
+    pub body_timeout_ms: Option<u64>,
     pub max_abs_obs: Option<f32>,
     pub max_abs_reward: Option<f32>,
     pub max_trajectory_steps: Option<usize>,
@@ -158,6 +173,9 @@ pub struct Settings {
     pub token: Option<String>,
     pub log: String,
     pub keepalive: Option<Duration>,
+    pub max_connections: usize,
+    pub header_timeout: Duration,
+    pub body_timeout: Duration,
     pub limits: InputLimits,
     pub snapshot_key: Option<String>,
 }
@@ -254,6 +272,9 @@ impl Settings {
             keepalive: Some(cli.keepalive_s.or(file.keepalive_s).unwrap_or(30))
                 .filter(|&s| s > 0)
                 .map(Duration::from_secs),
+            max_connections: cli.max_connections.or(file.max_connections).unwrap_or(10_000),
+            header_timeout: Duration::from_millis(cli.header_timeout_ms.or(file.header_timeout_ms).unwrap_or(10_000)),
+            body_timeout: Duration::from_millis(cli.body_timeout_ms.or(file.body_timeout_ms).unwrap_or(30_000)),
             limits: InputLimits {
                 max_abs_obs: cli.max_abs_obs.or(file.max_abs_obs).unwrap_or(InputLimits::DEFAULT_MAX_ABS),
                 max_abs_reward: cli.max_abs_reward.or(file.max_abs_reward).unwrap_or(InputLimits::DEFAULT_MAX_ABS),
@@ -286,6 +307,12 @@ impl Settings {
         }
         if self.max_sessions == 0 {
             bail!("--max-sessions must be at least 1");
+        }
+        if self.max_connections == 0 {
+            bail!("--max-connections must be at least 1");
+        }
+        if self.header_timeout.is_zero() || self.body_timeout.is_zero() {
+            bail!("--header-timeout-ms and --body-timeout-ms must be at least 1");
         }
         if self.max_message_bytes < 1024 {
             bail!("--max-message-bytes must be at least 1024");

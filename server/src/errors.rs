@@ -20,10 +20,12 @@ pub enum Code {
     Internal,
     /// REST only: the path exists, the method does not (HTTP 405 with an Allow header).
     MethodNotAllowed,
+    /// REST only: the request body stopped arriving (HTTP 408; DEADLINE_EXCEEDED).
+    RequestTimeout,
 }
 
 impl Code {
-    pub const ALL: [Code; 9] = [
+    pub const ALL: [Code; 10] = [
         Code::InvalidArgument,
         Code::NotFound,
         Code::FailedPrecondition,
@@ -33,6 +35,7 @@ impl Code {
         Code::Unavailable,
         Code::Internal,
         Code::MethodNotAllowed,
+        Code::RequestTimeout,
     ];
 
     /// The gRPC code name, which is also the `code` of REST error bodies.
@@ -46,6 +49,7 @@ impl Code {
             Code::Unavailable => "UNAVAILABLE",
             Code::Internal => "INTERNAL",
             Code::MethodNotAllowed => "UNIMPLEMENTED",
+            Code::RequestTimeout => "DEADLINE_EXCEEDED",
         }
     }
 
@@ -67,6 +71,7 @@ impl Code {
             Code::Unavailable => tonic::Code::Unavailable,
             Code::Internal => tonic::Code::Internal,
             Code::MethodNotAllowed => tonic::Code::Unimplemented,
+            Code::RequestTimeout => tonic::Code::DeadlineExceeded,
         }
     }
 
@@ -82,6 +87,7 @@ impl Code {
             Code::Unavailable => S::SERVICE_UNAVAILABLE,
             Code::Internal => S::INTERNAL_SERVER_ERROR,
             Code::MethodNotAllowed => S::METHOD_NOT_ALLOWED,
+            Code::RequestTimeout => S::REQUEST_TIMEOUT,
         }
     }
 }

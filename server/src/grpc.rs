@@ -3,6 +3,7 @@
 //! one is configured. Requests over `--max-message-bytes` are refused with RESOURCE_EXHAUSTED.
 
 use crate::auth::Auth;
+use crate::connections::Conn;
 use crate::errors::{ApiError, Code};
 use crate::logging::RequestIdLayer;
 use crate::metrics::METRICS;
@@ -10,7 +11,7 @@ use crate::proto::policy_service_server::{PolicyService, PolicyServiceServer};
 use crate::proto::{self, StepResponse};
 use crate::service::{self, Service};
 use crate::validation::StepInput;
-use futures_util::stream::{FuturesUnordered, StreamExt};
+use futures_util::stream::{FuturesUnordered, Stream, StreamExt};
 use http::{HeaderValue, Request, Response};
 use sdvt_core::protocol::StepRecord;
 use std::collections::{HashMap, VecDeque};
@@ -22,7 +23,6 @@ use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::server::TcpIncoming;
 use tonic::{Request as GrpcRequest, Response as GrpcResponse, Status, Streaming};
 
 /// How many steps of one session a stream may queue behind the one in flight.
@@ -315,7 +315,7 @@ pub struct GrpcOptions {
 /// Serve gRPC on `incoming` until `shutdown` completes.
 pub async fn serve(
     service: Arc<Service>,
-    incoming: TcpIncoming,
+    incoming: impl Stream<Item = std::io::Result<Conn>> + Send + 'static,
     options: GrpcOptions,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {

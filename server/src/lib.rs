@@ -8,12 +8,14 @@
 //! * [`validation`]: checks done before a step is queued;
 //! * [`errors`]: the one error type, mapped to gRPC and HTTP;
 //! * [`service`]: the API independent of the transport; [`grpc`] and [`rest`] serve it;
+//! * [`connections`]: the connection limit and deadlines both ports share;
 //! * [`metrics`], [`auth`], [`logging`], [`app`] (startup and shutdown).
 
 pub mod app;
 pub mod auth;
 pub mod batcher;
 pub mod config;
+pub mod connections;
 pub mod errors;
 pub mod grpc;
 pub mod logging;

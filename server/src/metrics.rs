@@ -1,6 +1,7 @@
 //! Prometheus metrics (text exposition format 0.0.4, written by hand): counters and
 //! histograms are lock-free atomics in one process-wide registry.
 
+use crate::connections::Port;
 use crate::errors::Code;
 use std::fmt::Write as _;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -78,6 +79,14 @@ pub struct Metrics {
     pub sessions_closed_total: AtomicU64,
     pub sessions_expired_total: AtomicU64,
     pub model_reloads_total: AtomicU64,
+    /// Connections open on both ports (connections.rs).
+    pub connections_open: AtomicU64,
+    /// Connections closed at once because the limit was reached, by port ([`Port::index`]).
+    pub connections_refused_total: [AtomicU64; 2],
+    /// Connections closed for sending too slowly (first bytes, a request head), by port.
+    pub connections_timed_out_total: [AtomicU64; 2],
+    /// Failed accepts (e.g. out of descriptors), by port.
+    pub accept_errors_total: [AtomicU64; 2],
     /// Steps per forward pass.
     pub batch_size: Histogram,
     /// From a step's arrival at the batcher's queue to the start of its batch.
@@ -101,6 +110,10 @@ impl Metrics {
             sessions_closed_total: AtomicU64::new(0),
             sessions_expired_total: AtomicU64::new(0),
             model_reloads_total: AtomicU64::new(0),
+            connections_open: AtomicU64::new(0),
+            connections_refused_total: Default::default(),
+            connections_timed_out_total: Default::default(),
+            accept_errors_total: Default::default(),
             batch_size: Histogram::new(BATCH_BOUNDS),
             queue_wait: Histogram::new(SECONDS_BOUNDS),
             forward: Histogram::new(SECONDS_BOUNDS),
@@ -155,6 +168,35 @@ impl Metrics {
         counter(&mut out, "sdvt_sessions_closed_total", "Sessions closed.", load(&self.sessions_closed_total));
         counter(&mut out, "sdvt_sessions_expired_total", "Idle sessions expired.", load(&self.sessions_expired_total));
         counter(&mut out, "sdvt_model_reloads_total", "Successful model reloads.", load(&self.model_reloads_total));
+        let _ = writeln!(
+            out,
+            "# HELP sdvt_connections_open Connections open on both ports.\n# TYPE sdvt_connections_open gauge\nsdvt_connections_open {}",
+            load(&self.connections_open)
+        );
+        let by_port = |out: &mut String, name: &str, help: &str, values: &[AtomicU64; 2]| {
+            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter");
+            for port in Port::ALL {
+                let _ = writeln!(out, "{name}{{port=\"{}\"}} {}", port.label(), load(&values[port.index()]));
+            }
+        };
+        by_port(
+            &mut out,
+            "sdvt_connections_refused_total",
+            "Connections closed at once because the server held --max-connections.",
+            &self.connections_refused_total,
+        );
+        by_port(
+            &mut out,
+            "sdvt_connections_timed_out_total",
+            "Connections closed for sending too slowly (first bytes or a request head).",
+            &self.connections_timed_out_total,
+        );
+        by_port(
+            &mut out,
+            "sdvt_accept_errors_total",
+            "Failed accepts (e.g. out of descriptors).",
+            &self.accept_errors_total,
+        );
         self.batch_size.render(&mut out, "sdvt_batch_size", "Steps per forward pass.");
         self.queue_wait.render(&mut out, "sdvt_queue_wait_seconds", "Time a step waited for its batch.");
         self.forward.render(&mut out, "sdvt_forward_seconds", "Time of one batched forward pass.");

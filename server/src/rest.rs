@@ -4,6 +4,7 @@
 //! `{"error": {"code", "message", "field"}}`.
 
 use crate::auth::Auth;
+use crate::connections::{Conn, Port};
 use crate::errors::{quoted, ApiError, Code};
 use crate::logging::RequestIdLayer;
 use crate::metrics::METRICS;
@@ -18,18 +19,28 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use base64::Engine as _;
+use futures_util::{Stream, StreamExt};
+use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
+use hyper_util::server::conn::auto;
+use hyper_util::server::graceful::GracefulShutdown;
+use hyper_util::service::TowerToHyperService;
 use sdvt_core::protocol::StepRecord;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::future::Future;
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
+use std::time::Duration;
+use tower_http::timeout::{RequestBodyTimeoutLayer, TimeoutError};
 
 #[derive(Clone)]
 pub struct AppState {
     pub service: Arc<Service>,
     pub auth: Auth,
     pub max_body_bytes: usize,
+    /// The longest pause between two pieces of a request body (HTTP 408 beyond it).
+    pub body_timeout: Duration,
 }
 
 impl IntoResponse for ApiError {
@@ -70,6 +81,11 @@ fn json_error(error: serde_path_to_error::Error<serde_json::Error>) -> ApiError 
     ApiError::invalid(field, message)
 }
 
+/// Whether the body timeout is among the causes of `error`.
+fn caused_by_timeout(error: &(dyn std::error::Error + 'static)) -> bool {
+    std::iter::successors(Some(error), |e| e.source()).any(|e| e.is::<TimeoutError>())
+}
+
 impl<T: DeserializeOwned> FromRequest<AppState> for JsonBody<T> {
     type Rejection = ApiError;
 
@@ -77,6 +93,11 @@ impl<T: DeserializeOwned> FromRequest<AppState> for JsonBody<T> {
         let bytes = Bytes::from_request(request, state).await.map_err(|rejection| {
             if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
                 ApiError::too_large(state.max_body_bytes, None)
+            } else if caused_by_timeout(&rejection) {
+                ApiError::new(
+                    Code::RequestTimeout,
+                    format!("the body stopped arriving for {} ms (--body-timeout-ms)", state.body_timeout.as_millis()),
+                )
             } else {
                 ApiError::new(Code::InvalidArgument, format!("cannot read the body: {}", rejection.body_text()))
             }
@@ -484,19 +505,52 @@ pub fn router(state: AppState) -> Router {
         .fallback(not_found)
         .method_not_allowed_fallback(other_method)
         .layer(DefaultBodyLimit::max(state.max_body_bytes))
+        .layer(RequestBodyTimeoutLayer::new(state.body_timeout))
         .layer(RequestIdLayer { transport: "rest" })
         .with_state(state)
 }
 
-/// Serve REST on `listener` until `shutdown` completes.
+/// Connection settings of the REST port (docs/serving.md, "Connections").
+pub struct HttpOptions {
+    /// A request head (the first, or the next on a kept-alive connection) must arrive within it.
+    pub header_timeout: Duration,
+    /// HTTP/2 keepalive ping interval.
+    pub keepalive: Option<Duration>,
+}
+
+/// Serve REST on the admitted connections of `incoming` until `shutdown` completes, then let
+/// the requests in progress finish.
 pub async fn serve(
     state: AppState,
-    listener: tokio::net::TcpListener,
-    shutdown: impl Future<Output = ()> + Send + 'static,
+    incoming: impl Stream<Item = std::io::Result<Conn>>,
+    options: HttpOptions,
+    shutdown: impl Future<Output = ()>,
 ) -> std::io::Result<()> {
-    use axum::serve::ListenerExt;
-    let listener = listener.tap_io(|tcp| {
-        let _ = tcp.set_nodelay(true);
-    });
-    axum::serve(listener, router(state)).with_graceful_shutdown(shutdown).await
+    let mut builder = auto::Builder::new(TokioExecutor::new());
+    builder.http1().timer(TokioTimer::new()).header_read_timeout(options.header_timeout);
+    builder.http2().timer(TokioTimer::new()).keep_alive_interval(options.keepalive);
+    let service = TowerToHyperService::new(router(state));
+    let graceful = GracefulShutdown::new();
+    let mut incoming = std::pin::pin!(incoming);
+    let mut shutdown = std::pin::pin!(shutdown);
+    loop {
+        let conn = tokio::select! {
+            next = incoming.next() => match next {
+                Some(Ok(conn)) => conn,
+                Some(Err(_)) => continue,
+                None => break,
+            },
+            _ = &mut shutdown => break,
+        };
+        let connection = graceful.watch(builder.serve_connection(TokioIo::new(conn), service.clone()).into_owned());
+        tokio::spawn(async move {
+            if let Err(error) = connection.await {
+                if error.downcast_ref::<hyper::Error>().is_some_and(hyper::Error::is_timeout) {
+                    METRICS.connections_timed_out_total[Port::Http.index()].fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        });
+    }
+    graceful.shutdown().await;
+    Ok(())
 }

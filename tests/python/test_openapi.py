@@ -6,7 +6,11 @@ type or a field the document does not describe."""
 from __future__ import annotations
 
 import base64
+import http.client
+import json
 import shutil
+import socket
+from urllib.parse import urlsplit
 
 import jsonschema
 import pytest
@@ -17,6 +21,7 @@ from conftest import OBS_DIM, REPO, make_checkpoint
 SPEC = yaml.safe_load((REPO / "openapi.yaml").read_text())
 TOKEN = "test-token"
 LIMIT = 65536
+BODY_TIMEOUT_MS = 300
 # Snapshots are signed: the servers of a test share the key, as replicas would.
 SNAPSHOT_KEY = ("--snapshot-key", "shared by the servers of this test")
 # (path, method, status) pairs that a test cannot provoke, with the reason.
@@ -62,22 +67,40 @@ class Api:
         headers = {"Authorization": f"Bearer {TOKEN}"} if auth else {}
         r = self.http.request(method, self.base + (path or template), headers=headers, timeout=30, **kwargs)
         assert r.status_code == expect, f"{method} {path or template}: {r.status_code} {r.text[:500]}"
-        assert r.headers.get("x-request-id"), "every response has a request id"
+        self.check(method, template, r.status_code, r.headers, r.text)
+        return r
+
+    def check(self, method: str, template: str, status_code: int, headers, text: str) -> None:
+        """The response (status, media type, body, headers) as the document describes it."""
+        assert headers.get("x-request-id"), "every response has a request id"
         operation = SPEC["paths"][template][method.lower()]
-        status = str(r.status_code)
+        status = str(status_code)
         assert status in operation["responses"], f"{method} {template}: undocumented status {status}"
         response = resolve(operation["responses"][status])
-        media = r.headers["content-type"].split(";")[0].strip()
+        media = headers["content-type"].split(";")[0].strip()
         assert media in response["content"], f"{method} {template} {status}: undocumented media type {media}"
         schema = response["content"][media]["schema"]
-        if media == "application/json":
-            validate(r.json(), schema)
-        else:
-            validate(r.text, schema)
+        validate(json.loads(text) if media == "application/json" else text, schema)
         for name, header in response.get("headers", {}).items():
-            validate(r.headers[name], header["schema"])
+            validate(headers[name], header["schema"])
         self.seen.add((template, method.lower(), status))
-        return r
+
+    def stalled_body(self, template: str, path: str) -> dict:
+        """POST the first byte of a body that announces more, then nothing: the body timeout's
+        answer, checked against the document (a raw socket, as no HTTP client stalls on purpose)."""
+        url = urlsplit(self.base)
+        head = (
+            f"POST {path} HTTP/1.1\r\nHost: {url.netloc}\r\nAuthorization: Bearer {TOKEN}\r\n"
+            "Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n{"
+        )
+        with socket.create_connection((url.hostname, url.port), timeout=30) as sock:
+            sock.sendall(head.encode())
+            response = http.client.HTTPResponse(sock)
+            response.begin()
+            text = response.read().decode()
+        assert response.status == 408, f"POST {path}: {response.status} {text[:500]}"
+        self.check("POST", template, response.status, response.headers, text)
+        return json.loads(text)
 
 
 def _trajectory(n: int) -> list[dict]:
@@ -105,6 +128,8 @@ def servers(start_server, checkpoint, tmp_path):
         "3",
         "--max-message-bytes",
         str(LIMIT),
+        "--body-timeout-ms",
+        str(BODY_TIMEOUT_MS),
         *SNAPSHOT_KEY,
     )
     other_weights = make_checkpoint(tmp_path / "m-other", seed=1)
@@ -236,6 +261,16 @@ def test_every_operation_matches_openapi(servers):
     assert err.json()["error"]["code"] == "INTERNAL"
     overflowing.call("POST", tmpl, steps, json=_step_body(1, obs=obs, reward=0.0), expect=200)
     api.seen |= overflowing.seen
+
+    # 408: a body that stops arriving, on every operation that reads one.
+    for template, path in [
+        ("/v1/sessions", "/v1/sessions"),
+        ("/v1/sessions:restore", "/v1/sessions:restore"),
+        ("/v1/sessions/{id}/steps", "/v1/sessions/0000/steps"),
+        ("/v1/compositions", "/v1/compositions"),
+    ]:
+        err = api.stalled_body(template, path)
+        assert err["error"]["code"] == "DEADLINE_EXCEEDED", err
 
     documented = {
         (path, method, status)
