@@ -1,4 +1,4 @@
-"""The Python baseline of the serving benchmark (ARCHITECTURE.md, "Budgets"): a grpc.aio server
+"""The Python baseline of the serving benchmark (docs/design.md, "Budgets"): a grpc.aio server
 of the same sdvt.v1 proto (stubs generated from proto/ at start-up) serving the same checkpoint
 (model.safetensors + manifest.json) with PyTorch, batching the steps of all sessions into one
 forward pass per batch (at most --max-batch steps, waiting at most --max-wait-us after the

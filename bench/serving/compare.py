@@ -1,5 +1,5 @@
 """Print the serving figures of sdvt-server and the Python baseline against the budgets of
-ARCHITECTURE.md ("Budgets"). Usage: compare.py FIGURES.json (written by sdvt-loadgen --baseline:
+docs/design.md ("Budgets"). Usage: compare.py FIGURES.json (written by sdvt-loadgen --baseline:
 each figure is a median over rounds, and each ratio the median of the rounds' ratios, the two
 servers measured alternately)."""
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The serving benchmark (ARCHITECTURE.md, "Budgets"): sdvt-server and the Python baseline
+# The serving benchmark (docs/design.md, "Budgets"): sdvt-server and the Python baseline
 # (grpc.aio + PyTorch, bench/serving/baseline_server.py) serve the same untrained SDVT-LW
 # `paper` checkpoint (obs 39, action 4) and are measured by the same load generator
 # (sdvt-loadgen) in one run, alternating between the two servers round by round; compare.py

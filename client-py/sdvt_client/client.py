@@ -2,7 +2,7 @@
 
 A session is one meta-episode (one task instance): the server keeps the GRU hidden state and
 the belief, the client sends what the environment returned and owns the rollout boundaries
-(ARCHITECTURE.md, step protocol):
+(docs/design.md, "Step protocol"):
 
     with Client() as client:
         session = client.create_session(seed=7)

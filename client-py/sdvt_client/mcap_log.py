@@ -2,7 +2,7 @@
 that a crash loses at most the last one, and finished in `finally` by the rollout.
 
 Channels (all timestamps are the client's wall clock in ns, `sequence` is the step's seq):
-- `/sdvt/step_record` (protobuf `sdvt.v1.StepRecord`): the step records of ARCHITECTURE.md,
+- `/sdvt/step_record` (protobuf `sdvt.v1.StepRecord`): the step records of docs/design.md ("Step protocol"),
   exactly what `POST /v1/compositions` takes (the raw action taken after the step included);
 - `/sdvt/step_response` (protobuf `sdvt.v1.StepResponse`): the clipped action sent to the env,
   the raw action, the belief (omega, mu, logvar) and the server's counters;

@@ -1,4 +1,4 @@
-//! Self-describing checkpoints (ARCHITECTURE.md, Checkpoints).
+//! Self-describing checkpoints (docs/design.md, "Checkpoints").
 //!
 //! A checkpoint is a directory written atomically (temporary directory + rename):
 //! * `model.safetensors`: every weight, by VarStore name;

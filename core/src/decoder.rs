@@ -1,5 +1,6 @@
-//! Generative networks (spec section 3): the state (transition) decoder, the reward decoder
-//! with the optional latent context dispersion MLP, and the learned prior p(z | y).
+//! Generative networks (docs/method.md, "Decoders"; paper sections 3.1 and 3.2): the state
+//! (transition) decoder, the reward decoder with the optional latent context dispersion MLP, and
+//! the learned prior p(z | y).
 //!
 //! Inputs are embedded (Linear + ReLU) and dropout goes on those embeddings. The decoders are
 //! never in eval mode in the reference, so callers choose the dropout explicitly.

@@ -1,4 +1,5 @@
-//! The recurrent inference network q(y, z | tau_{:t}) (spec sections 2.1 to 2.6, 4.8).
+//! The recurrent inference network q(y, z | tau_{:t}) (docs/method.md, "Inference network";
+//! paper section 3.1).
 //!
 //! Transition embeddings [a (16), s' (32), r (16)] (ReLU) -> one GRU layer (orthogonal init,
 //! zero biases) -> a latent head:

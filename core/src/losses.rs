@@ -1,7 +1,8 @@
-//! The VAE objective (spec section 4): every ELBO term as its own function, and `vae_loss`,
-//! which subsamples ELBO and decode indices and combines the terms with the preset's
-//! coefficients. All reductions are means, as in the reference, except VariBAD's KL, which is
-//! averaged over ELBOs and summed over trajectories (4.8).
+//! The VAE objective (docs/method.md, "ELBO and VAE loss"; paper eq. 3 to 5 and 7): every ELBO
+//! term as its own function, and `vae_loss`, which subsamples ELBO and decode indices and
+//! combines the terms with the preset's coefficients. All reductions are means, as in the
+//! reference, except VariBAD's KL, which is averaged over ELBOs and summed over trajectories
+//! (docs/method.md, "ELBO and VAE loss", the VariBAD / LDM term).
 
 use crate::config::Config;
 use crate::decoder::Dropout;
@@ -179,7 +180,7 @@ fn gather_time(x: &Tensor, index: &Tensor) -> Tensor {
     gathered.reshape(out_shape.as_slice())
 }
 
-/// The VAE loss of one batch (spec 4.2 to 4.5 and 4.8). Needs the decoders (not RL2).
+/// The VAE loss of one batch (docs/method.md, "ELBO and VAE loss"). Needs the decoders (not RL2).
 ///
 /// The GRU runs over the whole meta-episodes; the latent heads are evaluated only at the
 /// subsampled ELBO indices (and, for VariBAD's KL, the index before each), with the noise of

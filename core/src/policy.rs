@@ -1,4 +1,5 @@
-//! The policy pi(a | s, b) and value V(s, b) on the belief b = (mu, logvar, omega) (spec 6.1).
+//! The policy pi(a | s, b) and value V(s, b) on the belief b = (mu, logvar, omega)
+//! (docs/method.md, "Policy on the belief").
 //!
 //! Each input group (state, [mu, logvar], omega) is normalised by its own running mean/var,
 //! then embedded (Linear + tanh, 64 units); actor and critic are separate tanh MLPs with normc

@@ -1,4 +1,4 @@
-//! The step protocol (ARCHITECTURE.md), one definition used by the trainer and the server.
+//! The step protocol (docs/design.md, "Step protocol"), one definition used by the trainer and the server.
 //!
 //! One call per environment step, no wasted action:
 //! 1. First: `obs = s_0, episode_start`: nothing is encoded; act on the prior belief at [s_0, 0].

@@ -1,5 +1,6 @@
-//! The networks have exactly the reference's shapes: parameter counts of spec section 9
-//! (S = 40, A = 4, L = 5, paper sizes), and the initialisations of sections 2 and 6.1.
+//! The networks have exactly the reference's shapes: the parameter counts of docs/method.md,
+//! "Network shapes" (S = 40, A = 4, L = 5, paper sizes; paper Table 11), and the initialisations
+//! of its "Inference network" and "Policy on the belief".
 mod common;
 use common::model;
 use sdvt_core::ParamGroup;

@@ -57,6 +57,7 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         dense_max_batch: settings.dense_max_batch,
         device,
         inference_cpu: settings.inference_cpu,
+        fail_forward_on_obs: settings.fail_forward_on_obs,
     })
     .context("starting the inference threads")?;
     let mut models = Vec::new();

@@ -50,6 +50,9 @@ pub struct BatchConfig {
     pub device: tch::Device,
     /// Pin the inference thread to this CPU (keeps the weights in its caches).
     pub inference_cpu: Option<usize>,
+    /// Test hook (docs/serving.md, "Failures inside a forward pass"): a forward pass with a
+    /// step whose first observation value is exactly this panics, as a failing kernel would.
+    pub fail_forward_on_obs: Option<f32>,
 }
 
 /// Pin the calling thread to one CPU.
@@ -136,6 +139,7 @@ pub struct Engine {
     pending: Arc<AtomicUsize>,
     /// When the last step finished.
     clock: Arc<StepClock>,
+    fail_forward_on_obs: Option<f32>,
 }
 
 /// A step of another session that finished this recently means several sessions are busy.
@@ -183,13 +187,13 @@ impl Engine {
     pub fn start(config: BatchConfig) -> std::io::Result<Engine> {
         let (jobs, job_rx) = mpsc::channel();
         let (replays, replay_rx) = mpsc::channel();
-        let threads = config.torch_threads;
+        let (threads, fail_forward_on_obs) = (config.torch_threads, config.fail_forward_on_obs);
         let replay_sender = replays.clone();
         let (pending, clock) = (Arc::new(AtomicUsize::new(0)), Arc::new(StepClock::new()));
         let batcher = Batcher::new(config, replay_sender, pending.clone(), clock.clone());
         std::thread::Builder::new().name("sdvt-inference".into()).spawn(move || batcher.run(job_rx))?;
         std::thread::Builder::new().name("sdvt-replay".into()).spawn(move || replay_loop(replay_rx, threads))?;
-        Ok(Engine { jobs, replays, pending, clock })
+        Ok(Engine { jobs, replays, pending, clock, fail_forward_on_obs })
     }
 
     /// Load and verify a checkpoint as a new generation of model `id`.
@@ -225,7 +229,7 @@ impl Engine {
                 METRICS.queue_wait.observe_duration(job.enqueued.elapsed());
                 METRICS.batch_size.observe(1.0);
                 // The other CPUs are idle at rest: a helper thread takes half of the products.
-                step_jobs(&dense.with_helper(), vec![job]);
+                step_jobs(&dense.with_helper(), vec![job], self.fail_forward_on_obs);
                 self.clock.done(session);
                 self.pending.fetch_sub(1, Ordering::AcqRel);
                 return Ok(());
@@ -390,7 +394,7 @@ impl Batcher {
     }
 
     fn load(&mut self, job: LoadJob) {
-        let result = (|| {
+        let result = contained("loading a checkpoint", || {
             let loaded = checkpoint::load(&job.path, self.config.device).map_err(|e| {
                 ApiError::precondition("model", format!("model `{}`: cannot load the checkpoint: {e}", job.id))
             })?;
@@ -418,7 +422,8 @@ impl Batcher {
             self.replays.send(install).map_err(|_| gone())?;
             self.models.insert(meta.key, Generation { meta: Arc::downgrade(&meta), model: loaded.model, dense });
             Ok(meta)
-        })();
+        })
+        .unwrap_or_else(|()| Err(ApiError::internal(format!("loading model `{}` failed", job.id))));
         let _ = job.reply.send(result);
     }
 
@@ -433,7 +438,8 @@ impl Batcher {
             let model = self.backend(generation, group.len());
             let agents: Vec<AgentState> =
                 group.iter().map(|job| AgentState::new(model, job.seed, job.deterministic)).collect();
-            let result = priors(model, &agents);
+            let result = contained("computing priors", || priors(model, &agents))
+                .unwrap_or_else(|()| Err(ApiError::internal("computing the session's prior failed")));
             for (i, (job, agent)) in group.into_iter().zip(agents).enumerate() {
                 let _ = job.reply.send(result.as_ref().map(|p| (agent, p[i].clone())).map_err(Clone::clone));
             }
@@ -476,14 +482,15 @@ impl Batcher {
             }
             return;
         };
-        step_jobs(self.backend(generation, group.len()), group);
+        step_jobs(self.backend(generation, group.len()), group, self.config.fail_forward_on_obs);
     }
 }
 
 /// One forward pass for steps of one model generation; each session's new state is written
 /// back and each step answered. A step the core refuses (validation makes this unexpected) is
-/// answered alone and the others run without it.
-fn step_jobs(model: &dyn StepModel, mut group: Vec<StepJob>) {
+/// answered alone and the others run without it. A forward pass that panics fails the steps of
+/// this group only: each is answered INTERNAL and its session keeps its previous state.
+fn step_jobs(model: &dyn StepModel, mut group: Vec<StepJob>, fail_on_obs: Option<f32>) {
     // Steps whose client has gone are not computed; their sessions stay as they were.
     group.retain(|job| {
         let gone = job.reply.is_closed();
@@ -495,7 +502,19 @@ fn step_jobs(model: &dyn StepModel, mut group: Vec<StepJob>) {
     });
     while !group.is_empty() {
         let forward = Instant::now();
-        match run_group(model, &mut group) {
+        let result = contained("a forward pass", || run_group(model, &mut group, fail_on_obs));
+        let Ok(result) = result else {
+            METRICS.forward_failures_total.fetch_add(1, Ordering::Relaxed);
+            for job in group.drain(..) {
+                abort_step(&job.session);
+                let _ = job.reply.send(Err(ApiError::internal(format!(
+                    "the forward pass of step seq {} failed; the session keeps its previous state",
+                    job.seq
+                ))));
+            }
+            return;
+        };
+        match result {
             Ok(outcomes) => {
                 METRICS.forward.observe_duration(forward.elapsed());
                 METRICS.steps_total.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
@@ -558,7 +577,27 @@ fn groups<T>(mut items: Vec<T>, key: impl Fn(&T) -> u64) -> Vec<(u64, Vec<T>)> {
     out
 }
 
-fn run_group(model: &dyn StepModel, group: &mut [StepJob]) -> Result<Vec<StepOutcome>, (usize, ApiError)> {
+/// Runs `work`, turning a panic into an error (logged with what failed) so that the thread
+/// running it, and the sessions of other batches, carry on.
+fn contained<T>(what: &str, work: impl FnOnce() -> T) -> Result<T, ()> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)).map_err(|payload| {
+        let message = crate::logging::panic_message(payload.as_ref());
+        tracing::error!(panic = %message, "{what} failed; its requests get INTERNAL, the server carries on");
+    })
+}
+
+fn run_group(
+    model: &dyn StepModel,
+    group: &mut [StepJob],
+    fail_on_obs: Option<f32>,
+) -> Result<Vec<StepOutcome>, (usize, ApiError)> {
+    if let Some(value) = fail_on_obs {
+        let first_obs = |job: &StepJob| job.input.obs.as_ref().and_then(|obs| obs.first().copied());
+        assert!(
+            !group.iter().any(|job| first_obs(job) == Some(value)),
+            "injected failure (--test-fail-forward-on-obs)"
+        );
+    }
     let obs_dim = model.shape().obs_dim;
     let mut requests = Vec::with_capacity(group.len());
     let mut agents = Vec::with_capacity(group.len());
@@ -588,8 +627,11 @@ fn replay_loop(rx: mpsc::Receiver<ReplayJob>, threads: i32) {
                 let client_waits = |i: usize| !i.is_multiple_of(COMPOSE_CHUNK) || !job.reply.is_closed();
                 let result = match models.get(&job.model.key) {
                     None => Err(ApiError::new(Code::Internal, "the model's replay copy is missing")),
-                    Some((_, model)) => protocol::replay_while(model.as_ref(), &job.records, job.seed, client_waits)
-                        .map_err(|(i, e)| ApiError::protocol(&e, &format!("{}[{i}]", job.field))),
+                    Some((_, model)) => contained("a composition", || {
+                        protocol::replay_while(model.as_ref(), &job.records, job.seed, client_waits)
+                            .map_err(|(i, e)| ApiError::protocol(&e, &format!("{}[{i}]", job.field)))
+                    })
+                    .unwrap_or_else(|()| Err(ApiError::internal("computing the composition failed"))),
                 };
                 match result {
                     Ok(None) => {

@@ -111,6 +111,10 @@ pub struct Cli {
     /// each other's snapshots [default: drawn at start, so snapshots restore only on this process]
     #[arg(long, env = "SDVT_SNAPSHOT_KEY", hide_env_values = true)]
     pub snapshot_key: Option<String>,
+    /// Test hook, not for deployments (docs/serving.md, "Failures inside a forward pass"): a
+    /// forward pass with a step whose first observation value is exactly this one panics.
+    #[arg(long, hide = true)]
+    pub test_fail_forward_on_obs: Option<f32>,
 }
 
 /// The TOML configuration file.
@@ -178,6 +182,7 @@ pub struct Settings {
     pub body_timeout: Duration,
     pub limits: InputLimits,
     pub snapshot_key: Option<String>,
+    pub fail_forward_on_obs: Option<f32>,
 }
 
 /// Model names appear in URLs: letters, digits, `.`, `_` and `-`.
@@ -284,6 +289,7 @@ impl Settings {
                     .unwrap_or(InputLimits::DEFAULT_MAX_TRAJECTORY_STEPS),
             },
             snapshot_key: cli.snapshot_key.or(file.snapshot_key),
+            fail_forward_on_obs: cli.test_fail_forward_on_obs,
         };
         settings.validate()?;
         Ok(settings)

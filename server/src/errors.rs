@@ -4,7 +4,7 @@
 use sdvt_core::protocol::ProtocolError;
 use serde::Serialize;
 
-/// The error codes of the serving API (ARCHITECTURE.md, session protocol).
+/// The error codes of the serving API (docs/design.md, "Session protocol").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Code {
     InvalidArgument,

@@ -1,5 +1,5 @@
-//! sdvt-server: serves SDVT checkpoints with server-side belief sessions (ARCHITECTURE.md,
-//! "Session protocol (serving)").
+//! sdvt-server: serves SDVT checkpoints with server-side belief sessions (docs/design.md,
+//! "Session protocol"; the rules for unexpected input in docs/serving.md).
 //!
 //! * [`config`]: flags, `SDVT_*` environment variables, the TOML file;
 //! * [`models`]: the model registry (reloadable generations);

@@ -24,7 +24,22 @@ pub fn init(filter: &str) -> anyhow::Result<()> {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .try_init()
-        .map_err(|e| anyhow::anyhow!("logging: {e}"))
+        .map_err(|e| anyhow::anyhow!("logging: {e}"))?;
+    // A panic is one JSON log line like every other, not free text in the middle of them.
+    std::panic::set_hook(Box::new(|info| {
+        let location = info.location().map(|l| format!("{}:{}", l.file(), l.line())).unwrap_or_default();
+        tracing::error!(panic = %panic_message(info.payload()), %location, "panic");
+    }));
+    Ok(())
+}
+
+/// The message a panic was raised with (`panic!` gives a `&str` or a `String`).
+pub fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_default()
 }
 
 static PREFIX: LazyLock<u32> = LazyLock::new(rand::random);

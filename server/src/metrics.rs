@@ -74,6 +74,8 @@ pub struct Metrics {
     pub steps_cancelled_total: AtomicU64,
     /// Compositions left uncomputed (or stopped) because their client had gone.
     pub compositions_cancelled_total: AtomicU64,
+    /// Forward passes that panicked (their steps got INTERNAL, their sessions kept their state).
+    pub forward_failures_total: AtomicU64,
     pub sessions_created_total: AtomicU64,
     pub sessions_restored_total: AtomicU64,
     pub sessions_closed_total: AtomicU64,
@@ -104,6 +106,7 @@ impl Metrics {
             steps_total: AtomicU64::new(0),
             steps_non_finite_total: AtomicU64::new(0),
             compositions_cancelled_total: AtomicU64::new(0),
+            forward_failures_total: AtomicU64::new(0),
             steps_cancelled_total: AtomicU64::new(0),
             sessions_created_total: AtomicU64::new(0),
             sessions_restored_total: AtomicU64::new(0),
@@ -162,6 +165,12 @@ impl Metrics {
             "sdvt_compositions_cancelled_total",
             "Compositions not computed, or stopped, because their client had gone.",
             load(&self.compositions_cancelled_total),
+        );
+        counter(
+            &mut out,
+            "sdvt_forward_failures_total",
+            "Forward passes that failed; their steps got INTERNAL and their sessions kept their state.",
+            load(&self.forward_failures_total),
         );
         counter(&mut out, "sdvt_sessions_created_total", "Sessions created.", load(&self.sessions_created_total));
         counter(&mut out, "sdvt_sessions_restored_total", "Sessions restored.", load(&self.sessions_restored_total));

@@ -91,6 +91,47 @@ async fn a_result_that_is_not_finite_leaves_the_session_as_it_was() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_forward_pass_that_fails_fails_its_steps_only() {
+    const POISON: f32 = 12345.0;
+    // At rest on the caller's thread with the dense copy, then on the inference thread with
+    // libtorch (no dense copy): both paths contain the failure.
+    for path in [
+        &["--test-fail-forward-on-obs", "12345"][..],
+        &["--test-fail-forward-on-obs", "12345", "--dense-max-batch", "0"],
+    ] {
+        let (_tmp, server) = serve(path);
+        let mut c = server.client().await;
+        let (id, twin, other) = (
+            create(&mut c, 7, false).await.session_id,
+            create(&mut c, 7, false).await.session_id,
+            create(&mut c, 8, false).await.session_id,
+        );
+        for session in [&id, &twin, &other] {
+            c.step(first(session, 1, obs(6, 0))).await.unwrap();
+        }
+        let mut poisoned = obs(6, 1);
+        poisoned[0] = POISON;
+        let status = expect_error(c.step(ordinary(&id, 1, 1, poisoned, 0.5)).await, Code::Internal, None);
+        assert!(status.message().contains("keeps its previous state"), "{path:?}: {status:?}");
+        // The failed session goes on exactly as its twin; the other session and new ones work.
+        for t in 1..4u64 {
+            let a = c.step(ordinary(&id, 1, t, obs(6, t as usize), 0.5)).await.unwrap().into_inner();
+            let b = c.step(ordinary(&twin, 1, t, obs(6, t as usize), 0.5)).await.unwrap().into_inner();
+            assert_eq!((a.action_raw, a.belief, a.steps), (b.action_raw, b.belief, b.steps), "{path:?} step {t}");
+            c.step(ordinary(&other, 1, t, obs(6, t as usize), 0.5)).await.unwrap();
+        }
+        let fresh = create(&mut c, 9, false).await.session_id;
+        c.step(first(&fresh, 1, obs(6, 0))).await.expect("the server still steps new sessions");
+        c.close_session(proto::CloseSessionRequest { session_id: id.clone() }).await.expect("closes cleanly");
+        let metrics = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
+        assert_eq!(metric(&metrics, "sdvt_forward_failures_total"), Some(1.0), "{path:?}");
+        let log = server.stderr();
+        assert!(log.contains("injected failure") && log.contains("a forward pass failed"), "{log}");
+        assert!(log.lines().all(|line| line.starts_with('{')), "every log line is JSON: {log}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn errors_quote_client_strings_briefly() {
     let (_tmp, server) = serve(&[]);
     let mut c = server.client().await;

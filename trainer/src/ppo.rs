@@ -1,6 +1,6 @@
-//! The PPO update (spec 6.4): normalised advantages, the normaliser update, old log-probs
-//! recomputed afterwards, epochs of shuffled minibatches with the clipped surrogate, a clipped
-//! Huber value loss and an entropy bonus, gradient-norm clipping.
+//! The PPO update (docs/method.md, "PPO update"): normalised advantages, the normaliser update,
+//! old log-probs recomputed afterwards, epochs of shuffled minibatches with the clipped
+//! surrogate, a clipped Huber value loss and an entropy bonus, gradient-norm clipping.
 //!
 //! RL2 trains its encoder with this loss: its minibatches are whole meta-episodes, whose
 //! beliefs are recomputed through the encoder (truncated BPTT) inside the loss.

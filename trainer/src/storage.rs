@@ -1,5 +1,5 @@
-//! What one iteration collects: the policy's rollout storage (spec 6.2) and GAE with the
-//! reference's "proper time limits" masks (6.3).
+//! What one iteration collects: the policy's rollout storage and GAE with the reference's
+//! "proper time limits" masks (docs/method.md, "Rollout storage and GAE").
 
 use tch::Tensor;
 

@@ -1,4 +1,4 @@
-//! One meta-training iteration (spec 6.5, paper Algorithm 1), top to bottom in
+//! One meta-training iteration (docs/method.md, "One iteration"; paper Algorithm 1), top to bottom in
 //! [`Trainer::iteration`]:
 //! 1. draw whether the iteration is virtual (all P meta-episodes together, probability p_v);
 //! 2. give every slot a task instance and a fresh agent (prior belief, h = 0);
@@ -75,7 +75,7 @@ pub struct TrainState {
     pub virtual_ratio: f64,
     pub rng: sdvt_core::noise::StreamPosition,
     pub return_normaliser: ReturnNormaliser,
-    /// LDM: final latent samples of the last real iteration, [P * L].
+    /// LDM: the final posterior means (belief mu) of the last real iteration, [P * L].
     pub ldm_latents: Option<Vec<f32>>,
     pub wall_time_s: f64,
 }

@@ -1,6 +1,7 @@
-//! The VAE's ring buffer of real meta-episodes (spec 4.1). Each entry is one meta-episode as a
-//! [T, 2S + A + 1] tensor of rows (s_t, a_t, s_{t+1}, r_{t+1}); virtual meta-episodes never
-//! enter. Unlike the reference, the newest entries can be sampled at once (ARCHITECTURE fix 5).
+//! The VAE's ring buffer of real meta-episodes (docs/method.md, "VAE buffer"). Each entry is one
+//! meta-episode as a [T, 2S + A + 1] tensor of rows (s_t, a_t, s_{t+1}, r_{t+1}); virtual
+//! meta-episodes never enter. Unlike the reference, the newest entries can be sampled at once
+//! (docs/method.md, "Departures from the reference implementation", 5).
 
 use sdvt_core::losses::VaeBatch;
 use sdvt_core::noise::NoiseStream;

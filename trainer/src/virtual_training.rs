@@ -1,12 +1,15 @@
-//! Virtual training (spec section 5): imaginary tasks whose rewards the reward decoder
-//! generates from a latent drawn for a composition the agent has not necessarily met.
+//! Virtual training (docs/method.md, "Virtual training"; paper section 3.2): imaginary tasks
+//! whose rewards the reward decoder generates from a latent drawn for a composition the agent
+//! has not necessarily met.
 //!
 //! * SDVT ("rms"): y~ ~ Dirichlet(y_bar) per slot, drawn when the virtual meta-episode starts
-//!   from the current composition mean (uniform while y_bar is all zero, ARCHITECTURE fix 3);
+//!   from the current composition mean (uniform while y_bar is all zero; docs/method.md,
+//!   "Departures from the reference implementation", 3);
 //!   z~_t ~ q(z | h_t, y~) after every step, and r~_{t+1} = clamp(D_R(z~_t; s_{t+1}, a_t, s_t), 0, 10)
 //!   with the decoder's dropout active (masks from the slot's own stream).
 //! * LDM ("ldm"): the virtual latent is a Dirichlet(1) mixture of latents of earlier real
-//!   meta-episodes, fixed for the meta-episode (the reference discards this mixture; fix 6).
+//!   meta-episodes, fixed for the meta-episode (the reference discards this mixture;
+//!   docs/method.md, "Departures from the reference implementation", 6).
 
 use sdvt_core::decoder::Dropout;
 use sdvt_core::noise::NoiseStream;

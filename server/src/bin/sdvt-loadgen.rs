@@ -1,4 +1,4 @@
-//! sdvt-loadgen: load generator and benchmark of an sdvt.v1 gRPC server (ARCHITECTURE.md,
+//! sdvt-loadgen: load generator and benchmark of an sdvt.v1 gRPC server (docs/design.md,
 //! "Budgets"). Without `--target` it writes an untrained SDVT-LW `paper` checkpoint
 //! (obs 39, action 4) and starts `sdvt-server` on it (the binary beside this one). It measures:
 //! * the loopback round trip of one session (unary and streaming): p50 and p99;
