@@ -48,10 +48,9 @@
 //! goal. [`NativeEnv::reset`] always returns that initial state, bit for bit.
 //!
 //! # Default splits (`trainer/data/native/<version>/splits/default.toml`)
-//! v2: train `reach`, `push`, `press`, `grasp-place`, `press-reach`, `reach-press`,
-//! `reach-push`, `press-home`, `press-grasp-place`, `grasp-place-home`; test `press-push`,
-//! `reach-home`, `push-home`, `push-press`, `press-reach-home`. Every subtask of a test task is
-//! trained at the position it has there. v1: train `reach`, `push`, `grasp-place`, `press`,
+//! v2: train `push`, `grasp-place`, `press-reach`, `reach-press`, `reach-push`, `press-home`,
+//! `home-push`, `grasp-home`, `grasp-press`; test `press-push`, `reach-home`, `push-home`,
+//! `push-press`. Every subtask of a test task is trained at the position it has there. v1: train `reach`, `push`, `grasp-place`, `press`,
 //! `press-reach`, `press-grasp-place`, `grasp-place-home`, `reach-press`; test `press-push`,
 //! `reach-home`, `push-home`, `press-grasp-place-home`.
 //!

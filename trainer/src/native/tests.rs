@@ -630,7 +630,17 @@ fn default_split_tests_unseen_compositions_of_trained_subtasks() {
     let names = |tasks: &[Task]| tasks.iter().map(|t| t.name.clone()).collect::<Vec<_>>();
     assert_eq!(
         names(&split.train),
-        ["push", "grasp-place", "press-reach", "reach-press", "reach-push", "press-home", "home-push", "grasp-home"]
+        [
+            "push",
+            "grasp-place",
+            "press-reach",
+            "reach-press",
+            "reach-push",
+            "press-home",
+            "home-push",
+            "grasp-home",
+            "grasp-press",
+        ]
     );
     assert_eq!(names(&split.test), ["press-push", "reach-home", "push-home", "push-press"]);
     // Version 1's split is unchanged, so its archived results stay reproducible.
