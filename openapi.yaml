@@ -91,6 +91,7 @@ paths:
           content:
             application/json:
               schema: { $ref: "#/components/schemas/ModelInfo" }
+        "400": { $ref: "#/components/responses/InvalidArgument" }
         "401": { $ref: "#/components/responses/Unauthenticated" }
         "404": { $ref: "#/components/responses/NotFound" }
   /v1/models/{id}:reload:
@@ -109,6 +110,7 @@ paths:
           content:
             application/json:
               schema: { $ref: "#/components/schemas/ModelInfo" }
+        "400": { $ref: "#/components/responses/InvalidArgument" }
         "401": { $ref: "#/components/responses/Unauthenticated" }
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/FailedPrecondition" }
@@ -259,7 +261,7 @@ components:
       name: id
       in: path
       required: true
-      schema: { type: string, pattern: "^[A-Za-z0-9._-]+$" }
+      schema: { type: string, pattern: "^[A-Za-z0-9._-]+$", minLength: 1, maxLength: 128 }
     SessionId:
       name: id
       in: path
@@ -345,6 +347,19 @@ components:
     Floats:
       type: array
       items: { type: number }
+    Observation:
+      description: Every value finite and at most the server's --max-abs-obs in magnitude (default 1e6; docs/serving.md, "Numeric ranges"); its length is the model's observation dims.
+      type: array
+      items: { type: number, minimum: -1000000, maximum: 1000000 }
+    Reward:
+      description: Finite and at most the server's --max-abs-reward in magnitude (default 1e6).
+      type: number
+      minimum: -1000000
+      maximum: 1000000
+    RawAction:
+      description: The raw action the client's agent took; values within f32 (the server computes in f32).
+      type: array
+      items: { type: number, minimum: -3.4028234e+38, maximum: 3.4028234e+38 }
     Belief:
       type: object
       additionalProperties: false
@@ -395,8 +410,8 @@ components:
       type: object
       additionalProperties: false
       properties:
-        model: { type: string, description: The model id; may be omitted when the server serves one model. }
-        seed: { type: integer, minimum: 0, description: The session's random stream (session_seed in the README). }
+        model: { type: string, pattern: "^[A-Za-z0-9._-]{0,128}$", description: The model id; may be omitted (or empty) when the server serves one model. }
+        seed: { type: integer, minimum: 0, maximum: 18446744073709551615, description: The session's random stream (session_seed in the README). }
         deterministic: { type: boolean, description: Act with the policy mean. }
     CreateSessionResponse:
       type: object
@@ -414,11 +429,11 @@ components:
       additionalProperties: false
       required: [epoch, seq]
       properties:
-        epoch: { type: integer, minimum: 1 }
-        seq: { type: integer, minimum: 0, description: "0 for the first step, then 1, 2, ..." }
-        obs: { $ref: "#/components/schemas/Floats" }
-        reward: { type: number }
-        terminal_obs: { $ref: "#/components/schemas/Floats" }
+        epoch: { type: integer, minimum: 1, maximum: 18446744073709551615 }
+        seq: { type: integer, minimum: 0, maximum: 18446744073709551615, description: "0 for the first step, then 1, 2, ..." }
+        obs: { $ref: "#/components/schemas/Observation" }
+        reward: { $ref: "#/components/schemas/Reward" }
+        terminal_obs: { $ref: "#/components/schemas/Observation" }
         episode_start: { type: boolean }
         final: { type: boolean }
     StepResponse:
@@ -472,7 +487,7 @@ components:
       additionalProperties: false
       required: [snapshot]
       properties:
-        snapshot: { type: string, contentEncoding: base64 }
+        snapshot: { type: string, contentEncoding: base64, minLength: 1, description: "Bytes a server with the same --snapshot-key wrote (SnapshotResponse); anything else is refused (400)." }
     RestoreResponse:
       type: object
       additionalProperties: false
@@ -493,21 +508,21 @@ components:
       additionalProperties: false
       description: One step of a trajectory as the client sent it, with the raw action it took after it.
       properties:
-        obs: { $ref: "#/components/schemas/Floats" }
-        reward: { type: number }
-        terminal_obs: { $ref: "#/components/schemas/Floats" }
+        obs: { $ref: "#/components/schemas/Observation" }
+        reward: { $ref: "#/components/schemas/Reward" }
+        terminal_obs: { $ref: "#/components/schemas/Observation" }
         episode_start: { type: boolean }
         final: { type: boolean }
-        action: { $ref: "#/components/schemas/Floats" }
+        action: { $ref: "#/components/schemas/RawAction" }
     CompositionRequest:
       type: object
       additionalProperties: false
       required: [trajectory]
       properties:
-        model: { type: string }
-        trajectory: { type: array, items: { $ref: "#/components/schemas/StepRecord" } }
-        seed: { type: integer, minimum: 0 }
-        top: { type: integer, minimum: 0, description: How many top subtasks to return (0 or absent - 3). }
+        model: { type: string, pattern: "^[A-Za-z0-9._-]{0,128}$", description: As in CreateSessionRequest. }
+        trajectory: { type: array, minItems: 1, maxItems: 20000, items: { $ref: "#/components/schemas/StepRecord" }, description: "At most the server's --max-trajectory-steps records (default 20000)." }
+        seed: { type: integer, minimum: 0, maximum: 18446744073709551615 }
+        top: { type: integer, minimum: 0, maximum: 4294967295, description: How many top subtasks to return (0 or absent - 3). }
     CompositionResponse:
       type: object
       additionalProperties: false

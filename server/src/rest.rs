@@ -114,12 +114,28 @@ impl<T: DeserializeOwned> FromRequest<AppState> for JsonBody<T> {
 
 // ---- request bodies ----
 
+/// A non-negative integer field. JSON Schema counts `7.0` as an integer (openapi.yaml says
+/// `type: integer`), so an integral number written with a fraction is taken too.
+fn integer<'de, D: serde::Deserializer<'de>, T: TryFrom<u64>>(deserializer: D) -> Result<T, D::Error> {
+    use serde::de::Error;
+    let number = serde_json::Number::deserialize(deserializer)?;
+    let value = match (number.as_u64(), number.as_f64()) {
+        (Some(value), _) => Some(value),
+        // 2^64 is the first float above u64::MAX.
+        (None, Some(f)) if f >= 0.0 && f.fract() == 0.0 && f < 18_446_744_073_709_551_616.0 => Some(f as u64),
+        _ => None,
+    };
+    value
+        .and_then(|v| T::try_from(v).ok())
+        .ok_or_else(|| D::Error::custom(format!("expected a non-negative integer in range, got {number}")))
+}
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CreateSessionBody {
     #[serde(default)]
     pub model: String,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "integer")]
     pub seed: u64,
     #[serde(default)]
     pub deterministic: bool,
@@ -128,7 +144,9 @@ pub struct CreateSessionBody {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StepBody {
+    #[serde(deserialize_with = "integer")]
     pub epoch: u64,
+    #[serde(deserialize_with = "integer")]
     pub seq: u64,
     pub obs: Option<Vec<f32>>,
     pub reward: Option<f32>,
@@ -151,9 +169,9 @@ pub struct CompositionBody {
     #[serde(default)]
     pub model: String,
     pub trajectory: Vec<StepRecord>,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "integer")]
     pub seed: u64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "integer")]
     pub top: u32,
 }
 
@@ -384,9 +402,14 @@ async fn model_action(
     }
 }
 
-/// Any other method on a path that exists (axum adds the path's Allow header).
-async fn other_method(method: Method, uri: Uri) -> ApiError {
-    wrong_method(&method, uri.path(), "the Allow header lists what is")
+/// Any other method on a path that exists. axum adds the route's Allow header, except where
+/// the route's one segment holds two resources: a model (GET) and its `:reload` action (POST).
+async fn other_method(method: Method, uri: Uri) -> Response {
+    match uri.path().strip_prefix("/v1/models/") {
+        Some(segment) if segment.ends_with(":reload") => method_not_allowed(&method, uri.path(), "POST"),
+        Some(_) => method_not_allowed(&method, uri.path(), "GET,HEAD"),
+        None => wrong_method(&method, uri.path(), "the Allow header lists what is").into_response(),
+    }
 }
 
 async fn compositions(

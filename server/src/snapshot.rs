@@ -240,4 +240,45 @@ mod tests {
         bytes[body..].copy_from_slice(&digest);
         assert!(SnapshotV1::decode(&bytes, &key()).is_err());
     }
+
+    proptest::proptest! {
+        // Whatever bytes arrive, decoding refuses them with INVALID_ARGUMENT on `snapshot`, and
+        // never panics; bytes that start like a snapshot get past the header checks too.
+        #[test]
+        fn arbitrary_bytes_are_refused_cleanly(
+            bytes in proptest::collection::vec(proptest::num::u8::ANY, 0..600),
+            like_a_snapshot: bool,
+        ) {
+            let mut bytes = bytes;
+            if like_a_snapshot {
+                let len = bytes.len().saturating_sub(HEADER + TAG) as u32;
+                let head = [&MAGIC[..], &FORMAT_VERSION.to_le_bytes(), &len.to_le_bytes()].concat();
+                bytes.splice(0..HEADER.min(bytes.len()), head);
+            }
+            let error = SnapshotV1::decode(&bytes, &key()).unwrap_err();
+            proptest::prop_assert_eq!(error.field.as_deref(), Some("snapshot"));
+        }
+
+        // Any state survives encoding bit for bit, and any change of one byte is refused.
+        #[test]
+        fn states_round_trip_and_any_altered_byte_is_refused(
+            hidden in proptest::collection::vec(proptest::num::f32::NORMAL | proptest::num::f32::ZERO, 0..40),
+            epoch in 1u64..,
+            next_seq: u64,
+            flip in proptest::num::usize::ANY,
+            bit in 0u8..8,
+        ) {
+            let state = SnapshotV1 { hidden, epoch, next_seq, ..sample() };
+            let bytes = state.encode(&key());
+            let decoded = SnapshotV1::decode(&bytes, &key()).unwrap();
+            proptest::prop_assert_eq!(
+                decoded.hidden.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                state.hidden.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+            );
+            proptest::prop_assert_eq!(&decoded, &state);
+            let mut altered = bytes.clone();
+            altered[flip % bytes.len()] ^= 1 << bit;
+            proptest::prop_assert!(SnapshotV1::decode(&altered, &key()).is_err());
+        }
+    }
 }

@@ -166,3 +166,35 @@ pub fn check_step(
     session.agent.check(&request).map_err(|e| ApiError::protocol(&e, ""))?;
     limits.check(input.obs.as_deref(), input.reward, input.terminal_obs.as_deref(), "")
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn values() -> impl Strategy<Value = Option<Vec<f32>>> {
+        proptest::option::of(proptest::collection::vec(-2e6f32..2e6f32, 0..8))
+    }
+
+    proptest! {
+        // Refused exactly when a value is beyond its bound, naming the first such value in the
+        // order obs, terminal_obs, reward.
+        #[test]
+        fn ranges_refuse_exactly_the_values_beyond_them_and_name_the_first(
+            obs in values(),
+            terminal_obs in values(),
+            reward in proptest::option::of(-2e6f32..2e6f32),
+            bound in 1f32..1.5e6,
+        ) {
+            let limits = InputLimits { max_abs_obs: bound, max_abs_reward: bound, ..InputLimits::default() };
+            let first_outside = |field: &str, values: &Option<Vec<f32>>| {
+                values.as_ref()?.iter().position(|x| x.abs() > bound).map(|i| format!("{field}[{i}]"))
+            };
+            let expected = first_outside("obs", &obs)
+                .or_else(|| first_outside("terminal_obs", &terminal_obs))
+                .or_else(|| reward.filter(|r| r.abs() > bound).map(|_| "reward".to_string()));
+            let result = limits.check(obs.as_deref(), reward, terminal_obs.as_deref(), "");
+            prop_assert_eq!(result.err().and_then(|e| e.field), expected);
+        }
+    }
+}

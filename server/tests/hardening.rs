@@ -220,6 +220,9 @@ async fn a_wrong_method_is_a_json_405_with_a_true_allow_header() {
         // The model path takes GET only; its `:reload` action takes POST only.
         ("POST", "/v1/models/m", "GET,HEAD"),
         ("GET", "/v1/models/m:reload", "POST"),
+        // Methods neither route takes: the same, not the router's union of both.
+        ("OPTIONS", "/v1/models/m", "GET,HEAD"),
+        ("DELETE", "/v1/models/m:reload", "POST"),
     ] {
         let method = reqwest::Method::from_bytes(method.as_bytes()).unwrap();
         let r = http.request(method.clone(), server.url(path)).send().await.unwrap();
@@ -234,6 +237,26 @@ async fn a_wrong_method_is_a_json_405_with_a_true_allow_header() {
     assert_eq!(r.status().as_u16(), 200);
     let r = http.post(server.url("/v1/models/m:reload")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 200);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn integer_fields_take_integral_numbers_written_with_a_fraction() {
+    // JSON Schema (and so openapi.yaml's `type: integer`) counts 7.0 as an integer.
+    let (_tmp, server) = serve(&[]);
+    let http = reqwest::Client::new();
+    let post = |path: &str, body: Value| http.post(server.url(path)).json(&body).send();
+    let created: Value = post("/v1/sessions", json!({"seed": 7.0})).await.unwrap().json().await.unwrap();
+    let twin: Value = post("/v1/sessions", json!({"seed": 7})).await.unwrap().json().await.unwrap();
+    assert_eq!(created["prior"], twin["prior"], "seed 7.0 is seed 7");
+    for (seed, what) in [(json!(7.5), "a fraction"), (json!(-1), "negative"), (json!(1e20), "beyond u64")] {
+        let r = post("/v1/sessions", json!({"seed": seed})).await.unwrap();
+        assert_eq!(r.status().as_u16(), 400, "{what}");
+        let body: Value = r.json().await.unwrap();
+        assert_eq!(body["error"]["field"], "seed", "{what}: {body}");
+    }
+    let steps = format!("/v1/sessions/{}/steps", created["session_id"].as_str().unwrap());
+    let first = json!({"epoch": 1.0, "seq": 0.0, "obs": obs(6, 0), "episode_start": true});
+    assert_eq!(post(&steps, first).await.unwrap().status().as_u16(), 200);
 }
 
 /// A trajectory of `n` records (a first step, then ordinary ones).

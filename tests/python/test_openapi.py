@@ -172,6 +172,10 @@ def test_every_operation_matches_openapi(servers):
     api.call("POST", "/v1/models/{id}:reload", "/v1/models/m:reload", expect=200)
     api.call("POST", "/v1/models/{id}:reload", "/v1/models/nope:reload", expect=404)
     api.call("POST", "/v1/models/{id}:reload", "/v1/models/m:reload", expect=401, auth=False)
+    # A name outside the rule for model names is refused where it arrives.
+    err = api.call("GET", "/v1/models/{id}", "/v1/models/%C3%8B", expect=400).json()
+    assert err["error"]["field"] == "model"
+    api.call("POST", "/v1/models/{id}:reload", "/v1/models/" + "q" * 129 + ":reload", expect=400)
 
     composition = api.call(
         "POST", "/v1/compositions", json={"trajectory": _trajectory(4), "seed": 2}, expect=200
