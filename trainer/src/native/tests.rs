@@ -502,15 +502,20 @@ fn a_closed_gripper_picks_up_the_puck_in_v2_only() {
     }
 }
 
+/// A `push` environment of `version` with its goal at (0.4, 0), reset.
+fn push_env(version: WorldVersion) -> (NativeEnv, [f32; MAX_OBS_DIM]) {
+    let world = World::builtin(version).unwrap();
+    let mut env = NativeEnv::new(&world, &Task::parse("push").unwrap(), 0, SEED);
+    env.set_goal([0.4, 0.0]);
+    let mut obs = [0.0f32; MAX_OBS_DIM];
+    env.reset(&mut obs);
+    (env, obs)
+}
+
 #[test]
 fn the_push_reward_leads_behind_the_puck_in_v2() {
-    let task = Task::parse("push").unwrap();
     for version in WorldVersion::ALL {
-        let world = World::builtin(version).unwrap();
-        let mut env = NativeEnv::new(&world, &task, 0, SEED);
-        env.set_goal([0.4, 0.0]);
-        let mut obs = [0.0f32; MAX_OBS_DIM];
-        env.reset(&mut obs);
+        let (mut env, mut obs) = push_env(version);
         // The gripper 0.2 from the puck, behind it (away from the goal) or in front of it,
         // and open; a null action keeps every position.
         let reward_with_gripper_at = |env: &mut NativeEnv, x: f32, obs: &mut [f32]| {
@@ -535,13 +540,8 @@ fn the_push_reward_leads_behind_the_puck_in_v2() {
 
 #[test]
 fn a_carried_puck_on_the_goal_is_a_push_in_v2_only() {
-    let task = Task::parse("push").unwrap();
     for version in WorldVersion::ALL {
-        let world = World::builtin(version).unwrap();
-        let mut env = NativeEnv::new(&world, &task, 0, SEED);
-        env.set_goal([0.4, 0.0]);
-        let mut obs = [0.0f32; MAX_OBS_DIM];
-        env.reset(&mut obs);
+        let (mut env, mut obs) = push_env(version);
         // The gripper closed on the puck, one step (0.05) away from the goal's centre, moves
         // onto it (within both versions' goal radius).
         let state = env.state_mut();
