@@ -2,8 +2,8 @@
 
 Comments, docstrings and docs cite files as `docs/design.md, "Step protocol"`: the file must be
 tracked and the quoted text must be one of its headings. Documents outside the repository (the
-briefing this project started from) must not be cited at all. Archived records (run results,
-shipped evaluations) keep the text they were written with and are not checked."""
+briefing this project started from) must not be cited at all. Run records stored as JSON keep
+the text they were written with and are not read (only text suffixes are)."""
 
 from __future__ import annotations
 
@@ -14,12 +14,6 @@ import pytest
 from conftest import REPO
 
 TEXT_SUFFIXES = {".rs", ".py", ".md", ".proto", ".toml", ".sh", ".yaml", ".yml", ".txt"}
-# Records written by runs: they quote what the code printed at the time.
-ARCHIVED = (
-    re.compile(r"^docs/results-native/"),
-    re.compile(r"^docs/native-benchmark/calibration/"),
-    re.compile(r"^models/[^/]+/(eval/|PROVENANCE\.md$)"),
-)
 # Names of documents that are not part of the repository.
 OUTSIDE = re.compile(
     r"ARCHITECTURE(\.md)?\b|\bspec (section )?\d|\bSDVT spec\b|reference-sdvt|style-anchors|\.\./shared/|"
@@ -45,7 +39,6 @@ def tracked_files() -> list[str]:
         for path in git_files()
         if (REPO / path).suffix in TEXT_SUFFIXES
         and (REPO / path).is_file()
-        and not any(p.search(path) for p in ARCHIVED)
         and path != "tests/python/test_references.py"  # its examples are wrong on purpose
     ]
 
