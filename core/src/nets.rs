@@ -235,56 +235,69 @@ impl PanelJob<'_> {
                 return unsafe { self.panel_avx2(p) };
             }
         }
-        self.panel_rows::<false>(p)
+        self.panel_rows::<PANEL, false>(p)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn panel_avx512(&self, p: usize) {
-        self.panel_rows::<true>(p)
+        // 32 registers of 16 floats: 8 rows of a whole panel (two each) stay in registers.
+        self.panel_rows::<PANEL, true>(p)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn panel_avx2(&self, p: usize) {
-        self.panel_rows::<true>(p)
-    }
-
-    #[inline(always)]
-    fn panel_rows<const FMA: bool>(&self, p: usize) {
-        match self.x.len() / self.input.max(1) {
-            1 => self.panel_of::<1, FMA>(p),
-            2 => self.panel_of::<2, FMA>(p),
-            3 => self.panel_of::<3, FMA>(p),
-            4 => self.panel_of::<4, FMA>(p),
-            5 => self.panel_of::<5, FMA>(p),
-            6 => self.panel_of::<6, FMA>(p),
-            7 => self.panel_of::<7, FMA>(p),
-            _ => self.panel_of::<ROWS, FMA>(p),
+        // 16 registers of 8 floats: a whole panel (4 registers a row) fits for up to 2 rows;
+        // more rows would spill, so their panel is computed in tiles of half a panel
+        // (measured on an AVX2 EPYC: 10 GMAC/s for 1 row with whole panels, 13 for 8 rows with
+        // half panels, against 6 and 8 the other way round).
+        if self.x.len() <= 2 * self.input {
+            self.panel_rows::<PANEL, true>(p)
+        } else {
+            self.panel_rows::<{ PANEL / 2 }, true>(p)
         }
     }
 
-    /// Panel `p` for `R` rows, its accumulators in registers; `FMA` fuses each multiply-add
-    /// (only where the CPU has FMA: elsewhere it would be a libm call).
     #[inline(always)]
-    fn panel_of<const R: usize, const FMA: bool>(&self, p: usize) {
+    fn panel_rows<const W: usize, const FMA: bool>(&self, p: usize) {
+        match self.x.len() / self.input.max(1) {
+            1 => self.panel_of::<1, W, FMA>(p),
+            2 => self.panel_of::<2, W, FMA>(p),
+            3 => self.panel_of::<3, W, FMA>(p),
+            4 => self.panel_of::<4, W, FMA>(p),
+            5 => self.panel_of::<5, W, FMA>(p),
+            6 => self.panel_of::<6, W, FMA>(p),
+            7 => self.panel_of::<7, W, FMA>(p),
+            _ => self.panel_of::<ROWS, W, FMA>(p),
+        }
+    }
+
+    /// Panel `p` for `R` rows, in tiles of `W` outputs whose accumulators stay in registers.
+    /// `FMA` fuses each multiply-add (only where the CPU has FMA: elsewhere it would be a libm
+    /// call). Every output adds its inputs in the same order whatever `R` and `W` are, so a
+    /// row's result does not depend on the rows beside it or on the tile width.
+    #[inline(always)]
+    fn panel_of<const R: usize, const W: usize, const FMA: bool>(&self, p: usize) {
         let input = self.input;
         let panel = &self.panels[p * input * PANEL..(p + 1) * input * PANEL];
-        let mut acc = [[0.0f32; PANEL]; R];
-        for (i, column) in panel.chunks_exact(PANEL).enumerate() {
-            let column: &[f32; PANEL] = column.try_into().expect("a full panel");
-            for (r, acc) in acc.iter_mut().enumerate() {
-                let xi = self.x[r * input + i];
-                for (a, w) in acc.iter_mut().zip(column) {
-                    *a = if FMA { w.mul_add(xi, *a) } else { *a + w * xi };
+        for tile in (0..PANEL).step_by(W) {
+            let mut acc = [[0.0f32; W]; R];
+            for (i, column) in panel.chunks_exact(PANEL).enumerate() {
+                let column: &[f32; W] = column[tile..tile + W].try_into().expect("a whole tile");
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let xi = self.x[r * input + i];
+                    for (a, w) in acc.iter_mut().zip(column) {
+                        *a = if FMA { w.mul_add(xi, *a) } else { *a + w * xi };
+                    }
                 }
             }
-        }
-        for (r, acc) in acc.iter().enumerate() {
-            let start = r * self.padded + p * PANEL;
-            assert!(start + PANEL <= self.out_len, "panel inside the output");
-            // SAFETY: in bounds (checked above); panel p's columns belong to this call alone.
-            unsafe { std::ptr::copy_nonoverlapping(acc.as_ptr(), self.out.add(start), PANEL) };
+            for (r, acc) in acc.iter().enumerate() {
+                let start = r * self.padded + p * PANEL + tile;
+                assert!(start + W <= self.out_len, "tile inside the output");
+                // SAFETY: in bounds (checked above); panel p's columns belong to this call alone.
+                unsafe { std::ptr::copy_nonoverlapping(acc.as_ptr(), self.out.add(start), W) };
+            }
         }
     }
 }

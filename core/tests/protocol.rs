@@ -348,6 +348,44 @@ fn dense_copy_computes_the_libtorch_step() {
     }
 }
 
+/// What makes a session's outputs independent of the server's load (docs/serving.md,
+/// "Determinism"): on the dense copy a row gets the same bits in a batch of any size, beside
+/// any other rows, as alone with the helper thread (a session at rest), for every row-block
+/// size of the kernel. libtorch gives no such promise, so it is not asserted for it.
+#[test]
+fn a_dense_row_gets_the_same_bits_in_any_batch() {
+    use sdvt_core::protocol::DenseModel;
+    let m = model("sdvt-lw", "paper", &[]);
+    let dense = DenseModel::new(&m);
+    let mut env = NoiseStream::new(11);
+    let obs: Vec<Vec<Vec<f32>>> = (0..4).map(|_| (0..20).map(|_| random_obs(&mut env)).collect()).collect();
+    let bits_of = |model: &dyn sdvt_core::protocol::StepModel, n: usize| -> Vec<Vec<u32>> {
+        let mut agents: Vec<AgentState> = (0..n).map(|i| AgentState::new(&m, 100 + i as u64, false)).collect();
+        let mut bits = vec![Vec::new(); n];
+        for (t, obs) in obs.iter().enumerate() {
+            let requests: Vec<StepRequest> = (0..n)
+                .map(|i| match t {
+                    0 => StepRequest::First { obs: &obs[i] },
+                    _ => StepRequest::Ordinary { obs: &obs[i], reward: 0.3 * t as f32 },
+                })
+                .collect();
+            let mut refs: Vec<&mut AgentState> = agents.iter_mut().collect();
+            for (row, outcome) in step(model, &mut refs, &requests, false).unwrap().iter().enumerate() {
+                let b = &outcome.belief;
+                let values = outcome.action.iter().flatten().chain(&b.omega).chain(&b.mu).chain(&b.logvar);
+                bits[row].extend(values.map(|v| v.to_bits()));
+            }
+        }
+        bits
+    };
+    let batch = bits_of(&dense, 20);
+    for n in 1..20 {
+        assert_eq!(bits_of(&dense, n), batch[..n], "the first {n} rows of a batch of 20, and alone in a batch of {n}");
+    }
+    let alone = bits_of(&dense.with_helper(), 1);
+    assert_eq!(alone[0], batch[0], "alone with the helper thread, as at rest");
+}
+
 /// The dense copy's helper thread (which takes a share of the large products of whichever
 /// caller has it) changes nothing: steps from several threads at once, some with the helper and
 /// some without, give bit for bit what the same steps give one after another.

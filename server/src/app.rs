@@ -49,6 +49,15 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
     };
     let device = sdvt_core::device::parse_device(&settings.device).context("--device")?;
     tch::set_num_threads(settings.torch_threads);
+    // docs/serving.md, "Determinism": only the dense copy gives a row the same bits in any batch.
+    if device != tch::Device::Cpu {
+        tracing::info!("steps run on libtorch on {device:?}: a session's outputs may depend on the batches it shares");
+    } else if settings.dense_max_batch < settings.max_batch {
+        tracing::warn!(
+            dense_max_batch = settings.dense_max_batch,
+            "batches larger than --dense-max-batch run on libtorch: a session's outputs then depend on the load"
+        );
+    }
     let engine = Engine::start(BatchConfig {
         max_batch: settings.max_batch,
         max_wait: settings.max_wait,

@@ -5,8 +5,9 @@
 //!   to `max_batch` of them, waiting at most `max_wait` after the first (and, with adaptive
 //!   waiting, no longer once the batch is as large as the recent ones), groups them by model
 //!   generation and runs ONE `sdvt_core::protocol::step` per group: on the generation's
-//!   `DenseModel` copy for CPU groups of at most `dense_max_batch` steps, else on libtorch. It
-//!   also loads checkpoints.
+//!   `DenseModel` copy for CPU groups of at most `dense_max_batch` steps (by default every
+//!   group: the copy gives a row the same bits in any batch, docs/serving.md, "Determinism"),
+//!   else on libtorch. It also loads checkpoints.
 //! * At rest (no step queued or running, and no other session's step finished in the last
 //!   [`REST`]) a step with a dense copy runs at once on the caller's thread instead: handing it
 //!   to the inference thread and its answer back costs two thread wake-ups, about 100 µs on a

@@ -14,8 +14,9 @@ use std::time::Duration;
 pub const DEFAULT_GRPC_ADDR: &str = "127.0.0.1:50051";
 pub const DEFAULT_HTTP_ADDR: &str = "127.0.0.1:8080";
 pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 4 * 1024 * 1024;
-/// CPU batches of at most this many steps run on the model's dense copy (see `--dense-max-batch`).
-pub const DEFAULT_DENSE_MAX_BATCH: usize = 16;
+/// Every CPU batch runs on the model's dense copy, so that a session's outputs do not depend
+/// on the batches its steps land in (docs/serving.md, "Determinism"; see `--dense-max-batch`).
+pub const DEFAULT_DENSE_MAX_BATCH: usize = usize::MAX;
 
 /// sdvt-server: serves SDVT checkpoints with server-side belief sessions over gRPC (sdvt.v1)
 /// and REST (/v1).
@@ -54,9 +55,10 @@ pub struct Cli {
     #[arg(long, env = "SDVT_TORCH_THREADS")]
     pub torch_threads: Option<i32>,
     /// On the CPU, batches of at most this many steps run on a dense copy of the acting
-    /// weights in plain loops on the inference thread (libtorch's per-call overhead costs more
-    /// than the arithmetic of a small batch); larger ones run on libtorch. 0: always libtorch
-    /// [default: 16]
+    /// weights in plain loops on the inference thread; larger ones run on libtorch, which may
+    /// be faster with several --torch-threads but rounds differently, so that a session's
+    /// outputs then depend on the load (docs/serving.md, "Determinism"). 0: always libtorch
+    /// [default: every batch]
     #[arg(long, env = "SDVT_DENSE_MAX_BATCH")]
     pub dense_max_batch: Option<usize>,
     /// Pin the inference thread to this CPU index (default: not pinned; needs --torch-threads 1).

@@ -366,7 +366,9 @@ async fn step_stream_over_many_sessions_matches_unary_steps() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn steps_of_concurrent_sessions_share_batches() {
     let (_tmp, ckpt) = small_checkpoint();
-    let server = Server::start(&["--model", &format!("m={}", ckpt.display()), "--max-wait-us", "2000"]);
+    // A fixed wait far longer than a step gathers the queued steps whatever the machine's load.
+    let model = format!("m={}", ckpt.display());
+    let server = Server::start(&["--model", &model, "--max-wait-us", "20000", "--adaptive-wait", "false"]);
     let client = server.client().await;
     let mut tasks = Vec::new();
     for seed in 0..32u64 {

@@ -15,6 +15,11 @@
 //! right after each round at 256 sessions), and a ratio is the median of the rounds' ratios.
 //! Before measuring, both servers must give the same first-step omega_y (it carries no noise).
 //! `--json FILE` writes the figures.
+//!
+//! `--soak SECONDS` replaces these measurements by steady streaming traffic beside idle
+//! sessions (see `soak`).
+
+mod soak;
 
 use anyhow::{bail, Context};
 use clap::Parser;
@@ -89,9 +94,10 @@ struct Args {
     /// libtorch threads of the raw forward (the server's --torch-threads).
     #[arg(long, default_value_t = 1)]
     torch_threads: i32,
-    /// The server's --dense-max-batch: raw batches up to this size run on the dense copy, as there.
-    #[arg(long, default_value_t = sdvt_server::config::DEFAULT_DENSE_MAX_BATCH)]
-    dense_max_batch: usize,
+    /// The server's --dense-max-batch: raw batches up to this size run on the dense copy, as
+    /// there [default: every batch, the server's default].
+    #[arg(long)]
+    dense_max_batch: Option<usize>,
     /// Worker threads of this load generator's async runtime.
     #[arg(long, default_value_t = 2)]
     client_threads: usize,
@@ -103,6 +109,16 @@ struct Args {
     /// Write the figures as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Only soak: --soak-sessions streaming sessions for this many seconds beside
+    /// --idle-sessions idle ones; prints steps/s, p50/p99, RSS and errors per interval.
+    #[arg(long, value_name = "SECONDS", conflicts_with = "baseline")]
+    soak: Option<f64>,
+    /// Streaming sessions of the soak.
+    #[arg(long, default_value_t = 256)]
+    soak_sessions: usize,
+    /// Seconds between the soak's reports.
+    #[arg(long, default_value_t = 30.0)]
+    soak_interval: f64,
 }
 
 type Client = PolicyServiceClient<Channel>;
@@ -394,27 +410,42 @@ fn rss_kib(pid: u32) -> anyhow::Result<u64> {
     Ok(line.split_whitespace().nth(1).context("VmRSS value")?.parse()?)
 }
 
-/// RSS gained by `n` idle sessions, in MB.
-async fn idle_memory(clients: &[Client], pid: u32, n: usize) -> anyhow::Result<f64> {
-    let before = rss_kib(pid)?;
+/// Open `n` idle sessions (32 tasks creating them over `clients`); their ids.
+async fn open_idle_sessions(clients: &[Client], n: usize) -> anyhow::Result<Vec<String>> {
     let per_task = n.div_ceil(32);
     let mut tasks = Vec::new();
     for k in 0..32 {
         let mut client = clients[k % clients.len()].clone();
         let count = per_task.min(n.saturating_sub(k * per_task));
         tasks.push(tokio::spawn(async move {
+            let mut ids = Vec::with_capacity(count);
             for i in 0..count {
-                new_session(&mut client, (k * per_task + i) as u64 + 1_000_000).await?;
+                ids.push(new_session(&mut client, (k * per_task + i) as u64 + 1_000_000).await?);
             }
-            anyhow::Ok(())
+            anyhow::Ok(ids)
         }));
     }
+    let mut ids = Vec::with_capacity(n);
     for task in tasks {
-        task.await??;
+        ids.extend(task.await??);
     }
+    Ok(ids)
+}
+
+/// RSS gained by `n` idle sessions, in MB.
+async fn idle_memory(clients: &[Client], pid: u32, n: usize) -> anyhow::Result<f64> {
+    let before = rss_kib(pid)?;
+    open_idle_sessions(clients, n).await?;
     tokio::time::sleep(Duration::from_millis(500)).await;
     let after = rss_kib(pid)?;
     Ok((after as f64 - before as f64) * 1024.0 / 1e6)
+}
+
+fn write_json(path: Option<&Path>, figures: &serde_json::Value) -> anyhow::Result<()> {
+    if let Some(path) = path {
+        std::fs::write(path, serde_json::to_string_pretty(figures)?)?;
+    }
+    Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
@@ -520,20 +551,41 @@ async fn run(args: Args) -> anyhow::Result<()> {
         });
     }
     let rounds = args.rounds.max(1);
+    let mut server_args = args.server_args.clone();
+    if let Some(seconds) = args.soak {
+        // The idle sessions must outlive the soak.
+        let ttl_ms = ((seconds + 600.0) * 1e3) as u64;
+        server_args.extend(["--session-ttl-ms".to_owned(), ttl_ms.to_string()]);
+    }
     let mut spawned = None;
     let (addr, pid) = match &args.target {
         Some(t) => (t.clone(), args.pid),
         None => {
-            let (server, grpc) = start_server(&checkpoint, &args.server_args)?;
+            let (server, grpc) = start_server(&checkpoint, &server_args)?;
             let pid = server.child.id();
             spawned = Some(server);
             (grpc, Some(pid))
         }
     };
     let per_connection = args.sessions_per_connection.max(1);
-    let connections = args.sessions.iter().copied().max().unwrap_or(1).div_ceil(per_connection).max(1);
+    let most_sessions = args.sessions.iter().copied().chain(args.soak.map(|_| args.soak_sessions)).max();
+    let connections = most_sessions.unwrap_or(1).div_ceil(per_connection).max(1);
     let mut targets = vec![Target::connect(&args.label, &addr, pid, connections).await?];
     println!("sdvt-loadgen: {} at {addr} (pid {pid:?}), checkpoint {}", args.label, checkpoint.display());
+    if let Some(seconds) = args.soak {
+        let options = soak::SoakOptions {
+            seconds,
+            streaming: args.soak_sessions,
+            idle: args.idle_sessions,
+            interval: args.soak_interval,
+        };
+        let target = &mut targets[0];
+        let figures = soak::soak(&target.clients, &mut target.control, pid, &options).await?;
+        write_json(args.json.as_deref(), &figures)?;
+        drop(spawned);
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Ok(());
+    }
     if let Some(baseline) = &args.baseline {
         targets.push(Target::connect(&args.baseline_label, baseline, args.baseline_pid, connections).await?);
         println!("sdvt-loadgen: {} at {baseline} (pid {:?})", args.baseline_label, args.baseline_pid);
@@ -570,7 +622,8 @@ async fn run(args: Args) -> anyhow::Result<()> {
             );
         }
     }
-    let (threads, dense) = (args.torch_threads, |rows| rows <= args.dense_max_batch);
+    let dense_max_batch = args.dense_max_batch.unwrap_or(sdvt_server::config::DEFAULT_DENSE_MAX_BATCH);
+    let (threads, dense) = (args.torch_threads, |rows| rows <= dense_max_batch);
     // The raw forward's model, loaded once: libtorch with the server's threads, and its dense
     // copy for the batches the server runs on one.
     let raw_model = if args.skip_raw {
@@ -635,7 +688,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
             out.insert(target.label.clone(), serde_json::Value::Object(target.figures.clone()));
         }
         out.insert("ratios".into(), serde_json::Value::Object(ratios));
-        std::fs::write(path, serde_json::to_string_pretty(&serde_json::Value::Object(out))?)?;
+        write_json(Some(path), &serde_json::Value::Object(out))?;
     }
     drop(spawned);
     let _ = std::fs::remove_dir_all(&tmp);
