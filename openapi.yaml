@@ -506,7 +506,9 @@ components:
     StepRecord:
       type: object
       additionalProperties: false
-      description: One step of a trajectory as the client sent it, with the raw action it took after it.
+      description: >-
+        One step of a trajectory as the client sent it, with the raw action it took after it:
+        `action` is required on every record but a final one, and a final record has none.
       properties:
         obs: { $ref: "#/components/schemas/Observation" }
         reward: { $ref: "#/components/schemas/Reward" }
@@ -514,19 +516,22 @@ components:
         episode_start: { type: boolean }
         final: { type: boolean }
         action: { $ref: "#/components/schemas/RawAction" }
+      if: { required: [final], properties: { final: { const: true } } }
+      then: { not: { required: [action] } }
+      else: { required: [action] }
     CompositionRequest:
       type: object
       additionalProperties: false
       required: [trajectory]
       properties:
         model: { type: string, pattern: "^[A-Za-z0-9._-]{0,128}$", description: As in CreateSessionRequest. }
-        trajectory: { type: array, minItems: 1, maxItems: 20000, items: { $ref: "#/components/schemas/StepRecord" }, description: "At most the server's --max-trajectory-steps records (default 20000)." }
-        seed: { type: integer, minimum: 0, maximum: 18446744073709551615 }
+        trajectory: { type: array, minItems: 1, maxItems: 20000, items: { $ref: "#/components/schemas/StepRecord" }, description: "At most the server's --max-trajectory-steps records (default 20000). It may stop anywhere: a final record is not needed, the beliefs are those of the records given." }
+        seed: { type: integer, minimum: 0, maximum: 18446744073709551615, default: 0, description: "The session seed the trajectory was played with (its noise stream); absent - 0." }
         top: { type: integer, minimum: 0, maximum: 4294967295, description: How many top subtasks to return (0 or absent - 3). }
     CompositionResponse:
       type: object
       additionalProperties: false
-      required: [beliefs, composition, top_subtasks]
+      required: [beliefs, composition, top_subtasks, checkpoint_sha256]
       properties:
         beliefs: { type: array, items: { $ref: "#/components/schemas/Belief" }, description: One per step record. }
         composition: { $ref: "#/components/schemas/Floats" }
@@ -539,3 +544,7 @@ components:
             properties:
               index: { type: integer, minimum: 0 }
               weight: { type: number }
+        checkpoint_sha256:
+          type: string
+          pattern: "^[0-9a-f]{64}$"
+          description: The checkpoint that computed the beliefs (compare it with the one that played the trajectory).

@@ -1,5 +1,6 @@
 """Generate the gRPC/protobuf modules of `sdvt_client` from `proto/` (the only definition of the
-wire format). Run by the project's setup and by the package build; never edit the output.
+wire format). Run by the project's setup and by every package build (setup.py); never edit the
+output.
 
     python client-py/generate_stubs.py [--proto-root DIR]
 
@@ -22,7 +23,9 @@ STAMP = OUT / ".source-sha256"
 
 
 def default_proto_root() -> Path:
-    return HERE.parent / "proto"
+    """`proto/` beside this file in an sdist (which carries a copy), else the repository's."""
+    carried = HERE / "proto"
+    return carried if (carried / PROTO_FILE).exists() else HERE.parent / "proto"
 
 
 def generate(proto_root: Path | None = None, out: Path = OUT) -> bool:

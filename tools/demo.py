@@ -67,8 +67,8 @@ def main() -> None:
             result = sc.rollout(task, args.variant, server=grpc_addr, mcap_path=path)
             results.append(result)
             print(describe(result, provenance.get("per_task", {}).get(task, {})))
-            recomputed = sc.composition(path, rest=f"http://{http_addr}")
-            print(f"  POST /v1/compositions of the log: top subtasks {recomputed.top_subtasks}")
+            recomputed = sc.composition(path, server=grpc_addr)
+            print(f"  ComputeComposition of the log: top subtasks {recomputed.top_subtasks}")
         if provenance:
             print(f"\nAt this budget: {provenance['honest_note']}")
         print(f"\nfiles: {args.out} (MCAP logs, server.log); read one with sdvt_client.read_mcap(path)")

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -34,21 +35,40 @@ from ._proto import policy_pb2_grpc as pb_grpc
 from .errors import SdvtError, from_rpc_error
 
 DEFAULT_SERVER = "127.0.0.1:50051"
-DEFAULT_REST_PORT = 8080
+
+# Calls that change nothing on the server are retried by grpc itself when the server is
+# unreachable (UNAVAILABLE), with exponential backoff; steps, creations, restores and closes
+# are never retried behind the caller's back (a step's seq makes a retry by the caller safe:
+# the server refuses a seq it has already taken).
+READ_ONLY_METHODS = ["GetSession", "SnapshotSession", "ListModels", "GetModel", "ComputeComposition"]
+RETRY_POLICY = {
+    "maxAttempts": 4,
+    "initialBackoff": "0.1s",
+    "maxBackoff": "2s",
+    "backoffMultiplier": 2,
+    "retryableStatusCodes": ["UNAVAILABLE"],
+}
+CHANNEL_OPTIONS = [
+    ("grpc.enable_retries", 1),
+    (
+        "grpc.service_config",
+        json.dumps(
+            {
+                "methodConfig": [
+                    {
+                        "name": [{"service": "sdvt.v1.PolicyService", "method": m} for m in READ_ONLY_METHODS],
+                        "retryPolicy": RETRY_POLICY,
+                    }
+                ]
+            }
+        ),
+    ),
+]
 
 
 def server_address(server: str | None = None) -> str:
     """The gRPC address: the argument, else `SDVT_SERVER`, else 127.0.0.1:50051."""
     return server or os.environ.get("SDVT_SERVER") or DEFAULT_SERVER
-
-
-def rest_url(server: str | None = None, url: str | None = None) -> str:
-    """The REST base URL: the argument, else `SDVT_REST_URL`, else port 8080 on the gRPC host."""
-    found = url or os.environ.get("SDVT_REST_URL")
-    if found:
-        return found.rstrip("/")
-    host = server_address(server).rsplit(":", 1)[0]
-    return f"http://{host}:{DEFAULT_REST_PORT}"
 
 
 @dataclass(frozen=True)
@@ -156,27 +176,55 @@ def _floats(values: Any) -> list[float]:
 
 
 class _StepStream:
-    """One StepStream call: requests go in through a queue, responses come back in order."""
+    """One StepStream call: requests go in through a queue; a reader thread takes the responses
+    off the call as they come, so that waiting for one can time out (a blocking `next` on the
+    call cannot, and would hang for ever on a frozen server)."""
 
     _END = object()
 
     def __init__(self, stub: pb_grpc.PolicyServiceStub, metadata: list[tuple[str, str]]):
         self._requests: queue.Queue[Any] = queue.Queue()
-        self._responses: Iterator[pb.StepResponse] = stub.StepStream(self._iter(), metadata=metadata)
+        self._responses: queue.Queue[Any] = queue.Queue()
+        self._call = stub.StepStream(self._iter(), metadata=metadata)
+        threading.Thread(target=self._read, name="sdvt-step-stream", daemon=True).start()
 
     def _iter(self) -> Iterator[pb.StepRequest]:
         while (item := self._requests.get()) is not self._END:
             yield item
 
-    def send(self, request: pb.StepRequest) -> pb.StepResponse:
-        self._requests.put(request)
-        return next(self._responses)
+    def _read(self) -> None:
+        try:
+            for response in self._call:
+                self._responses.put(response)
+            self._responses.put(StopIteration())
+        except grpc.RpcError as error:
+            self._responses.put(error)
 
-    def close(self) -> None:
+    def send(self, request: pb.StepRequest, timeout: float | None) -> pb.StepResponse:
+        """The response to `request`; `_StepTimeout` when none comes within `timeout` seconds
+        (the call is then cancelled: the server may or may not have taken the step)."""
+        self._requests.put(request)
+        try:
+            item = self._responses.get(timeout=timeout)
+        except queue.Empty:
+            self._call.cancel()
+            raise _StepTimeout from None
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def close(self, timeout: float | None) -> None:
         self._requests.put(self._END)
-        # Drain so the call completes cleanly (the server ends the stream after our end).
-        for _ in self._responses:
-            pass
+        # Wait for the server's end of the stream, so the call completes cleanly (else cancel).
+        try:
+            while not isinstance(self._responses.get(timeout=timeout), BaseException):
+                pass
+        except queue.Empty:
+            self._call.cancel()
+
+
+class _StepTimeout(Exception):
+    pass
 
 
 class Session:
@@ -227,9 +275,16 @@ class Session:
         start = time.perf_counter()
         try:
             if self._stream is not None:
-                reply = self._stream.send(request)
+                reply = self._stream.send(request, self.client.timeout)
             else:
                 reply = self.client._stub.Step(request, timeout=self.client.timeout, metadata=self.client._metadata)
+        except _StepTimeout:
+            self._stream = None
+            raise SdvtError(
+                "DEADLINE_EXCEEDED",
+                f"no answer to step {self.next_seq} of session {self.id} within {self.client.timeout} s "
+                f"(the stream is cancelled; the server may have taken the step: its seq tells on the next try)",
+            ) from None
         except grpc.RpcError as error:
             self._stream = None  # a failed step ends the stream
             raise from_rpc_error(error, f"sending step {self.next_seq} of session {self.id}") from None
@@ -257,7 +312,7 @@ class Session:
         try:
             if stream is not None:
                 try:
-                    stream.close()
+                    stream.close(self.client.timeout)
                 except grpc.RpcError:
                     pass  # the stream already failed; CloseSession reports the state below
             return self.client._call("CloseSession", pb.CloseSessionRequest(session_id=self.id))
@@ -276,7 +331,10 @@ class Session:
 class Client:
     """A connection to sdvt-server's gRPC port (context manager).
 
-    `server` defaults to `SDVT_SERVER` (else 127.0.0.1:50051), `token` to `SDVT_TOKEN`."""
+    `server` defaults to `SDVT_SERVER` (else 127.0.0.1:50051), `token` to `SDVT_TOKEN`.
+    `timeout` (seconds) bounds every call, each step on a stream included: a server that does
+    not answer in time gives `SdvtError` DEADLINE_EXCEEDED naming the step. Read-only calls are
+    retried on UNAVAILABLE with backoff (`READ_ONLY_METHODS`); steps never are."""
 
     def __init__(
         self,
@@ -291,7 +349,7 @@ class Client:
         self.streaming = streaming
         token = token or os.environ.get("SDVT_TOKEN")
         self._metadata = [("authorization", f"Bearer {token}")] if token else []
-        self._channel = grpc.insecure_channel(self.address)
+        self._channel = grpc.insecure_channel(self.address, options=CHANNEL_OPTIONS)
         self._stub = pb_grpc.PolicyServiceStub(self._channel)
 
     def _call(self, method: str, request: Any) -> Any:

@@ -125,7 +125,9 @@ class MetaWorldTask:
     def action_space(self) -> Any:
         return self.env.action_space
 
-    def reset(self) -> tuple[np.ndarray, dict]:
+    def reset(self, *, seed: int | None = None) -> tuple[np.ndarray, dict]:
+        """`seed` is accepted for Gymnasium's interface and unused: the goal and the object
+        positions come from the frozen task (see the module docstring)."""
         obs, info = self.env.reset()
         self._check_hidden(obs)
         return obs, info
@@ -143,17 +145,94 @@ class MetaWorldTask:
 EnvLike = Any  # a Gymnasium env (reset/step, observation_space, action_space)
 
 
-def make_env(task: str | EnvLike | Callable[[], EnvLike], model: ModelInfo, variant: int | None) -> tuple[Any, str]:
-    """The env for a rollout and its display name: a Meta-World task name, a Gymnasium env, or a
-    factory; checks its sizes against the model before anything is sent."""
-    if isinstance(task, str):
+class GymnasiumEnv:
+    """A Gymnasium env as a rollout drives it (client-py/README.md, "Gymnasium"): the policy's
+    actions, in [-1, 1], are mapped affinely onto the env's Box bounds (`rescale_actions`;
+    off: sent as they are, clipped to the bounds); the first reset of the meta-episode is
+    seeded with `seed` (later resets continue the env's own generator), so a rollout with the
+    same session seed reproduces. Only flat Box observation and action spaces are supported."""
+
+    def __init__(self, env: Any, name: str, *, rescale_actions: bool = True):
+        import gymnasium as gym
+
+        if isinstance(env, gym.vector.VectorEnv):
+            raise TypeError(f"{name} is a VectorEnv: roll out one sub-env per session (e.g. a factory of one env)")
+        for what, space in [("observation", env.observation_space), ("action", env.action_space)]:
+            if not isinstance(space, gym.spaces.Box):
+                raise TypeError(
+                    f"{name}: its {what} space is {space}; SDVT's policy is a Gaussian over a flat Box, "
+                    "so only Box observation and action spaces are supported (wrap the env, e.g. with "
+                    "gymnasium.wrappers.FlattenObservation for a Dict observation)"
+                )
+        low, high = (np.asarray(b, dtype=np.float64) for b in (env.action_space.low, env.action_space.high))
+        if rescale_actions and not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError(f"{name}: unbounded action space {env.action_space}; pass rescale_actions=False")
+        self.env, self.name, self.rescale = env, name, rescale_actions
+        self.low, self.high = low, high
+        self.seed: int | None = None
+
+    @property
+    def observation_space(self) -> Any:
+        return self.env.observation_space
+
+    @property
+    def action_space(self) -> Any:
+        return self.env.action_space
+
+    def env_action(self, action: np.ndarray) -> np.ndarray:
+        """What the env receives for the policy's (clipped) action."""
+        a = np.asarray(action, dtype=np.float64)
+        if self.rescale:
+            a = self.low + (a + 1.0) * 0.5 * (self.high - self.low)
+        return np.clip(a, self.low, self.high).astype(self.env.action_space.dtype)
+
+    def seed_first_reset(self, seed: int) -> None:
+        """The next reset (the meta-episode's first) is seeded from the session seed."""
+        self.seed = seed % 2**32
+
+    def reset(self) -> tuple[np.ndarray, dict]:
+        seed, self.seed = self.seed, None
+        return self.env.reset(seed=seed)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        return self.env.step(self.env_action(action))
+
+
+def make_env(
+    task: str | EnvLike | Callable[[], EnvLike],
+    model: ModelInfo,
+    variant: int | None,
+    *,
+    rescale_actions: bool = True,
+) -> tuple[Any, str]:
+    """The env for a rollout and its display name: a Meta-World v3 task name, else a Gymnasium
+    env id (through `gymnasium.make`), a Gymnasium env, or a factory of one (wrapped in
+    `GymnasiumEnv`); checks its sizes against the model before anything
+    is sent."""
+    if isinstance(task, str) and is_metaworld_task(task):
         env: Any = MetaWorldTask(model, task, variant or 0)
         name = task
     else:
-        env = task() if callable(task) and not hasattr(task, "step") else task
-        name = getattr(getattr(env, "spec", None), "id", None) or type(env).__name__
+        if isinstance(task, str):
+            import gymnasium as gym
+
+            made = gym.make(task)
+        else:
+            made = task() if callable(task) and not hasattr(task, "step") else task
+        name = getattr(getattr(made, "spec", None), "id", None) or type(made).__name__
+        env = GymnasiumEnv(made, name, rescale_actions=rescale_actions)
     check_sizes(env, model, name)
     return env, name
+
+
+def is_metaworld_task(task: str) -> bool:
+    """A Meta-World v3 name (`reach-v3`), or a name that is not a Gymnasium id either (so that
+    a misspelt Meta-World task gets Meta-World's hint, not Gymnasium's)."""
+    if task.endswith("-v3") and "/" not in task:
+        return True
+    import gymnasium as gym
+
+    return task not in gym.registry
 
 
 def check_sizes(env: Any, model: ModelInfo, name: str) -> None:

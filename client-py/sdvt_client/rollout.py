@@ -12,7 +12,7 @@ import numpy as np
 
 from . import __version__
 from .client import Client, ModelInfo
-from .envs import EnvLike, make_env
+from .envs import EnvLike, GymnasiumEnv, make_env
 from .mcap_log import McapRecorder
 from .seeds import session_seed
 from .trial import TrialResult, run_trial
@@ -69,12 +69,17 @@ def timings_of(trial: TrialResult) -> Timings:
     )
 
 
-def mcap_metadata(model: ModelInfo, task: str, variant: int | None, seed: int, deterministic: bool, **extra: Any):
+def mcap_metadata(
+    model: ModelInfo, task: str, variant: int | None, seed: int, deterministic: bool, *, env: Any, **extra: Any
+):
+    # A Gymnasium env is named as what it is, not as the benchmark the model was trained on.
+    benchmark = f"gymnasium:{task}" if isinstance(env, GymnasiumEnv) else model.benchmark
     return {
         "model_id": model.id,
         "checkpoint_sha256": model.checkpoint_sha256,
         "preset": model.preset,
-        "benchmark": model.benchmark,
+        "benchmark": benchmark,
+        "model_benchmark": model.benchmark,
         "benchmark_seed": model.benchmark_seed,
         "task": task,
         "variant": "" if variant is None else variant,
@@ -105,7 +110,7 @@ def play(
     recorder = None
     try:
         if mcap_path is not None:
-            metadata = mcap_metadata(info, task, variant, seed, deterministic, episodes=len(end_on_success))
+            metadata = mcap_metadata(info, task, variant, seed, deterministic, env=env, episodes=len(end_on_success))
             recorder = McapRecorder(mcap_path, metadata)
         trial = run_trial(session, env, horizon, end_on_success, recorder=recorder)
     except BaseException:
@@ -130,6 +135,7 @@ def rollout(
     mcap_path: str | Path | None = None,
     horizon: int | None = None,
     client: Client | None = None,
+    rescale_actions: bool = True,
 ) -> RolloutResult:
     """Play one meta-episode of `n_roll` rollouts of H steps (the model's `max_episode_steps`
     unless `horizon` is given) and return its result.
@@ -139,17 +145,21 @@ def rollout(
     Gymnasium env or a factory of one whose sizes match the model (checked before the first
     step). `variant` defaults to 0 for Meta-World. `seed` is the session seed; by default it is
     `session_seed(benchmark seed, task, variant, 0)`, the seed the trainer's `eval --seed 0`
-    gives the same episode. The server address comes from `server` or `SDVT_SERVER`."""
+    gives the same episode. A Gymnasium env (or env id, through `gymnasium.make`) gets its first
+    reset seeded from the session seed and, with `rescale_actions`, the policy's [-1, 1] actions
+    mapped onto its Box bounds. The server address comes from `server` or `SDVT_SERVER`."""
     if n_roll < 1:
         raise ValueError(f"n_roll must be at least 1, got {n_roll}")
     own = client is None
     client = client or Client(server)
     try:
         info = client.model(model)
-        env, name = make_env(task, info, variant)
-        if isinstance(task, str) and variant is None:
+        env, name = make_env(task, info, variant, rescale_actions=rescale_actions)
+        if variant is None and not isinstance(env, GymnasiumEnv):
             variant = 0
         session_seed_value = seed if seed is not None else session_seed(info.benchmark_seed, name, variant or 0, 0)
+        if isinstance(env, GymnasiumEnv):
+            env.seed_first_reset(session_seed_value)
         steps_per_rollout = horizon or info.max_episode_steps
         if steps_per_rollout < 1:
             raise ValueError("the model records no max_episode_steps: pass horizon=")

@@ -233,6 +233,7 @@ impl PolicyService for GrpcApi {
             beliefs: c.beliefs.iter().map(service::belief).collect(),
             composition: c.composition,
             top_subtasks: c.top.into_iter().map(|(index, weight)| proto::SubtaskWeight { index, weight }).collect(),
+            checkpoint_sha256: c.checkpoint_sha256,
         }))
     }
 }

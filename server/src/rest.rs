@@ -315,6 +315,7 @@ pub struct CompositionJson {
     pub beliefs: Vec<BeliefJson>,
     pub composition: Vec<f32>,
     pub top_subtasks: Vec<SubtaskWeightJson>,
+    pub checkpoint_sha256: String,
 }
 
 #[derive(Debug, Serialize)]
@@ -421,6 +422,7 @@ async fn compositions(
         beliefs: c.beliefs.iter().map(|b| crate::service::belief(b).into()).collect(),
         composition: c.composition,
         top_subtasks: c.top.into_iter().map(|(index, weight)| SubtaskWeightJson { index, weight }).collect(),
+        checkpoint_sha256: c.checkpoint_sha256,
     }))
 }
 

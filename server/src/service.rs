@@ -36,6 +36,9 @@ pub struct Composition {
     pub composition: Vec<f32>,
     /// (subtask index, weight), heaviest first.
     pub top: Vec<(u32, f32)>,
+    /// The checkpoint whose weights computed it, so that a client can check it is the one
+    /// that played the trajectory.
+    pub checkpoint_sha256: String,
 }
 
 impl Service {
@@ -239,12 +242,14 @@ impl Service {
             return Err(ApiError::invalid(field, format!("`{field}` holds no step records")));
         }
         self.limits.check_records(&records, field)?;
-        let beliefs = self.engine.compose(entry.current(), records, seed, field).await?;
+        let generation = entry.current();
+        let checkpoint_sha256 = generation.sha256.clone();
+        let beliefs = self.engine.compose(generation, records, seed, field).await?;
         let composition = beliefs.last().map(|b| b.omega.clone()).unwrap_or_default();
         let mut top_list: Vec<(u32, f32)> = composition.iter().enumerate().map(|(i, &w)| (i as u32, w)).collect();
         top_list.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         top_list.truncate(if top == 0 { DEFAULT_TOP } else { top } as usize);
-        Ok(Composition { beliefs, composition, top: top_list })
+        Ok(Composition { beliefs, composition, top: top_list, checkpoint_sha256 })
     }
 
     /// The exposition text of /metrics.

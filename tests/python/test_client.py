@@ -5,7 +5,10 @@ processes and on a local Ray), Gymnasium envs, and server errors as exceptions."
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -120,16 +123,33 @@ def test_composition_of_a_recorded_file_equals_the_recorded_beliefs(metaworld_se
     path = tmp_path / "door.mcap"
     result = sc.rollout("door-close-v3", 2, server=metaworld_server.grpc, n_roll=N_ROLL, mcap_path=path)
     assert result.split == "test"
-    rest = metaworld_server.base
-    from_file = sc.composition(path, server=metaworld_server.grpc, rest=rest)
+    # Over gRPC on the rollout's own server, by default.
+    from_file = sc.composition(path, server=metaworld_server.grpc)
     np.testing.assert_allclose(from_file.omega, result.omega, atol=1e-5)
     np.testing.assert_allclose(from_file.composition, result.final_omega, atol=1e-5)
     assert from_file.top_subtasks[0][0] == int(np.argmax(result.final_omega))
-    # The same records posted as a list, with the recorded session seed.
+    assert from_file.checkpoint_sha256 == result.checkpoint_sha256
+    # Over REST when given its URL; the same records as a list, with the recorded session seed.
     records = sc.read_mcap(path).trajectory()
-    again = sc.composition(records, seed=result.seed, rest=rest, top=2)
-    np.testing.assert_allclose(again.omega, from_file.omega, atol=1e-6)
-    assert len(again.top_subtasks) == 2
+    again = sc.composition(records, seed=result.seed, rest=metaworld_server.base, top=2)
+    np.testing.assert_array_equal(again.omega, from_file.omega)
+    assert len(again.top_subtasks) == 2 and again.checkpoint_sha256 == result.checkpoint_sha256
+
+
+def test_composition_of_a_file_from_another_checkpoint_is_refused(metaworld_server, start_server, tmp_path):
+    path = tmp_path / "reach.mcap"
+    sc.rollout("reach-v3", 0, server=metaworld_server.grpc, n_roll=1, horizon=3, mcap_path=path)
+    model_id = sc.read_mcap(path).metadata["model_id"]
+    # A second server with the same model id but other weights.
+    other = tmp_path / "other"
+    cmd = [str(TRAIN_BIN), "init", "--obs-dim", "39", "--action-dim", "4", "--profile", "cpu", *SMALL]
+    subprocess.run([*cmd, "--set", "seed=9", "--out", str(other)], check=True, capture_output=True)
+    impostor = start_server("--model", f"{model_id}={other}")
+    with pytest.raises(sc.SdvtError) as err:
+        sc.composition(path, server=impostor.grpc)
+    assert err.value.code == "FAILED_PRECONDITION" and "played by checkpoint" in err.value.message
+    with pytest.raises(sc.SdvtError, match="does not know"):
+        sc.composition([{"obs": [0.0] * 39, "episode_start": True, "bogus": 1}], server=impostor.grpc)
 
 
 def _trainer_eval(checkpoint, out, *args):
@@ -280,13 +300,6 @@ def test_sdvt_eval_cli_writes_json_markdown_and_heatmap(metaworld_server, tmp_pa
     assert bad.returncode == 2 and "nope-v3" in bad.stderr
 
 
-def test_rest_url_defaults_to_port_8080_on_the_grpc_host(monkeypatch):
-    monkeypatch.delenv("SDVT_REST_URL", raising=False)
-    assert sc.client.rest_url("10.0.0.2:50051") == "http://10.0.0.2:8080"
-    monkeypatch.setenv("SDVT_REST_URL", "http://rest.example:9000/")
-    assert sc.client.rest_url("10.0.0.2:50051") == "http://rest.example:9000"
-
-
 def test_the_shipped_checkpoint_is_served_as_its_provenance_says(start_server):
     shipped = REPO / "models" / "ml10-sdvt-lw"
     provenance = json.loads((shipped / "provenance.json").read_text())
@@ -327,3 +340,73 @@ def test_a_session_snapshot_continues_on_another_server(pendulum_checkpoint, sta
     for (a, omega), (b, omega_b) in zip(whole, head + tail, strict=True):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(omega, omega_b)
+
+
+@pytest.mark.parametrize("streaming", [True, False], ids=["stream", "unary"])
+def test_a_frozen_server_gives_deadline_exceeded_naming_the_step(pendulum_server, streaming):
+    pid = pendulum_server.proc.pid
+    with sc.Client(pendulum_server.grpc, timeout=1.0, streaming=streaming) as client:
+        session = client.create_session("pendulum", seed=1)
+        session.first(np.zeros(3))
+        os.kill(pid, signal.SIGSTOP)  # frozen: the connection stays open, nothing answers
+        try:
+            started = time.monotonic()
+            with pytest.raises(sc.SdvtError) as err:
+                session.step(np.zeros(3), 0.0)
+            waited = time.monotonic() - started
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        assert err.value.code == "DEADLINE_EXCEEDED", err.value
+        assert "step 1" in err.value.message and session.id in err.value.message
+        assert waited < 20, f"the 1 s timeout bounded the wait ({waited:.1f} s), also on a stream"
+        session.close(best_effort=True)
+        # The server, thawed, serves a new session on the same client.
+        fresh = client.create_session("pendulum", seed=2)
+        assert fresh.first(np.zeros(3)).action.shape == (1,)
+        fresh.close()
+
+
+class ActionLog(gym.Wrapper):
+    """Records the actions the env itself receives."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.received = []
+
+    def step(self, action):
+        self.received.append(np.array(action, dtype=np.float64))
+        return self.env.step(action)
+
+
+def test_gymnasium_envs_get_rescaled_actions_seeded_resets_and_their_own_name(pendulum_server, tmp_path):
+    grpc_addr = pendulum_server.grpc
+    log = ActionLog(gym.make("Pendulum-v1"))
+    path = tmp_path / "pendulum.mcap"
+    result = sc.rollout(log, server=grpc_addr, n_roll=2, horizon=15, seed=11, mcap_path=path)
+    rec = sc.read_mcap(path)
+    # Pendulum's torque is in [-2, 2]: the policy's clipped action in [-1, 1] is doubled.
+    sent = rec.action[:-1].astype(np.float64)
+    np.testing.assert_allclose(np.stack(log.received), 2.0 * sent, rtol=1e-6)
+    assert np.abs(np.stack(log.received)).max() > 1.0, "the env sees torques beyond [-1, 1]"
+    assert rec.metadata["benchmark"] == "gymnasium:Pendulum-v1" and rec.metadata["task"] == "Pendulum-v1"
+    # The same session seed reproduces the meta-episode, its resets included; another does not.
+    again = sc.rollout("Pendulum-v1", server=grpc_addr, n_roll=2, horizon=15, seed=11)
+    assert again.task == "Pendulum-v1"
+    np.testing.assert_array_equal(again.omega, result.omega)
+    assert again.rollout_returns == result.rollout_returns
+    other = sc.rollout("Pendulum-v1", server=grpc_addr, n_roll=2, horizon=15, seed=12)
+    assert other.rollout_returns != result.rollout_returns
+    # Without rescaling the env gets the policy's actions as they are.
+    raw = ActionLog(gym.make("Pendulum-v1"))
+    raw_path = tmp_path / "raw.mcap"
+    sc.rollout(raw, server=grpc_addr, n_roll=1, horizon=5, seed=11, rescale_actions=False, mcap_path=raw_path)
+    np.testing.assert_array_equal(np.stack(raw.received), sc.read_mcap(raw_path).action[:-1])
+    np.testing.assert_allclose(raw.received[0], 0.5 * log.received[0], rtol=1e-6)  # the same first state
+
+
+def test_spaces_other_than_box_are_refused_saying_what_is_supported(pendulum_server):
+    with pytest.raises(TypeError, match="only Box observation and action spaces"):
+        sc.rollout("CartPole-v1", server=pendulum_server.grpc, horizon=5)
+    vector = gym.make_vec("Pendulum-v1", num_envs=2, vectorization_mode="sync")
+    with pytest.raises(TypeError, match="VectorEnv"):
+        sc.rollout(vector, server=pendulum_server.grpc, horizon=5)
