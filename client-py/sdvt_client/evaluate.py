@@ -19,8 +19,10 @@ import importlib.metadata
 import json
 import multiprocessing
 import os
+import sys
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -278,9 +280,11 @@ def evaluate(
     as Ray tasks when `ray_address` is given ("local" starts a local Ray; the package must be
     importable on the cluster's workers and `server` reachable from them). `progress` is a tqdm bar (True), nothing (False), or a
     callback receiving each finished episode. With `mcap_dir`, every trial is logged to
-    `<mcap_dir>/<task>-v<variant>-seed<seed>.mcap` (a folder every worker can reach)."""
+    `<mcap_dir>/<task>-v<variant>-seed<seed>.mcap` (a folder every worker can reach). In a
+    script, call it under `if __name__ == "__main__":` (the worker processes are spawned)."""
     import time
 
+    _refuse_in_a_spawned_import()
     if protocol not in PROTOCOL_TEXT:
         raise ValueError(f"protocol must be `{PAPER}` or `{METAWORLD_V3}`, not `{protocol}`")
     started = time.perf_counter()
@@ -365,6 +369,19 @@ def evaluate(
 
 _POOLS: dict[int, ProcessPoolExecutor] = {}
 
+SPAWN_HINT = (
+    "evaluate() runs its trials in processes started with the spawn method, which import the "
+    "calling script again: in a script, call it under `if __name__ == '__main__':` (or pass "
+    "ray_address=...)"
+)
+
+
+def _refuse_in_a_spawned_import() -> None:
+    """A worker re-importing a script whose top level calls evaluate() would start a pool of
+    its own; it stops at once instead, and the caller gets SPAWN_HINT."""
+    if multiprocessing.parent_process() is not None and sys.modules["__main__"].__name__ == "__mp_main__":
+        raise RuntimeError(SPAWN_HINT)
+
 
 def _process_pool(size: int) -> ProcessPoolExecutor:
     """A pool of `size` worker processes kept for later evaluations, so that each builds the
@@ -405,9 +422,12 @@ def _run(
             return _run_ray(jobs, ray_address, workers, done)
         pool = _process_pool(max(1, min(workers or os.cpu_count() or 1, len(jobs))))
         results = []
-        for future in as_completed([pool.submit(run_job, job) for job in jobs]):
-            results.append(future.result())
-            done(results[-1])
+        try:
+            for future in as_completed([pool.submit(run_job, job) for job in jobs]):
+                results.append(future.result())
+                done(results[-1])
+        except BrokenProcessPool as error:
+            raise RuntimeError(f"the evaluation's worker processes died ({error}); {SPAWN_HINT}") from error
         return results
     finally:
         if bar is not None:

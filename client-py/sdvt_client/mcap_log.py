@@ -1,7 +1,13 @@
 """MCAP logs of meta-episodes: one file per meta-episode (one session), written in small chunks so
 that a crash loses at most the last one, and finished in `finally` by the rollout.
 
-Channels (all timestamps are the client's wall clock in ns, `sequence` is the step's seq):
+Timestamps: `log_time` is simulation time, seq x the env's step duration (`env.unwrapped.dt`
+where the env has one, Meta-World's 12.5 ms and Pendulum's 50 ms; else 1 ms), so that Foxglove
+plays a meta-episode at the simulator's pace; `publish_time` is the client's wall clock when
+the answer came (ns). `sequence` is the step's seq. Metadata values are JSON (numbers, booleans
+and strings as such); `read_mcap` decodes them (and takes older files' plain strings as they are).
+
+Channels:
 - `/sdvt/step_record` (protobuf `sdvt.v1.StepRecord`): the step records of docs/design.md ("Step protocol"),
   exactly what `POST /v1/compositions` takes (the raw action taken after the step included);
 - `/sdvt/step_response` (protobuf `sdvt.v1.StepResponse`): the clipped action sent to the env,
@@ -33,6 +39,32 @@ STEP_RESPONSE_TOPIC = "/sdvt/step_response"
 ENV_TOPIC = "/sdvt/env"
 METADATA_NAME = "sdvt"
 CHUNK_BYTES = 16 * 1024
+DEFAULT_STEP_NS = 1_000_000
+
+
+def step_ns_of(env: Any) -> int:
+    """The simulated duration of one env step, in ns: the `dt` of the env (or of the env it
+    wraps, following `.env`), else 1 ms."""
+    for _ in range(8):
+        dt = getattr(getattr(env, "unwrapped", env), "dt", None)
+        if isinstance(dt, (int, float)) and dt > 0:
+            return round(float(dt) * 1e9)
+        env = getattr(env, "env", None)
+        if env is None:
+            break
+    return DEFAULT_STEP_NS
+
+
+def _decoded(metadata: dict[str, str]) -> dict[str, Any]:
+    """Metadata values as written (JSON), or as they are for files written before that."""
+    out: dict[str, Any] = {}
+    for key, value in metadata.items():
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
+
 
 ENV_SCHEMA = {
     "title": "sdvt.EnvStep",
@@ -58,7 +90,7 @@ def _file_descriptor_set() -> bytes:
 class McapRecorder:
     """Writes one meta-episode; use as a context manager or call `close()` in `finally`."""
 
-    def __init__(self, path: str | Path, metadata: dict[str, Any]):
+    def __init__(self, path: str | Path, metadata: dict[str, Any], *, step_ns: int = DEFAULT_STEP_NS):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
@@ -77,13 +109,15 @@ class McapRecorder:
         )
         channels[ENV_TOPIC] = self._writer.register_channel(topic=ENV_TOPIC, message_encoding="json", schema_id=schema)
         self._channels = channels
-        self._writer.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
+        self._writer.add_metadata(METADATA_NAME, {k: json.dumps(v) for k, v in metadata.items()})
+        self.step_ns = step_ns
         self.closed = False
 
     def record(self, request: pb.StepRequest, result: StepResult, *, rollout: int, t: int, success: bool) -> None:
         """One step: its record (with the raw action taken after it), the answer, the env's side."""
         now = time.time_ns()
         seq = request.seq
+        sim_time = seq * self.step_ns
         record = pb.StepRecord(
             obs=request.obs,
             terminal_obs=request.terminal_obs,
@@ -94,6 +128,7 @@ class McapRecorder:
         if request.HasField("reward"):
             record.reward = request.reward
         response = pb.StepResponse(
+            session_id=request.session_id,
             seq=result.seq,
             action=[] if result.action is None else result.action.tolist(),
             action_raw=record.action,
@@ -115,9 +150,9 @@ class McapRecorder:
             "latency_ms": result.latency_s * 1e3,
         }
         add = self._writer.add_message
-        add(self._channels[STEP_RECORD_TOPIC], now, record.SerializeToString(), now, seq)
-        add(self._channels[STEP_RESPONSE_TOPIC], now, response.SerializeToString(), now, seq)
-        add(self._channels[ENV_TOPIC], now, json.dumps(env).encode(), now, seq)
+        add(self._channels[STEP_RECORD_TOPIC], sim_time, record.SerializeToString(), now, seq)
+        add(self._channels[STEP_RESPONSE_TOPIC], sim_time, response.SerializeToString(), now, seq)
+        add(self._channels[ENV_TOPIC], sim_time, json.dumps(env).encode(), now, seq)
 
     def flush(self) -> None:
         """Push what the writer has emitted (whole chunks) to the OS (called at rollout ends)."""
@@ -146,7 +181,7 @@ class Recording:
     rollout ends, no action after the final step)."""
 
     path: Path
-    metadata: dict[str, str]
+    metadata: dict[str, Any]
     seq: np.ndarray
     obs: np.ndarray
     reward: np.ndarray
@@ -230,6 +265,7 @@ def read_mcap(path: str | Path) -> Recording:
             complete = False
     if not metadata:
         metadata = _metadata_by_scan(path)
+    metadata = _decoded(metadata)
     seqs = sorted(s for s in records if s in responses and s in env)
     rec = [records[s] for s in seqs]
     res = [responses[s] for s in seqs]

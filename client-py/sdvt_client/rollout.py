@@ -3,6 +3,7 @@ against the server, with an optional MCAP log."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +14,7 @@ import numpy as np
 from . import __version__
 from .client import Client, ModelInfo
 from .envs import EnvLike, GymnasiumEnv, make_env
-from .mcap_log import McapRecorder
+from .mcap_log import McapRecorder, step_ns_of
 from .seeds import session_seed
 from .trial import TrialResult, run_trial
 
@@ -30,8 +31,9 @@ class Timings:
 
 @dataclass
 class RolloutResult:
-    """One meta-episode: per-rollout success and return, the final (last-rollout) success, the
-    per-step composition omega (one row per step sent: first step to final) and timings."""
+    """One meta-episode: per-rollout success, return and length (env steps), the final
+    (last-rollout) success, the per-step composition omega (one row per step sent: first step
+    to final) and timings. `to_dict()` is its JSON-serialisable form."""
 
     task: str
     variant: int | None
@@ -42,6 +44,7 @@ class RolloutResult:
     checkpoint_sha256: str
     rollout_returns: list[float]
     rollout_success: list[bool]
+    rollout_lengths: list[int]
     final_success: bool
     omega: np.ndarray
     final_omega: np.ndarray
@@ -55,6 +58,15 @@ class RolloutResult:
     def top_subtasks(self, n: int = 3) -> list[tuple[int, float]]:
         order = np.argsort(-self.final_omega)[:n]
         return [(int(i), float(self.final_omega[i])) for i in order]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON types only (arrays as nested lists, the path as a string)."""
+        out = dataclasses.asdict(self)
+        out["omega"] = self.omega.tolist()
+        out["final_omega"] = self.final_omega.tolist()
+        out["mcap_path"] = None if self.mcap_path is None else str(self.mcap_path)
+        out["mean_success"] = self.mean_success
+        return out
 
 
 def timings_of(trial: TrialResult) -> Timings:
@@ -111,7 +123,7 @@ def play(
     try:
         if mcap_path is not None:
             metadata = mcap_metadata(info, task, variant, seed, deterministic, env=env, episodes=len(end_on_success))
-            recorder = McapRecorder(mcap_path, metadata)
+            recorder = McapRecorder(mcap_path, metadata, step_ns=step_ns_of(env))
         trial = run_trial(session, env, horizon, end_on_success, recorder=recorder)
     except BaseException:
         session.close(best_effort=True)
@@ -177,6 +189,7 @@ def rollout(
             checkpoint_sha256=info.checkpoint_sha256,
             rollout_returns=trial.rollout_returns,
             rollout_success=trial.rollout_success,
+            rollout_lengths=trial.rollout_lengths,
             final_success=bool(trial.rollout_success[-1]),
             omega=np.stack(trial.omega),
             final_omega=trial.final_omega if trial.final_omega is not None else np.zeros(0, np.float32),

@@ -8,6 +8,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 
 import gymnasium as gym
@@ -82,11 +83,19 @@ def test_rollout_result_and_mcap_read_back_with_the_official_reader(metaworld_se
         decoded = {"/sdvt/step_record": [], "/sdvt/step_response": [], "/sdvt/env": []}
         for _schema, channel, message, proto in reader.iter_decoded_messages():
             decoded[channel.topic].append((message.sequence, proto))
-    assert meta.metadata["model_id"] == "mw" and meta.metadata["task"] == "reach-v3"
-    assert meta.metadata["variant"] == "1" and int(meta.metadata["seed"]) == result.seed
-    assert meta.metadata["checkpoint_sha256"] == result.checkpoint_sha256
+    # Metadata values are typed JSON.
+    values = {k: json.loads(v) for k, v in meta.metadata.items()}
+    assert values["model_id"] == "mw" and values["task"] == "reach-v3" and values["deterministic"] is False
+    assert values["variant"] == 1 and values["seed"] == result.seed
+    assert values["checkpoint_sha256"] == result.checkpoint_sha256
     records = [p for _, p in sorted(decoded["/sdvt/step_record"], key=lambda x: x[0])]
     responses = [p for _, p in sorted(decoded["/sdvt/step_response"], key=lambda x: x[0])]
+    assert {r.session_id for r in responses} == {responses[0].session_id} and len(responses[0].session_id) == 32
+    # log_time is simulation time (Meta-World steps 12.5 ms), publish_time the wall clock.
+    with open(path, "rb") as f:
+        times = sorted((m.sequence, m.log_time, m.publish_time) for _, _, m in make_reader(f).iter_messages())
+    assert all(log == seq * 12_500_000 for seq, log, _ in times)
+    assert all(publish > 1.7e18 for _, _, publish in times)
     env_side = [p for _, p in sorted(decoded["/sdvt/env"], key=lambda x: x[0])]
     assert len(records) == len(responses) == len(env_side) == N_ROLL * H + 1
 
@@ -389,6 +398,10 @@ def test_gymnasium_envs_get_rescaled_actions_seeded_resets_and_their_own_name(pe
     np.testing.assert_allclose(np.stack(log.received), 2.0 * sent, rtol=1e-6)
     assert np.abs(np.stack(log.received)).max() > 1.0, "the env sees torques beyond [-1, 1]"
     assert rec.metadata["benchmark"] == "gymnasium:Pendulum-v1" and rec.metadata["task"] == "Pendulum-v1"
+    assert (rec.log_time_ns == rec.seq * 50_000_000).all(), "Pendulum steps 50 ms of simulated time"
+    as_json = json.loads(json.dumps(result.to_dict()))
+    assert as_json["rollout_lengths"] == [15, 15] and len(as_json["omega"]) == 2 * 15 + 1
+    assert as_json["mcap_path"] == str(path) and as_json["timings"]["steps"] == 30
     # The same session seed reproduces the meta-episode, its resets included; another does not.
     again = sc.rollout("Pendulum-v1", server=grpc_addr, n_roll=2, horizon=15, seed=11)
     assert again.task == "Pendulum-v1"
@@ -410,3 +423,14 @@ def test_spaces_other_than_box_are_refused_saying_what_is_supported(pendulum_ser
     vector = gym.make_vec("Pendulum-v1", num_envs=2, vectorization_mode="sync")
     with pytest.raises(TypeError, match="VectorEnv"):
         sc.rollout(vector, server=pendulum_server.grpc, horizon=5)
+
+
+def test_evaluate_at_a_scripts_top_level_fails_at_once_saying_what_to_do(metaworld_server, tmp_path):
+    script = tmp_path / "top_level.py"
+    script.write_text(
+        "import sdvt_client as sc\n"
+        f"sc.evaluate('ML10', 'train', range(1), tasks=['reach-v3'], server={metaworld_server.grpc!r}, progress=False)\n"
+    )
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode != 0
+    assert "if __name__ == '__main__':" in done.stderr.splitlines()[-1], done.stderr[-2000:]
