@@ -38,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", help="comma-separated task names (default: every task of the split)")
     parser.add_argument("--variants", default="50", help="N (the first N), or a list like 0,3,7 or 0-9 (default 50)")
     parser.add_argument("--protocol", default=PAPER, choices=[PAPER, METAWORLD_V3])
+    parser.add_argument("--n-roll", type=int, default=None, help="paper: rollouts per trial (default: the model's own)")
     parser.add_argument("--deterministic", action="store_true", help="act with the policy mean")
     parser.add_argument("--seed", type=int, default=0, help="meta-episode index in the session seed")
     parser.add_argument("--workers", type=int, default=None, help="local processes (default: one per CPU)")
@@ -60,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
             server=args.server,
             model=args.model,
             tasks=args.tasks.split(",") if args.tasks else None,
+            n_roll=args.n_roll,
             adaptation_episodes=args.adaptation_episodes,
             evaluation_episodes=args.evaluation_episodes,
             mcap_dir=args.mcap_dir,

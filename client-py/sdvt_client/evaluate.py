@@ -27,6 +27,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .client import Client, ModelInfo
 from .envs import MetaWorldTask, benchmark, benchmark_name
 from .rollout import play
@@ -108,29 +110,62 @@ def _mean(values: Iterable[float]) -> float:
     return float(sum(values) / len(values)) if values else 0.0
 
 
-def task_scores(protocol: str, episodes: Sequence[dict[str, Any]]) -> dict[str, float]:
-    """Per-task scores from its episodes (one per variant), as the trainer computes them."""
+def episode_scores(protocol: str, e: dict[str, Any]) -> dict[str, float]:
+    """One episode's (trial's) value of each score; a task's score is their mean."""
     if protocol == PAPER:
         return {
-            "final_success": _mean(float(e["rollout_success"][-1]) for e in episodes),
-            "mean_success": _mean(_mean(map(float, e["rollout_success"])) for e in episodes),
-            "mean_return": _mean(_mean(e["rollout_returns"]) for e in episodes),
-            "final_return": _mean(e["rollout_returns"][-1] for e in episodes),
+            "final_success": float(e["rollout_success"][-1]),
+            "mean_success": _mean(map(float, e["rollout_success"])),
+            "mean_return": _mean(e["rollout_returns"]),
+            "final_return": e["rollout_returns"][-1],
         }
     return {
-        "success_rate": _mean(e["success_rate"] for e in episodes),
-        "evaluation_return": _mean(r for e in episodes for r in e["evaluation_returns"]),
-        "adaptation_return": _mean(r for e in episodes for r in e["adaptation_returns"]),
+        "success_rate": e["success_rate"],
+        "evaluation_return": _mean(e["evaluation_returns"]),
+        "adaptation_return": _mean(e["adaptation_returns"]),
     }
+
+
+# Scores whose per-episode values are 0 or 1: their interval is Wilson's for a proportion.
+BINARY_SCORES = {"final_success"}
+
+
+def task_scores(protocol: str, episodes: Sequence[dict[str, Any]]) -> dict[str, float]:
+    """Per-task scores from its episodes (one per variant), as the trainer computes them."""
+    values = [episode_scores(protocol, e) for e in episodes]
+    return {name: _mean(v[name] for v in values) for name in (values[0] if values else {})}
+
+
+def interval95(name: str, values: Sequence[float]) -> tuple[float, float] | None:
+    """The 95% confidence interval of a task's score from its per-episode values: Wilson's for
+    a success that is 0 or 1 per episode, Student's t for the others (None below 2 episodes)."""
+    from scipy import stats
+
+    n = len(values)
+    if name in BINARY_SCORES and n >= 1:
+        ci = stats.binomtest(round(sum(values)), n).proportion_ci(0.95, method="wilson")
+        return float(ci.low), float(ci.high)
+    if n < 2:
+        return None
+    mean, sem = float(np.mean(values)), float(stats.sem(values))
+    if sem == 0.0:
+        return mean, mean
+    low, high = stats.t.interval(0.95, n - 1, loc=mean, scale=sem)
+    return float(low), float(high)
 
 
 @dataclass
 class TaskRow:
+    """One task: its scores (means over `count` episodes, one per variant), their 95%
+    intervals (see `interval95`), the mean terminal omega and the episodes themselves."""
+
     task: str
     split: str
     scores: dict[str, float]
     composition: list[float]
     episodes: list[dict[str, Any]]
+    count: int = 0
+    ci95: dict[str, tuple[float, float] | None] = field(default_factory=dict)
 
 
 @dataclass
@@ -187,21 +222,62 @@ class EvalTable:
                 f"H = {self.max_episode_steps}, episodes per trial {self.episodes_per_trial}"
             ),
             "",
-            "| task | split | " + " | ".join(label[s] for s in self.score_names) + " |",
-            "|---|---|" + "---:|" * len(self.score_names),
+            "| task | split | n | " + " | ".join(label[s] for s in self.score_names) + " |",
+            "|---|---|---:|" + "---:|" * len(self.score_names),
         ]
         for row in self.tasks:
             lines.append(
-                f"| {row.task} | {row.split} | " + " | ".join(_fmt(row.scores[s]) for s in self.score_names) + " |"
+                f"| {row.task} | {row.split} | {row.count} | "
+                + " | ".join(_fmt(row.scores[s]) for s in self.score_names)
+                + " |"
             )
         for split, means in self.split_means.items():
+            n = sum(r.count for r in self.tasks if r.split == split)
             lines.append(
-                f"| **{split} mean** | {split} | " + " | ".join(_fmt(means[s]) for s in self.score_names) + " |"
+                f"| **{split} mean** | {split} | {n} | " + " | ".join(_fmt(means[s]) for s in self.score_names) + " |"
             )
+        first = self.score_names[0] if self.score_names else None
+        if first is not None:
+            lines.append("")
+            lines.append(f"95% intervals of {label[first]} per task (eval.csv has every score's):")
+            lines.extend(f"- {row.task}: {_interval(row.ci95.get(first))}" for row in self.tasks)
         return "\n".join(lines) + "\n"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    def rows(self) -> list[dict[str, Any]]:
+        """One flat record per task: task, split, n, then each score with its 95% bounds."""
+        out = []
+        for row in self.tasks:
+            record: dict[str, Any] = {"task": row.task, "split": row.split, "n": row.count}
+            for name in self.score_names:
+                ci = row.ci95.get(name)
+                record[name] = row.scores[name]
+                record[f"{name}_ci95_low"] = None if ci is None else ci[0]
+                record[f"{name}_ci95_high"] = None if ci is None else ci[1]
+            out.append(record)
+        return out
+
+    def to_csv(self, path: str | Path) -> Path:
+        """`rows()` as CSV (empty cells where an interval is undefined)."""
+        import csv
+
+        path = Path(path)
+        records = self.rows()
+        with open(path, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(records[0]) if records else ["task", "split", "n"])
+            writer.writeheader()
+            writer.writerows(records)
+        return path
+
+    def to_pandas(self) -> Any:
+        """`rows()` as a pandas DataFrame (`pip install sdvt-client[pandas]`)."""
+        try:
+            import pandas as pd
+        except ImportError as error:
+            raise ImportError("to_pandas needs pandas: `pip install sdvt-client[pandas]`") from error
+        return pd.DataFrame(self.rows())
 
     def save(self, out: str | Path) -> dict[str, Path]:
         """Write eval.json, eval.md and composition.png into `out`; returns the paths."""
@@ -209,8 +285,14 @@ class EvalTable:
 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        paths = {"json": out / "eval.json", "markdown": out / "eval.md", "heatmap": out / "composition.png"}
+        paths = {
+            "json": out / "eval.json",
+            "csv": out / "eval.csv",
+            "markdown": out / "eval.md",
+            "heatmap": out / "composition.png",
+        }
         paths["json"].write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        self.to_csv(paths["csv"])
         paths["markdown"].write_text(self.markdown())
         title = f"{self.model}: terminal omega per task ({self.protocol}, mean over variants)"
         composition_heatmap([t.task for t in self.tasks], [t.composition for t in self.tasks], title, paths["heatmap"])
@@ -219,6 +301,10 @@ class EvalTable:
 
 def _fmt(value: float) -> str:
     return f"{value:.2f}" if abs(value) < 1e4 else f"{value:.3g}"
+
+
+def _interval(ci: tuple[float, float] | None) -> str:
+    return "undefined (one episode)" if ci is None else f"[{_fmt(ci[0])}, {_fmt(ci[1])}]"
 
 
 def _installed(name: str) -> str | None:
@@ -333,7 +419,19 @@ def evaluate(
         mine = sorted((e for e in episodes if e["task"] == t), key=lambda e: e["variant"])
         k = len(mine[0]["final_omega"]) if mine else 0
         comp = [_mean(e["final_omega"][j] for e in mine) for j in range(k)]
-        rows.append(TaskRow(task=t, split=s, scores=task_scores(protocol, mine), composition=comp, episodes=mine))
+        values = [episode_scores(protocol, e) for e in mine]
+        intervals = {name: interval95(name, [v[name] for v in values]) for name in (values[0] if values else {})}
+        rows.append(
+            TaskRow(
+                task=t,
+                split=s,
+                scores=task_scores(protocol, mine),
+                composition=comp,
+                episodes=mine,
+                count=len(mine),
+                ci95=intervals,
+            )
+        )
     means = {}
     for s in dict.fromkeys(s for _, s in pairs):
         chosen = [r for r in rows if r.split == s]

@@ -4,6 +4,7 @@ processes and on a local Ray), Gymnasium envs, and server errors as exceptions."
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
@@ -295,16 +296,25 @@ def test_server_killed_mid_rollout_gives_a_clear_error_and_a_readable_file(metaw
 def test_sdvt_eval_cli_writes_json_markdown_and_heatmap(metaworld_server, tmp_path):
     out = tmp_path / "eval"
     cmd = ["sdvt-eval", "--server", metaworld_server.grpc, "--split", "train", "--tasks", "reach-v3"]
-    extra = ["--variants", "1", "--workers", "1", "--out", str(out), "--mcap-dir", str(tmp_path / "logs")]
+    extra = ["--variants", "2", "--n-roll", "3", "--workers", "1", "--out", str(out)]
+    extra += ["--mcap-dir", str(tmp_path / "logs")]
     proc = subprocess.run([*cmd, *extra], check=False, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
-    assert "| reach-v3 | train |" in proc.stdout and "trials" in proc.stderr  # the progress bar
+    assert "| reach-v3 | train | 2 |" in proc.stdout and "trials" in proc.stderr  # the progress bar
     report = json.loads((out / "eval.json").read_text())
     assert report["protocol"] == "paper" and report["tasks"][0]["episodes"][0]["variant"] == 0
+    assert report["episodes_per_trial"] == {"rollouts": 3} and report["tasks"][0]["count"] == 2
     assert (out / "composition.png").read_bytes()[:4] == b"\x89PNG"
+    # The CSV: one row per task, each score with its 95% interval around it.
+    with open(out / "eval.csv") as f:
+        (row,) = list(csv.DictReader(f))
+    assert row["task"] == "reach-v3" and row["n"] == "2"
+    for name in ["final_success", "mean_return"]:
+        low, value, high = (float(row[k]) for k in [f"{name}_ci95_low", name, f"{name}_ci95_high"])
+        assert low <= value <= high, (name, low, value, high)
     # One MCAP file per trial, the one its episode names, complete.
     logged = sc.read_mcap(report["tasks"][0]["episodes"][0]["mcap_path"])
-    assert logged.complete and logged.metadata["task"] == "reach-v3" and len(logged) == N_ROLL * H + 1
+    assert logged.complete and logged.metadata["task"] == "reach-v3" and len(logged) == 3 * H + 1
     bad = subprocess.run([*cmd[:-2], "--tasks", "nope-v3"], check=False, capture_output=True, text=True)
     assert bad.returncode == 2 and "nope-v3" in bad.stderr
 

@@ -34,6 +34,14 @@ with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "rollout.mcap"
         result = sdvt_client.rollout(gym.make("Pendulum-v1"), server=server.grpc, n_roll=2, horizon=10, mcap_path=log)
         recording = read_mcap(log)
+        if sys.argv[3:] == ["pandas"]:
+            from sdvt_client.evaluate import EvalTable, TaskRow
+            row = TaskRow("t", "train", {"final_success": 0.5}, [], [], count=2, ci95={"final_success": (0.1, 0.9)})
+            table = EvalTable("paper", "", "b", 0, "m", "0" * 64, "p", 0, {}, False, 0, 1, {}, [0, 1], [row])
+            frame = table.to_pandas()
+            assert list(frame.columns) == ["task", "split", "n", "final_success", "final_success_ci95_low",
+                                           "final_success_ci95_high"]
+            assert frame.loc[0, "final_success_ci95_high"] == 0.9 and frame.loc[0, "n"] == 2
         print(json.dumps({
             "file": sdvt_client.__file__,
             "returns": len(result.rollout_returns),
@@ -113,23 +121,25 @@ def dist(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def smoke(python: Path, venv: Path, checkpoint: Path) -> dict:
-    reply = json.loads(run([str(python), "-c", SMOKE, str(SERVER_BIN), str(checkpoint)]).splitlines()[-1])
+def smoke(python: Path, venv: Path, checkpoint: Path, *extra: str) -> dict:
+    reply = json.loads(run([str(python), "-c", SMOKE, str(SERVER_BIN), str(checkpoint), *extra]).splitlines()[-1])
     assert Path(reply["file"]).is_relative_to(venv), f"imported {reply['file']}, not the package in {venv}"
     assert reply["returns"] == 2
     assert reply["logged_steps"] == 2 * 10 + 1, "every step of the meta-episode is in the MCAP log"
     return reply
 
 
-def test_sdist_installs_with_the_newest_dependencies(dist: Path, pendulum_checkpoint: Path, tmp_path: Path) -> None:
+def test_sdist_installs_with_the_newest_dependencies_and_the_pandas_extra(
+    dist: Path, pendulum_checkpoint: Path, tmp_path: Path
+) -> None:
     (sdist,) = dist.glob("*.tar.gz")
     names = run(["tar", "tzf", str(sdist)]).split()
     for carried in ["generate_stubs.py", "proto/sdvt/v1/policy.proto", "sdvt_client/_proto/policy_pb2.py"]:
         assert any(n.endswith(carried) for n in names), f"the sdist carries {carried}"
     venv = tmp_path / "venv"
     python = fresh_venv(venv)
-    run([str(python), "-m", "pip", "install", "--quiet", str(sdist)])
-    smoke(python, venv, pendulum_checkpoint)
+    run([str(python), "-m", "pip", "install", "--quiet", f"sdvt-client[pandas] @ {sdist.as_uri()}"])
+    smoke(python, venv, pendulum_checkpoint, "pandas")
 
 
 def test_wheel_installs_with_every_dependency_at_its_floor(
