@@ -5,12 +5,14 @@
 - `evaluate(...)`: a benchmark split under the paper's protocol or Meta-World v3's, over
   processes or a Ray cluster;
 - `composition(trajectory | mcap_path)`: the subtask composition the model infers;
-- `Client` / `Session`: the step protocol itself; `read_mcap`: logs back into numpy arrays;
+- `Client` / `Session`: the step protocol itself (`AsyncClient` / `AsyncSession`: the same over
+  asyncio); `read_mcap`: logs back into numpy arrays;
   `LocalServer`: an sdvt-server process on free loopback ports.
 """
 
 __version__ = "0.1.0"
 
+from .aio import AsyncClient, AsyncSession
 from .client import Belief, Client, ModelInfo, Session, StepResult
 from .composition import Composition, composition
 from .errors import SdvtError
@@ -21,6 +23,8 @@ from .rollout import RolloutResult, rollout
 from .seeds import session_seed
 
 __all__ = [
+    "AsyncClient",
+    "AsyncSession",
     "Belief",
     "Client",
     "Composition",

@@ -227,7 +227,57 @@ class _StepTimeout(Exception):
     pass
 
 
-class Session:
+class StepKinds:
+    """The four kinds of step of the protocol (docs/design.md, "Step protocol"), written once
+    for the sync `Session` and the asyncio `sdvt_client.aio.AsyncSession`: each builds the
+    request's fields and hands them to the session's `_send` (whose result, a `StepResult` or
+    an awaitable of one, it returns)."""
+
+    def _send(self, **fields: Any) -> Any:
+        raise NotImplementedError
+
+    def first(self, obs: Any) -> Any:
+        """s_0 of the meta-episode."""
+        return self._send(obs=_floats(obs), episode_start=True)
+
+    def step(self, obs: Any, reward: float) -> Any:
+        """(s_t, r_t) within a rollout."""
+        return self._send(obs=_floats(obs), reward=float(reward))
+
+    def rollout_end(self, obs: Any, reward: float, terminal_obs: Any) -> Any:
+        """After the env reset: s'_0, r_H and s_H."""
+        return self._send(
+            obs=_floats(obs), reward=float(reward), terminal_obs=_floats(terminal_obs), episode_start=True
+        )
+
+    def final(self, reward: float, terminal_obs: Any) -> Any:
+        """The last transition (r_H, s_H); no action comes back."""
+        return self._send(reward=float(reward), terminal_obs=_floats(terminal_obs), final=True)
+
+
+def open_session_fields(session: Any, client: Any, reply: pb.CreateSessionResponse, seed: int | None, det: bool):
+    """The attributes a sync or asyncio session starts with."""
+    session.client = client
+    session.id = reply.session_id
+    session.epoch = reply.epoch
+    session.prior = Belief.from_proto(reply.prior)
+    session.model = ModelInfo.from_proto(reply.model)
+    session.seed = seed
+    session.deterministic = det
+    session.next_seq = 0
+    session.closed = False
+    session.last_request = None
+
+
+def timeout_error(session: Any, timeout: float | None) -> SdvtError:
+    return SdvtError(
+        "DEADLINE_EXCEEDED",
+        f"no answer to step {session.next_seq} of session {session.id} within {timeout} s "
+        f"(the stream is cancelled; the server may have taken the step: its seq tells on the next try)",
+    )
+
+
+class Session(StepKinds):
     """One server-side belief session (one meta-episode); see the module docstring.
     `last_request` is the last step request the server answered (what MCAP logs record);
     `seed` is None for a restored session (its stream position travels in the snapshot)."""
@@ -241,32 +291,9 @@ class Session:
         deterministic: bool,
         streaming: bool,
     ):
-        self.client = client
-        self.id = reply.session_id
-        self.epoch = reply.epoch
-        self.prior = Belief.from_proto(reply.prior)
-        self.model = ModelInfo.from_proto(reply.model)
-        self.seed = seed
-        self.deterministic = deterministic
-        self.next_seq = 0
-        self.closed = False
+        open_session_fields(self, client, reply, seed, deterministic)
         self.last_request: pb.StepRequest | None = None
         self._stream = _StepStream(client._stub, client._metadata) if streaming else None
-
-    # The four kinds of step.
-    def first(self, obs: Any) -> StepResult:
-        return self._send(obs=_floats(obs), episode_start=True)
-
-    def step(self, obs: Any, reward: float) -> StepResult:
-        return self._send(obs=_floats(obs), reward=float(reward))
-
-    def rollout_end(self, obs: Any, reward: float, terminal_obs: Any) -> StepResult:
-        return self._send(
-            obs=_floats(obs), reward=float(reward), terminal_obs=_floats(terminal_obs), episode_start=True
-        )
-
-    def final(self, reward: float, terminal_obs: Any) -> StepResult:
-        return self._send(reward=float(reward), terminal_obs=_floats(terminal_obs), final=True)
 
     def _send(self, **fields: Any) -> StepResult:
         if self.closed:
@@ -280,11 +307,7 @@ class Session:
                 reply = self.client._stub.Step(request, timeout=self.client.timeout, metadata=self.client._metadata)
         except _StepTimeout:
             self._stream = None
-            raise SdvtError(
-                "DEADLINE_EXCEEDED",
-                f"no answer to step {self.next_seq} of session {self.id} within {self.client.timeout} s "
-                f"(the stream is cancelled; the server may have taken the step: its seq tells on the next try)",
-            ) from None
+            raise timeout_error(self, self.client.timeout) from None
         except grpc.RpcError as error:
             self._stream = None  # a failed step ends the stream
             raise from_rpc_error(error, f"sending step {self.next_seq} of session {self.id}") from None

@@ -4,6 +4,7 @@ processes and on a local Ray), Gymnasium envs, and server errors as exceptions."
 
 from __future__ import annotations
 
+import asyncio
 import csv
 import json
 import os
@@ -21,6 +22,7 @@ from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from sdvt_client._proto import policy_pb2 as pb
+from sdvt_client.aio import AsyncClient
 
 H, N_ROLL = 10, 2  # the tiny Meta-World checkpoint's horizon and rollouts
 
@@ -444,3 +446,52 @@ def test_evaluate_at_a_scripts_top_level_fails_at_once_saying_what_to_do(metawor
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, check=False)
     assert done.returncode != 0
     assert "if __name__ == '__main__':" in done.stderr.splitlines()[-1], done.stderr[-2000:]
+
+
+def _obs(t: int) -> np.ndarray:
+    return np.array([np.cos(0.3 * t), np.sin(0.3 * t), (0.1 * t) % 1.0], dtype=np.float32)
+
+
+def test_asyncio_sessions_from_one_loop_give_the_sync_clients_bits(pendulum_server):
+    steps = 12
+
+    async def one(client, seed):
+        async with await client.create_session("pendulum", seed=seed, streaming=seed % 2 == 0) as session:
+            actions = [(await session.first(_obs(0))).action]
+            for t in range(1, steps):
+                actions.append((await session.step(_obs(t), 0.5)).action)
+        return np.stack(actions)
+
+    async def many():
+        async with AsyncClient(pendulum_server.grpc) as client:
+            assert (await client.model()).id == "pendulum"
+            return await asyncio.gather(*[one(client, seed) for seed in range(32)])
+
+    together = asyncio.run(many())
+    with sc.Client(pendulum_server.grpc) as client:
+        for seed in [0, 1, 30, 31]:
+            session = client.create_session("pendulum", seed=seed)
+            alone = [session.first(_obs(0)).action] + [session.step(_obs(t), 0.5).action for t in range(1, steps)]
+            session.close()
+            # 32 sessions batched together give each the bits it gets alone (docs/serving.md, "Determinism").
+            np.testing.assert_array_equal(together[seed], np.stack(alone))
+
+
+def test_an_asyncio_step_on_a_frozen_server_gives_deadline_exceeded(pendulum_server):
+    pid = pendulum_server.proc.pid
+
+    async def frozen():
+        async with AsyncClient(pendulum_server.grpc, timeout=1.0) as client:
+            session = await client.create_session("pendulum", seed=3)
+            await session.first(_obs(0))
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                with pytest.raises(sc.SdvtError) as err:
+                    await session.step(_obs(1), 0.0)
+            finally:
+                os.kill(pid, signal.SIGCONT)
+            await session.close(best_effort=True)
+            return err.value
+
+    error = asyncio.run(frozen())
+    assert error.code == "DEADLINE_EXCEEDED" and "step 1" in error.message

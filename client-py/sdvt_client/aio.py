@@ -1,0 +1,178 @@
+"""The asyncio client (grpc.aio): `AsyncClient` and `AsyncSession`, the same surface as
+`Client` and `Session`, for many sessions from one event loop:
+
+    async with AsyncClient(server) as client:
+        session = await client.create_session(seed=7)
+        out = await session.first(obs)
+        out = await session.step(obs, reward)
+        ...
+        await session.close()
+
+Steps go over one StepStream per session by default (`streaming=False`: unary calls); every
+call, each streamed step included, is bounded by `timeout` (DEADLINE_EXCEEDED naming the step),
+and read-only calls are retried on UNAVAILABLE as in the sync client (client-py/README.md,
+"Deadlines and retries")."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import time
+from typing import Any, Self
+
+import grpc
+
+from ._proto import policy_pb2 as pb
+from ._proto import policy_pb2_grpc as pb_grpc
+from .client import (
+    CHANNEL_OPTIONS,
+    ModelInfo,
+    StepKinds,
+    StepResult,
+    open_session_fields,
+    server_address,
+    timeout_error,
+)
+from .errors import SdvtError, from_rpc_error
+
+
+class AsyncSession(StepKinds):
+    """One server-side belief session driven from asyncio; `await` its steps."""
+
+    def __init__(
+        self,
+        client: AsyncClient,
+        reply: pb.CreateSessionResponse,
+        *,
+        seed: int | None,
+        deterministic: bool,
+        streaming: bool,
+    ):
+        open_session_fields(self, client, reply, seed, deterministic)
+        self.last_request: pb.StepRequest | None = None
+        self._stream = client._stub.StepStream(metadata=client._metadata) if streaming else None
+
+    async def _send(self, **fields: Any) -> StepResult:
+        if self.closed:
+            raise SdvtError("FAILED_PRECONDITION", f"session {self.id} is closed on this client")
+        request = pb.StepRequest(session_id=self.id, epoch=self.epoch, seq=self.next_seq, **fields)
+        timeout, start = self.client.timeout, time.perf_counter()
+        try:
+            if self._stream is not None:
+                await asyncio.wait_for(self._stream.write(request), timeout)
+                reply = await asyncio.wait_for(self._stream.read(), timeout)
+                if reply is grpc.aio.EOF:
+                    self._stream = None
+                    raise SdvtError("UNAVAILABLE", f"the step stream of session {self.id} ended early")
+            else:
+                reply = await self.client._stub.Step(request, timeout=timeout, metadata=self.client._metadata)
+        except TimeoutError:
+            self._cancel_stream()
+            raise timeout_error(self, timeout) from None
+        except grpc.RpcError as error:
+            self._stream = None  # a failed step ends the stream
+            raise from_rpc_error(error, f"sending step {self.next_seq} of session {self.id}") from None
+        result = StepResult.from_proto(reply, time.perf_counter() - start)
+        self.next_seq += 1
+        self.last_request = request
+        return result
+
+    def _cancel_stream(self) -> None:
+        stream, self._stream = self._stream, None
+        if stream is not None:
+            stream.cancel()
+
+    async def info(self) -> pb.SessionInfo:
+        return await self.client._call("GetSession", pb.GetSessionRequest(session_id=self.id))
+
+    async def snapshot(self) -> bytes:
+        return (await self.client._call("SnapshotSession", pb.SnapshotSessionRequest(session_id=self.id))).snapshot
+
+    async def close(self, *, best_effort: bool = False) -> pb.CloseSessionResponse | None:
+        """End the stream and close the session (idempotent)."""
+        if self.closed:
+            return None
+        self.closed = True
+        stream, self._stream = self._stream, None
+        try:
+            if stream is not None:
+                try:
+                    await asyncio.wait_for(stream.done_writing(), self.client.timeout)
+                    while await asyncio.wait_for(stream.read(), self.client.timeout) is not grpc.aio.EOF:
+                        pass
+                except (grpc.RpcError, TimeoutError):
+                    stream.cancel()
+            return await self.client._call("CloseSession", pb.CloseSessionRequest(session_id=self.id))
+        except SdvtError:
+            if best_effort:
+                return None
+            raise
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, exc_type: object, *exc: object) -> None:
+        await self.close(best_effort=exc_type is not None)
+
+
+class AsyncClient:
+    """A grpc.aio connection to sdvt-server's gRPC port (async context manager); arguments as
+    for `Client`."""
+
+    def __init__(
+        self,
+        server: str | None = None,
+        *,
+        token: str | None = None,
+        timeout: float = 30.0,
+        streaming: bool = True,
+    ):
+        self.address = server_address(server)
+        self.timeout = timeout
+        self.streaming = streaming
+        token = token or os.environ.get("SDVT_TOKEN")
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self._channel = grpc.aio.insecure_channel(self.address, options=CHANNEL_OPTIONS)
+        self._stub = pb_grpc.PolicyServiceStub(self._channel)
+
+    async def _call(self, method: str, request: Any) -> Any:
+        try:
+            return await getattr(self._stub, method)(request, timeout=self.timeout, metadata=self._metadata)
+        except grpc.RpcError as error:
+            raise from_rpc_error(error, f"calling {method} on {self.address}") from None
+
+    async def list_models(self) -> list[ModelInfo]:
+        return [ModelInfo.from_proto(m) for m in (await self._call("ListModels", pb.ListModelsRequest())).models]
+
+    async def model(self, model: str | None = None) -> ModelInfo:
+        return ModelInfo.from_proto(await self._call("GetModel", pb.GetModelRequest(model=model or "")))
+
+    async def create_session(
+        self, model: str | None = None, *, seed: int = 0, deterministic: bool = False, streaming: bool | None = None
+    ) -> AsyncSession:
+        request = pb.CreateSessionRequest(model=model or "", seed=seed, deterministic=deterministic)
+        reply = await self._call("CreateSession", request)
+        streaming = self.streaming if streaming is None else streaming
+        return AsyncSession(self, reply, seed=seed, deterministic=deterministic, streaming=streaming)
+
+    async def restore_session(self, snapshot: bytes, *, streaming: bool | None = None) -> AsyncSession:
+        """As `Client.restore_session`."""
+        reply = await self._call("RestoreSession", pb.RestoreSessionRequest(snapshot=snapshot))
+        state = await self._call("GetSession", pb.GetSessionRequest(session_id=reply.session_id))
+        model = await self._call("GetModel", pb.GetModelRequest(model=state.model))
+        created = pb.CreateSessionResponse(
+            session_id=reply.session_id, epoch=reply.epoch, prior=state.belief, model=model
+        )
+        streaming = self.streaming if streaming is None else streaming
+        session = AsyncSession(self, created, seed=None, deterministic=state.deterministic, streaming=streaming)
+        session.next_seq = reply.next_seq
+        return session
+
+    async def close(self) -> None:
+        await self._channel.close()
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
