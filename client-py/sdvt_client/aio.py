@@ -16,41 +16,21 @@ and read-only calls are retried on UNAVAILABLE as in the sync client (client-py/
 from __future__ import annotations
 
 import asyncio
-import os
 import time
 from typing import Any, Self
 
 import grpc
 
 from ._proto import policy_pb2 as pb
-from ._proto import policy_pb2_grpc as pb_grpc
-from .client import (
-    CHANNEL_OPTIONS,
-    ModelInfo,
-    StepKinds,
-    StepResult,
-    open_session_fields,
-    server_address,
-    timeout_error,
-)
+from .client import Connection, ModelInfo, SessionBase, StepResult, timeout_error
 from .errors import SdvtError, from_rpc_error
 
 
-class AsyncSession(StepKinds):
+class AsyncSession(SessionBase):
     """One server-side belief session driven from asyncio; `await` its steps."""
 
-    def __init__(
-        self,
-        client: AsyncClient,
-        reply: pb.CreateSessionResponse,
-        *,
-        seed: int | None,
-        deterministic: bool,
-        streaming: bool,
-    ):
-        open_session_fields(self, client, reply, seed, deterministic)
-        self.last_request: pb.StepRequest | None = None
-        self._stream = client._stub.StepStream(metadata=client._metadata) if streaming else None
+    def _open_stream(self) -> Any:
+        return self.client._stub.StepStream(metadata=self.client._metadata)
 
     async def _send(self, **fields: Any) -> StepResult:
         if self.closed:
@@ -90,10 +70,9 @@ class AsyncSession(StepKinds):
 
     async def close(self, *, best_effort: bool = False) -> pb.CloseSessionResponse | None:
         """End the stream and close the session (idempotent)."""
-        if self.closed:
+        was_open, stream = self._closing()
+        if not was_open:
             return None
-        self.closed = True
-        stream, self._stream = self._stream, None
         try:
             if stream is not None:
                 try:
@@ -115,25 +94,11 @@ class AsyncSession(StepKinds):
         await self.close(best_effort=exc_type is not None)
 
 
-class AsyncClient:
+class AsyncClient(Connection):
     """A grpc.aio connection to sdvt-server's gRPC port (async context manager); arguments as
     for `Client`."""
 
-    def __init__(
-        self,
-        server: str | None = None,
-        *,
-        token: str | None = None,
-        timeout: float = 30.0,
-        streaming: bool = True,
-    ):
-        self.address = server_address(server)
-        self.timeout = timeout
-        self.streaming = streaming
-        token = token or os.environ.get("SDVT_TOKEN")
-        self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
-        self._channel = grpc.aio.insecure_channel(self.address, options=CHANNEL_OPTIONS)
-        self._stub = pb_grpc.PolicyServiceStub(self._channel)
+    channel_factory = staticmethod(grpc.aio.insecure_channel)
 
     async def _call(self, method: str, request: Any) -> Any:
         try:

@@ -227,11 +227,45 @@ class _StepTimeout(Exception):
     pass
 
 
-class StepKinds:
-    """The four kinds of step of the protocol (docs/design.md, "Step protocol"), written once
-    for the sync `Session` and the asyncio `sdvt_client.aio.AsyncSession`: each builds the
-    request's fields and hands them to the session's `_send` (whose result, a `StepResult` or
-    an awaitable of one, it returns)."""
+class SessionBase:
+    """What the sync `Session` and the asyncio `sdvt_client.aio.AsyncSession` share: the
+    session's identity and counters, and the four kinds of step of the protocol
+    (docs/design.md, "Step protocol"), each of which builds the request's fields and hands them
+    to the subclass's `_send` (returning its result: a `StepResult`, or an awaitable of one).
+    `last_request` is the last step request the server answered (what MCAP logs record);
+    `seed` is None for a restored session (its stream position travels in the snapshot)."""
+
+    def __init__(
+        self,
+        client: Any,
+        reply: pb.CreateSessionResponse,
+        *,
+        seed: int | None,
+        deterministic: bool,
+        streaming: bool,
+    ):
+        self.client = client
+        self.id = reply.session_id
+        self.epoch = reply.epoch
+        self.prior = Belief.from_proto(reply.prior)
+        self.model = ModelInfo.from_proto(reply.model)
+        self.seed = seed
+        self.deterministic = deterministic
+        self.next_seq = 0
+        self.closed = False
+        self.last_request: pb.StepRequest | None = None
+        self._stream = self._open_stream() if streaming else None
+
+    def _open_stream(self) -> Any:
+        raise NotImplementedError
+
+    def _closing(self) -> tuple[bool, Any]:
+        """Mark the session closed on this client: (whether it was open, its stream if any)."""
+        if self.closed:
+            return False, None
+        self.closed = True
+        stream, self._stream = self._stream, None
+        return True, stream
 
     def _send(self, **fields: Any) -> Any:
         raise NotImplementedError
@@ -255,20 +289,6 @@ class StepKinds:
         return self._send(reward=float(reward), terminal_obs=_floats(terminal_obs), final=True)
 
 
-def open_session_fields(session: Any, client: Any, reply: pb.CreateSessionResponse, seed: int | None, det: bool):
-    """The attributes a sync or asyncio session starts with."""
-    session.client = client
-    session.id = reply.session_id
-    session.epoch = reply.epoch
-    session.prior = Belief.from_proto(reply.prior)
-    session.model = ModelInfo.from_proto(reply.model)
-    session.seed = seed
-    session.deterministic = det
-    session.next_seq = 0
-    session.closed = False
-    session.last_request = None
-
-
 def timeout_error(session: Any, timeout: float | None) -> SdvtError:
     return SdvtError(
         "DEADLINE_EXCEEDED",
@@ -277,23 +297,12 @@ def timeout_error(session: Any, timeout: float | None) -> SdvtError:
     )
 
 
-class Session(StepKinds):
-    """One server-side belief session (one meta-episode); see the module docstring.
-    `last_request` is the last step request the server answered (what MCAP logs record);
-    `seed` is None for a restored session (its stream position travels in the snapshot)."""
+class Session(SessionBase):
+    """One server-side belief session (one meta-episode); see the module docstring and
+    `SessionBase`."""
 
-    def __init__(
-        self,
-        client: Client,
-        reply: pb.CreateSessionResponse,
-        *,
-        seed: int | None,
-        deterministic: bool,
-        streaming: bool,
-    ):
-        open_session_fields(self, client, reply, seed, deterministic)
-        self.last_request: pb.StepRequest | None = None
-        self._stream = _StepStream(client._stub, client._metadata) if streaming else None
+    def _open_stream(self) -> _StepStream:
+        return _StepStream(self.client._stub, self.client._metadata)
 
     def _send(self, **fields: Any) -> StepResult:
         if self.closed:
@@ -328,10 +337,9 @@ class Session(StepKinds):
     def close(self, *, best_effort: bool = False) -> pb.CloseSessionResponse | None:
         """End the stream and close the session (idempotent; the trial's end, not a rollout's).
         `best_effort` swallows server errors (cleanup while another error propagates)."""
-        if self.closed:
+        was_open, stream = self._closing()
+        if not was_open:
             return None
-        self.closed = True
-        stream, self._stream = self._stream, None
         try:
             if stream is not None:
                 try:
@@ -351,13 +359,12 @@ class Session(StepKinds):
         self.close(best_effort=exc_type is not None)
 
 
-class Client:
-    """A connection to sdvt-server's gRPC port (context manager).
+class Connection:
+    """What the sync `Client` and the asyncio `AsyncClient` share: the address, the deadline of
+    every call, the default step transport, the token's metadata, and a channel made by the
+    subclass's `channel_factory`."""
 
-    `server` defaults to `SDVT_SERVER` (else 127.0.0.1:50051), `token` to `SDVT_TOKEN`.
-    `timeout` (seconds) bounds every call, each step on a stream included: a server that does
-    not answer in time gives `SdvtError` DEADLINE_EXCEEDED naming the step. Read-only calls are
-    retried on UNAVAILABLE with backoff (`READ_ONLY_METHODS`); steps never are."""
+    channel_factory: Any = None
 
     def __init__(
         self,
@@ -372,8 +379,19 @@ class Client:
         self.streaming = streaming
         token = token or os.environ.get("SDVT_TOKEN")
         self._metadata = [("authorization", f"Bearer {token}")] if token else []
-        self._channel = grpc.insecure_channel(self.address, options=CHANNEL_OPTIONS)
+        self._channel = type(self).channel_factory(self.address, options=CHANNEL_OPTIONS)
         self._stub = pb_grpc.PolicyServiceStub(self._channel)
+
+
+class Client(Connection):
+    """A connection to sdvt-server's gRPC port (context manager).
+
+    `server` defaults to `SDVT_SERVER` (else 127.0.0.1:50051), `token` to `SDVT_TOKEN`.
+    `timeout` (seconds) bounds every call, each step on a stream included: a server that does
+    not answer in time gives `SdvtError` DEADLINE_EXCEEDED naming the step. Read-only calls are
+    retried on UNAVAILABLE with backoff (`READ_ONLY_METHODS`); steps never are."""
+
+    channel_factory = staticmethod(grpc.insecure_channel)
 
     def _call(self, method: str, request: Any) -> Any:
         try:

@@ -89,7 +89,21 @@ def task_variants(bench_name: str, seed: int, task: str) -> tuple[type, list[Any
     raise AssertionError("unreachable")
 
 
-class MetaWorldTask:
+class EnvAdapter:
+    """An env a rollout drives through `self.env`, whose spaces it reports."""
+
+    env: Any
+
+    @property
+    def observation_space(self) -> Any:
+        return self.env.observation_space
+
+    @property
+    def action_space(self) -> Any:
+        return self.env.action_space
+
+
+class MetaWorldTask(EnvAdapter):
     """One Meta-World task instance (task, variant) as the trainer's workers build it. Envs are
     kept per process and reused across variants of a class (`set_task` replaces the goal)."""
 
@@ -117,14 +131,6 @@ class MetaWorldTask:
             raise RuntimeError(f"{task} variant {variant}: the goal is visible (task not partially observable)")
         self.env = env
 
-    @property
-    def observation_space(self) -> Any:
-        return self.env.observation_space
-
-    @property
-    def action_space(self) -> Any:
-        return self.env.action_space
-
     def reset(self, *, seed: int | None = None) -> tuple[np.ndarray, dict]:
         """`seed` is accepted for Gymnasium's interface and unused: the goal and the object
         positions come from the frozen task (see the module docstring)."""
@@ -145,7 +151,7 @@ class MetaWorldTask:
 EnvLike = Any  # a Gymnasium env (reset/step, observation_space, action_space)
 
 
-class GymnasiumEnv:
+class GymnasiumEnv(EnvAdapter):
     """A Gymnasium env as a rollout drives it (client-py/README.md, "Gymnasium"): the policy's
     actions, in [-1, 1], are mapped affinely onto the env's Box bounds (`rescale_actions`;
     off: sent as they are, clipped to the bounds); the first reset of the meta-episode is
@@ -170,14 +176,6 @@ class GymnasiumEnv:
         self.env, self.name, self.rescale = env, name, rescale_actions
         self.low, self.high = low, high
         self.seed: int | None = None
-
-    @property
-    def observation_space(self) -> Any:
-        return self.env.observation_space
-
-    @property
-    def action_space(self) -> Any:
-        return self.env.action_space
 
     def env_action(self, action: np.ndarray) -> np.ndarray:
         """What the env receives for the policy's (clipped) action."""

@@ -152,3 +152,21 @@ def metaworld_checkpoint(tmp_path_factory) -> Path:
 @pytest.fixture
 def metaworld_server(start_server, metaworld_checkpoint):
     return start_server("--model", f"mw={metaworld_checkpoint}")
+
+
+def freeze(pid: int) -> None:
+    """SIGSTOP `pid` and wait until every one of its threads is stopped: the group stop takes
+    effect asynchronously, and a request sent at once may still be answered."""
+    import signal
+    import time
+
+    os.kill(pid, signal.SIGSTOP)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        states = [
+            (task / "stat").read_text().rsplit(")", 1)[1].split()[0] for task in Path(f"/proc/{pid}/task").iterdir()
+        ]
+        if all(state in ("T", "t") for state in states):
+            return
+        time.sleep(0.001)
+    raise AssertionError(f"process {pid} did not stop")

@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import sdvt_client as sc
-from conftest import REPO, SMALL, TRAIN_BIN
+from conftest import REPO, SMALL, TRAIN_BIN, freeze
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
@@ -369,7 +369,7 @@ def test_a_frozen_server_gives_deadline_exceeded_naming_the_step(pendulum_server
     with sc.Client(pendulum_server.grpc, timeout=1.0, streaming=streaming) as client:
         session = client.create_session("pendulum", seed=1)
         session.first(np.zeros(3))
-        os.kill(pid, signal.SIGSTOP)  # frozen: the connection stays open, nothing answers
+        freeze(pid)  # frozen: the connection stays open, nothing answers
         try:
             started = time.monotonic()
             with pytest.raises(sc.SdvtError) as err:
@@ -484,7 +484,7 @@ def test_an_asyncio_step_on_a_frozen_server_gives_deadline_exceeded(pendulum_ser
         async with AsyncClient(pendulum_server.grpc, timeout=1.0) as client:
             session = await client.create_session("pendulum", seed=3)
             await session.first(_obs(0))
-            os.kill(pid, signal.SIGSTOP)
+            freeze(pid)
             try:
                 with pytest.raises(sc.SdvtError) as err:
                     await session.step(_obs(1), 0.0)
