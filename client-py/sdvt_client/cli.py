@@ -30,7 +30,8 @@ def parse_variants(text: str) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="sdvt-eval", description=__doc__.splitlines()[0])
+    summary = " ".join(__doc__.split("\n\n")[0].split())  # the whole first paragraph
+    parser = argparse.ArgumentParser(prog="sdvt-eval", description=summary)
     parser.add_argument("--server", help="gRPC address (default: $SDVT_SERVER, else 127.0.0.1:50051)")
     parser.add_argument("--model", help="model id (default: the server's only model)")
     parser.add_argument("--benchmark", default=None, help="ML10, ML45 or ML1/<task> (default: the model's own)")

@@ -214,12 +214,13 @@ class EvalTable:
             (
                 f"Benchmark: Meta-World {mw} {self.benchmark} (seed {self.benchmark_seed}, reward "
                 f"{self.versions.get('metaworld_reward_version', '?')}, MuJoCo {self.versions.get('mujoco', '?')}), "
-                f"{len(self.variants)} variants per task"
+                f"{len(self.variants)} variant{'s' if len(self.variants) != 1 else ''} per task"
             ),
             (
                 f"Model: {self.model} ({self.preset}, {self.frames:,} frames, checkpoint {self.checkpoint_sha256[:12]}), "
                 f"{'deterministic' if self.deterministic else 'stochastic'} actions, seed {self.seed}, "
-                f"H = {self.max_episode_steps}, episodes per trial {self.episodes_per_trial}"
+                f"H = {self.max_episode_steps}, episodes per trial: "
+                + ", ".join(f"{count} {kind}" for kind, count in self.episodes_per_trial.items())
             ),
             "",
             "| task | split | n | " + " | ".join(label[s] for s in self.score_names) + " |",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -28,7 +29,9 @@ def composition_heatmap(tasks: Sequence[str], omegas: Sequence[Sequence[float]],
                 j, i, f"{grid[i, j]:.2f}", ha="center", va="center", fontsize=7, color="w" if grid[i, j] < 0.6 else "k"
             )
     ax.set_xlabel("subtask (omega index)")
-    ax.set_title(title, fontsize=9)
+    # Wrapped to the figure's width, so that a long title is not cut off.
+    width_chars = max(30, int(fig.get_figwidth() * 72 / 9 * 1.6))
+    ax.set_title(textwrap.fill(title, width_chars), fontsize=9)
     fig.colorbar(image, ax=ax, fraction=0.04)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
