@@ -115,6 +115,7 @@ def play(
     seed: int,
     deterministic: bool,
     mcap_path: str | Path | None,
+    on_step: Callable[[int], None] | None = None,
 ) -> TrialResult:
     """One trial in a new session (closed at its end, also when it fails), logged to `mcap_path`
     when given; shared by `rollout` and `evaluate`."""
@@ -124,7 +125,7 @@ def play(
         if mcap_path is not None:
             metadata = mcap_metadata(info, task, variant, seed, deterministic, env=env, episodes=len(end_on_success))
             recorder = McapRecorder(mcap_path, metadata, step_ns=step_ns_of(env))
-        trial = run_trial(session, env, horizon, end_on_success, recorder=recorder)
+        trial = run_trial(session, env, horizon, end_on_success, recorder=recorder, on_step=on_step)
     except BaseException:
         session.close(best_effort=True)
         raise
@@ -148,6 +149,7 @@ def rollout(
     horizon: int | None = None,
     client: Client | None = None,
     rescale_actions: bool = True,
+    progress: bool = False,
 ) -> RolloutResult:
     """Play one meta-episode of `n_roll` rollouts of H steps (the model's `max_episode_steps`
     unless `horizon` is given) and return its result.
@@ -159,13 +161,20 @@ def rollout(
     `session_seed(benchmark seed, task, variant, 0)`, the seed the trainer's `eval --seed 0`
     gives the same episode. A Gymnasium env (or env id, through `gymnasium.make`) gets its first
     reset seeded from the session seed and, with `rescale_actions`, the policy's [-1, 1] actions
-    mapped onto its Box bounds. The server address comes from `server` or `SDVT_SERVER`."""
+    mapped onto its Box bounds. The server address comes from `server` or `SDVT_SERVER`.
+    `progress` shows a tqdm bar: first while the environment is built (Meta-World builds its
+    benchmark, seconds for ML10), then over the meta-episode's env steps."""
     if n_roll < 1:
         raise ValueError(f"n_roll must be at least 1, got {n_roll}")
     own = client is None
     client = client or Client(server)
+    bar = None
     try:
         info = client.model(model)
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=None, desc=f"building {task if isinstance(task, str) else 'the env'}", unit="step")
         env, name = make_env(task, info, variant, rescale_actions=rescale_actions)
         if variant is None and not isinstance(env, GymnasiumEnv):
             variant = 0
@@ -175,9 +184,15 @@ def rollout(
         steps_per_rollout = horizon or info.max_episode_steps
         if steps_per_rollout < 1:
             raise ValueError("the model records no max_episode_steps: pass horizon=")
+        on_step = None
+        if bar is not None:
+            bar.reset(total=steps_per_rollout * n_roll)
+            bar.set_description(f"{name}: {n_roll} rollouts of {steps_per_rollout} steps")
+            on_step = lambda _steps: bar.update(1)
         trial = play(
             client, info, env, steps_per_rollout, [False] * n_roll,
             task=name, variant=variant, seed=session_seed_value, deterministic=deterministic, mcap_path=mcap_path,
+            on_step=on_step,
         )  # fmt: skip
         return RolloutResult(
             task=name,
@@ -197,5 +212,7 @@ def rollout(
             mcap_path=Path(mcap_path) if mcap_path is not None else None,
         )
     finally:
+        if bar is not None:
+            bar.close()
         if own:
             client.close()

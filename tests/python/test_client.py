@@ -268,10 +268,15 @@ def pendulum_server(start_server, pendulum_checkpoint):
     return start_server("--model", f"pendulum={pendulum_checkpoint}")
 
 
-def test_rollout_of_a_gymnasium_env(pendulum_server):
+def test_rollout_of_a_gymnasium_env(pendulum_server, capsys):
     result = sc.rollout(lambda: gym.make("Pendulum-v1"), server=pendulum_server.grpc, n_roll=3, horizon=20, seed=5)
     assert result.task == "Pendulum-v1" and result.split is None and result.seed == 5
     assert len(result.rollout_returns) == 3 and result.omega.shape[0] == 3 * 20 + 1
+    capsys.readouterr()
+    shown = sc.rollout("Pendulum-v1", server=pendulum_server.grpc, n_roll=3, horizon=20, seed=5, progress=True)
+    bar = capsys.readouterr().err
+    assert "building Pendulum-v1" in bar and "Pendulum-v1: 3 rollouts of 20 steps" in bar and "60/60" in bar, bar
+    assert shown.rollout_returns == result.rollout_returns
     with pytest.raises(ValueError, match="observation size 2 .* expects 3"):
         sc.rollout(gym.make("MountainCarContinuous-v0"), server=pendulum_server.grpc, horizon=5)
     # The mismatch was caught before any session was opened.
@@ -495,3 +500,38 @@ def test_an_asyncio_step_on_a_frozen_server_gives_deadline_exceeded(pendulum_ser
 
     error = asyncio.run(frozen())
     assert error.code == "DEADLINE_EXCEEDED" and "step 1" in error.message
+
+
+def test_read_only_calls_are_retried_on_unavailable_and_session_calls_never(tmp_path):
+    """The client's retry policy against a gRPC server of the same service that answers
+    UNAVAILABLE to the first two GetModel calls and to every CreateSession."""
+    from concurrent import futures
+
+    import grpc
+    from sdvt_client._proto import policy_pb2_grpc as pb_grpc
+
+    calls = {"GetModel": 0, "CreateSession": 0}
+
+    class Flaky(pb_grpc.PolicyServiceServicer):
+        def GetModel(self, request, context):
+            calls["GetModel"] += 1
+            if calls["GetModel"] <= 2:
+                context.abort(grpc.StatusCode.UNAVAILABLE, "restarting")
+            return pb.ModelInfo(id="m")
+
+        def CreateSession(self, request, context):
+            calls["CreateSession"] += 1
+            context.abort(grpc.StatusCode.UNAVAILABLE, "restarting")
+
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=2))
+    pb_grpc.add_PolicyServiceServicer_to_server(Flaky(), server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    try:
+        with sc.Client(f"127.0.0.1:{port}", timeout=10.0) as client:
+            assert client.model().id == "m" and calls["GetModel"] == 3, calls
+            with pytest.raises(sc.SdvtError) as err:
+                client.create_session(seed=1)
+            assert err.value.code == "UNAVAILABLE" and calls["CreateSession"] == 1, calls
+    finally:
+        server.stop(grace=None)
