@@ -30,8 +30,6 @@ METHODS = ["sdvt", "sdvt-lw", "sd", "sd-lw", "ldm", "varibad", "rl2", "oracle"]
 # The trainer arguments of each method: its preset, except the oracle, an upper bound rather than
 # a method: SDVT-LW told the hidden goal and the task's subtasks in its observation.
 METHOD_ARGS = {"oracle": ["--preset", "sdvt-lw", "--oracle"]}
-# Two-sided 95% Student t quantiles by degrees of freedom.
-T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
 
 def trainer_binary() -> Path:
@@ -94,12 +92,15 @@ def run_one(run_dir: Path, method: str, seed: int, frames: int, archive: Path | 
 
 
 def mean_ci(values: list[float]) -> tuple[float, float]:
+    """The mean and the half-width of its 95% Student's t interval (NaN below two values)."""
+    from scipy import stats
+
     n = len(values)
     mean = sum(values) / n
     if n < 2:
         return mean, float("nan")
     sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
-    return mean, T95.get(n - 1, 1.96) * sd / math.sqrt(n)
+    return mean, float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
 
 
 def split_mean(report: dict, split: str, key: str) -> float:

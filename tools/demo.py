@@ -21,7 +21,7 @@ SHIPPED = REPO / "models" / "ml10-sdvt-lw"
 
 def describe(result: sc.RolloutResult, measured: dict) -> str:
     rollouts = " ".join("S" if s else "." for s in result.rollout_success)
-    top = ", ".join(f"y{i} {w:.2f}" for i, w in result.top_subtasks(3))
+    top = ", ".join(f"y{i + 1} {w:.2f}" for i, w in result.top_subtasks(3))
     lines = [
         f"{result.task} ({result.split} task, variant {result.variant}, session seed {result.seed})",
         f"  success per rollout: {rollouts}   final-rollout success: {int(result.final_success)}",
@@ -68,7 +68,8 @@ def main() -> None:
             results.append(result)
             print(describe(result, provenance.get("per_task", {}).get(task, {})))
             recomputed = sc.composition(path, server=grpc_addr)
-            print(f"  ComputeComposition of the log: top subtasks {recomputed.top_subtasks}")
+            again = ", ".join(f"y{i + 1} {w:.2f}" for i, w in recomputed.top_subtasks)
+            print(f"  ComputeComposition of the log: top subtasks {again}")
         if provenance:
             print(f"\nAt this budget: {provenance['honest_note']}")
         print(f"\nfiles: {args.out} (MCAP logs, server.log); read one with sdvt_client.read_mcap(path)")

@@ -99,6 +99,10 @@ impl BenchmarkSpec {
     }
 }
 
+fn default_imagined_reward_max() -> f64 {
+    10.0
+}
+
 /// Every hyperparameter, under the reference's argument name. See `presets/common.toml` for
 /// the meaning and the paper's symbol of each key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -171,6 +175,10 @@ pub struct Config {
     pub virtual_ratio_increment: f64,
     pub virtual_dist: String,
     pub scale_virtual_ratio_to_run: bool,
+    /// Imagined rewards are clipped to [0, this] (common.toml; absent in checkpoints written
+    /// before the key existed, which used 10).
+    #[serde(default = "default_imagined_reward_max")]
+    pub imagined_reward_max: f64,
 }
 
 /// Where a resolved configuration came from, recorded in checkpoints.

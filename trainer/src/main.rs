@@ -381,8 +381,16 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Some(Command::Init { obs_dim, action_dim, preset, profile, benchmark, overrides, out }) => {
-            let num_train_tasks =
-                if metaworld::parse_name(&benchmark).is_some() { metaworld::num_train_tasks(&benchmark)? } else { 10 };
+            // N_train decides K for SDVT and SD: the benchmark's own split says it.
+            let num_train_tasks = if metaworld::parse_name(&benchmark).is_some() {
+                metaworld::num_train_tasks(&benchmark)?
+            } else if benchmark == "native" {
+                Split::default_for(WorldVersion::DEFAULT)?.train.len()
+            } else {
+                anyhow::bail!(
+                    "--benchmark {benchmark}: native, or metaworld:ML10, metaworld:ML45, metaworld:ML1/<task>"
+                )
+            };
             let spec = BenchmarkSpec { name: benchmark.clone(), num_train_tasks };
             let (config, source) = Config::resolve(&preset, Some(&profile), &spec, &overrides)?;
             anyhow::ensure!(obs_dim > 0 && action_dim > 0, "--obs-dim and --action-dim must be positive");

@@ -113,7 +113,7 @@ fn draw_heatmap(
     let bar_x = grid_x + grid_w + 16;
     let bar_label_width = text_size(&label_font, "0.5")?.0 + gap;
     let width = (bar_x + BAR_WIDTH + bar_label_width + MARGIN).max(title_width + 2 * MARGIN);
-    let height = grid_y + grid_h + text_size(&label_font, "y_1")?.1 + 2 * gap + MARGIN;
+    let height = grid_y + grid_h + text_size(&label_font, "y1")?.1 + 2 * gap + MARGIN;
 
     let root = BitMapBackend::new(path, (width as u32, height as u32)).into_drawing_area();
     root.fill(&WHITE)?;
@@ -152,7 +152,7 @@ fn draw_heatmap(
         }
         for c in 0..cols {
             let x = grid_x + c * CELL.0 + CELL.0 / 2;
-            root.draw_text(&format!("y_{}", c + 1), &centred(HPos::Center, VPos::Top), (x, grid_y + grid_h + gap))?;
+            root.draw_text(&format!("y{}", c + 1), &centred(HPos::Center, VPos::Top), (x, grid_y + grid_h + gap))?;
         }
         for (value, y) in [(1.0, grid_y), (0.5, grid_y + grid_h / 2), (0.0, grid_y + grid_h - 1)] {
             root.draw_text(&format!("{value:.1}"), &centred(HPos::Left, VPos::Center), (bar_x + BAR_WIDTH + 4, y))?;

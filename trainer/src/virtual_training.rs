@@ -101,7 +101,8 @@ impl VirtualTasks {
             .collect();
         let r = tch::no_grad(|| {
             let context = decoder.context(&self.latents);
-            decoder.forward(&context, next_states, prev_states, actions, Dropout::Masks(&masks)).clamp(0.0, 10.0)
+            let rewards = decoder.forward(&context, next_states, prev_states, actions, Dropout::Masks(&masks));
+            rewards.clamp(0.0, c.imagined_reward_max)
         });
         Vec::<f32>::try_from(r.flatten(0, -1)).unwrap_or_default()
     }

@@ -86,6 +86,16 @@ fn init_writes_an_untrained_checkpoint_of_any_shape() {
     assert_eq!(checkpoint::load(&small, tch::Device::Cpu).unwrap().model.dims.obs_dim, 7);
     let again = run(&["init", "--obs-dim", "7", "--action-dim", "2", "--out", small.to_str().unwrap()]);
     assert!(!again.status.success() && stderr(&again).contains("already exists"), "{}", stderr(&again));
+    // SDVT's K is N_train of the benchmark's own split, for the native benchmark too.
+    let native = dir.path().join("native");
+    let args = ["init", "--obs-dim", "9", "--action-dim", "2", "--preset", "sdvt", "--benchmark", "native"];
+    let out = run(&[&args[..], &["--profile", "cpu", "--out", native.to_str().unwrap()]].concat());
+    assert!(out.status.success(), "{}", stderr(&out));
+    let train = sdvt_trainer::native::Split::default_for(sdvt_trainer::native::WorldVersion::DEFAULT).unwrap().train;
+    let k = checkpoint::load(&native, tch::Device::Cpu).unwrap().model.encoder.num_subtasks;
+    assert_eq!(k, train.len(), "K = N_train of the default split");
+    let bad = run(&["init", "--obs-dim", "9", "--action-dim", "2", "--benchmark", "atari", "--out", "/tmp/never-d"]);
+    assert!(!bad.status.success() && stderr(&bad).contains("--benchmark atari"), "{}", stderr(&bad));
 }
 
 fn wait_for(path: &Path, timeout: Duration) {
