@@ -30,11 +30,13 @@ from typing import Any
 import numpy as np
 
 from .client import Client, ModelInfo
-from .envs import MetaWorldTask, benchmark, benchmark_name
+from .envs import MetaWorldTask, benchmark, benchmark_name, make_env
 from .rollout import play
 from .seeds import session_seed
 
 PAPER = "paper"
+# `evaluate("gymnasium", tasks=[env ids])`: Gymnasium envs, each variant a seed.
+GYMNASIUM = "gymnasium"
 METAWORLD_V3 = "metaworld-v3"
 PROTOCOL_TEXT = {
     PAPER: "paper (section 5.1 of the SDVT paper: all variants, n_roll x H steps, no early termination, final-rollout success)",
@@ -75,12 +77,16 @@ def run_job(job: Job) -> dict[str, Any]:
         _CLIENTS.clear()
         client = _CLIENTS[job.server] = Client(job.server)
     info = client.model(job.model)
-    env = MetaWorldTask(info, job.task, job.variant, benchmark_name=job.benchmark)
+    seed = session_seed(info.benchmark_seed, job.task, job.variant, job.seed)
+    if job.benchmark == GYMNASIUM:
+        env, _ = make_env(job.task, info, None)
+        env.seed_first_reset(seed)
+    else:
+        env = MetaWorldTask(info, job.task, job.variant, benchmark_name=job.benchmark)
     if job.protocol == PAPER:
         schedule = [False] * job.n_roll
     else:
         schedule = [False] * job.adaptation_episodes + [True] * job.evaluation_episodes
-    seed = session_seed(info.benchmark_seed, job.task, job.variant, job.seed)
     mcap_path = None if job.mcap_dir is None else Path(job.mcap_dir) / f"{job.task}-v{job.variant}-seed{job.seed}.mcap"
     trial = play(
         client, info, env, job.horizon, schedule,
@@ -209,13 +215,18 @@ class EvalTable:
             "adaptation_return": "adapt return",
         }
         mw = self.versions.get("metaworld", "?")
-        lines = [
-            f"Protocol: {self.protocol_description}",
-            (
+        count = f"{len(self.variants)} variant{'s' if len(self.variants) != 1 else ''} per task"
+        if self.benchmark == GYMNASIUM:
+            where = f"Benchmark: Gymnasium {self.versions.get('gymnasium', '?')} envs, {count} (a variant is a seed)"
+        else:
+            where = (
                 f"Benchmark: Meta-World {mw} {self.benchmark} (seed {self.benchmark_seed}, reward "
                 f"{self.versions.get('metaworld_reward_version', '?')}, MuJoCo {self.versions.get('mujoco', '?')}), "
-                f"{len(self.variants)} variant{'s' if len(self.variants) != 1 else ''} per task"
-            ),
+                f"{count}"
+            )
+        lines = [
+            f"Protocol: {self.protocol_description}",
+            where,
             (
                 f"Model: {self.model} ({self.preset}, {self.frames:,} frames, checkpoint {self.checkpoint_sha256[:12]}), "
                 f"{'deterministic' if self.deterministic else 'stochastic'} actions, seed {self.seed}, "
@@ -381,9 +392,15 @@ def evaluate(
     bench = benchmark or benchmark_name(info)
     if bench is None:
         raise ValueError(f"model `{info.id}` was trained on {info.benchmark}, not Meta-World: pass benchmark=")
-    for warning in version_warnings(info):
-        print(warning, flush=True)
-    pairs = split_tasks(info, bench, split)
+    if bench == GYMNASIUM:
+        if not tasks or protocol != PAPER:
+            raise ValueError("evaluate('gymnasium', ...) takes the env ids as tasks= and the paper protocol")
+        pairs = [(t, GYMNASIUM) for t in tasks]
+        tasks = None
+    else:
+        for warning in version_warnings(info):
+            print(warning, flush=True)
+        pairs = split_tasks(info, bench, split)
     if tasks is not None:
         known = {t for t, _ in pairs}
         unknown = [t for t in tasks if t not in known]
@@ -391,8 +408,9 @@ def evaluate(
             raise ValueError(f"tasks {unknown} are not in the {split} split of {bench} ({sorted(known)})")
         pairs = [(t, s) for t, s in pairs if t in set(tasks)]
     variant_list = sorted({int(v) for v in variants})
-    if not variant_list or variant_list[0] < 0 or variant_list[-1] >= 50:
-        raise ValueError("variants must be a non-empty set of indices in 0..49")
+    most = None if bench == GYMNASIUM else 50  # a Gymnasium variant is a seed
+    if not variant_list or variant_list[0] < 0 or (most is not None and variant_list[-1] >= most):
+        raise ValueError("variants must be a non-empty set of indices in 0..49 (any seeds >= 0 for Gymnasium)")
     rollouts = n_roll or info.max_rollouts_per_task
     jobs = [
         Job(
@@ -438,8 +456,11 @@ def evaluate(
         chosen = [r for r in rows if r.split == s]
         means[s] = {name: _mean(r.scores[name] for r in chosen) for name in chosen[0].scores}
     versions = dict(info.versions)
-    versions.setdefault("metaworld", _installed("metaworld") or "?")
-    versions["metaworld_installed"] = _installed("metaworld") or "none"
+    if bench == GYMNASIUM:
+        versions["gymnasium"] = _installed("gymnasium") or "?"
+    else:
+        versions.setdefault("metaworld", _installed("metaworld") or "?")
+        versions["metaworld_installed"] = _installed("metaworld") or "none"
     per_trial = (
         {"rollouts": rollouts}
         if protocol == PAPER
@@ -560,4 +581,4 @@ def _run_ray(
             ray.shutdown()
 
 
-__all__ = ["METAWORLD_V3", "PAPER", "EvalTable", "Job", "evaluate", "run_job", "task_scores"]
+__all__ = ["GYMNASIUM", "METAWORLD_V3", "PAPER", "EvalTable", "Job", "evaluate", "run_job", "task_scores"]

@@ -535,3 +535,19 @@ def test_read_only_calls_are_retried_on_unavailable_and_session_calls_never(tmp_
             assert err.value.code == "UNAVAILABLE" and calls["CreateSession"] == 1, calls
     finally:
         server.stop(grace=None)
+
+
+def test_evaluate_over_gymnasium_env_ids_with_variants_as_seeds(pendulum_server, tmp_path):
+    grpc_addr = pendulum_server.grpc
+    kwargs = {"tasks": ["Pendulum-v1"], "server": grpc_addr, "n_roll": 2, "progress": False, "workers": 1}
+    table = sc.evaluate("gymnasium", "all", [0, 7, 123], **kwargs)
+    (row,) = table.tasks
+    assert row.task == "Pendulum-v1" and row.split == "gymnasium" and row.count == 3
+    assert "Gymnasium" in table.markdown() and "3 variants per task (a variant is a seed)" in table.markdown()
+    # Each trial is the rollout of the same env, variant and session seed.
+    for episode in row.episodes:
+        alone = sc.rollout("Pendulum-v1", episode["variant"], server=grpc_addr, n_roll=2)
+        assert episode["rollout_returns"] == alone.rollout_returns, episode["variant"]
+    assert len({tuple(e["rollout_returns"]) for e in row.episodes}) == 3, "the seeds differ"
+    with pytest.raises(ValueError, match="env ids as tasks="):
+        sc.evaluate("gymnasium", "all", [0], server=grpc_addr, progress=False)
