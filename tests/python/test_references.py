@@ -2,8 +2,8 @@
 
 Comments, docstrings and docs cite files as `docs/design.md, "Step protocol"`: the file must be
 tracked and the quoted text must be one of its headings. Documents outside the repository (the
-briefing this project started from) must not be cited at all. Run records stored as JSON keep
-the text they were written with and are not read (only text suffixes are)."""
+briefing this project started from) must not be cited at all, also in archived run records
+(JSON), whose protocol descriptions say "section 5.1 of the SDVT paper" as the code does."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import subprocess
 import pytest
 from conftest import REPO
 
-TEXT_SUFFIXES = {".rs", ".py", ".md", ".proto", ".toml", ".sh", ".yaml", ".yml", ".txt"}
+TEXT_SUFFIXES = {".rs", ".py", ".md", ".proto", ".toml", ".sh", ".yaml", ".yml", ".txt", ".json"}
 # Names of documents that are not part of the repository.
 OUTSIDE = re.compile(
     r"ARCHITECTURE(\.md)?\b|\bspec (section )?\d|\bSDVT spec\b|reference-sdvt|style-anchors|\.\./shared/|"
