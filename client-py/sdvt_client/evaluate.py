@@ -136,10 +136,14 @@ def episode_scores(protocol: str, e: dict[str, Any]) -> dict[str, float]:
 BINARY_SCORES = {"final_success"}
 
 
+def mean_scores(values: Sequence[dict[str, float]]) -> dict[str, float]:
+    """A task's scores: the means of its episodes' `episode_scores`."""
+    return {name: _mean(v[name] for v in values) for name in (values[0] if values else {})}
+
+
 def task_scores(protocol: str, episodes: Sequence[dict[str, Any]]) -> dict[str, float]:
     """Per-task scores from its episodes (one per variant), as the trainer computes them."""
-    values = [episode_scores(protocol, e) for e in episodes]
-    return {name: _mean(v[name] for v in values) for name in (values[0] if values else {})}
+    return mean_scores([episode_scores(protocol, e) for e in episodes])
 
 
 def interval95(name: str, values: Sequence[float]) -> tuple[float, float] | None:
@@ -444,7 +448,7 @@ def evaluate(
             TaskRow(
                 task=t,
                 split=s,
-                scores=task_scores(protocol, mine),
+                scores=mean_scores(values),
                 composition=comp,
                 episodes=mine,
                 count=len(mine),

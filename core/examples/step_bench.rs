@@ -12,7 +12,7 @@
 
 use sdvt_core::config::{BenchmarkSpec, Config};
 use sdvt_core::model::Dims;
-use sdvt_core::protocol::{step, AgentState, DenseModel, StepModel, StepOutcome, StepRequest};
+use sdvt_core::protocol::{step, AgentState, DenseModel, StepModel, StepRequest};
 use sdvt_core::SdvtModel;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -45,10 +45,8 @@ fn first_agent_bits(model: &dyn StepModel, n: usize) -> Vec<u32> {
             .map(|o| if t == 0 { StepRequest::First { obs: o } } else { StepRequest::Ordinary { obs: o, reward: 0.5 } })
             .collect();
         let mut refs: Vec<&mut AgentState> = agents.iter_mut().collect();
-        let outcomes: Vec<StepOutcome> = step(model, &mut refs, &requests, false).expect("valid steps");
-        let (action, belief) = (outcomes[0].action.as_deref().unwrap_or_default(), &outcomes[0].belief);
-        let values = action.iter().chain(&belief.omega).chain(&belief.mu).chain(&belief.logvar);
-        bits.extend(values.map(|v| v.to_bits()));
+        let outcomes = step(model, &mut refs, &requests, false).expect("valid steps");
+        bits.extend(outcomes[0].value_bits());
     }
     bits
 }
@@ -113,6 +111,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             )
         };
         let (dense_alone, helped) = (dense_time(&dense), dense_time(&dense.with_helper()));
+        let torch_bits = first_agent_bits(&model, n);
         let f = |shape: &[i64]| Tensor::rand(shape, (Kind::Float, Device::Cpu));
         let (hidden, action, state, reward) =
             (f(&[n as i64, hd as i64]), f(&[n as i64, 4]), f(&[n as i64, 40]), f(&[n as i64, 1]));
@@ -137,8 +136,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             dense_alone * 1e6,
             helped * 1e6,
             same(&first_agent_bits(&dense, n), &alone),
-            same(&first_agent_bits(&model, n), &alone),
-            same(&first_agent_bits(&model, n), &torch_alone),
+            same(&torch_bits, &alone),
+            same(&torch_bits, &torch_alone),
         );
     }
     Ok(())

@@ -279,6 +279,14 @@ impl StepOutcome {
             && self.belief.is_finite()
             && self.value.is_none_or(f32::is_finite)
     }
+
+    /// The raw action (if any) and the belief as bits: what two runs of a step must agree on
+    /// to be the same replay (docs/serving.md, "Determinism").
+    pub fn value_bits(&self) -> Vec<u32> {
+        let b = &self.belief;
+        let values = self.action.iter().flatten().chain(&b.omega).chain(&b.mu).chain(&b.logvar);
+        values.map(|v| v.to_bits()).collect()
+    }
 }
 
 /// Choose per row between two tensors by a flag, skipping the choice when every row agrees.

@@ -371,9 +371,7 @@ fn a_dense_row_gets_the_same_bits_in_any_batch() {
                 .collect();
             let mut refs: Vec<&mut AgentState> = agents.iter_mut().collect();
             for (row, outcome) in step(model, &mut refs, &requests, false).unwrap().iter().enumerate() {
-                let b = &outcome.belief;
-                let values = outcome.action.iter().flatten().chain(&b.omega).chain(&b.mu).chain(&b.logvar);
-                bits[row].extend(values.map(|v| v.to_bits()));
+                bits[row].extend(outcome.value_bits());
             }
         }
         bits
