@@ -24,13 +24,14 @@ import grpc
 from ._proto import policy_pb2 as pb
 from .client import Connection, ModelInfo, SessionBase, StepResult, timeout_error
 from .errors import SdvtError, from_rpc_error
+from .failover import SESSION_KEY_HEADER, new_session_key
 
 
 class AsyncSession(SessionBase):
     """One server-side belief session driven from asyncio; `await` its steps."""
 
     def _open_stream(self) -> Any:
-        return self.client._stub.StepStream(metadata=self.client._metadata)
+        return self.client._stub.StepStream(metadata=self.metadata)
 
     async def _send(self, **fields: Any) -> StepResult:
         if self.closed:
@@ -45,7 +46,7 @@ class AsyncSession(SessionBase):
                     self._stream = None
                     raise SdvtError("UNAVAILABLE", f"the step stream of session {self.id} ended early")
             else:
-                reply = await self.client._stub.Step(request, timeout=timeout, metadata=self.client._metadata)
+                reply = await self.client._stub.Step(request, timeout=timeout, metadata=self.metadata)
         except TimeoutError:
             self._cancel_stream()
             raise timeout_error(self, timeout) from None
@@ -63,10 +64,11 @@ class AsyncSession(SessionBase):
             stream.cancel()
 
     async def info(self) -> pb.SessionInfo:
-        return await self.client._call("GetSession", pb.GetSessionRequest(session_id=self.id))
+        return await self.client._call("GetSession", pb.GetSessionRequest(session_id=self.id), metadata=self.metadata)
 
     async def snapshot(self) -> bytes:
-        return (await self.client._call("SnapshotSession", pb.SnapshotSessionRequest(session_id=self.id))).snapshot
+        request = pb.SnapshotSessionRequest(session_id=self.id)
+        return (await self.client._call("SnapshotSession", request, metadata=self.metadata)).snapshot
 
     async def close(self, *, best_effort: bool = False) -> pb.CloseSessionResponse | None:
         """End the stream and close the session (idempotent)."""
@@ -81,7 +83,8 @@ class AsyncSession(SessionBase):
                         pass
                 except (grpc.RpcError, TimeoutError):
                     stream.cancel()
-            return await self.client._call("CloseSession", pb.CloseSessionRequest(session_id=self.id))
+            request = pb.CloseSessionRequest(session_id=self.id)
+            return await self.client._call("CloseSession", request, metadata=self.metadata)
         except SdvtError:
             if best_effort:
                 return None
@@ -96,13 +99,15 @@ class AsyncSession(SessionBase):
 
 class AsyncClient(Connection):
     """A grpc.aio connection to sdvt-server's gRPC port (async context manager); arguments as
-    for `Client`."""
+    for `Client` but `failover`: asyncio sessions carry their routing key, so they work behind a
+    replicated endpoint, but do not fail over (docs/replicas.md)."""
 
     channel_factory = staticmethod(grpc.aio.insecure_channel)
 
-    async def _call(self, method: str, request: Any) -> Any:
+    async def _call(self, method: str, request: Any, *, metadata: list[tuple[str, str]] | None = None) -> Any:
+        metadata = self._metadata if metadata is None else metadata
         try:
-            return await getattr(self._stub, method)(request, timeout=self.timeout, metadata=self._metadata)
+            return await getattr(self._stub, method)(request, timeout=self.timeout, metadata=metadata)
         except grpc.RpcError as error:
             raise from_rpc_error(error, f"calling {method} on {self.address}") from None
 
@@ -116,20 +121,25 @@ class AsyncClient(Connection):
         self, model: str | None = None, *, seed: int = 0, deterministic: bool = False, streaming: bool | None = None
     ) -> AsyncSession:
         request = pb.CreateSessionRequest(model=model or "", seed=seed, deterministic=deterministic)
-        reply = await self._call("CreateSession", request)
+        key = new_session_key()
+        reply = await self._call("CreateSession", request, metadata=[*self._metadata, (SESSION_KEY_HEADER, key)])
         streaming = self.streaming if streaming is None else streaming
-        return AsyncSession(self, reply, seed=seed, deterministic=deterministic, streaming=streaming)
+        return AsyncSession(self, reply, key=key, seed=seed, deterministic=deterministic, streaming=streaming)
 
     async def restore_session(self, snapshot: bytes, *, streaming: bool | None = None) -> AsyncSession:
         """As `Client.restore_session`."""
-        reply = await self._call("RestoreSession", pb.RestoreSessionRequest(snapshot=snapshot))
-        state = await self._call("GetSession", pb.GetSessionRequest(session_id=reply.session_id))
+        key = new_session_key()
+        metadata = [*self._metadata, (SESSION_KEY_HEADER, key)]
+        reply = await self._call("RestoreSession", pb.RestoreSessionRequest(snapshot=snapshot), metadata=metadata)
+        state = await self._call("GetSession", pb.GetSessionRequest(session_id=reply.session_id), metadata=metadata)
         model = await self._call("GetModel", pb.GetModelRequest(model=state.model))
         created = pb.CreateSessionResponse(
             session_id=reply.session_id, epoch=reply.epoch, prior=state.belief, model=model
         )
         streaming = self.streaming if streaming is None else streaming
-        session = AsyncSession(self, created, seed=None, deterministic=state.deterministic, streaming=streaming)
+        session = AsyncSession(
+            self, created, key=key, seed=None, deterministic=state.deterministic, streaming=streaming
+        )
         session.next_seq = reply.next_seq
         return session
 

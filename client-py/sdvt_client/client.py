@@ -33,6 +33,7 @@ import numpy as np
 from ._proto import policy_pb2 as pb
 from ._proto import policy_pb2_grpc as pb_grpc
 from .errors import SdvtError, from_rpc_error
+from .failover import FAILOVER_CODES, REPLICATED_HEADER, SESSION_KEY_HEADER, Failover, Journal, new_session_key
 
 DEFAULT_SERVER = "127.0.0.1:50051"
 
@@ -213,6 +214,10 @@ class _StepStream:
             raise item
         return item
 
+    def cancel(self) -> None:
+        self._requests.put(self._END)
+        self._call.cancel()
+
     def close(self, timeout: float | None) -> None:
         self._requests.put(self._END)
         # Wait for the server's end of the stream, so the call completes cleanly (else cancel).
@@ -233,18 +238,24 @@ class SessionBase:
     (docs/design.md, "Step protocol"), each of which builds the request's fields and hands them
     to the subclass's `_send` (returning its result: a `StepResult`, or an awaitable of one).
     `last_request` is the last step request the server answered (what MCAP logs record);
-    `seed` is None for a restored session (its stream position travels in the snapshot)."""
+    `seed` is None for a restored session (its stream position travels in the snapshot);
+    `key` is the routing key sent with every call of the session."""
 
     def __init__(
         self,
         client: Any,
         reply: pb.CreateSessionResponse,
         *,
+        key: str,
         seed: int | None,
         deterministic: bool,
         streaming: bool,
     ):
         self.client = client
+        # Every call of the session carries its routing key (docs/replicas.md, "Routing").
+        self.key = key
+        self.metadata = [*client._metadata, (SESSION_KEY_HEADER, key)]
+        self.streaming = streaming
         self.id = reply.session_id
         self.epoch = reply.epoch
         self.prior = Belief.from_proto(reply.prior)
@@ -299,40 +310,124 @@ def timeout_error(session: Any, timeout: float | None) -> SdvtError:
 
 class Session(SessionBase):
     """One server-side belief session (one meta-episode); see the module docstring and
-    `SessionBase`."""
+    `SessionBase`. Under failover (`Client(failover=...)`, on by default behind a replicated
+    endpoint) the session keeps a `Journal` and moves itself to a live replica when its own is
+    gone (sdvt_client.failover); `failovers` counts the moves."""
+
+    def __init__(self, *args: Any, failover: Failover | None = None, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.failover = failover
+        self._journal: Journal | None = None
+
+    @property
+    def failovers(self) -> int:
+        return self._journal.failovers if self._journal is not None else 0
 
     def _open_stream(self) -> _StepStream:
-        return _StepStream(self.client._stub, self.client._metadata)
+        return _StepStream(self.client._stub, self.metadata)
+
+    def _start_journal(self, snapshot: bytes | None = None) -> None:
+        if self.failover is not None:
+            self._journal = Journal(snapshot if snapshot is not None else self.snapshot())
+
+    def _exchange(self, request: pb.StepRequest) -> pb.StepResponse:
+        """One step's answer from the server, on the stream or unary, at the current epoch."""
+        request.epoch = self.epoch
+        try:
+            if self._stream is not None:
+                return self._stream.send(request, self.client.timeout)
+            return self.client._stub.Step(request, timeout=self.client.timeout, metadata=self.metadata)
+        except _StepTimeout:
+            self._stream = None
+            raise timeout_error(self, self.client.timeout) from None
+        except grpc.RpcError as error:
+            self._stream = None  # a failed step ends the stream
+            raise from_rpc_error(error, f"sending step {request.seq} of session {self.id}") from None
+        except StopIteration:
+            self._stream = None
+            raise SdvtError("UNAVAILABLE", f"the step stream of session {self.id} ended early") from None
 
     def _send(self, **fields: Any) -> StepResult:
         if self.closed:
             raise SdvtError("FAILED_PRECONDITION", f"session {self.id} is closed on this client")
         request = pb.StepRequest(session_id=self.id, epoch=self.epoch, seq=self.next_seq, **fields)
         start = time.perf_counter()
-        try:
-            if self._stream is not None:
-                reply = self._stream.send(request, self.client.timeout)
-            else:
-                reply = self.client._stub.Step(request, timeout=self.client.timeout, metadata=self.client._metadata)
-        except _StepTimeout:
-            self._stream = None
-            raise timeout_error(self, self.client.timeout) from None
-        except grpc.RpcError as error:
-            self._stream = None  # a failed step ends the stream
-            raise from_rpc_error(error, f"sending step {self.next_seq} of session {self.id}") from None
-        except StopIteration:
-            self._stream = None
-            raise SdvtError("UNAVAILABLE", f"the step stream of session {self.id} ended early") from None
+        reply = self._failing_over(lambda: self._exchange(request))
         result = StepResult.from_proto(reply, time.perf_counter() - start)
         self.next_seq += 1
         self.last_request = request
+        if self._journal is not None:
+            self._journal.steps.append((request, reply.SerializeToString(deterministic=True)))
+            rollout_end = request.episode_start and request.seq > 0
+            every = self.failover.snapshot_every if self.failover is not None else 0
+            if rollout_end or (every and len(self._journal.steps) >= every):
+                self._rebase_journal()
         return result
 
+    def _rebase_journal(self) -> None:
+        """A new snapshot replaces the journal; if the replica is gone already, the journal
+        keeps growing from the old one and the next step fails over."""
+        assert self._journal is not None
+        try:
+            self._journal.rebase(self.snapshot())
+        except SdvtError as error:
+            if error.code not in FAILOVER_CODES:
+                raise
+
+    def _failing_over(self, call: Any) -> Any:
+        """`call()`, moving the session to a live replica and calling again while the answer
+        says its replica is gone (at most `failover.attempts` moves, with backoff)."""
+        try:
+            return call()
+        except SdvtError as error:
+            if self.failover is None or self._journal is None or error.code not in FAILOVER_CODES:
+                raise
+            cause = error
+        for attempt in range(self.failover.attempts):
+            time.sleep(self.failover.backoff_s * 2**attempt)
+            try:
+                self._move()
+                return call()
+            except SdvtError as error:
+                if error.code not in FAILOVER_CODES:
+                    raise
+                cause = error
+        raise SdvtError(
+            "UNAVAILABLE",
+            f"session {self.id} could not move to a live replica in {self.failover.attempts} attempts; last: {cause}",
+        )
+
+    def _move(self) -> None:
+        """Restore the journal's snapshot (the proxy routes it to a live replica), then replay
+        the steps since and check each answer against the one received before."""
+        assert self._journal is not None
+        stream, self._stream = self._stream, None
+        if stream is not None:
+            stream.cancel()
+        restore = pb.RestoreSessionRequest(snapshot=self._journal.snapshot)
+        reply = self.client._call("RestoreSession", restore, metadata=self.metadata)
+        self.id, self.epoch = reply.session_id, reply.epoch
+        if self.streaming:
+            self._stream = self._open_stream()
+        for request, received in self._journal.steps:
+            replayed = self._exchange(request).SerializeToString(deterministic=True)
+            if replayed != received:
+                raise SdvtError(
+                    "DATA_LOSS",
+                    f"step {request.seq} of session {self.id}, replayed on another replica, answered "
+                    "differently than before the failover: the replicas do not serve identically "
+                    "(the same checkpoint on CPU with the default --dense-max-batch is required; "
+                    'docs/replicas.md, "Failover")',
+                )
+        self._journal.failovers += 1
+
     def info(self) -> pb.SessionInfo:
-        return self.client._call("GetSession", pb.GetSessionRequest(session_id=self.id))
+        request = pb.GetSessionRequest(session_id=self.id)
+        return self._failing_over(lambda: self.client._call("GetSession", request, metadata=self.metadata))
 
     def snapshot(self) -> bytes:
-        return self.client._call("SnapshotSession", pb.SnapshotSessionRequest(session_id=self.id)).snapshot
+        request = pb.SnapshotSessionRequest(session_id=self.id)
+        return self.client._call("SnapshotSession", request, metadata=self.metadata).snapshot
 
     def close(self, *, best_effort: bool = False) -> pb.CloseSessionResponse | None:
         """End the stream and close the session (idempotent; the trial's end, not a rollout's).
@@ -346,9 +441,11 @@ class Session(SessionBase):
                     stream.close(self.client.timeout)
                 except grpc.RpcError:
                     pass  # the stream already failed; CloseSession reports the state below
-            return self.client._call("CloseSession", pb.CloseSessionRequest(session_id=self.id))
-        except SdvtError:
-            if best_effort:
+            request = pb.CloseSessionRequest(session_id=self.id)
+            return self.client._call("CloseSession", request, metadata=self.metadata)
+        except SdvtError as error:
+            # Under failover, a session whose replica is gone has nothing left to close.
+            if best_effort or (self._journal is not None and error.code in FAILOVER_CODES):
                 return None
             raise
 
@@ -389,15 +486,38 @@ class Client(Connection):
     `server` defaults to `SDVT_SERVER` (else 127.0.0.1:50051), `token` to `SDVT_TOKEN`.
     `timeout` (seconds) bounds every call, each step on a stream included: a server that does
     not answer in time gives `SdvtError` DEADLINE_EXCEEDED naming the step. Read-only calls are
-    retried on UNAVAILABLE with backoff (`READ_ONLY_METHODS`); steps never are."""
+    retried on UNAVAILABLE with backoff (`READ_ONLY_METHODS`); steps never are.
+
+    `failover` (docs/replicas.md, "Failover"): `None` turns it on when the endpoint is a
+    replicated one (its proxy marks every answer), `True` or a `Failover` turns it on with
+    those settings, `False` off. Sessions under failover survive the loss of their replica."""
 
     channel_factory = staticmethod(grpc.insecure_channel)
 
-    def _call(self, method: str, request: Any) -> Any:
+    def __init__(self, server: str | None = None, *, failover: bool | Failover | None = None, **kwargs: Any):
+        super().__init__(server, **kwargs)
+        self._failover = Failover() if failover is True else failover
+
+    def _call(self, method: str, request: Any, *, metadata: list[tuple[str, str]] | None = None) -> Any:
+        return self._call_with_metadata(method, request, metadata=metadata)[0]
+
+    def _call_with_metadata(
+        self, method: str, request: Any, *, metadata: list[tuple[str, str]] | None = None
+    ) -> tuple[Any, Any]:
+        """(answer, the call's initial metadata)."""
         try:
-            return getattr(self._stub, method)(request, timeout=self.timeout, metadata=self._metadata)
+            answer, call = getattr(self._stub, method).with_call(
+                request, timeout=self.timeout, metadata=self._metadata if metadata is None else metadata
+            )
         except grpc.RpcError as error:
             raise from_rpc_error(error, f"calling {method} on {self.address}") from None
+        return answer, call.initial_metadata()
+
+    def _failover_for(self, initial_metadata: Any) -> Failover | None:
+        if self._failover is None:
+            replicated = any(k == REPLICATED_HEADER for k, _ in initial_metadata or ())
+            return Failover() if replicated else None
+        return self._failover or None
 
     def list_models(self) -> list[ModelInfo]:
         return [ModelInfo.from_proto(m) for m in self._call("ListModels", pb.ListModelsRequest()).models]
@@ -410,20 +530,30 @@ class Client(Connection):
         self, model: str | None = None, *, seed: int = 0, deterministic: bool = False, streaming: bool | None = None
     ) -> Session:
         request = pb.CreateSessionRequest(model=model or "", seed=seed, deterministic=deterministic)
-        reply = self._call("CreateSession", request)
-        return Session(
+        key = new_session_key()
+        reply, initial = self._call_with_metadata(
+            "CreateSession", request, metadata=[*self._metadata, (SESSION_KEY_HEADER, key)]
+        )
+        session = Session(
             self,
             reply,
+            key=key,
             seed=seed,
             deterministic=deterministic,
             streaming=self.streaming if streaming is None else streaming,
+            failover=self._failover_for(initial),
         )
+        session._start_journal()
+        return session
 
     def restore_session(self, snapshot: bytes, *, streaming: bool | None = None) -> Session:
         """Recreate a session from `Session.snapshot()` bytes (on this or another server with the
         same checkpoint); it continues at the snapshot's step, one epoch higher."""
-        reply = self._call("RestoreSession", pb.RestoreSessionRequest(snapshot=snapshot))
-        state = self._call("GetSession", pb.GetSessionRequest(session_id=reply.session_id))
+        key = new_session_key()
+        metadata = [*self._metadata, (SESSION_KEY_HEADER, key)]
+        request = pb.RestoreSessionRequest(snapshot=snapshot)
+        reply, initial = self._call_with_metadata("RestoreSession", request, metadata=metadata)
+        state = self._call("GetSession", pb.GetSessionRequest(session_id=reply.session_id), metadata=metadata)
         model = self._call("GetModel", pb.GetModelRequest(model=state.model))
         created = pb.CreateSessionResponse(
             session_id=reply.session_id, epoch=reply.epoch, prior=state.belief, model=model
@@ -431,11 +561,14 @@ class Client(Connection):
         session = Session(
             self,
             created,
+            key=key,
             seed=None,
             deterministic=state.deterministic,
             streaming=self.streaming if streaming is None else streaming,
+            failover=self._failover_for(initial),
         )
         session.next_seq = reply.next_seq
+        session._start_journal(snapshot)
         return session
 
     def close(self) -> None:

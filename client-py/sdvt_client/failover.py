@@ -1,0 +1,65 @@
+"""Client failover for replicated serving (docs/replicas.md, "Failover"): what a session keeps
+so that it can move to another replica when its own becomes unreachable.
+
+A session under failover holds its last snapshot and every step request sent since with the
+response it got. When a call fails in a way that says the replica is gone, the session
+restores the snapshot through the proxy (which routes it to a live replica), sends the
+recorded requests again and checks that every response is bit for bit the one already
+received (the server's outputs do not depend on load or process on CPU: docs/serving.md,
+"Determinism"), then sends the failed request. The caller sees no failure; a mismatch is an
+`SdvtError` DATA_LOSS, since the session could not be moved faithfully.
+"""
+
+from __future__ import annotations
+
+import secrets
+from dataclasses import dataclass, field
+
+# Routing (docs/replicas.md): the client sets the session key on every call of a session; a
+# replicated endpoint's proxy sets REPLICATED_HEADER on every response.
+SESSION_KEY_HEADER = "x-sdvt-session-key"
+REPLICATED_HEADER = "x-sdvt-replicated"
+
+# Answers that mean "this replica cannot serve the session any more": it is unreachable
+# (UNAVAILABLE) or does not answer in time, the proxy reset the stream when it died
+# (CANCELLED), or the replica the proxy now routes to never had the session (NOT_FOUND). The
+# server's own errors (invalid input, a stale seq, INTERNAL for a non-finite result) are not.
+FAILOVER_CODES = frozenset({"UNAVAILABLE", "CANCELLED", "DEADLINE_EXCEEDED", "NOT_FOUND"})
+
+
+def new_session_key() -> str:
+    """The routing key a session carries on every call (a proxy hashes it to a replica)."""
+    return secrets.token_hex(16)
+
+
+@dataclass(frozen=True)
+class Failover:
+    """How a session under failover keeps itself movable.
+
+    - `snapshot_every`: also snapshot after this many steps within a rollout (0: only at
+      creation and after every rollout end; a Meta-World rollout is 500 steps, so a failover
+      replays at most that many).
+    - `attempts`: restores tried before giving up (each through the proxy, which routes to a
+      live replica), `backoff_s` the wait before the second, doubled after each."""
+
+    snapshot_every: int = 0
+    attempts: int = 5
+    backoff_s: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.snapshot_every < 0 or self.attempts < 1 or self.backoff_s < 0:
+            raise ValueError(f"invalid failover settings: {self}")
+
+
+@dataclass
+class Journal:
+    """The last snapshot and the (request, serialized response) of every step since."""
+
+    snapshot: bytes
+    steps: list[tuple[object, bytes]] = field(default_factory=list)
+    # Times the session moved to another replica.
+    failovers: int = 0
+
+    def rebase(self, snapshot: bytes) -> None:
+        self.snapshot = snapshot
+        self.steps.clear()
