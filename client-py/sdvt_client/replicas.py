@@ -178,14 +178,15 @@ class Replicas:
                 return int(line.split("server_id=")[1].split()[0])
         return None
 
-    def add(self) -> int:
-        """Start a replica in the first free slot and route to it once HAProxy sees it ready;
-        returns the slot."""
+    def add(self, extra_args: list[str] | None = None) -> int:
+        """Start a replica (with `extra_args` after the common ones) in the first free slot and
+        route to it once HAProxy sees it ready; returns the slot."""
         free = [s for s in range(1, self.slots + 1) if s not in self._used]
         if not free:
             raise RuntimeError(f"all {self.slots} replica slots are used")
         slot = free[0]
-        server = LocalServer(self.args, self.workdir / f"replica-{slot}.log", binary=self.binary, env=self.env)
+        args = [*self.args, *(extra_args or [])]
+        server = LocalServer(args, self.workdir / f"replica-{slot}.log", binary=self.binary, env=self.env)
         self.replicas[slot] = server
         self._used.add(slot)
         for backend, address in (("rest", server.http), ("grpc", server.grpc)):

@@ -203,9 +203,22 @@ fn request_of(id: &str, t: u64) -> proto::StepRequest {
     r
 }
 
+/// The metadata key a replicated endpoint's proxy routes by (docs/replicas.md, "Routing").
+const SESSION_KEY_HEADER: &str = "x-sdvt-session-key";
+
+/// `message` with the routing key of the session of `seed`: a proxy in front of replicas sends
+/// every call of a session to the same replica by this key (docs/replicas.md, "Routing"). The
+/// mux mode shares one stream among sessions and so cannot be routed by session.
+fn keyed<T>(message: T, seed: u64) -> tonic::Request<T> {
+    let mut request = tonic::Request::new(message);
+    let key = format!("loadgen-{seed}").parse().expect("an ASCII key");
+    request.metadata_mut().insert(SESSION_KEY_HEADER, key);
+    request
+}
+
 async fn new_session(client: &mut Client, seed: u64) -> anyhow::Result<String> {
     let request = CreateSessionRequest { model: String::new(), seed, deterministic: false };
-    Ok(client.create_session(request).await?.into_inner().session_id)
+    Ok(client.create_session(keyed(request, seed)).await?.into_inner().session_id)
 }
 
 /// One session's closed loop over its own StepStream.
@@ -223,7 +236,7 @@ impl Streamer {
         let id = new_session(client, seed).await?;
         let (tx, requests) = mpsc::channel(4);
         tx.send(request_of(&id, 0)).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
-        let rx = client.step_stream(ReceiverStream::new(requests)).await?.into_inner();
+        let rx = client.step_stream(keyed(ReceiverStream::new(requests), seed)).await?.into_inner();
         Ok(Self { tx, rx, id, t: 0 })
     }
 
@@ -263,7 +276,7 @@ async fn latency(client: &mut Client, streaming: bool, n: usize) -> anyhow::Resu
         let id = new_session(client, 2).await?;
         for t in 0..(warmup + n) as u64 {
             let start = Instant::now();
-            client.step(request_of(&id, t)).await?;
+            client.step(keyed(request_of(&id, t), 2)).await?;
             if t as usize >= warmup {
                 times.push(start.elapsed().as_secs_f64() * 1e3);
             }
@@ -326,51 +339,74 @@ impl Mode {
     }
 }
 
+/// What one throughput measurement gives: steps/s, and the round trips of the steps taken
+/// within the measured window (none in mux mode), in milliseconds.
+struct Throughput {
+    rate: f64,
+    round_trips_ms: Vec<f64>,
+}
+
 /// Steps/s of `sessions` concurrent closed-loop sessions.
-async fn throughput(clients: &[Client], sessions: usize, mode: Mode, seconds: f64) -> anyhow::Result<f64> {
+async fn throughput(clients: &[Client], sessions: usize, mode: Mode, seconds: f64) -> anyhow::Result<Throughput> {
     let done = Arc::new(AtomicU64::new(0));
     let stop = Arc::new(AtomicBool::new(false));
+    let measuring = Arc::new(AtomicBool::new(false));
     let mut tasks = Vec::new();
     if mode == Mode::Mux {
         for (c, client) in clients.iter().enumerate() {
             let seeds: Vec<u64> = (0..sessions as u64).filter(|i| *i as usize % clients.len() == c).collect();
             if !seeds.is_empty() {
-                tasks.push(tokio::spawn(mux_loop(client.clone(), seeds, done.clone(), stop.clone())));
+                let (done, stop) = (done.clone(), stop.clone());
+                let client = client.clone();
+                tasks.push(tokio::spawn(async move { mux_loop(client, seeds, done, stop).await.map(|()| Vec::new()) }));
             }
         }
     }
     for i in (0..sessions).filter(|_| mode != Mode::Mux) {
         let mut client = clients[i % clients.len()].clone();
-        let (done, stop) = (done.clone(), stop.clone());
+        let (done, stop, measuring) = (done.clone(), stop.clone(), measuring.clone());
         let streaming = mode == Mode::Stream;
         tasks.push(tokio::spawn(async move {
+            let mut round_trips = Vec::new();
+            let mut timed = |start: Instant| {
+                done.fetch_add(1, Ordering::Relaxed);
+                if measuring.load(Ordering::Relaxed) {
+                    round_trips.push(start.elapsed().as_secs_f64() * 1e3);
+                }
+            };
             if streaming {
                 let mut s = Streamer::open(&mut client, i as u64).await?;
                 while !stop.load(Ordering::Relaxed) {
+                    let start = Instant::now();
                     s.step().await?;
-                    done.fetch_add(1, Ordering::Relaxed);
+                    timed(start);
                 }
             } else {
                 let id = new_session(&mut client, i as u64).await?;
                 let mut t = 0;
                 while !stop.load(Ordering::Relaxed) {
-                    client.step(request_of(&id, t)).await?;
+                    let start = Instant::now();
+                    client.step(keyed(request_of(&id, t), i as u64)).await?;
                     t += 1;
-                    done.fetch_add(1, Ordering::Relaxed);
+                    timed(start);
                 }
             }
-            anyhow::Ok(())
+            anyhow::Ok(round_trips)
         }));
     }
     tokio::time::sleep(Duration::from_millis(500)).await;
+    measuring.store(true, Ordering::Relaxed);
     let (c0, t0) = (done.load(Ordering::Relaxed), Instant::now());
     tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
     let (c1, elapsed) = (done.load(Ordering::Relaxed), t0.elapsed().as_secs_f64());
+    measuring.store(false, Ordering::Relaxed);
     stop.store(true, Ordering::Relaxed);
+    let mut round_trips_ms = Vec::new();
     for task in tasks {
-        task.await??;
+        round_trips_ms.extend(task.await??);
     }
-    Ok((c1 - c0) as f64 / elapsed)
+    round_trips_ms.sort_by(f64::total_cmp);
+    Ok(Throughput { rate: (c1 - c0) as f64 / elapsed, round_trips_ms })
 }
 
 /// Steps/s of core::protocol::step on `batch` agents in this process.
@@ -514,8 +550,8 @@ fn median(values: &[f64]) -> f64 {
 /// The first step's omega_y of a fresh deterministic session.
 async fn first_belief(client: &mut Client) -> anyhow::Result<Vec<f32>> {
     let request = CreateSessionRequest { model: String::new(), seed: 7, deterministic: true };
-    let id = client.create_session(request).await?.into_inner().session_id;
-    let response = client.step(request_of(&id, 0)).await?.into_inner();
+    let id = client.create_session(keyed(request, 7)).await?.into_inner().session_id;
+    let response = client.step(keyed(request_of(&id, 0), 7)).await?.into_inner();
     let belief = response.belief.context("a step response without a belief")?;
     Ok(belief.omega_y)
 }
@@ -645,10 +681,17 @@ async fn run(args: Args) -> anyhow::Result<()> {
             let used = n.div_ceil(per_connection).max(1);
             let with_raw = n == 256 && raw_model.is_some();
             let mut rates = vec![Vec::new(); targets.len()];
+            let mut p50s = vec![Vec::new(); targets.len()];
+            let mut p99s = vec![Vec::new(); targets.len()];
             let mut raws = Vec::new();
             for _ in 0..rounds {
                 for (k, target) in targets.iter().enumerate() {
-                    rates[k].push(throughput(&target.clients[..used], n, mode, args.seconds).await?);
+                    let measured = throughput(&target.clients[..used], n, mode, args.seconds).await?;
+                    rates[k].push(measured.rate);
+                    if !measured.round_trips_ms.is_empty() {
+                        p50s[k].push(percentile(&measured.round_trips_ms, 0.5));
+                        p99s[k].push(percentile(&measured.round_trips_ms, 0.99));
+                    }
                 }
                 if with_raw {
                     raws.push(raw(256, args.seconds)?);
@@ -656,7 +699,13 @@ async fn run(args: Args) -> anyhow::Result<()> {
             }
             for (k, target) in targets.iter_mut().enumerate() {
                 let rate = target.record(&format!("throughput_{name}_{n}"), &rates[k]);
-                println!("throughput {name:6} {n:4} sessions, {}: {rate:9.0} steps/s", target.label);
+                let mut line = format!("throughput {name:6} {n:4} sessions, {}: {rate:9.0} steps/s", target.label);
+                if !p50s[k].is_empty() {
+                    let p50 = target.record(&format!("latency_{name}_{n}_p50_ms"), &p50s[k]);
+                    let p99 = target.record(&format!("latency_{name}_{n}_p99_ms"), &p99s[k]);
+                    line += &format!(", round trip p50 {p50:.2} ms, p99 {p99:.2} ms");
+                }
+                println!("{line}");
             }
             if let Some(theirs) = rates.get(1) {
                 let ratio = record_ratio(&mut ratios, &format!("throughput_{name}_{n}_vs_baseline"), &rates[0], theirs);
