@@ -6,7 +6,7 @@ HAProxy's gRPC frontend speaks HTTP/2 (h2c) and its REST frontend HTTP/1.1. Both
 header `x-sdvt-session-key`, which the client sets on every call of a session: consistent
 hashing picks a replica for a new key, and a stick table shared by both backends keeps a key on
 the replica that first served it, so adding a replica moves no open session. A replica is
-routed to while its `/readyz` answers 200 (checked every 250 ms); a dead or draining one gets
+routed to while its `/readyz` answers 200 (checked every 250 ms, out after two failures); a dead or draining one gets
 no new sessions, and a key stuck to it moves to a live replica on its next call. Every replica
 shares one snapshot key, so a session snapshotted on one restores on any other.
 """
@@ -31,6 +31,10 @@ from .local_server import LocalServer
 # Server slots declared in the config: replicas beyond the first ones are added at run time
 # through HAProxy's admin socket, into a disabled slot (no reload, so the stick table stays).
 DEFAULT_SLOTS = 8
+# Health checks of /readyz: every 250 ms; two failures in a row mark a replica down (a refused
+# connection fails at once, so a dead replica is out within about 0.5 s), and a check may take
+# up to 2 s before it counts as failed, since a replica busy with hundreds of streams can be
+# slow to answer it and must not be taken out for that.
 CHECK_INTERVAL_MS = 250
 
 
@@ -56,7 +60,7 @@ def haproxy_config(grpc_port: int, http_port: int, admin_socket: Path, slots: in
     def servers(kind: str) -> str:
         if kind == "grpc":  # follows the state of the REST server of the same replica
             return "".join(f"  server r{i} 127.0.0.1:1 id {i} proto h2 track rest/r{i}\n" for i in range(1, slots + 1))
-        check = f"check inter {CHECK_INTERVAL_MS}ms fall 1 rise 1 disabled"
+        check = f"check inter {CHECK_INTERVAL_MS}ms fall 2 rise 1 disabled"
         return "".join(f"  server r{i} 127.0.0.1:1 id {i} {check}\n" for i in range(1, slots + 1))
 
     routing = f"  balance hdr({SESSION_KEY_HEADER})\n  hash-type consistent\n"
@@ -67,6 +71,7 @@ def haproxy_config(grpc_port: int, http_port: int, admin_socket: Path, slots: in
         "defaults\n"
         "  mode http\n"
         "  timeout connect 1s\n"
+        "  timeout check 2s\n"
         "  timeout client 1h\n"
         "  timeout server 1h\n"
         "  timeout http-request 10s\n"

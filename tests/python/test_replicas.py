@@ -83,7 +83,7 @@ def test_a_session_whose_replica_is_killed_continues_on_another_with_identical_a
         def kill(t: int, session: sc.Session) -> None:
             if t == kill_at:
                 slots.append(r.sticky_slot(session.key))
-                r.replicas[slots[0]].proc.kill()  # SIGKILL; the proxy notices within 250 ms
+                r.replicas[slots[0]].proc.kill()  # SIGKILL; the proxy notices within about 0.5 s
 
         moved, session = meta_episode(client, seed=11, on_step=kill)
     assert session.failovers == 1
