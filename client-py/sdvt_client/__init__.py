@@ -1,7 +1,8 @@
 """sdvt_client: drive environments against sdvt-server's belief sessions over gRPC.
 
 - `rollout(task)`: one meta-episode of a Meta-World v3 task (or a Gymnasium env), MCAP-logged
-  when `mcap_path` is given;
+  when `mcap_path` is given; `rollout_vector(vec_env)`: one per sub-env of a Gymnasium
+  VectorEnv, each in its own session;
 - `evaluate(...)`: a benchmark split under the paper's protocol or Meta-World v3's, over
   processes or a Ray cluster;
 - `composition(trajectory | mcap_path)`: the subtask composition the model infers;
@@ -21,6 +22,7 @@ from .local_server import LocalServer
 from .mcap_log import McapRecorder, Recording, read_mcap
 from .rollout import RolloutResult, rollout
 from .seeds import session_seed
+from .vector import rollout_vector
 
 __all__ = [
     "AsyncClient",
@@ -41,5 +43,6 @@ __all__ = [
     "evaluate",
     "read_mcap",
     "rollout",
+    "rollout_vector",
     "session_seed",
 ]

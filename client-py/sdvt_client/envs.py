@@ -151,6 +151,41 @@ class MetaWorldTask(EnvAdapter):
 EnvLike = Any  # a Gymnasium env (reset/step, observation_space, action_space)
 
 
+def check_box_spaces(name: str, observation_space: Any, action_space: Any) -> None:
+    """Refuse what SDVT's policy cannot drive: it is a Gaussian over a flat Box."""
+    import gymnasium as gym
+
+    for what, space in [("observation", observation_space), ("action", action_space)]:
+        if not isinstance(space, gym.spaces.Box):
+            raise TypeError(
+                f"{name}: its {what} space is {space}; SDVT's policy is a Gaussian over a flat Box, "
+                "so only Box observation and action spaces are supported (wrap the env, e.g. with "
+                "gymnasium.wrappers.FlattenObservation for a Dict observation)"
+            )
+
+
+class ActionMap:
+    """The policy's actions, in [-1, 1], as a Box action space receives them: mapped affinely
+    onto its bounds (`rescale`), else as they are; clipped to the bounds either way."""
+
+    def __init__(self, action_space: Any, name: str, rescale: bool):
+        low, high = (np.asarray(b, dtype=np.float64) for b in (action_space.low, action_space.high))
+        if rescale and not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError(f"{name}: unbounded action space {action_space}; pass rescale_actions=False")
+        self.low, self.high, self.rescale, self.dtype = low, high, rescale, action_space.dtype
+
+    def __call__(self, action: np.ndarray) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64)
+        if self.rescale:
+            a = self.low + (a + 1.0) * 0.5 * (self.high - self.low)
+        return np.clip(a, self.low, self.high).astype(self.dtype)
+
+
+def reset_seed(session_seed: int) -> int:
+    """The env seed of a meta-episode's first reset: Gymnasium takes 32 bits."""
+    return session_seed % 2**32
+
+
 class GymnasiumEnv(EnvAdapter):
     """A Gymnasium env as a rollout drives it (client-py/README.md, "Gymnasium"): the policy's
     actions, in [-1, 1], are mapped affinely onto the env's Box bounds (`rescale_actions`;
@@ -162,31 +197,15 @@ class GymnasiumEnv(EnvAdapter):
         import gymnasium as gym
 
         if isinstance(env, gym.vector.VectorEnv):
-            raise TypeError(f"{name} is a VectorEnv: roll out one sub-env per session (e.g. a factory of one env)")
-        for what, space in [("observation", env.observation_space), ("action", env.action_space)]:
-            if not isinstance(space, gym.spaces.Box):
-                raise TypeError(
-                    f"{name}: its {what} space is {space}; SDVT's policy is a Gaussian over a flat Box, "
-                    "so only Box observation and action spaces are supported (wrap the env, e.g. with "
-                    "gymnasium.wrappers.FlattenObservation for a Dict observation)"
-                )
-        low, high = (np.asarray(b, dtype=np.float64) for b in (env.action_space.low, env.action_space.high))
-        if rescale_actions and not (np.isfinite(low).all() and np.isfinite(high).all()):
-            raise ValueError(f"{name}: unbounded action space {env.action_space}; pass rescale_actions=False")
-        self.env, self.name, self.rescale = env, name, rescale_actions
-        self.low, self.high = low, high
+            raise TypeError(f"{name} is a VectorEnv: use sdvt_client.rollout_vector (one session per sub-env)")
+        check_box_spaces(name, env.observation_space, env.action_space)
+        self.env, self.name = env, name
+        self.env_action = ActionMap(env.action_space, name, rescale_actions)
         self.seed: int | None = None
-
-    def env_action(self, action: np.ndarray) -> np.ndarray:
-        """What the env receives for the policy's (clipped) action."""
-        a = np.asarray(action, dtype=np.float64)
-        if self.rescale:
-            a = self.low + (a + 1.0) * 0.5 * (self.high - self.low)
-        return np.clip(a, self.low, self.high).astype(self.env.action_space.dtype)
 
     def seed_first_reset(self, seed: int) -> None:
         """The next reset (the meta-episode's first) is seeded from the session seed."""
-        self.seed = seed % 2**32
+        self.seed = reset_seed(seed)
 
     def reset(self) -> tuple[np.ndarray, dict]:
         seed, self.seed = self.seed, None
@@ -219,7 +238,7 @@ def make_env(
             made = task() if callable(task) and not hasattr(task, "step") else task
         name = getattr(getattr(made, "spec", None), "id", None) or type(made).__name__
         env = GymnasiumEnv(made, name, rescale_actions=rescale_actions)
-    check_sizes(env, model, name)
+    check_sizes(env.observation_space, env.action_space, model, name)
     return env, name
 
 
@@ -233,13 +252,13 @@ def is_metaworld_task(task: str) -> bool:
     return task not in gym.registry
 
 
-def check_sizes(env: Any, model: ModelInfo, name: str) -> None:
-    obs_shape = tuple(getattr(env.observation_space, "shape", ()) or ())
-    act_shape = tuple(getattr(env.action_space, "shape", ()) or ())
+def check_sizes(observation_space: Any, action_space: Any, model: ModelInfo, name: str) -> None:
+    obs_shape = tuple(getattr(observation_space, "shape", ()) or ())
+    act_shape = tuple(getattr(action_space, "shape", ()) or ())
     obs_dim = int(np.prod(obs_shape)) if obs_shape else None
     act_dim = int(np.prod(act_shape)) if act_shape else None
     if obs_dim != model.obs_dim or act_dim != model.action_dim:
         raise ValueError(
-            f"{name} has observation size {obs_dim} and action size {act_dim} (spaces {env.observation_space} / "
-            f"{env.action_space}); model `{model.id}` expects {model.obs_dim} and {model.action_dim}"
+            f"{name} has observation size {obs_dim} and action size {act_dim} (spaces {observation_space} / "
+            f"{action_space}); model `{model.id}` expects {model.obs_dim} and {model.action_dim}"
         )

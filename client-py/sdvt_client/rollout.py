@@ -81,6 +81,34 @@ def timings_of(trial: TrialResult) -> Timings:
     )
 
 
+def rollout_result(
+    trial: TrialResult,
+    info: ModelInfo,
+    task: str,
+    variant: int | None,
+    seed: int,
+    deterministic: bool,
+    mcap_path: Path | None = None,
+) -> RolloutResult:
+    return RolloutResult(
+        task=task,
+        variant=variant,
+        split=info.split_of(task),
+        seed=seed,
+        deterministic=deterministic,
+        model=info.id,
+        checkpoint_sha256=info.checkpoint_sha256,
+        rollout_returns=trial.rollout_returns,
+        rollout_success=trial.rollout_success,
+        rollout_lengths=trial.rollout_lengths,
+        final_success=bool(trial.rollout_success[-1]),
+        omega=np.stack(trial.omega),
+        final_omega=trial.final_omega if trial.final_omega is not None else np.zeros(0, np.float32),
+        timings=timings_of(trial),
+        mcap_path=mcap_path,
+    )
+
+
 def mcap_metadata(
     model: ModelInfo, task: str, variant: int | None, seed: int, deterministic: bool, *, env: Any, **extra: Any
 ):
@@ -194,22 +222,14 @@ def rollout(
             task=name, variant=variant, seed=session_seed_value, deterministic=deterministic, mcap_path=mcap_path,
             on_step=on_step,
         )  # fmt: skip
-        return RolloutResult(
-            task=name,
-            variant=variant,
-            split=info.split_of(name),
-            seed=session_seed_value,
-            deterministic=deterministic,
-            model=info.id,
-            checkpoint_sha256=info.checkpoint_sha256,
-            rollout_returns=trial.rollout_returns,
-            rollout_success=trial.rollout_success,
-            rollout_lengths=trial.rollout_lengths,
-            final_success=bool(trial.rollout_success[-1]),
-            omega=np.stack(trial.omega),
-            final_omega=trial.final_omega if trial.final_omega is not None else np.zeros(0, np.float32),
-            timings=timings_of(trial),
-            mcap_path=Path(mcap_path) if mcap_path is not None else None,
+        return rollout_result(
+            trial,
+            info,
+            name,
+            variant,
+            session_seed_value,
+            deterministic,
+            None if mcap_path is None else Path(mcap_path),
         )
     finally:
         if bar is not None:

@@ -34,6 +34,85 @@ class TrialResult:
     latencies_s: list[float] = field(default_factory=list, repr=False)
 
 
+class TrialPlayer:
+    """One trial's side of the step protocol, fed one env step at a time, so that one loop can
+    drive a single env (`run_trial`) or every sub-env of a vector env (`rollout_vector`):
+    `begin(s_0)`, then `observe(...)` per env step; when that says the rollout ended and another
+    follows, the env is reset and `next_rollout(s'_0)` sends the boundary. `action` is what the
+    env gets next; `done` once the final step is sent."""
+
+    def __init__(
+        self,
+        session: Session,
+        horizon: int,
+        end_on_success: Sequence[bool],
+        *,
+        recorder: McapRecorder | None = None,
+        on_step: Callable[[int], None] | None = None,
+    ):
+        self.session, self.horizon, self.end_on_success = session, horizon, end_on_success
+        self.recorder, self.on_step = recorder, on_step
+        self.out = TrialResult()
+        self.started = time.perf_counter()
+        self.rollout, self.t, self.ret, self.succeeded, self.success_now = 0, 0, 0.0, False, False
+        self.action: np.ndarray | None = None
+        self.done = False
+        self._reward, self._terminal = 0.0, np.zeros(0, np.float32)
+
+    def _send(self, method: Callable[..., StepResult], *args: Any) -> StepResult:
+        sent = time.perf_counter()
+        result = method(*args)
+        self.out.server_s += time.perf_counter() - sent
+        self.out.latencies_s.append(result.latency_s)
+        if self.recorder is not None:
+            request = self.session.last_request
+            self.recorder.record(request, result, rollout=self.rollout, t=self.t, success=self.success_now)
+        self.out.omega.append(result.belief.omega)
+        self.action = result.action
+        return result
+
+    def begin(self, obs: Any) -> None:
+        """s_0 of the meta-episode."""
+        self._send(self.session.first, np.asarray(obs, dtype=np.float32))
+
+    def observe(self, next_obs: Any, reward: float, terminated: bool, truncated: bool, info: dict) -> bool:
+        """What the env returned for `action`; True when the rollout ended and another follows
+        (reset the env, then `next_rollout`). The meta-episode's last transition goes as `final`."""
+        self.t += 1
+        self.out.steps += 1
+        reward = float(np.float32(reward))
+        self.ret += reward
+        self.success_now = float(info.get("success", 0.0)) > 0.0
+        self.succeeded |= self.success_now
+        if self.on_step is not None:
+            self.on_step(self.out.steps)
+        ended = self.t >= self.horizon or terminated or truncated
+        ended |= self.end_on_success[self.rollout] and self.success_now
+        if not ended:
+            self._send(self.session.step, np.asarray(next_obs, dtype=np.float32), reward)
+            return False
+        self.out.rollout_returns.append(self.ret)
+        self.out.rollout_success.append(self.succeeded)
+        self.out.rollout_lengths.append(self.t)
+        terminal = np.asarray(next_obs, dtype=np.float32)
+        if self.rollout + 1 < len(self.end_on_success):
+            self._reward, self._terminal = reward, terminal
+            return True
+        result = self._send(self.session.final, reward, terminal)
+        self.out.final_omega = result.belief.omega
+        self.out.wall_s = time.perf_counter() - self.started
+        self.done = True
+        return False
+
+    def next_rollout(self, reset_obs: Any) -> None:
+        """The rollout boundary after the env's reset: s'_0 with the ended rollout's r_H, s_H."""
+        self.rollout, self.t, self.ret, self.succeeded = self.rollout + 1, 0, 0.0, False
+        self._send(self.session.rollout_end, np.asarray(reset_obs, dtype=np.float32), self._reward, self._terminal)
+        self.success_now = False
+        if self.recorder is not None:
+            self.recorder.flush()
+
+
 def run_trial(
     session: Session,
     env: Any,
@@ -45,58 +124,16 @@ def run_trial(
 ) -> TrialResult:
     """Play one episode per entry of `end_on_success` (False: exactly `horizon` steps unless the
     env ends it; True: also stop at the first success)."""
-    out = TrialResult()
-    started = time.perf_counter()
-    rollout, t, ret, succeeded, success_now = 0, 0, 0.0, False, False
-
-    def send(method: Callable[..., StepResult], *args: Any) -> StepResult:
-        sent = time.perf_counter()
-        result = method(*args)
-        out.server_s += time.perf_counter() - sent
-        out.latencies_s.append(result.latency_s)
-        if recorder is not None:
-            request = session.last_request
-            recorder.record(request, result, rollout=rollout, t=t, success=success_now)
-        out.omega.append(result.belief.omega)
-        return result
+    player = TrialPlayer(session, horizon, end_on_success, recorder=recorder, on_step=on_step)
 
     def env_call(fn: Callable[..., Any], *args: Any) -> Any:
         begun = time.perf_counter()
         value = fn(*args)
-        out.env_s += time.perf_counter() - begun
+        player.out.env_s += time.perf_counter() - begun
         return value
 
-    obs, _ = env_call(env.reset)
-    result = send(session.first, np.asarray(obs, dtype=np.float32))
-    episodes = len(end_on_success)
-    while True:
-        assert result.action is not None
-        next_obs, reward, terminated, truncated, info = env_call(env.step, result.action)
-        t += 1
-        out.steps += 1
-        reward = float(np.float32(reward))
-        ret += reward
-        success_now = float(info.get("success", 0.0)) > 0.0
-        succeeded |= success_now
-        if on_step is not None:
-            on_step(out.steps)
-        ended = t >= horizon or terminated or truncated or (end_on_success[rollout] and success_now)
-        if not ended:
-            result = send(session.step, np.asarray(next_obs, dtype=np.float32), reward)
-            continue
-        out.rollout_returns.append(ret)
-        out.rollout_success.append(succeeded)
-        out.rollout_lengths.append(t)
-        terminal = np.asarray(next_obs, dtype=np.float32)
-        if rollout + 1 == episodes:
-            result = send(session.final, reward, terminal)
-            break
-        reset_obs, _ = env_call(env.reset)
-        rollout, t, ret, succeeded = rollout + 1, 0, 0.0, False
-        result = send(session.rollout_end, np.asarray(reset_obs, dtype=np.float32), reward, terminal)
-        success_now = False
-        if recorder is not None:
-            recorder.flush()
-    out.final_omega = result.belief.omega
-    out.wall_s = time.perf_counter() - started
-    return out
+    player.begin(env_call(env.reset)[0])
+    while not player.done:
+        if player.observe(*env_call(env.step, player.action)):
+            player.next_rollout(env_call(env.reset)[0])
+    return player.out

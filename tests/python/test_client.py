@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import functools
 import json
 import os
 import signal
@@ -438,7 +439,7 @@ def test_spaces_other_than_box_are_refused_saying_what_is_supported(pendulum_ser
     with pytest.raises(TypeError, match="only Box observation and action spaces"):
         sc.rollout("CartPole-v1", server=pendulum_server.grpc, horizon=5)
     vector = gym.make_vec("Pendulum-v1", num_envs=2, vectorization_mode="sync")
-    with pytest.raises(TypeError, match="VectorEnv"):
+    with pytest.raises(TypeError, match="VectorEnv: use sdvt_client.rollout_vector"):
         sc.rollout(vector, server=pendulum_server.grpc, horizon=5)
 
 
@@ -551,3 +552,59 @@ def test_evaluate_over_gymnasium_env_ids_with_variants_as_seeds(pendulum_server,
     assert len({tuple(e["rollout_returns"]) for e in row.episodes}) == 3, "the seeds differ"
     with pytest.raises(ValueError, match="env ids as tasks="):
         sc.evaluate("gymnasium", "all", [0], server=grpc_addr, progress=False)
+
+
+def _pendulum_with_time_limit(steps: int):
+    """A factory (picklable, for AsyncVectorEnv) of Pendulum truncating after `steps` steps."""
+    return functools.partial(gym.make, "Pendulum-v1", max_episode_steps=steps)
+
+
+@pytest.mark.parametrize(
+    ("vectorization", "autoreset"),
+    [("sync", "NextStep"), ("sync", "Disabled"), ("async", "NextStep")],
+    ids=["sync-next-step", "sync-disabled", "async-next-step"],
+)
+def test_a_vector_env_plays_each_sub_env_as_its_own_rollout(pendulum_server, vectorization, autoreset):
+    """Sub-envs truncating at 7, 11 and 15 steps (H = 15) end their rollouts at different
+    rounds; each sub-env's meta-episode equals the single-env rollout with its seed."""
+    limits = [7, 11, 15]
+    factories = [_pendulum_with_time_limit(k) for k in limits]
+    make = gym.vector.SyncVectorEnv if vectorization == "sync" else gym.vector.AsyncVectorEnv
+    vec_env = make(factories, autoreset_mode=gym.vector.AutoresetMode(autoreset))
+    try:
+        results = sc.rollout_vector(vec_env, server=pendulum_server.grpc, n_roll=3, horizon=15, seeds=[3, 4, 5])
+    finally:
+        vec_env.close()
+    assert [r.seed for r in results] == [3, 4, 5]
+    for limit, factory, result in zip(limits, factories, results, strict=True):
+        assert result.rollout_lengths == [limit] * 3
+        alone = sc.rollout(factory, server=pendulum_server.grpc, n_roll=3, horizon=15, seed=result.seed)
+        assert result.rollout_returns == alone.rollout_returns
+        np.testing.assert_array_equal(result.omega, alone.omega)
+    assert len({tuple(r.rollout_returns) for r in results}) == 3
+
+
+def test_a_vector_env_defaults_to_the_seeds_of_its_variants(pendulum_server):
+    vec_env = gym.make_vec("Pendulum-v1", num_envs=2, vectorization_mode="sync")
+    results = sc.rollout_vector(vec_env, server=pendulum_server.grpc, n_roll=2, horizon=10)
+    for i, result in enumerate(results):
+        alone = sc.rollout("Pendulum-v1", i, server=pendulum_server.grpc, n_roll=2, horizon=10)
+        assert (result.task, result.variant, result.seed) == ("Pendulum-v1", i, alone.seed)
+        assert result.rollout_returns == alone.rollout_returns
+
+
+def test_vector_envs_of_other_spaces_or_same_step_autoreset_are_refused(pendulum_server):
+    with pytest.raises(TypeError, match="only Box observation and action spaces"):
+        sc.rollout_vector(gym.make_vec("CartPole-v1", num_envs=2), server=pendulum_server.grpc)
+    as_dict = gym.spaces.Dict({"state": gym.make("Pendulum-v1").observation_space})
+
+    def dict_pendulum():
+        return gym.wrappers.TransformObservation(gym.make("Pendulum-v1"), lambda o: {"state": o}, as_dict)
+
+    with pytest.raises(TypeError, match="Dict.* only Box observation"):
+        sc.rollout_vector(gym.vector.SyncVectorEnv([dict_pendulum] * 2), server=pendulum_server.grpc)
+    same_step = gym.make_vec(
+        "Pendulum-v1", num_envs=2, vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+    )
+    with pytest.raises(ValueError, match="SAME_STEP"):
+        sc.rollout_vector(same_step, server=pendulum_server.grpc)
