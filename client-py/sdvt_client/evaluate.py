@@ -19,9 +19,11 @@ import importlib.metadata
 import json
 import multiprocessing
 import os
+import pickle
 import sys
+import uuid
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -63,13 +65,36 @@ class Job:
     adaptation_episodes: int
     evaluation_episodes: int
     mcap_dir: str | None = None
+    # A Gymnasium env factory named `task` (None: `task` is an env id or a Meta-World task).
+    factory: Callable[[], Any] | None = None
+    # Which evaluation the job belongs to, so that progress events of an earlier one on the
+    # same (kept) pool are not counted.
+    run_id: str = ""
 
 
 _CLIENTS: dict[str, Client] = {}
+# Set in pool workers (`_init_worker`): where they report the stages of their jobs.
+_EVENTS: Any = None
+
+
+def _init_worker(events: Any) -> None:
+    global _EVENTS
+    _EVENTS = events
+
+
+def _report(job: Job, event: str, **extra: Any) -> None:
+    """Tell the evaluating process that `job` reached `event` (SimpleQueue.put writes to the
+    pipe at once, so the event is there before the job's result)."""
+    if _EVENTS is not None:
+        _EVENTS.put({"run_id": job.run_id, "event": event, "task": job.task, "variant": job.variant, **extra})
 
 
 def run_job(job: Job) -> dict[str, Any]:
     """Play one trial in this process (a pool worker or a Ray task) and return its episode."""
+    import time
+
+    _report(job, "started")
+    begun = time.perf_counter()
     client = _CLIENTS.get(job.server)
     if client is None:
         for stale in _CLIENTS.values():
@@ -79,10 +104,11 @@ def run_job(job: Job) -> dict[str, Any]:
     info = client.model(job.model)
     seed = session_seed(info.benchmark_seed, job.task, job.variant, job.seed)
     if job.benchmark == GYMNASIUM:
-        env, _ = make_env(job.task, info, None)
+        env, _ = make_env(job.factory or job.task, info, None)
         env.seed_first_reset(seed)
     else:
         env = MetaWorldTask(info, job.task, job.variant, benchmark_name=job.benchmark)
+    _report(job, "built", build_s=time.perf_counter() - begun)
     if job.protocol == PAPER:
         schedule = [False] * job.n_roll
     else:
@@ -356,6 +382,38 @@ def split_tasks(model: ModelInfo, bench: str, split: str) -> list[tuple[str, str
     return [(t, s) for s, names in chosen[split] for t in names]
 
 
+def gymnasium_tasks(
+    tasks: Sequence[str | Callable[[], Any] | tuple[str, Callable[[], Any]]], *, pickled: bool
+) -> dict[str, Callable[[], Any] | None]:
+    """Row name -> factory (None for an env id) of `evaluate("gymnasium", tasks=...)`; with
+    `pickled`, each factory must survive pickling for the spawned worker processes."""
+    out: dict[str, Callable[[], Any] | None] = {}
+    for task in tasks:
+        if isinstance(task, str):
+            name, factory = task, None
+        elif isinstance(task, tuple) and len(task) == 2 and isinstance(task[0], str) and callable(task[1]):
+            name, factory = task
+        elif callable(task) and getattr(task, "__name__", "<lambda>") != "<lambda>":
+            name, factory = task.__name__, task
+        else:
+            raise TypeError(
+                f"{task!r}: Gymnasium tasks are env ids, zero-argument env factories with a name (a def), "
+                "or (name, factory) pairs"
+            )
+        if name in out:
+            raise ValueError(f"two Gymnasium tasks are named {name!r}: name them apart with (name, factory) pairs")
+        if factory is not None and pickled:
+            try:
+                pickle.dumps(factory)
+            except (pickle.PicklingError, AttributeError, TypeError) as error:
+                raise TypeError(
+                    f"the env factory of {name!r} cannot be sent to the spawned worker processes ({error}): "
+                    "define it at a module's top level (or use functools.partial of such a function)"
+                ) from None
+        out[name] = factory
+    return out
+
+
 def evaluate(
     benchmark: str | None = "ML10",
     split: str = "test",
@@ -368,7 +426,7 @@ def evaluate(
     *,
     server: str | None = None,
     model: str | None = None,
-    tasks: Sequence[str] | None = None,
+    tasks: Sequence[str | Callable[[], Any] | tuple[str, Callable[[], Any]]] | None = None,
     n_roll: int | None = None,
     adaptation_episodes: int = 10,
     evaluation_episodes: int = 3,
@@ -380,8 +438,20 @@ def evaluate(
 
     Trials run in `workers` local processes (default: one per CPU, at most one per trial), or
     as Ray tasks when `ray_address` is given ("local" starts a local Ray; the package must be
-    importable on the cluster's workers and `server` reachable from them). `progress` is a tqdm bar (True), nothing (False), or a
-    callback receiving each finished episode. With `mcap_dir`, every trial is logged to
+    importable on the cluster's workers and `server` reachable from them).
+
+    With benchmark "gymnasium", `tasks` are Gymnasium env ids, zero-argument factories of an env
+    (a table row is named by the factory's `__name__`), or `(name, factory)` pairs; each variant
+    is a seed: trial (name, v) plays `rollout(factory or name, seed=session_seed(benchmark seed,
+    name, v, seed))`. The trials run in spawned processes, so a factory must be picklable: a
+    function at a module's top level or a `functools.partial` of one, not a lambda or a local
+    function (refused at once; Ray pickles those too).
+
+    `progress` is a tqdm bar (True), nothing (False), or a callback receiving an event dict per
+    stage of each trial: `{"event": "started" | "built" | "finished", "task", "variant"}`
+    ("built" once its env is built, with `build_s`; "finished" with its `episode`). Started and
+    built come from the local worker processes (not from Ray tasks), so the bar moves while the
+    envs are built. With `mcap_dir`, every trial is logged to
     `<mcap_dir>/<task>-v<variant>-seed<seed>.mcap` (a folder every worker can reach). In a
     script, call it under `if __name__ == "__main__":` (the worker processes are spawned)."""
     import time
@@ -396,10 +466,14 @@ def evaluate(
     bench = benchmark or benchmark_name(info)
     if bench is None:
         raise ValueError(f"model `{info.id}` was trained on {info.benchmark}, not Meta-World: pass benchmark=")
+    factories: dict[str, Callable[[], Any] | None] = {}
     if bench == GYMNASIUM:
         if not tasks or protocol != PAPER:
-            raise ValueError("evaluate('gymnasium', ...) takes the env ids as tasks= and the paper protocol")
-        pairs = [(t, GYMNASIUM) for t in tasks]
+            raise ValueError(
+                "evaluate('gymnasium', ...) takes the env ids or factories as tasks= and the paper protocol"
+            )
+        factories = gymnasium_tasks(tasks, pickled=ray_address is None)
+        pairs = [(t, GYMNASIUM) for t in factories]
         tasks = None
     else:
         for warning in version_warnings(info):
@@ -416,6 +490,7 @@ def evaluate(
     if not variant_list or variant_list[0] < 0 or (most is not None and variant_list[-1] >= most):
         raise ValueError("variants must be a non-empty set of indices in 0..49 (any seeds >= 0 for Gymnasium)")
     rollouts = n_roll or info.max_rollouts_per_task
+    run_id = uuid.uuid4().hex
     jobs = [
         Job(
             server=address,
@@ -432,6 +507,8 @@ def evaluate(
             adaptation_episodes=adaptation_episodes,
             evaluation_episodes=evaluation_episodes,
             mcap_dir=None if mcap_dir is None else str(Path(mcap_dir).resolve()),
+            factory=factories.get(t),
+            run_id=run_id,
         )
         for t, s in pairs
         for v in variant_list
@@ -491,7 +568,15 @@ def evaluate(
     )
 
 
-_POOLS: dict[int, ProcessPoolExecutor] = {}
+@dataclass
+class Pool:
+    """Worker processes kept for later evaluations, and the queue they report progress on."""
+
+    executor: ProcessPoolExecutor
+    events: Any
+
+
+_POOLS: dict[int, Pool] = {}
 
 SPAWN_HINT = (
     "evaluate() runs its trials in processes started with the spawn method, which import the "
@@ -507,55 +592,102 @@ def _refuse_in_a_spawned_import() -> None:
         raise RuntimeError(SPAWN_HINT)
 
 
-def _process_pool(size: int) -> ProcessPoolExecutor:
+def _process_pool(size: int) -> Pool:
     """A pool of `size` worker processes kept for later evaluations, so that each builds the
     Meta-World benchmark (tens of seconds for ML45) and its envs once; replaced if broken."""
     pool = _POOLS.get(size)
-    if pool is None or getattr(pool, "_broken", False):
+    if pool is None or getattr(pool.executor, "_broken", False):
         # spawn: gRPC channels and MuJoCo do not survive fork.
-        pool = ProcessPoolExecutor(max_workers=size, mp_context=multiprocessing.get_context("spawn"))
-        _POOLS[size] = pool
+        context = multiprocessing.get_context("spawn")
+        events = context.SimpleQueue()
+        executor = ProcessPoolExecutor(
+            max_workers=size, mp_context=context, initializer=_init_worker, initargs=(events,)
+        )
+        pool = _POOLS[size] = Pool(executor, events)
     return pool
 
 
 @atexit.register
 def _shutdown_pools() -> None:
     for pool in _POOLS.values():
-        pool.shutdown(wait=False, cancel_futures=True)
+        pool.executor.shutdown(wait=False, cancel_futures=True)
     _POOLS.clear()
+
+
+# How often the evaluating process looks at its workers' progress events while trials run.
+EVENT_POLL_S = 0.2
+
+
+class Progress:
+    """The tqdm bar (trials finished, with how many are building their env or playing) or the
+    caller's callback, fed every stage event of the evaluation's trials."""
+
+    def __init__(self, progress: bool | Callable[[dict[str, Any]], None], total: int):
+        self.callback = progress if callable(progress) else None
+        self.bar = None
+        if progress is True:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc="trials", unit="trial")
+        self.building, self.playing = 0, 0
+
+    def __call__(self, event: dict[str, Any]) -> None:
+        kind = event["event"]
+        if kind == "started":
+            self.building += 1
+        elif kind == "built":
+            self.building, self.playing = self.building - 1, self.playing + 1
+        elif self.playing:  # a Ray task's finish comes without its start
+            self.playing -= 1
+        if self.bar is not None:
+            if kind == "finished":
+                self.bar.update(1)
+            self.bar.set_postfix_str(
+                f"envs: {self.building} building, {self.playing} playing; last {event['event']}: "
+                f"{event['task']} v{event['variant']}"
+            )
+        elif self.callback is not None:
+            self.callback(event)
+
+    def finished(self, episode: dict[str, Any]) -> None:
+        self({"event": "finished", "task": episode["task"], "variant": episode["variant"], "episode": episode})
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _run(
     jobs: list[Job], workers: int | None, ray_address: str | None, progress: bool | Callable[[dict[str, Any]], None]
 ) -> list[dict[str, Any]]:
-    bar = None
-    if progress is True:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(jobs), desc="trials", unit="trial")
-
-    def done(episode: dict[str, Any]) -> None:
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix_str(f"{episode['task']} v{episode['variant']}")
-        elif callable(progress):
-            progress(episode)
-
+    shown = Progress(progress, len(jobs))
     try:
         if ray_address is not None:
-            return _run_ray(jobs, ray_address, workers, done)
+            return _run_ray(jobs, ray_address, workers, shown.finished)
         pool = _process_pool(max(1, min(workers or os.cpu_count() or 1, len(jobs))))
+        run_id = jobs[0].run_id if jobs else ""
+
+        def drain_events() -> None:
+            while not pool.events.empty():
+                event = pool.events.get()
+                if event.pop("run_id") == run_id:
+                    shown(event)
+
         results = []
         try:
-            for future in as_completed([pool.submit(run_job, job) for job in jobs]):
-                results.append(future.result())
-                done(results[-1])
+            pending = {pool.executor.submit(run_job, job) for job in jobs}
+            while pending:
+                finished, pending = wait(pending, timeout=EVENT_POLL_S, return_when=FIRST_COMPLETED)
+                # A worker's events are in the queue before its result: the stages come in order.
+                drain_events()
+                for future in finished:
+                    results.append(future.result())
+                    shown.finished(results[-1])
         except BrokenProcessPool as error:
             raise RuntimeError(f"the evaluation's worker processes died ({error}); {SPAWN_HINT}") from error
         return results
     finally:
-        if bar is not None:
-            bar.close()
+        shown.close()
 
 
 def _run_ray(

@@ -309,6 +309,8 @@ def test_sdvt_eval_cli_writes_json_markdown_and_heatmap(metaworld_server, tmp_pa
     proc = subprocess.run([*cmd, *extra], check=False, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert "| reach-v3 | train | 2 |" in proc.stdout and "trials" in proc.stderr  # the progress bar
+    # It says so while the worker builds ML10 and the env, before any trial has finished.
+    assert "0/2 [" in proc.stderr and "envs: 1 building, 0 playing; last started: reach-v3 v0" in proc.stderr
     report = json.loads((out / "eval.json").read_text())
     assert report["protocol"] == "paper" and report["tasks"][0]["episodes"][0]["variant"] == 0
     assert report["episodes_per_trial"] == {"rollouts": 3} and report["tasks"][0]["count"] == 2
@@ -550,7 +552,7 @@ def test_evaluate_over_gymnasium_env_ids_with_variants_as_seeds(pendulum_server,
         alone = sc.rollout("Pendulum-v1", episode["variant"], server=grpc_addr, n_roll=2)
         assert episode["rollout_returns"] == alone.rollout_returns, episode["variant"]
     assert len({tuple(e["rollout_returns"]) for e in row.episodes}) == 3, "the seeds differ"
-    with pytest.raises(ValueError, match="env ids as tasks="):
+    with pytest.raises(ValueError, match="env ids or factories as tasks="):
         sc.evaluate("gymnasium", "all", [0], server=grpc_addr, progress=False)
 
 
@@ -608,3 +610,49 @@ def test_vector_envs_of_other_spaces_or_same_step_autoreset_are_refused(pendulum
     )
     with pytest.raises(ValueError, match="SAME_STEP"):
         sc.rollout_vector(same_step, server=pendulum_server.grpc)
+
+
+def short_pendulum():
+    """A top-level env factory (picklable): Pendulum truncating after 12 steps."""
+    return gym.make("Pendulum-v1", max_episode_steps=12)
+
+
+def test_evaluate_over_gymnasium_env_factories_named_in_the_table(pendulum_server):
+    grpc_addr = pendulum_server.grpc
+    heavy = functools.partial(gym.make, "Pendulum-v1", g=15.0)
+    tasks = [short_pendulum, ("pendulum-g15", heavy), "Pendulum-v1"]
+    events = []
+    kwargs = {"server": grpc_addr, "n_roll": 2, "workers": 1, "progress": events.append}
+    table = sc.evaluate("gymnasium", "all", [0, 5], tasks=tasks, **kwargs)
+    assert [row.task for row in table.tasks] == ["short_pendulum", "pendulum-g15", "Pendulum-v1"]
+    # Trial (name, v) is the rollout of the factory with the session seed of (name, v).
+    with sc.Client(grpc_addr) as client:
+        benchmark_seed = client.model().benchmark_seed
+    for row, factory in zip(table.tasks, [short_pendulum, heavy, "Pendulum-v1"], strict=True):
+        for episode in row.episodes:
+            seed = sc.session_seed(benchmark_seed, row.task, episode["variant"], 0)
+            alone = sc.rollout(factory, server=grpc_addr, n_roll=2, seed=seed)
+            assert episode["rollout_returns"] == alone.rollout_returns, (row.task, episode["variant"])
+    short = table.task("short_pendulum").episodes[0]
+    assert [len(e["final_omega"]) for e in table.tasks[0].episodes] == [5, 5] and short["steps"] == 2 * 12
+    assert table.task("pendulum-g15").scores != table.task("Pendulum-v1").scores, "the factory's own env"
+
+    # Progress: every trial is reported started, then built, then finished, by one worker in order.
+    trials = [(e["task"], e["variant"]) for e in events if e["event"] == "finished"]
+    assert len(trials) == 6
+    for trial in trials:
+        stages = [e["event"] for e in events if (e["task"], e["variant"]) == trial]
+        assert stages == ["started", "built", "finished"], (trial, stages)
+    # The first env is reported built before the first trial ends (the bar moves meanwhile).
+    assert [e["event"] for e in events[:2]] == ["started", "built"] and events[1]["build_s"] >= 0
+    assert events.index(next(e for e in events if e["event"] == "finished")) > 1
+
+
+def test_evaluate_refuses_env_factories_the_worker_processes_cannot_get(pendulum_server):
+    kwargs = {"server": pendulum_server.grpc, "n_roll": 1, "progress": False}
+    with pytest.raises(TypeError, match="cannot be sent to the spawned worker processes"):
+        sc.evaluate("gymnasium", "all", [0], tasks=[("pendulum", lambda: gym.make("Pendulum-v1"))], **kwargs)
+    with pytest.raises(TypeError, match="with a name .* or \\(name, factory\\) pairs"):
+        sc.evaluate("gymnasium", "all", [0], tasks=[lambda: gym.make("Pendulum-v1")], **kwargs)
+    with pytest.raises(ValueError, match="two Gymnasium tasks are named 'short_pendulum'"):
+        sc.evaluate("gymnasium", "all", [0], tasks=[short_pendulum, short_pendulum], **kwargs)
