@@ -65,6 +65,7 @@ class Job:
     adaptation_episodes: int
     evaluation_episodes: int
     mcap_dir: str | None = None
+    render_every: int | None = None
     # A Gymnasium env factory named `task` (None: `task` is an env id or a Meta-World task).
     factory: Callable[[], Any] | None = None
     # Which evaluation the job belongs to, so that progress events of an earlier one on the
@@ -117,6 +118,7 @@ def run_job(job: Job) -> dict[str, Any]:
     trial = play(
         client, info, env, job.horizon, schedule,
         task=job.task, variant=job.variant, seed=seed, deterministic=job.deterministic, mcap_path=mcap_path,
+        render_every=job.render_every,
     )  # fmt: skip
     omega = [] if trial.final_omega is None else trial.final_omega.tolist()
     episode: dict[str, Any] = {"task": job.task, "split": job.split, "variant": job.variant, "final_omega": omega}
@@ -432,6 +434,7 @@ def evaluate(
     evaluation_episodes: int = 3,
     progress: bool | Callable[[dict[str, Any]], None] = True,
     mcap_dir: str | Path | None = None,
+    render_every: int | None = None,
 ) -> EvalTable:
     """Evaluate the served model on `split` ("train", "test", "all") of `benchmark` (None: the
     model's own), over `variants`, `tasks` (default: all of the split).
@@ -452,13 +455,17 @@ def evaluate(
     ("built" once its env is built, with `build_s`; "finished" with its `episode`). Started and
     built come from the local worker processes (not from Ray tasks), so the bar moves while the
     envs are built. With `mcap_dir`, every trial is logged to
-    `<mcap_dir>/<task>-v<variant>-seed<seed>.mcap` (a folder every worker can reach). In a
+    `<mcap_dir>/<task>-v<variant>-seed<seed>.mcap` (a folder every worker can reach), with a
+    camera frame every `render_every` steps as in `rollout` (Gymnasium factories of envs made
+    with `render_mode="rgb_array"`). In a
     script, call it under `if __name__ == "__main__":` (the worker processes are spawned)."""
     import time
 
     _refuse_in_a_spawned_import()
     if protocol not in PROTOCOL_TEXT:
         raise ValueError(f"protocol must be `{PAPER}` or `{METAWORLD_V3}`, not `{protocol}`")
+    if render_every is not None and mcap_dir is None:
+        raise ValueError("render_every logs camera frames to the trials' MCAP files: pass mcap_dir")
     started = time.perf_counter()
     with Client(server) as client:
         info = client.model(model)
@@ -509,6 +516,7 @@ def evaluate(
             mcap_dir=None if mcap_dir is None else str(Path(mcap_dir).resolve()),
             factory=factories.get(t),
             run_id=run_id,
+            render_every=render_every,
         )
         for t, s in pairs
         for v in variant_list

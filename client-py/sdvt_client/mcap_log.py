@@ -12,7 +12,10 @@ Channels:
   exactly what `POST /v1/compositions` takes (the raw action taken after the step included);
 - `/sdvt/step_response` (protobuf `sdvt.v1.StepResponse`): the clipped action sent to the env,
   the raw action, the belief (omega, mu, logvar) and the server's counters;
-- `/sdvt/env` (JSON, with a JSON schema): rollout index, step in the rollout, reward, success.
+- `/sdvt/env` (JSON, with a JSON schema): rollout index, step in the rollout, reward, success;
+- `/camera` (protobuf `foxglove.CompressedImage`, PNG), with `render_every=N`: the env's
+  rendered frame at every Nth step (the state whose observation that step sent), so Foxglove
+  shows the scene beside the plots.
 A metadata record `sdvt` holds the model id, checkpoint sha256, task, variant, session seed and
 more. Foxglove plots every field; `read_mcap` loads a file back into numpy arrays.
 """
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
@@ -31,12 +35,14 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
+from . import foxglove
 from ._proto import policy_pb2 as pb
 from .client import StepResult
 
 STEP_RECORD_TOPIC = "/sdvt/step_record"
 STEP_RESPONSE_TOPIC = "/sdvt/step_response"
 ENV_TOPIC = "/sdvt/env"
+CAMERA_TOPIC = "/camera"
 METADATA_NAME = "sdvt"
 CHUNK_BYTES = 16 * 1024
 DEFAULT_STEP_NS = 1_000_000
@@ -88,9 +94,19 @@ def _file_descriptor_set() -> bytes:
 
 
 class McapRecorder:
-    """Writes one meta-episode; use as a context manager or call `close()` in `finally`."""
+    """Writes one meta-episode; use as a context manager or call `close()` in `finally`. With
+    `camera` (a function returning the env's current RGB frame) and `render_every`, every
+    `render_every`-th step also logs a frame on `/camera`."""
 
-    def __init__(self, path: str | Path, metadata: dict[str, Any], *, step_ns: int = DEFAULT_STEP_NS):
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: dict[str, Any],
+        *,
+        step_ns: int = DEFAULT_STEP_NS,
+        camera: Callable[[], Any] | None = None,
+        render_every: int | None = None,
+    ):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
@@ -108,6 +124,13 @@ class McapRecorder:
             name="sdvt.EnvStep", encoding="jsonschema", data=json.dumps(ENV_SCHEMA).encode()
         )
         channels[ENV_TOPIC] = self._writer.register_channel(topic=ENV_TOPIC, message_encoding="json", schema_id=schema)
+        self._camera, self._render_every = (camera, render_every) if camera is not None and render_every else (None, 0)
+        if self._camera is not None:
+            data, _ = foxglove.schema()
+            schema = self._writer.register_schema(name=foxglove.COMPRESSED_IMAGE, encoding="protobuf", data=data)
+            channels[CAMERA_TOPIC] = self._writer.register_channel(
+                topic=CAMERA_TOPIC, message_encoding="protobuf", schema_id=schema
+            )
         self._channels = channels
         self._writer.add_metadata(METADATA_NAME, {k: json.dumps(v) for k, v in metadata.items()})
         self.step_ns = step_ns
@@ -153,6 +176,9 @@ class McapRecorder:
         add(self._channels[STEP_RECORD_TOPIC], sim_time, record.SerializeToString(), now, seq)
         add(self._channels[STEP_RESPONSE_TOPIC], sim_time, response.SerializeToString(), now, seq)
         add(self._channels[ENV_TOPIC], sim_time, json.dumps(env).encode(), now, seq)
+        if self._camera is not None and seq % self._render_every == 0:
+            frame = foxglove.compressed_image(self._camera(), sim_time)
+            add(self._channels[CAMERA_TOPIC], sim_time, frame, time.time_ns(), seq)
 
     def flush(self) -> None:
         """Push what the writer has emitted (whole chunks) to the OS (called at rollout ends)."""

@@ -131,6 +131,21 @@ def mcap_metadata(
     }
 
 
+def check_camera(env: Any, task: str, mcap_path: str | Path | None, render_every: int | None) -> None:
+    """Camera frames go into the MCAP log, from an env that renders RGB arrays."""
+    if render_every is None:
+        return
+    if render_every < 1:
+        raise ValueError(f"render_every must be at least 1, got {render_every}")
+    if mcap_path is None:
+        raise ValueError("render_every logs camera frames to the MCAP file: pass mcap_path (or mcap_dir)")
+    mode = getattr(env.env, "render_mode", None)
+    if mode != "rgb_array":
+        raise ValueError(
+            f"{task}: render_every needs an env made with render_mode='rgb_array' (its render_mode is {mode!r})"
+        )
+
+
 def play(
     client: Client,
     info: ModelInfo,
@@ -144,15 +159,21 @@ def play(
     deterministic: bool,
     mcap_path: str | Path | None,
     on_step: Callable[[int], None] | None = None,
+    render_every: int | None = None,
 ) -> TrialResult:
     """One trial in a new session (closed at its end, also when it fails), logged to `mcap_path`
-    when given; shared by `rollout` and `evaluate`."""
+    when given (with a camera frame every `render_every` steps); shared by `rollout` and
+    `evaluate`."""
+    check_camera(env, task, mcap_path, render_every)
     session = client.create_session(info.id, seed=seed, deterministic=deterministic)
     recorder = None
     try:
         if mcap_path is not None:
             metadata = mcap_metadata(info, task, variant, seed, deterministic, env=env, episodes=len(end_on_success))
-            recorder = McapRecorder(mcap_path, metadata, step_ns=step_ns_of(env))
+            camera = env.env.render if render_every else None
+            recorder = McapRecorder(
+                mcap_path, metadata, step_ns=step_ns_of(env), camera=camera, render_every=render_every
+            )
         trial = run_trial(session, env, horizon, end_on_success, recorder=recorder, on_step=on_step)
     except BaseException:
         session.close(best_effort=True)
@@ -178,6 +199,7 @@ def rollout(
     client: Client | None = None,
     rescale_actions: bool = True,
     progress: bool = False,
+    render_every: int | None = None,
 ) -> RolloutResult:
     """Play one meta-episode of `n_roll` rollouts of H steps (the model's `max_episode_steps`
     unless `horizon` is given) and return its result.
@@ -191,7 +213,9 @@ def rollout(
     reset seeded from the session seed and, with `rescale_actions`, the policy's [-1, 1] actions
     mapped onto its Box bounds. The server address comes from `server` or `SDVT_SERVER`.
     `progress` shows a tqdm bar: first while the environment is built (Meta-World builds its
-    benchmark, seconds for ML10), then over the meta-episode's env steps."""
+    benchmark, seconds for ML10), then over the meta-episode's env steps. `render_every=N` logs
+    the env's frame every N steps to the MCAP file as `foxglove.CompressedImage` on `/camera`
+    (an env made with `render_mode="rgb_array"`)."""
     if n_roll < 1:
         raise ValueError(f"n_roll must be at least 1, got {n_roll}")
     own = client is None
@@ -220,7 +244,7 @@ def rollout(
         trial = play(
             client, info, env, steps_per_rollout, [False] * n_roll,
             task=name, variant=variant, seed=session_seed_value, deterministic=deterministic, mcap_path=mcap_path,
-            on_step=on_step,
+            on_step=on_step, render_every=render_every,
         )  # fmt: skip
         return rollout_result(
             trial,

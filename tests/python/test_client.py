@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import csv
 import functools
+import io
 import json
 import os
 import signal
@@ -656,3 +657,89 @@ def test_evaluate_refuses_env_factories_the_worker_processes_cannot_get(pendulum
         sc.evaluate("gymnasium", "all", [0], tasks=[lambda: gym.make("Pendulum-v1")], **kwargs)
     with pytest.raises(ValueError, match="two Gymnasium tasks are named 'short_pendulum'"):
         sc.evaluate("gymnasium", "all", [0], tasks=[short_pendulum, short_pendulum], **kwargs)
+
+
+@pytest.fixture
+def inverted_pendulum_server(start_server, tmp_path):
+    """A model for Gymnasium's MuJoCo InvertedPendulum (4 observations, 1 action): it renders
+    offscreen through EGL, where Pendulum would need pygame."""
+    ckpt = tmp_path / "inverted-pendulum"
+    cmd = [str(TRAIN_BIN), "init", "--obs-dim", "4", "--action-dim", "1", "--profile", "cpu", *SMALL]
+    subprocess.run([*cmd, "--out", str(ckpt)], check=True, capture_output=True)
+    return start_server("--model", f"inverted-pendulum={ckpt}")
+
+
+class FrameLog(gym.Wrapper):
+    """Keeps every frame the env renders."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.frames = []
+
+    def render(self):
+        self.frames.append(self.env.render())
+        return self.frames[-1]
+
+
+def test_camera_frames_are_logged_as_foxglove_compressed_images(inverted_pendulum_server, tmp_path, monkeypatch):
+    from PIL import Image
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    env = FrameLog(gym.make("InvertedPendulum-v5", render_mode="rgb_array", width=64, height=48))
+    path = tmp_path / "camera.mcap"
+    try:
+        result = sc.rollout(
+            env, server=inverted_pendulum_server.grpc, n_roll=2, horizon=12, seed=1, mcap_path=path, render_every=5
+        )
+    finally:
+        env.close()
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        frames = [
+            (message.sequence, message.log_time, schema.name, image)
+            for schema, _, message, image in reader.iter_decoded_messages(topics=["/camera"])
+        ]
+    # A frame at steps 0, 5, 10, ... of the meta-episode (s_0 and one step per env step; the
+    # pole may fall before H), stamped in simulation time.
+    steps = sum(result.rollout_lengths)
+    step_ns = round(gym.make("InvertedPendulum-v5").unwrapped.dt * 1e9)
+    assert [seq for seq, *_ in frames] == list(range(0, steps + 1, 5)) and len(frames) >= 2
+    assert [log for _, log, *_ in frames] == [seq * step_ns for seq, *_ in frames]
+    assert {name for *_, name, _ in frames} == {"foxglove.CompressedImage"}
+    for (seq, log, _, image), rendered in zip(frames, env.frames, strict=True):
+        assert image.format == "png" and image.frame_id == "camera"
+        assert image.timestamp.seconds * 10**9 + image.timestamp.nanos == log
+        decoded = np.asarray(Image.open(io.BytesIO(image.data)))
+        assert decoded.shape == (48, 64, 3)
+        np.testing.assert_array_equal(decoded, rendered)  # lossless: the frame the env rendered
+    assert len({f[3].data for f in frames}) > 1, "the scene moves"
+    # The step channels are as without a camera.
+    assert len(sc.read_mcap(path)) == steps + 1
+
+
+def rendered_inverted_pendulum():
+    """A top-level factory (for evaluate's worker processes) of an InvertedPendulum rendering
+    through EGL."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    return gym.make("InvertedPendulum-v5", render_mode="rgb_array", width=32, height=24)
+
+
+def test_evaluate_logs_camera_frames_into_each_trials_file(inverted_pendulum_server, tmp_path):
+    kwargs = {"server": inverted_pendulum_server.grpc, "n_roll": 1, "workers": 1, "progress": False}
+    table = sc.evaluate(
+        "gymnasium", "all", [0, 1], tasks=[rendered_inverted_pendulum], mcap_dir=tmp_path, render_every=4, **kwargs
+    )
+    for episode in table.tasks[0].episodes:
+        with open(episode["mcap_path"], "rb") as f:
+            logged = [m.sequence for _, _, m in make_reader(f).iter_messages(topics=["/camera"])]
+        assert logged == list(range(0, episode["steps"] + 1, 4)), episode["variant"]
+    with pytest.raises(ValueError, match="pass mcap_dir"):
+        sc.evaluate("gymnasium", "all", [0], tasks=[rendered_inverted_pendulum], render_every=4, **kwargs)
+
+
+def test_camera_frames_need_an_rgb_array_env_and_a_log(inverted_pendulum_server, tmp_path):
+    server = inverted_pendulum_server.grpc
+    with pytest.raises(ValueError, match="render_mode='rgb_array'"):
+        sc.rollout("InvertedPendulum-v5", server=server, horizon=3, mcap_path=tmp_path / "x.mcap", render_every=2)
+    with pytest.raises(ValueError, match="pass mcap_path"):
+        sc.rollout("InvertedPendulum-v5", server=server, horizon=3, render_every=2)

@@ -1,7 +1,7 @@
 // Print an sdvt MCAP log as JSON, read with the TypeScript MCAP libraries Foxglove uses:
 // @mcap/core (indexed reader), @mcap/nodejs (file access), @mcap/support (zstd chunks), and
 // protobufjs for the protobuf channels, decoded from the FileDescriptorSet the file carries
-// (client-py/sdvt_client/mcap_log.py writes them).
+// (client-py/sdvt_client/mcap_log.py writes them; the camera's foxglove.CompressedImage too).
 //
 //     node tools/mcap-node/read.mjs FILE.mcap
 import { open } from "node:fs/promises";
@@ -27,7 +27,9 @@ try {
     if (schema.encoding === "protobuf") {
       const root = protobuf.Root.fromDescriptor(descriptor.FileDescriptorSet.decode(schema.data));
       const type = root.lookupType(schema.name);
-      decoders.set(id, (data) => type.toObject(type.decode(data), { defaults: true, longs: Number }));
+      // bytes (a camera frame's image) as base64, so that they print as JSON.
+      const options = { defaults: true, longs: Number, bytes: String };
+      decoders.set(id, (data) => type.toObject(type.decode(data), options));
     } else {
       decoders.set(id, (data) => JSON.parse(new TextDecoder().decode(data)));
     }
