@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .client import Client
+from .client import Client, Session
 from .envs import ActionMap, check_box_spaces, check_sizes, reset_seed
 from .rollout import RolloutResult, rollout_result
 from .seeds import session_seed
@@ -28,7 +28,12 @@ from .trial import TrialPlayer
 
 
 def vector_env_name(vec_env: Any) -> str:
-    return getattr(getattr(vec_env, "spec", None), "id", None) or type(vec_env).__name__
+    """The env id of `make_vec`'s spec, else that of the first sub-env (a VectorEnv built from
+    factories has no spec of its own), else the class name."""
+    spec = getattr(vec_env, "spec", None)
+    if spec is None:
+        spec = vec_env.get_attr("spec")[0]
+    return getattr(spec, "id", None) or type(vec_env).__name__
 
 
 def check_autoreset_mode(vec_env: Any, name: str) -> None:
@@ -71,9 +76,9 @@ def rollout_vector(
     Other arguments as for `rollout`; no MCAP log (log a sub-env with `rollout`)."""
     import gymnasium as gym
 
-    name = vector_env_name(vec_env)
     if not isinstance(vec_env, gym.vector.VectorEnv):
-        raise TypeError(f"{name} is not a Gymnasium VectorEnv: use sdvt_client.rollout")
+        raise TypeError(f"{type(vec_env).__name__} is not a Gymnasium VectorEnv: use sdvt_client.rollout")
+    name = vector_env_name(vec_env)
     check_box_spaces(name, vec_env.single_observation_space, vec_env.single_action_space)
     check_autoreset_mode(vec_env, name)
     if n_roll < 1:
@@ -93,18 +98,18 @@ def rollout_vector(
         steps_per_rollout = horizon or info.max_episode_steps
         if steps_per_rollout < 1:
             raise ValueError("the model records no max_episode_steps: pass horizon=")
+        sessions: list[Session] = []
         with ThreadPoolExecutor(max_workers=count, thread_name_prefix="sdvt-sub-env") as pool:
-            sessions = list(
-                pool.map(lambda s: client.create_session(info.id, seed=s, deterministic=deterministic), seeds)
-            )
             try:
+                for seed in seeds:
+                    sessions.append(client.create_session(info.id, seed=seed, deterministic=deterministic))
                 players = [TrialPlayer(s, steps_per_rollout, [False] * n_roll) for s in sessions]
                 env_s = _play(vec_env, players, seeds, to_env, pool)
             except BaseException:
                 for session in sessions:
                     session.close(best_effort=True)
                 raise
-            list(pool.map(lambda s: s.close(), sessions))
+            list(pool.map(Session.close, sessions))
         results = []
         for i, player in enumerate(players):
             player.out.env_s = env_s  # the sub-envs step together: each trial took all of it

@@ -578,7 +578,7 @@ def test_a_vector_env_plays_each_sub_env_as_its_own_rollout(pendulum_server, vec
         results = sc.rollout_vector(vec_env, server=pendulum_server.grpc, n_roll=3, horizon=15, seeds=[3, 4, 5])
     finally:
         vec_env.close()
-    assert [r.seed for r in results] == [3, 4, 5]
+    assert [r.seed for r in results] == [3, 4, 5] and {r.task for r in results} == {"Pendulum-v1"}
     for limit, factory, result in zip(limits, factories, results, strict=True):
         assert result.rollout_lengths == [limit] * 3
         alone = sc.rollout(factory, server=pendulum_server.grpc, n_roll=3, horizon=15, seed=result.seed)
