@@ -21,6 +21,7 @@ import multiprocessing
 import os
 import pickle
 import sys
+import time
 import uuid
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -92,8 +93,6 @@ def _report(job: Job, event: str, **extra: Any) -> None:
 
 def run_job(job: Job) -> dict[str, Any]:
     """Play one trial in this process (a pool worker or a Ray task) and return its episode."""
-    import time
-
     _report(job, "started")
     begun = time.perf_counter()
     client = _CLIENTS.get(job.server)
@@ -459,8 +458,6 @@ def evaluate(
     camera frame every `render_every` steps as in `rollout` (Gymnasium factories of envs made
     with `render_mode="rgb_array"`). In a
     script, call it under `if __name__ == "__main__":` (the worker processes are spawned)."""
-    import time
-
     _refuse_in_a_spawned_import()
     if protocol not in PROTOCOL_TEXT:
         raise ValueError(f"protocol must be `{PAPER}` or `{METAWORLD_V3}`, not `{protocol}`")

@@ -1,9 +1,10 @@
 """The client installs like any package (client-py/README.md, "Installing"): from the files a
 clean clone has (nothing generated), `python -m build` makes an sdist and, from that sdist
 alone, a wheel; the sdist goes into a fresh venv with the newest allowed dependencies and the
-wheel into another with every dependency at its declared floor. In each, outside the project's
-venv, the package imports and plays a short Gymnasium rollout against a real sdvt-server with
-an MCAP log read back."""
+wheel into another with every dependency at its declared floor; pip installs a git URL of a
+repository holding those files into a third. In each, outside the project's venv, the package
+imports and plays a short Gymnasium rollout against a real sdvt-server with an MCAP log read
+back."""
 
 from __future__ import annotations
 
@@ -89,6 +90,17 @@ def clean_clone(dest: Path) -> Path:
     return dest / "client-py"
 
 
+def git_repository(dest: Path) -> Path:
+    """A git repository whose one commit holds the files `clean_clone` copies (so the working
+    tree's edits, committed or not, are what pip clones)."""
+    clean_clone(dest)
+    run(["git", "init", "--quiet", str(dest)])
+    git = ["git", "-c", "user.name=sdvt tests", "-c", "user.email=tests@sdvt.invalid", "-C", str(dest)]
+    run([*git, "add", "--all"])
+    run([*git, "commit", "--quiet", "--message", "the client as the working tree has it"])
+    return dest
+
+
 def floors() -> list[str]:
     """Every dependency pinned at its declared floor (`name>=X` becomes `name==X`)."""
     project = tomllib.loads((REPO / "client-py" / "pyproject.toml").read_text())["project"]
@@ -155,6 +167,15 @@ def test_wheel_installs_with_every_dependency_at_its_floor(
     for pin in pins:
         name, version = pin.split("==")
         assert installed.get(canonicalize_name(name)) == Version(version), f"{pin} is what the floors venv runs"
+    smoke(python, venv, pendulum_checkpoint)
+
+
+def test_a_git_url_installs_from_a_clean_clone(pendulum_checkpoint: Path, tmp_path: Path) -> None:
+    repository = git_repository(tmp_path / "repository")
+    venv = tmp_path / "venv"
+    python = fresh_venv(venv)
+    url = f"git+{repository.as_uri()}#subdirectory=client-py"
+    run([str(python), "-m", "pip", "install", "--quiet", f"sdvt-client @ {url}"])
     smoke(python, venv, pendulum_checkpoint)
 
 
