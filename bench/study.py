@@ -11,6 +11,14 @@ seeds; returns), learning curves, and a composition heatmap per method.
 
 Usage (after `. tools/env.sh`):
     python bench/study.py [--quick] [--out runs/study] [--jobs 2] [--seeds 0 1 2]
+    python bench/study.py --ray-address ADDR|local [--cpus-per-run 1] [--device cuda] ...
+
+On Ray (`--ray-address`), every (method, seed) run is one Ray task with declared resources
+(`--cpus-per-run` CPUs, and one GPU with `--device cuda`), placed by Ray's scheduler on any node.
+A task lost with its node or worker is retried (`--max-retries`) and resumes that run from its
+newest complete checkpoint, not from zero. The run directories must be on storage every node
+sees at the same path (the resume state lives there), and every node needs the same
+`sdvt-train` binary at the driver's path (docs/ray.md).
 """
 
 from __future__ import annotations
@@ -66,25 +74,44 @@ def archive_run(run_dir: Path, archive: Path) -> None:
 STUDY_PROFILE = ["--native-world", "v1", "--set", "num_processes=32", "--set", "ppo_num_epochs=4"]
 
 
-def run_one(run_dir: Path, method: str, seed: int, frames: int, archive: Path | None) -> tuple[str, float]:
-    """Train (or resume) one run; returns its status and wall seconds."""
+def dying_with_parent(args: list[str]) -> list[str]:
+    """`args` run so that the trainer gets SIGKILL when its parent dies (util-linux's setpriv,
+    where there is one): a Ray worker lost with its node then takes its trainer along, and the
+    retried task is the only writer of the run directory."""
+    setpriv = shutil.which("setpriv")
+    return [setpriv, "--pdeathsig", "KILL", *args] if setpriv else args
+
+
+def run_one(
+    run_dir: Path,
+    method: str,
+    seed: int,
+    frames: int,
+    archive: Path | None,
+    trainer: Path,
+    extra: list[str],
+    threads: int = 1,
+    device: str = "cpu",
+) -> tuple[str, float]:
+    """Train (or resume) one run; returns its status and wall seconds. `extra` goes after the
+    study's own trainer arguments (e.g. `--set key=value` for a smoke run)."""
     if archive is not None and restore_from_archive(run_dir, archive):
         return "done (archived)", 0.0
     if (run_dir / "eval" / "final.json").exists():
         return "done", 0.0
-    base = [str(trainer_binary())]
-    common = ["--no-progress", "--threads", "1"]
+    common = ["--no-progress", "--threads", str(threads)]
     if (run_dir / "run.json").exists():
-        args = base + ["resume", str(run_dir)] + common
+        args = [str(trainer), "resume", str(run_dir), *common]
     else:
         method_args = METHOD_ARGS.get(method, ["--preset", method])
-        args = base + method_args + ["--benchmark", "native", "--profile", "cpu", "--out", str(run_dir)]
-        args += ["--set", f"seed={seed}", "--set", f"num_frames={frames}"] + STUDY_PROFILE + common
+        args = [str(trainer), *method_args, "--benchmark", "native", "--profile", "cpu", "--out", str(run_dir)]
+        args += ["--set", f"seed={seed}", "--set", f"num_frames={frames}", *STUDY_PROFILE, *extra, *common]
+        args += ["--device", device]
     start = time.time()
     log = run_dir.parent / f"{run_dir.name}.log"
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as out:
-        result = subprocess.run(args, check=False, stdout=out, stderr=subprocess.STDOUT)
+        result = subprocess.run(dying_with_parent(args), check=False, stdout=out, stderr=subprocess.STDOUT)
     status = "trained" if result.returncode == 0 else f"failed (see {log})"
     if result.returncode == 0 and archive is not None:
         archive_run(run_dir, archive)
@@ -213,6 +240,20 @@ def _heatmap(plt, reports: list[dict], path: Path, method: str) -> None:
     plt.close(fig)
 
 
+def run_on_ray(args: argparse.Namespace, jobs: dict[tuple[str, int], tuple]):
+    """Each run as one Ray task; yields ((method, seed), (status, seconds)) in submission order.
+    Ray retries a task whose worker or node died (system failures); the retry finds the run's
+    run.json and resumes it."""
+    import ray
+
+    ray.init(address=None if args.ray_address == "local" else args.ray_address, log_to_driver=False)
+    gpus = 1 if args.device.startswith("cuda") else 0
+    task = ray.remote(num_cpus=args.cpus_per_run, num_gpus=gpus, max_retries=args.max_retries)(run_one)
+    refs = {key: task.remote(*job) for key, job in jobs.items()}
+    for key, ref in refs.items():
+        yield key, ray.get(ref)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="one seed and a quarter of the frames")
@@ -229,6 +270,18 @@ def main() -> None:
         "finished runs from it, so the study can continue in a fresh checkout",
     )
     parser.add_argument("--report-only", action="store_true", help="train nothing: tabulate the finished runs")
+    parser.add_argument(
+        "--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+        help="one more preset value for every new run (after the study's own), e.g. for a smoke run",
+    )  # fmt: skip
+    parser.add_argument(
+        "--ray-address", help="run each (method, seed) as a Ray task on this cluster ('local': a new one)"
+    )
+    parser.add_argument(
+        "--cpus-per-run", type=int, default=1, help="Ray: CPUs each run asks for (its libtorch threads)"
+    )
+    parser.add_argument("--device", default="cpu", help="cpu, or cuda (on Ray, each run then asks for one GPU)")
+    parser.add_argument("--max-retries", type=int, default=3, help="Ray: retries of a run lost with its node or worker")
     args = parser.parse_args()
     seeds = args.seeds[:1] if args.quick else args.seeds
     frames = args.frames // 4 if args.quick else args.frames
@@ -242,14 +295,21 @@ def main() -> None:
                 restore_from_archive(path, args.archive / path.name)
         runs = {key: path for key, path in runs.items() if (path / "eval" / "final.json").exists()}
     else:
-        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            jobs = {
-                key: pool.submit(run_one, path, key[0], key[1], frames, args.archive and args.archive / path.name)
-                for key, path in runs.items()
-            }
-            for (method, seed), job in jobs.items():
-                status, seconds = job.result()
-                print(f"{method} seed {seed}: {status} ({seconds:.0f} s)", flush=True)
+        extra = [word for kv in args.sets for word in ("--set", kv)]
+
+        def arguments(key: tuple[str, int], path: Path) -> tuple:
+            archive = args.archive and args.archive / path.name
+            threads = args.cpus_per_run if args.ray_address else 1
+            return (path.resolve(), key[0], key[1], frames, archive, trainer_binary(), extra, threads, args.device)
+
+        if args.ray_address:
+            finished = run_on_ray(args, {key: arguments(key, path) for key, path in runs.items()})
+        else:
+            with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+                jobs = {key: pool.submit(run_one, *arguments(key, path)) for key, path in runs.items()}
+                finished = ((key, job.result()) for key, job in jobs.items())
+        for (method, seed), (status, seconds) in finished:
+            print(f"{method} seed {seed}: {status} ({seconds:.0f} s)", flush=True)
     command = "python bench/study.py " + " ".join(sys.argv[1:])
     results = write_results(out, runs, frames, command, {"total": time.time() - start})
     print(results.read_text())

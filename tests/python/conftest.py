@@ -34,6 +34,11 @@ OBS_DIM = 6
 ACTION_DIM = 2
 
 
+def pytest_configure(config):
+    # The test command runs every test; `-m "not slow"` skips the multi-minute ones while working.
+    config.addinivalue_line("markers", "slow: takes over a minute (clusters, replicas, Meta-World evaluations)")
+
+
 def make_checkpoint(dest: Path, seed: int = 0) -> Path:
     """Write an untrained checkpoint with `sdvt-train init` (weights depend on `seed`)."""
     if not TRAIN_BIN.exists():

@@ -179,6 +179,7 @@ def metric(replica: sc.LocalServer, name: str) -> float:
     return sum(float(v) for v in re.findall(rf"^{name}(?:{{[^}}]*}})? (\S+)$", text, re.MULTILINE))
 
 
+@pytest.mark.slow
 def test_an_evaluation_survives_a_replica_killed_midway(replicas, metaworld_shaped_checkpoint):
     r = replicas(3, metaworld_shaped_checkpoint)
     kwargs = {"tasks": TASKS, "workers": 2, "server": r.grpc, "progress": False}
