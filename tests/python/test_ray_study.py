@@ -38,7 +38,8 @@ def study(out: Path, *extra: str) -> list[str]:
 def test_a_sweep_task_lost_with_its_node_resumes_on_another_node(tmp_path):
     from ray.cluster_utils import Cluster
 
-    reference = subprocess.run(study(tmp_path / "local", "--jobs", "1"), capture_output=True, text=True, timeout=600)
+    local = study(tmp_path / "local", "--jobs", "1")
+    reference = subprocess.run(local, check=False, capture_output=True, text=True, timeout=600)
     assert reference.returncode == 0, reference.stdout + reference.stderr
     # The head takes no tasks, so the run lands on node A; B joins only once A is busy.
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0})
