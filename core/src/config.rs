@@ -56,10 +56,69 @@ fn profile_file(name: &str) -> Option<&'static str> {
     })
 }
 
+/// A benchmark by name, as the command line and run records spell it: `native`,
+/// `metaworld:ML10`, `metaworld:ML45` or `metaworld:ML1/<task>`. This is the only parser of
+/// those names; the trainer's registry (`trainer/src/benchmark.rs`) picks the pool from it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum BenchmarkName {
+    Native,
+    MetaWorld(MetaWorldSet),
+}
+
+/// A Meta-World benchmark: one task class (ML1) or the fixed train and test classes of ML10
+/// or ML45.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum MetaWorldSet {
+    Ml1(String),
+    Ml10,
+    Ml45,
+}
+
+impl MetaWorldSet {
+    /// The name without the `metaworld:` prefix, as Meta-World's worker builds it: `ML10`,
+    /// `ML45`, `ML1/<task>`.
+    pub fn short_name(&self) -> String {
+        match self {
+            MetaWorldSet::Ml1(task) => format!("ML1/{task}"),
+            MetaWorldSet::Ml10 => "ML10".into(),
+            MetaWorldSet::Ml45 => "ML45".into(),
+        }
+    }
+}
+
+impl std::str::FromStr for BenchmarkName {
+    type Err = ConfigError;
+
+    fn from_str(name: &str) -> Result<Self, ConfigError> {
+        let unknown = || ConfigError::UnknownBenchmark(name.into());
+        if name == "native" {
+            return Ok(BenchmarkName::Native);
+        }
+        let set = match name.strip_prefix("metaworld:").ok_or_else(unknown)? {
+            "ML10" => MetaWorldSet::Ml10,
+            "ML45" => MetaWorldSet::Ml45,
+            rest => match rest.strip_prefix("ML1/") {
+                Some(task) if !task.is_empty() => MetaWorldSet::Ml1(task.into()),
+                _ => return Err(unknown()),
+            },
+        };
+        Ok(BenchmarkName::MetaWorld(set))
+    }
+}
+
+impl std::fmt::Display for BenchmarkName {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            BenchmarkName::Native => f.write_str("native"),
+            BenchmarkName::MetaWorld(set) => write!(f, "metaworld:{}", set.short_name()),
+        }
+    }
+}
+
 /// A benchmark as the configuration sees it: its name and the facts its defaults depend on.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BenchmarkSpec {
-    /// `native`, `metaworld:ML10`, `metaworld:ML45` or `metaworld:ML1/<task>`.
+    /// A [`BenchmarkName`] as text.
     pub name: String,
     /// N_train, which K takes for SDVT and SD.
     pub num_train_tasks: usize,
@@ -67,19 +126,17 @@ pub struct BenchmarkSpec {
 
 impl BenchmarkSpec {
     fn file(&self) -> Result<(&'static str, &'static str), ConfigError> {
-        let name = self.name.as_str();
-        Ok(match name {
-            "native" => ("benchmarks/native.toml", include_str!("../presets/benchmarks/native.toml")),
-            "metaworld:ML10" => {
+        Ok(match self.name.parse()? {
+            BenchmarkName::Native => ("benchmarks/native.toml", include_str!("../presets/benchmarks/native.toml")),
+            BenchmarkName::MetaWorld(MetaWorldSet::Ml10) => {
                 ("benchmarks/metaworld-ml10.toml", include_str!("../presets/benchmarks/metaworld-ml10.toml"))
             }
-            "metaworld:ML45" => {
+            BenchmarkName::MetaWorld(MetaWorldSet::Ml45) => {
                 ("benchmarks/metaworld-ml45.toml", include_str!("../presets/benchmarks/metaworld-ml45.toml"))
             }
-            _ if name.strip_prefix("metaworld:ML1/").is_some_and(|t| !t.is_empty()) => {
+            BenchmarkName::MetaWorld(MetaWorldSet::Ml1(_)) => {
                 ("benchmarks/metaworld-ml1.toml", include_str!("../presets/benchmarks/metaworld-ml1.toml"))
             }
-            _ => return Err(ConfigError::UnknownBenchmark(self.name.clone())),
         })
     }
 

@@ -112,3 +112,21 @@ fn preset_files_only_use_known_keys_and_document_each_key() {
         assert!(line.contains('#'), "undocumented key: {line}");
     }
 }
+
+#[test]
+fn benchmark_names_parse_into_their_kind_and_print_back() {
+    use sdvt_core::config::{BenchmarkName, MetaWorldSet};
+    let ml1 = BenchmarkName::MetaWorld(MetaWorldSet::Ml1("reach-v3".into()));
+    for (text, name) in [
+        ("native", BenchmarkName::Native),
+        ("metaworld:ML10", BenchmarkName::MetaWorld(MetaWorldSet::Ml10)),
+        ("metaworld:ML45", BenchmarkName::MetaWorld(MetaWorldSet::Ml45)),
+        ("metaworld:ML1/reach-v3", ml1),
+    ] {
+        assert_eq!(text.parse::<BenchmarkName>(), Ok(name.clone()));
+        assert_eq!(name.to_string(), text);
+    }
+    for bad in ["atari", "metaworld:ML1/", "metaworld:ML5", "Native", "metaworld:"] {
+        assert_eq!(bad.parse::<BenchmarkName>(), Err(ConfigError::UnknownBenchmark(bad.into())), "{bad}");
+    }
+}

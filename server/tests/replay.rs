@@ -11,7 +11,8 @@ use sdvt_core::protocol::{AgentState, StepOutcome};
 use sdvt_core::{BenchmarkSpec, Config, Dims, SdvtModel};
 use sdvt_server::proto;
 use sdvt_server::service::belief;
-use sdvt_trainer::env::{EnvPool, NativePool, TaskInstance};
+use sdvt_trainer::env::{EnvPool, TaskInstance};
+use sdvt_trainer::native::NativePool;
 use sdvt_trainer::rollout::{run_meta_episodes, Observer, Transition};
 
 /// One recorded step: what the client would send, and what the trainer's agent answered.

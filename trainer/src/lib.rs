@@ -3,6 +3,7 @@
 
 pub mod adam;
 pub mod bare;
+pub mod benchmark;
 pub mod env;
 pub mod eval;
 pub mod logging;

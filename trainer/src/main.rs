@@ -4,15 +4,16 @@
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use sdvt_core::checkpoint::{self, BenchmarkRecord, CheckpointInfo};
-use sdvt_core::config::{BenchmarkSpec, Config, METHOD_PRESETS};
+use sdvt_core::config::{BenchmarkName, BenchmarkSpec, Config, METHOD_PRESETS};
 use sdvt_core::{Dims, SdvtModel};
-use sdvt_trainer::env::{pool_for, recorded_num_variants, EnvPool, NativePool, Oracle};
-use sdvt_trainer::eval::{evaluate, write_trace_csv, EvalOptions};
+use sdvt_trainer::benchmark::{default_spec, pool_for, recorded_num_variants};
+use sdvt_trainer::env::EnvPool;
+use sdvt_trainer::eval::v3::{evaluate_v3, V3Options};
+use sdvt_trainer::eval::{evaluate, write_eval, write_trace_csv, EvalOptions, EvalTable};
 use sdvt_trainer::logging::Progress;
-use sdvt_trainer::metaworld::v3_eval::{evaluate_v3, V3Options};
 use sdvt_trainer::metaworld::{self, MetaWorldPool, PoolOptions};
-use sdvt_trainer::native::{Split, World, WorldVersion};
-use sdvt_trainer::run::{run_training, write_eval, EvalTable, RunOptions};
+use sdvt_trainer::native::{NativePool, Oracle, Split, World, WorldVersion};
+use sdvt_trainer::run::{run_training, RunOptions};
 use sdvt_trainer::run_dir::{RunDir, RunInfo};
 use sdvt_trainer::train::Trainer;
 use std::path::PathBuf;
@@ -221,38 +222,30 @@ fn main() -> anyhow::Result<()> {
                 args.preset,
                 METHOD_PRESETS.join(", ")
             );
-            let benchmark_name = args.benchmark.as_str();
+            let name: BenchmarkName =
+                args.benchmark.parse().with_context(|| format!("--benchmark {}", args.benchmark))?;
             metaworld::set_default_workers(args.run.workers.unwrap_or(0));
-            let (config, source, benchmark, prebuilt): (_, _, _, Option<Box<dyn EnvPool>>) =
-                if metaworld::parse_name(benchmark_name).is_some() {
+            let (config, source, benchmark, prebuilt): (_, _, _, Option<Box<dyn EnvPool>>) = match &name {
+                BenchmarkName::MetaWorld(set) => {
                     anyhow::ensure!(
                         args.split_file.is_none(),
                         "--split-file is for the native benchmark; Meta-World's splits are its own"
                     );
                     anyhow::ensure!(args.oracle.is_none(), "--oracle is for the native benchmark");
                     anyhow::ensure!(args.native_world.is_none(), "--native-world is for the native benchmark");
-                    let spec = BenchmarkSpec {
-                        name: benchmark_name.into(),
-                        num_train_tasks: metaworld::num_train_tasks(benchmark_name)?,
-                    };
                     let (config, source) =
-                        Config::resolve(&args.preset, args.profile.as_deref(), &spec, &args.overrides)?;
+                        Config::resolve(&args.preset, args.profile.as_deref(), &default_spec(&name)?, &args.overrides)?;
                     anyhow::ensure!(
                         config.max_episode_steps <= metaworld::MAX_PATH_LENGTH,
                         "max_episode_steps = {} but Meta-World v3 episodes end at {} steps",
                         config.max_episode_steps,
                         metaworld::MAX_PATH_LENGTH
                     );
-                    let pool =
-                        MetaWorldPool::new(benchmark_name, config.seed, config.num_processes, &PoolOptions::default())?;
+                    let pool = MetaWorldPool::new(set, config.seed, config.num_processes, &PoolOptions::default())?;
                     let benchmark = pool.benchmark().clone();
                     (config, source, benchmark, Some(Box::new(pool)))
-                } else {
-                    anyhow::ensure!(
-                        benchmark_name == "native",
-                        "unknown benchmark `{benchmark_name}` (native, metaworld:ML1/<task>, metaworld:ML10, \
-                         metaworld:ML45)"
-                    );
+                }
+                BenchmarkName::Native => {
                     let version = match &args.native_world {
                         Some(name) => WorldVersion::from_name(name)?,
                         None => WorldVersion::DEFAULT,
@@ -262,13 +255,14 @@ fn main() -> anyhow::Result<()> {
                         None => Split::default_for(version)?,
                     };
                     let oracle = args.oracle.as_deref().map(Oracle::from_cli).transpose()?;
-                    let spec = BenchmarkSpec { name: benchmark_name.into(), num_train_tasks: split.train.len() };
+                    let spec = BenchmarkSpec { name: name.to_string(), num_train_tasks: split.train.len() };
                     let (config, source) =
                         Config::resolve(&args.preset, args.profile.as_deref(), &spec, &args.overrides)?;
                     let pool = NativePool::with_observation(World::builtin(version)?, split, config.seed, 1, oracle)?;
                     let benchmark = pool.benchmark().clone();
                     (config, source, benchmark, None)
-                };
+                }
+            };
             let info = RunInfo {
                 config,
                 source,
@@ -382,17 +376,8 @@ fn main() -> anyhow::Result<()> {
         }
         Some(Command::Init { obs_dim, action_dim, preset, profile, benchmark, overrides, out }) => {
             // N_train decides K for SDVT and SD: the benchmark's own split says it.
-            let num_train_tasks = if metaworld::parse_name(&benchmark).is_some() {
-                metaworld::num_train_tasks(&benchmark)?
-            } else if benchmark == "native" {
-                Split::default_for(WorldVersion::DEFAULT)?.train.len()
-            } else {
-                anyhow::bail!(
-                    "--benchmark {benchmark}: native, or metaworld:ML10, metaworld:ML45, metaworld:ML1/<task>"
-                )
-            };
-            let spec = BenchmarkSpec { name: benchmark.clone(), num_train_tasks };
-            let (config, source) = Config::resolve(&preset, Some(&profile), &spec, &overrides)?;
+            let name: BenchmarkName = benchmark.parse().with_context(|| format!("--benchmark {benchmark}"))?;
+            let (config, source) = Config::resolve(&preset, Some(&profile), &default_spec(&name)?, &overrides)?;
             anyhow::ensure!(obs_dim > 0 && action_dim > 0, "--obs-dim and --action-dim must be positive");
             let model = SdvtModel::new(&config, Dims { obs_dim, action_dim }, Device::Cpu, config.seed);
             let info = CheckpointInfo {

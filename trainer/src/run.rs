@@ -1,12 +1,11 @@
 //! The training run around the iteration: progress bar, scalars (TensorBoard and
 //! metrics.jsonl), periodic checkpoints and evaluations, and the final evaluation.
 
-use crate::env::pool_for;
-use crate::eval::{evaluate, EvalOptions, EvalReport};
+use crate::benchmark::pool_for;
+use crate::eval::{evaluate, write_eval, EvalOptions, EvalReport};
 use crate::logging::{EventWriter, MetricsLog, Progress};
 use crate::run_dir::{RunDir, RunInfo};
 use crate::train::{IterationStats, Trainer};
-use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 pub struct RunOptions {
@@ -47,54 +46,6 @@ fn eval_scalars(report: &EvalReport) -> Vec<(String, f64)> {
         out.push((format!("eval/{split}_mean_return"), s.mean_return));
     }
     out
-}
-
-/// What an evaluation report gives its files: a markdown table, heatmap rows and a title.
-pub trait EvalTable: serde::Serialize {
-    fn markdown(&self) -> String;
-    /// Row labels, terminal omega per row, and how many leading rows are train tasks.
-    fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize);
-    fn heatmap_title(&self) -> String;
-}
-
-impl EvalTable for EvalReport {
-    fn markdown(&self) -> String {
-        EvalReport::markdown(self)
-    }
-
-    fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize) {
-        composition_rows(self.tasks.iter().map(|t| (&t.task, &t.split, &t.composition)))
-    }
-
-    fn heatmap_title(&self) -> String {
-        self.header.heatmap_title("")
-    }
-}
-
-/// Heatmap rows of (task, split, terminal omega) triples, train tasks first.
-pub fn composition_rows<'a>(
-    tasks: impl Iterator<Item = (&'a String, &'a String, &'a Vec<f64>)>,
-) -> (Vec<String>, Vec<Vec<f64>>, usize) {
-    let (mut names, mut values, mut train) = (Vec::new(), Vec::new(), 0);
-    for (task, split, composition) in tasks {
-        names.push(format!("{task} ({split})"));
-        values.push(composition.clone());
-        train += usize::from(split == "train");
-    }
-    (names, values, train)
-}
-
-/// Write an evaluation's JSON, markdown table and composition heatmap into `dir`.
-pub fn write_eval(report: &impl EvalTable, dir: &Path, stem: &str) -> anyhow::Result<Vec<PathBuf>> {
-    std::fs::create_dir_all(dir)?;
-    let json = dir.join(format!("{stem}.json"));
-    let md = dir.join(format!("{stem}.md"));
-    let png = dir.join(format!("{stem}-composition.png"));
-    std::fs::write(&json, serde_json::to_vec_pretty(report)?)?;
-    std::fs::write(&md, report.markdown())?;
-    let (names, values, train_count) = report.composition_rows();
-    crate::plots::composition_heatmap(&png, &report.heatmap_title(), &names, &values, train_count)?;
-    Ok(vec![json, md, png])
 }
 
 pub fn run_training(

@@ -2,17 +2,21 @@
 //! with a direct Python loop, seeding, worker failures, and both evaluation protocols. Budgets
 //! are tiny (H = 20, two rollouts, a few slots) so the tests fit 2 cores.
 mod common;
-use sdvt_core::config::{BenchmarkSpec, Config};
+use sdvt_core::config::{BenchmarkSpec, Config, MetaWorldSet};
 use sdvt_core::{Dims, SdvtModel};
 use sdvt_trainer::env::{Benchmark, EnvPool, TaskInstance};
+use sdvt_trainer::eval::v3::{evaluate_v3, V3Options};
 use sdvt_trainer::eval::{evaluate, EvalOptions};
-use sdvt_trainer::metaworld::v3_eval::{evaluate_v3, V3Options};
 use sdvt_trainer::metaworld::{MetaWorldPool, PoolOptions};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use tch::Device;
 
 const ML1: &str = "metaworld:ML1/reach-v3";
+
+fn ml1() -> MetaWorldSet {
+    MetaWorldSet::Ml1("reach-v3".into())
+}
 /// The shared tiny configuration with rollouts of 20 steps.
 const EXTRA: &[&str] = &["max_episode_steps=20", "num_vae_updates=1", "ppo_num_epochs=1", "num_frames=100000"];
 
@@ -142,7 +146,7 @@ fn f32s(v: &serde_json::Value) -> Vec<f32> {
 #[test]
 fn pool_matches_a_direct_python_loop() {
     let seed = 7;
-    let mut pool = MetaWorldPool::new(ML1, seed, 2, &options(2)).unwrap();
+    let mut pool = MetaWorldPool::new(&ml1(), seed, 2, &options(2)).unwrap();
     assert_eq!(pool.num_workers(), 2);
     pool.set_task(0, TaskInstance { task: 0, variant: 3 }).unwrap();
     pool.set_task(1, TaskInstance { task: 1, variant: 5 }).unwrap();
@@ -180,7 +184,7 @@ fn pool_matches_a_direct_python_loop() {
 #[test]
 fn seeding_goes_through_the_benchmark_and_dead_workers_are_reported() {
     let trace = |seed: u64| {
-        let mut pool = MetaWorldPool::new(ML1, seed, 2, &options(1)).unwrap();
+        let mut pool = MetaWorldPool::new(&ml1(), seed, 2, &options(1)).unwrap();
         let mut out = Vec::new();
         for variant in [0, 17, 49] {
             for slot in 0..2 {
@@ -203,7 +207,7 @@ fn seeding_goes_through_the_benchmark_and_dead_workers_are_reported() {
     pool.kill_worker(0).unwrap();
     let err = pool.step(&[0.0; 8], &mut [0.0; 78], &mut [0.0; 2], &mut [false; 2]).unwrap_err().to_string();
     assert!(err.contains("died") || err.contains("pipe"), "{err}");
-    let mut pool = MetaWorldPool::new(ML1, 5, 1, &options(1)).unwrap();
+    let mut pool = MetaWorldPool::new(&ml1(), 5, 1, &options(1)).unwrap();
     let err = pool.crash_worker(0).unwrap_err().to_string();
     assert!(err.contains("Traceback") && err.contains("test hook"), "{err}");
 }
@@ -215,7 +219,7 @@ fn seeding_goes_through_the_benchmark_and_dead_workers_are_reported() {
 fn both_protocols_count_episodes_per_task_and_variant() {
     let model = tiny_model(ML1, 1, Dims { obs_dim: 39, action_dim: 4 });
     let make = |slots: usize| -> anyhow::Result<Box<dyn EnvPool>> {
-        Ok(Box::new(MetaWorldPool::new(ML1, 9, slots, &options(2))?))
+        Ok(Box::new(MetaWorldPool::new(&ml1(), 9, slots, &options(2))?))
     };
     let paper = evaluate(
         &model,

@@ -3,7 +3,8 @@
 mod common;
 use sdvt_core::config::{BenchmarkSpec, Config, METHOD_PRESETS};
 use sdvt_core::{Dims, ParamGroup, SdvtModel};
-use sdvt_trainer::env::{EnvPool, NativePool};
+use sdvt_trainer::env::EnvPool;
+use sdvt_trainer::native::NativePool;
 use sdvt_trainer::run::{run_training, RunOptions};
 use sdvt_trainer::run_dir::{RunDir, RunInfo};
 use sdvt_trainer::train::Trainer;

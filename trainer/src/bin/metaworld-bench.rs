@@ -13,9 +13,10 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use sdvt_core::config::{BenchmarkSpec, Config};
+use sdvt_core::config::{BenchmarkName, Config};
 use sdvt_core::{Dims, SdvtModel};
 use sdvt_trainer::bare::BareForward;
+use sdvt_trainer::benchmark::default_spec;
 use sdvt_trainer::env::{Benchmark, EnvPool, TaskInstance};
 use sdvt_trainer::metaworld::{self, MetaWorldPool, PoolOptions};
 use sdvt_trainer::train::Trainer;
@@ -84,10 +85,11 @@ fn main() -> anyhow::Result<()> {
     let iterations: u64 = arg("--iterations").map_or(Ok(1), |v| v.parse())?;
     let threads: i32 = arg("--threads").map_or(Ok(1), |v| v.parse())?;
     tch::set_num_threads(threads);
-    let name = arg("--benchmark").unwrap_or_else(|| "metaworld:ML10".into());
+    let name: BenchmarkName = arg("--benchmark").as_deref().unwrap_or("metaworld:ML10").parse()?;
+    let BenchmarkName::MetaWorld(set) = &name else { anyhow::bail!("--benchmark {name} is not Meta-World") };
     let options = PoolOptions { workers: Some(workers), ..Default::default() };
     let started = Instant::now();
-    let mut pool = MetaWorldPool::new(&name, 0, workers, &options)?;
+    let mut pool = MetaWorldPool::new(set, 0, workers, &options)?;
     println!("{name}: {workers} workers started in {:.1} s", started.elapsed().as_secs_f64());
     let n_train = pool.benchmark().record.train_tasks.len();
     let mut obs = vec![0.0f32; workers * metaworld::OBS_DIM];
@@ -97,7 +99,7 @@ fn main() -> anyhow::Result<()> {
     pool.reset_all(&mut obs)?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let actions: Vec<f32> = (0..workers * metaworld::ACTION_DIM * 500).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let spec = BenchmarkSpec { name: name.clone(), num_train_tasks: metaworld::num_train_tasks(&name)? };
+    let spec = default_spec(&name)?;
     let sets = vec![format!("num_processes={workers}"), "precollect_len=0".to_string()];
     let (config, _) = Config::resolve("sdvt-lw", Some("paper"), &spec, &sets)?;
     let model = SdvtModel::new(&config, Dims { obs_dim: 39, action_dim: 4 }, tch::Device::Cpu, 0);

@@ -197,7 +197,8 @@ fn trainer_end_to_end(
     sets: &[String],
 ) -> anyhow::Result<()> {
     use sdvt_core::config::{BenchmarkSpec, Config};
-    use sdvt_trainer::env::{EnvPool, NativePool};
+    use sdvt_trainer::env::EnvPool;
+    use sdvt_trainer::native::NativePool;
     tch::set_num_threads(1);
     let split = Split::default_for(version)?;
     let spec = BenchmarkSpec { name: "native".into(), num_train_tasks: split.train.len() };

@@ -26,12 +26,12 @@
 //! status. The run then stops with an error: the periodic checkpoints are written atomically,
 //! so the last one stays intact and `sdvt-train resume` continues from it.
 
-pub mod v3_eval;
 pub mod worker;
 
 use crate::env::{Benchmark, EnvPool, TaskInstance};
 use anyhow::{anyhow, bail, Context};
 use sdvt_core::checkpoint::BenchmarkRecord;
+use sdvt_core::config::{BenchmarkName, MetaWorldSet};
 use std::collections::{BTreeMap, HashMap};
 use std::io::{BufReader, BufWriter, Read, Write};
 use std::path::PathBuf;
@@ -59,26 +59,18 @@ pub(crate) const OP_RESET: u8 = 2;
 pub(crate) const OP_STEP: u8 = 3;
 pub(crate) const OP_CRASH: u8 = 9;
 
-/// `metaworld:ML10` -> `ML10`, `metaworld:ML1/reach-v3` -> `ML1/reach-v3`; None if not Meta-World.
-pub fn parse_name(name: &str) -> Option<&str> {
-    let rest = name.strip_prefix("metaworld:")?;
-    (rest == "ML10" || rest == "ML45" || rest.strip_prefix("ML1/").is_some_and(|t| !t.is_empty())).then_some(rest)
-}
-
-/// N_train of a Meta-World benchmark name (for K), or an error naming the known ones.
-pub fn num_train_tasks(name: &str) -> anyhow::Result<usize> {
-    match parse_name(name) {
-        Some("ML10") => Ok(10),
-        Some("ML45") => Ok(45),
-        Some(_) => {
-            let task = name.trim_start_matches("metaworld:ML1/");
+/// N_train of a Meta-World benchmark (for K); an ML1 task must be spelt as v3 names its tasks.
+pub fn num_train_tasks(set: &MetaWorldSet) -> anyhow::Result<usize> {
+    match set {
+        MetaWorldSet::Ml10 => Ok(10),
+        MetaWorldSet::Ml45 => Ok(45),
+        MetaWorldSet::Ml1(task) => {
             anyhow::ensure!(
-                task == task.to_lowercase() && task.ends_with("-v3"),
+                *task == task.to_lowercase() && task.ends_with("-v3"),
                 "Meta-World task names are lower-case and end in -v3 (e.g. metaworld:ML1/reach-v3), not `{task}`"
             );
             Ok(1)
         }
-        None => bail!("`{name}` is not a Meta-World benchmark (metaworld:ML1/<task>, metaworld:ML10, metaworld:ML45)"),
     }
 }
 
@@ -269,10 +261,11 @@ fn f32s_from(bytes: &[u8], out: &mut [f32]) {
 }
 
 impl MetaWorldPool {
-    /// Start workers for `name` (`metaworld:ML10`, ...) with benchmark seed `seed`.
-    pub fn new(name: &str, seed: u64, slots: usize, options: &PoolOptions) -> anyhow::Result<Self> {
-        let bench = parse_name(name).ok_or_else(|| anyhow!("`{name}` is not a Meta-World benchmark"))?;
-        num_train_tasks(name)?;
+    /// Start workers for the benchmark `set` with benchmark seed `seed`.
+    pub fn new(set: &MetaWorldSet, seed: u64, slots: usize, options: &PoolOptions) -> anyhow::Result<Self> {
+        // A task name v3 does not use is refused before any worker starts.
+        num_train_tasks(set)?;
+        let bench = set.short_name();
         anyhow::ensure!(slots >= 1, "a Meta-World pool needs at least one slot");
         let exe = worker_exe(options)?;
         let requested = options.workers.unwrap_or_else(|| match WORKERS.load(Ordering::Relaxed) {
@@ -292,14 +285,14 @@ impl MetaWorldPool {
         }
         let request = |n: usize| {
             let mut json = serde_json::json!({
-                "benchmark": bench, "seed": seed, "slots": n, "reward_version": reward_version,
+                "benchmark": &bench, "seed": seed, "slots": n, "reward_version": reward_version,
             });
             if let Some(cache) = options.env_cache {
                 json["cache"] = cache.into();
             }
             json.to_string().into_bytes()
         };
-        let key = (bench.to_string(), seed);
+        let key = (bench.clone(), seed);
         let cached = task_list_cache().lock().unwrap().get(&key).cloned();
         let mut buf = Vec::new();
         let parse = |buf: &[u8]| -> anyhow::Result<(InitInfo, Vec<u8>)> {
@@ -344,7 +337,7 @@ impl MetaWorldPool {
         let mut versions = info.versions;
         versions.insert("metaworld_max_path_length".into(), MAX_PATH_LENGTH.to_string());
         let record = BenchmarkRecord {
-            name: name.into(),
+            name: BenchmarkName::MetaWorld(set.clone()).to_string(),
             seed,
             train_tasks: info.train_tasks,
             test_tasks: info.test_tasks,
@@ -356,12 +349,12 @@ impl MetaWorldPool {
 
     /// A pool for a recorded benchmark (run.json or a checkpoint manifest): same seed and
     /// reward version; warns loudly when the installed versions differ from the recorded ones.
-    pub fn for_record(record: &BenchmarkRecord, slots: usize) -> anyhow::Result<Self> {
+    pub fn for_record(set: &MetaWorldSet, record: &BenchmarkRecord, slots: usize) -> anyhow::Result<Self> {
         let options = PoolOptions {
             reward_version: record.versions.get("metaworld_reward_version").cloned(),
             ..Default::default()
         };
-        let pool = Self::new(&record.name, record.seed, slots, &options)?;
+        let pool = Self::new(set, record.seed, slots, &options)?;
         let ours = &pool.benchmark.record;
         anyhow::ensure!(
             ours.train_tasks == record.train_tasks && ours.test_tasks == record.test_tasks,

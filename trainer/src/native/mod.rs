@@ -58,8 +58,12 @@
 //! tests in `tests.rs` (`scripted_policy_solves_every_task`, `random_policy_rarely_succeeds`;
 //! run with `--nocapture`) and recorded in `docs/native-benchmark.md`. The benchmark binary
 //! `native-bench` measures raw steps per second (random actions, one core, all train tasks).
+//!
+//! [`NativePool`] (`pool.rs`) serves the benchmark to the trainer as an [`crate::env::EnvPool`],
+//! with the calibration oracles ([`Oracle`]).
 
 mod env;
+mod pool;
 mod scripted;
 mod task;
 mod world;
@@ -68,6 +72,7 @@ mod world;
 mod tests;
 
 pub use env::NativeEnv;
+pub use pool::{NativePool, Oracle};
 pub use scripted::scripted_action;
 pub use task::{Split, Subtask, Task};
 pub use world::{World, WorldVersion};

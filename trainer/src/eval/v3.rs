@@ -13,8 +13,8 @@
 //! favours short, successful episodes); [`V3TaskResult::builtin_tally_success_rate`]
 //! reproduces that count for comparison.
 
+use super::{composition_rows, mean, EvalTable, ReportHeader};
 use crate::env::{EnvPool, TaskInstance};
-use crate::eval::{mean, ReportHeader};
 use sdvt_core::noise::session_seed;
 use sdvt_core::protocol::{step, AgentState, StepRequest};
 use sdvt_core::SdvtModel;
@@ -354,13 +354,13 @@ impl V3Report {
     }
 }
 
-impl crate::run::EvalTable for V3Report {
+impl EvalTable for V3Report {
     fn markdown(&self) -> String {
         V3Report::markdown(self)
     }
 
     fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize) {
-        crate::run::composition_rows(self.tasks.iter().map(|t| (&t.task, &t.split, &t.composition)))
+        composition_rows(self.tasks.iter().map(|t| (&t.task, &t.split, &t.composition)))
     }
 
     fn heatmap_title(&self) -> String {

@@ -5,6 +5,11 @@
 //! rollout return), RF (last rollout's return), and the terminal omega (composition heatmap).
 //! Agents are seeded with `session_seed(benchmark seed, task, variant, seed)`, as the server and
 //! the Python client do, so the same checkpoint and seed give the same episodes everywhere.
+//!
+//! Meta-World v3's own protocol is in [`v3`]; both reports share their header and are written
+//! as JSON, markdown and a composition heatmap by [`write_eval`].
+
+pub mod v3;
 
 use crate::env::{EnvPool, TaskInstance};
 use crate::rollout::{run_meta_episodes, Observer, Transition};
@@ -13,6 +18,7 @@ use sdvt_core::protocol::{AgentState, StepOutcome};
 use sdvt_core::SdvtModel;
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
 
 pub const PAPER_PROTOCOL: &str =
     "paper (section 5.1 of the SDVT paper: all variants, n_roll x H steps, no early termination, final-rollout success)";
@@ -335,6 +341,54 @@ pub fn evaluate(
         split_means,
         trace,
     })
+}
+
+/// What an evaluation report gives its files: a markdown table, heatmap rows and a title.
+pub trait EvalTable: serde::Serialize {
+    fn markdown(&self) -> String;
+    /// Row labels, terminal omega per row, and how many leading rows are train tasks.
+    fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize);
+    fn heatmap_title(&self) -> String;
+}
+
+impl EvalTable for EvalReport {
+    fn markdown(&self) -> String {
+        EvalReport::markdown(self)
+    }
+
+    fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize) {
+        composition_rows(self.tasks.iter().map(|t| (&t.task, &t.split, &t.composition)))
+    }
+
+    fn heatmap_title(&self) -> String {
+        self.header.heatmap_title("")
+    }
+}
+
+/// Heatmap rows of (task, split, terminal omega) triples, train tasks first.
+pub fn composition_rows<'a>(
+    tasks: impl Iterator<Item = (&'a String, &'a String, &'a Vec<f64>)>,
+) -> (Vec<String>, Vec<Vec<f64>>, usize) {
+    let (mut names, mut values, mut train) = (Vec::new(), Vec::new(), 0);
+    for (task, split, composition) in tasks {
+        names.push(format!("{task} ({split})"));
+        values.push(composition.clone());
+        train += usize::from(split == "train");
+    }
+    (names, values, train)
+}
+
+/// Write an evaluation's JSON, markdown table and composition heatmap into `dir`.
+pub fn write_eval(report: &impl EvalTable, dir: &Path, stem: &str) -> anyhow::Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(dir)?;
+    let json = dir.join(format!("{stem}.json"));
+    let md = dir.join(format!("{stem}.md"));
+    let png = dir.join(format!("{stem}-composition.png"));
+    std::fs::write(&json, serde_json::to_vec_pretty(report)?)?;
+    std::fs::write(&md, report.markdown())?;
+    let (names, values, train_count) = report.composition_rows();
+    crate::plots::composition_heatmap(&png, &report.heatmap_title(), &names, &values, train_count)?;
+    Ok(vec![json, md, png])
 }
 
 /// Writes `steps` as CSV, one row per step: task, variant, rollout, step, obs_0.., action_0..,
