@@ -5,10 +5,12 @@ its stdin to `Worker.handle`; every answer goes back on its stdout. The worker h
 environment slots of one benchmark (ML1/<task>, ML10 or ML45), all built from the benchmark
 object, so the benchmark seed alone fixes the 50 goal variants of every task class.
 
-Payloads are little-endian: u32 for indices, f32 for actions and observations. Errors never
-escape `handle`: they come back as status 1 with the Python traceback.
+The frames and their payloads are described once, in trainer/src/metaworld/frame.rs; `Op` and
+`Status` below are its two tables (a Rust test compares them). Errors never escape `handle`:
+they come back as status RAISED with the Python traceback.
 """
 
+import enum
 import importlib.metadata
 import json
 import os
@@ -30,11 +32,22 @@ ACTION_DIM = 4
 NUM_VARIANTS = 50
 GOAL_DIMS = slice(36, 39)
 
-OP_INIT = 0
-OP_SET_TASK = 1
-OP_RESET = 2
-OP_STEP = 3
-OP_CRASH = 9
+
+class Op(enum.IntEnum):
+    """What a request asks of the worker."""
+
+    INIT = 0
+    SET_TASK = 1
+    RESET = 2
+    STEP = 3
+    CRASH = 9
+
+
+class Status(enum.IntEnum):
+    """How the worker answered."""
+
+    OK = 0
+    RAISED = 1
 
 
 def package_version(name):
@@ -85,24 +98,24 @@ class Worker:
 
     def handle(self, op, payload):
         try:
-            return 0, self.dispatch(op, bytes(payload))
+            return Status.OK, self.dispatch(op, bytes(payload))
         except BaseException:  # noqa: BLE001 - everything goes back to the trainer
-            return 1, traceback.format_exc().encode()
+            return Status.RAISED, traceback.format_exc().encode()
 
     def dispatch(self, op, payload):
-        if op == OP_INIT:
+        if op == Op.INIT:
             (n,) = struct.unpack_from("<I", payload)
             return self.init(json.loads(payload[4 : 4 + n]), payload[4 + n :])
-        if op == OP_SET_TASK:
+        if op == Op.SET_TASK:
             slot, task, variant = struct.unpack("<III", payload)
             self.set_task(slot, task, variant)
             return b""
-        if op == OP_RESET:
+        if op == Op.RESET:
             (slot,) = struct.unpack("<I", payload)
             return self.reset(slot)
-        if op == OP_STEP:
+        if op == Op.STEP:
             return self.step(payload)
-        if op == OP_CRASH:
+        if op == Op.CRASH:
             raise RuntimeError("crash requested by the trainer (test hook)")
         raise ValueError(f"unknown worker op {op}")
 

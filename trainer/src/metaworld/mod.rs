@@ -3,14 +3,8 @@
 //! The GIL would serialise environments stepped from threads, so a [`MetaWorldPool`] starts W
 //! copies of this program (`sdvt-train metaworld-worker`, a hidden subcommand) that embed
 //! Python through pyo3 ([`worker`]) and each host a contiguous block of slots. Parent and
-//! worker talk in frames over the child's stdin/stdout:
-//!
-//! * request: `u8 op`, `u32 len` (little endian), `len` payload bytes;
-//! * answer: `u8 status` (0 ok, 1 a Python exception), `u32 len`, payload (on status 1, the
-//!   Python traceback as UTF-8).
-//!
-//! A step sends every worker its slots' clipped actions (`f32` LE) before reading any answer,
-//! so the workers simulate in parallel; an answer is `[n x 39 obs][n rewards][n success]`.
+//! worker talk in frames over the child's stdin/stdout ([`frame`]). A step sends every worker
+//! its slots' clipped actions before reading any answer, so the workers simulate in parallel.
 //!
 //! Seeding goes through the benchmark: `metaworld.ML10(seed)` (ML45, ML1) draws the 50 goal
 //! variants per class from its seed; `env.reset(seed=...)` would not fix them. The first
@@ -26,14 +20,16 @@
 //! status. The run then stops with an error: the periodic checkpoints are written atomically,
 //! so the last one stays intact and `sdvt-train resume` continues from it.
 
+pub mod frame;
 pub mod worker;
 
 use crate::env::{Benchmark, EnvPool, TaskInstance};
 use anyhow::{anyhow, bail, Context};
+use frame::{read_frame, write_frame, Op, Status};
 use sdvt_core::checkpoint::BenchmarkRecord;
 use sdvt_core::config::{BenchmarkName, MetaWorldSet};
 use std::collections::{BTreeMap, HashMap};
-use std::io::{BufReader, BufWriter, Read, Write};
+use std::io::{BufReader, BufWriter};
 use std::path::PathBuf;
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -52,12 +48,6 @@ pub const EXPECTED_METAWORLD: &str = "3.1.1";
 pub const EXPECTED_MUJOCO: &str = "3.3.0";
 /// The paper's number of worker processes.
 pub const DEFAULT_WORKERS: usize = 10;
-
-pub(crate) const OP_INIT: u8 = 0;
-pub(crate) const OP_SET_TASK: u8 = 1;
-pub(crate) const OP_RESET: u8 = 2;
-pub(crate) const OP_STEP: u8 = 3;
-pub(crate) const OP_CRASH: u8 = 9;
 
 /// N_train of a Meta-World benchmark (for K); an ML1 task must be spelt as v3 names its tasks.
 pub fn num_train_tasks(set: &MetaWorldSet) -> anyhow::Result<usize> {
@@ -172,31 +162,17 @@ impl WorkerProc {
         }
     }
 
-    fn send(&mut self, op: u8, parts: &[&[u8]]) -> anyhow::Result<()> {
-        let len: usize = parts.iter().map(|p| p.len()).sum();
+    fn send(&mut self, op: Op, parts: &[&[u8]]) -> anyhow::Result<()> {
         let stdin = self.stdin.as_mut().expect("stdin is open until drop");
-        let result = (|| {
-            stdin.write_all(&[op])?;
-            stdin.write_all(&(len as u32).to_le_bytes())?;
-            for p in parts {
-                stdin.write_all(p)?;
-            }
-            stdin.flush()
-        })();
-        result.map_err(|e| self.broken("receiving a request", e))
+        write_frame(stdin, op as u8, parts).map_err(|e| self.broken("receiving a request", e))
     }
 
     /// Read one answer into `buf`; a Python exception becomes an error with its traceback.
     fn recv(&mut self, buf: &mut Vec<u8>) -> anyhow::Result<()> {
-        let mut header = [0u8; 5];
-        let result = (|| {
-            self.stdout.read_exact(&mut header)?;
-            let len = u32::from_le_bytes(header[1..5].try_into().unwrap()) as usize;
-            buf.resize(len, 0);
-            self.stdout.read_exact(buf)
-        })();
-        result.map_err(|e| self.broken("answering", e))?;
-        if header[0] != 0 {
+        let status = read_frame(&mut self.stdout, buf)
+            .and_then(|tag| tag.ok_or_else(|| std::io::ErrorKind::UnexpectedEof.into()))
+            .map_err(|e| self.broken("answering", e))?;
+        if status != Status::Ok as u8 {
             bail!(
                 "Meta-World worker {} (pid {}) raised:\n{}",
                 self.index,
@@ -207,7 +183,7 @@ impl WorkerProc {
         Ok(())
     }
 
-    fn call(&mut self, op: u8, parts: &[&[u8]], buf: &mut Vec<u8>) -> anyhow::Result<()> {
+    fn call(&mut self, op: Op, parts: &[&[u8]], buf: &mut Vec<u8>) -> anyhow::Result<()> {
         self.send(op, parts)?;
         self.recv(buf)
     }
@@ -307,7 +283,7 @@ impl MetaWorldPool {
             None => {
                 // The first worker builds the benchmark from its seed; the others get its tasks.
                 let json = request(workers[0].slots);
-                workers[0].call(OP_INIT, &[&(json.len() as u32).to_le_bytes(), &json, &[]], &mut buf)?;
+                workers[0].call(Op::Init, &[&(json.len() as u32).to_le_bytes(), &json, &[]], &mut buf)?;
                 let (info, lists) = parse(&buf)?;
                 anyhow::ensure!(!lists.is_empty(), "the first worker sent no task lists");
                 first_info = Some(info);
@@ -319,7 +295,7 @@ impl MetaWorldPool {
         let start = usize::from(first_info.is_some());
         for w in workers.iter_mut().skip(start) {
             let json = request(w.slots);
-            w.send(OP_INIT, &[&(json.len() as u32).to_le_bytes(), &json, &task_lists])?;
+            w.send(Op::Init, &[&(json.len() as u32).to_le_bytes(), &json, &task_lists])?;
         }
         let mut info = first_info;
         for w in workers.iter_mut().skip(start) {
@@ -381,7 +357,7 @@ impl MetaWorldPool {
     /// Make worker `w` raise a Python exception at its next request (tests).
     pub fn crash_worker(&mut self, w: usize) -> anyhow::Result<()> {
         let mut buf = Vec::new();
-        self.workers[w].call(OP_CRASH, &[], &mut buf)
+        self.workers[w].call(Op::Crash, &[], &mut buf)
     }
 
     /// Kill worker `w`'s process (tests).
@@ -428,12 +404,12 @@ impl EnvPool for MetaWorldPool {
         payload[..4].copy_from_slice(&(local as u32).to_le_bytes());
         payload[4..8].copy_from_slice(&(instance.task as u32).to_le_bytes());
         payload[8..].copy_from_slice(&instance.variant.to_le_bytes());
-        self.workers[w].call(OP_SET_TASK, &[&payload], &mut self.buf)
+        self.workers[w].call(Op::SetTask, &[&payload], &mut self.buf)
     }
 
     fn reset(&mut self, slot: usize, obs: &mut [f32]) -> anyhow::Result<()> {
         let (w, local) = self.owner[slot];
-        self.workers[w].call(OP_RESET, &[&(local as u32).to_le_bytes()], &mut self.buf)?;
+        self.workers[w].call(Op::Reset, &[&(local as u32).to_le_bytes()], &mut self.buf)?;
         anyhow::ensure!(self.buf.len() == OBS_DIM * 4, "reset answer of {} bytes", self.buf.len());
         f32s_from(&self.buf, obs);
         Ok(())
@@ -443,7 +419,7 @@ impl EnvPool for MetaWorldPool {
     fn reset_all(&mut self, obs: &mut [f32]) -> anyhow::Result<()> {
         for w in self.workers.iter_mut() {
             for local in 0..w.slots {
-                w.send(OP_RESET, &[&(local as u32).to_le_bytes()])?;
+                w.send(Op::Reset, &[&(local as u32).to_le_bytes()])?;
             }
         }
         for w in self.workers.iter_mut() {
@@ -469,7 +445,7 @@ impl EnvPool for MetaWorldPool {
             let range = w.first_slot * ACTION_DIM..(w.first_slot + w.slots) * ACTION_DIM;
             self.action_bytes.clear();
             self.action_bytes.extend(actions[range].iter().flat_map(|a| a.to_le_bytes()));
-            w.send(OP_STEP, &[&self.action_bytes])?;
+            w.send(Op::Step, &[&self.action_bytes])?;
         }
         let mut flags = Vec::new();
         for w in self.workers.iter_mut() {

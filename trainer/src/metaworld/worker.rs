@@ -1,15 +1,16 @@
 //! The worker process (`sdvt-train metaworld-worker`): embeds Python through pyo3, loads the
 //! worker module (`trainer/python/sdvt_metaworld_worker.py`, compiled into the binary) and
-//! forwards frames between its stdin/stdout and the module's `handle(op, payload)`.
+//! forwards frames ([`super::frame`]) between its stdin/stdout and the module's
+//! `handle(op, payload)`.
 //!
 //! The project venv's site-packages (recorded at build time as SDVT_PYTHON_SITE_PACKAGES, or
 //! taken from the variable of that name at run time) goes first on sys.path, so metaworld is
 //! found without activating the venv.
 
+use super::frame::{read_frame, write_frame, Status};
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
 use std::ffi::CString;
-use std::io::{Read, Write};
 
 const MODULE: &str = include_str!("../../python/sdvt_metaworld_worker.py");
 
@@ -26,7 +27,17 @@ fn describe(py: Python<'_>, err: &PyErr) -> String {
     format!("{tb}{err}")
 }
 
-fn load(py: Python<'_>) -> Result<Bound<'_, PyAny>, String> {
+/// The embedded interpreter must use the standard library of the Python it was built against,
+/// not whichever `python3` comes first on PATH.
+fn use_build_python_home() {
+    if std::env::var_os("PYTHONHOME").is_none() {
+        if let Some(home) = option_env!("SDVT_PYTHON_HOME") {
+            std::env::set_var("PYTHONHOME", home);
+        }
+    }
+}
+
+fn load_module(py: Python<'_>) -> Result<Bound<'_, PyModule>, String> {
     let sys = py.import("sys").map_err(|e| describe(py, &e))?;
     if let Some(site) = site_packages() {
         let path = sys.getattr("path").map_err(|e| describe(py, &e))?;
@@ -35,58 +46,30 @@ fn load(py: Python<'_>) -> Result<Bound<'_, PyAny>, String> {
         py.import("site").and_then(|s| s.call_method1("addsitedir", (site.as_str(),))).map_err(|e| describe(py, &e))?;
     }
     let code = CString::new(MODULE).expect("no NUL in the worker module");
-    let module =
-        PyModule::from_code(py, &code, c"sdvt_metaworld_worker.py", c"sdvt_metaworld_worker").map_err(|e| {
-            format!(
-                "{}\n(loading the Meta-World worker module with site-packages {:?}; the venv's packages are \
+    PyModule::from_code(py, &code, c"sdvt_metaworld_worker.py", c"sdvt_metaworld_worker").map_err(|e| {
+        format!(
+            "{}\n(loading the Meta-World worker module with site-packages {:?}; the venv's packages are \
                  installed by `bash tools/setup.sh`)",
-                describe(py, &e),
-                site_packages()
-            )
-        })?;
-    module.getattr("handle").map_err(|e| describe(py, &e))
-}
-
-fn read_frame(input: &mut impl Read, payload: &mut Vec<u8>) -> std::io::Result<Option<u8>> {
-    let mut header = [0u8; 5];
-    match input.read_exact(&mut header) {
-        Ok(()) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => return Ok(None),
-        Err(e) => return Err(e),
-    }
-    let len = u32::from_le_bytes(header[1..5].try_into().unwrap()) as usize;
-    payload.resize(len, 0);
-    input.read_exact(payload)?;
-    Ok(Some(header[0]))
-}
-
-fn write_frame(out: &mut impl Write, status: u8, payload: &[u8]) -> std::io::Result<()> {
-    out.write_all(&[status])?;
-    out.write_all(&(payload.len() as u32).to_le_bytes())?;
-    out.write_all(payload)?;
-    out.flush()
+            describe(py, &e),
+            site_packages()
+        )
+    })
 }
 
 /// Serve requests until stdin closes.
 pub fn worker_main() -> anyhow::Result<()> {
-    // The embedded interpreter must use the standard library of the Python it was built
-    // against, not whichever `python3` comes first on PATH.
-    if std::env::var_os("PYTHONHOME").is_none() {
-        if let Some(home) = option_env!("SDVT_PYTHON_HOME") {
-            std::env::set_var("PYTHONHOME", home);
-        }
-    }
+    use_build_python_home();
     let mut input = std::io::BufReader::new(std::io::stdin().lock());
     let mut output = std::io::BufWriter::new(std::io::stdout().lock());
     let mut payload = Vec::new();
     Python::with_gil(|py| -> anyhow::Result<()> {
-        let handle = match load(py) {
+        let handle = match load_module(py).and_then(|m| m.getattr("handle").map_err(|e| describe(py, &e))) {
             Ok(h) => h,
             Err(message) => {
                 // Answer every request with the reason, so the trainer reports it.
                 // The trainer prints it; the worker exits without repeating it.
                 while read_frame(&mut input, &mut payload)?.is_some() {
-                    write_frame(&mut output, 1, message.as_bytes())?;
+                    write_frame(&mut output, Status::Raised as u8, &[message.as_bytes()])?;
                 }
                 return Ok(());
             }
@@ -95,10 +78,37 @@ pub fn worker_main() -> anyhow::Result<()> {
             let answer = handle.call1((op, PyBytes::new(py, &payload)));
             let answer = answer.and_then(|a| a.extract::<(u8, Bound<'_, PyBytes>)>());
             match answer {
-                Ok((status, bytes)) => write_frame(&mut output, status, bytes.as_bytes())?,
-                Err(e) => write_frame(&mut output, 1, describe(py, &e).as_bytes())?,
+                Ok((status, bytes)) => write_frame(&mut output, status, &[bytes.as_bytes()])?,
+                Err(e) => write_frame(&mut output, Status::Raised as u8, &[describe(py, &e).as_bytes()])?,
             }
         }
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metaworld::frame::Op;
+    use std::collections::BTreeMap;
+
+    /// The op and status tables of the Python worker, read from the module this binary embeds,
+    /// are the Rust ones ([`Op`], [`Status`]).
+    #[test]
+    fn the_python_worker_uses_the_same_op_and_status_codes() {
+        use_build_python_home();
+        let rust_ops: BTreeMap<String, u8> = Op::ALL.iter().map(|&op| (op.python_name().into(), op as u8)).collect();
+        let rust_statuses: BTreeMap<String, u8> =
+            Status::ALL.iter().map(|&s| (s.python_name().into(), s as u8)).collect();
+        Python::with_gil(|py| {
+            let module = load_module(py).unwrap();
+            let members = |enum_name: &str| -> BTreeMap<String, u8> {
+                let class = module.getattr(enum_name).unwrap();
+                let members = class.getattr("__members__").unwrap().call_method0("items").unwrap();
+                members.try_iter().unwrap().map(|item| item.unwrap().extract::<(String, u8)>().unwrap()).collect()
+            };
+            assert_eq!(members("Op"), rust_ops);
+            assert_eq!(members("Status"), rust_statuses);
+        });
+    }
 }
