@@ -9,7 +9,7 @@ use sdvt_core::{Dims, SdvtModel};
 use sdvt_trainer::benchmark::{default_spec, pool_for, recorded_num_variants};
 use sdvt_trainer::env::EnvPool;
 use sdvt_trainer::eval::v3::{evaluate_v3, V3Options};
-use sdvt_trainer::eval::{evaluate, write_eval, write_trace_csv, EvalOptions, EvalTable};
+use sdvt_trainer::eval::{evaluate, write_eval, write_trace_csv, EvalOptions, EvalSetup, EvalTable};
 use sdvt_trainer::logging::Progress;
 use sdvt_trainer::metaworld::{self, MetaWorldPool, PoolOptions};
 use sdvt_trainer::native::{NativePool, Oracle, Split, World, WorldVersion};
@@ -331,40 +331,24 @@ fn main() -> anyhow::Result<()> {
             let out =
                 out.unwrap_or_else(|| checkpoint.parent().and_then(|p| p.parent()).unwrap_or(&checkpoint).join("eval"));
             let mode = if deterministic { "deterministic" } else { "stochastic" };
+            let setup = EvalSetup {
+                splits: &splits,
+                variants,
+                deterministic,
+                seed,
+                preset: loaded.manifest.info.source.preset.clone(),
+                frames: loaded.manifest.info.frames,
+            };
+            let make_pool = |slots| pool_for(&benchmark, slots);
             if protocol == "metaworld-v3" {
                 anyhow::ensure!(!trace, "--trace is for the paper protocol");
-                let report = evaluate_v3(
-                    &loaded.model,
-                    &|slots| pool_for(&benchmark, slots),
-                    &V3Options {
-                        splits: &splits,
-                        variants,
-                        adaptation_episodes,
-                        evaluation_episodes,
-                        deterministic,
-                        seed,
-                        preset: loaded.manifest.info.source.preset.clone(),
-                        frames: loaded.manifest.info.frames,
-                    },
-                    &mut |_| progress.inc(1),
-                )?;
+                let options = V3Options { setup, adaptation_episodes, evaluation_episodes };
+                let report = evaluate_v3(&loaded.model, &make_pool, &options, &mut |_| progress.inc(1))?;
                 progress.finish();
                 return publish_eval(&report, &out, &format!("eval-metaworld-v3-{split}-{mode}-seed{seed}"));
             }
-            let report = evaluate(
-                &loaded.model,
-                &|slots| pool_for(&benchmark, slots),
-                &EvalOptions {
-                    splits: &splits,
-                    variants,
-                    deterministic,
-                    seed,
-                    preset: loaded.manifest.info.source.preset.clone(),
-                    frames: loaded.manifest.info.frames,
-                    trace,
-                },
-                &mut |_| progress.inc(1),
-            )?;
+            let options = EvalOptions { setup, trace };
+            let report = evaluate(&loaded.model, &make_pool, &options, &mut |_| progress.inc(1))?;
             progress.finish();
             let stem = format!("eval-{split}-{mode}-seed{seed}");
             publish_eval(&report, &out, &stem)?;

@@ -2,7 +2,7 @@
 //! metrics.jsonl), periodic checkpoints and evaluations, and the final evaluation.
 
 use crate::benchmark::pool_for;
-use crate::eval::{evaluate, write_eval, EvalOptions, EvalReport};
+use crate::eval::{evaluate, write_eval, EvalOptions, EvalReport, EvalSetup, TaskResult};
 use crate::logging::{EventWriter, MetricsLog, Progress};
 use crate::run_dir::{RunDir, RunInfo};
 use crate::train::{IterationStats, Trainer};
@@ -48,6 +48,26 @@ fn eval_scalars(report: &EvalReport) -> Vec<(String, f64)> {
     out
 }
 
+/// The evaluations during and after training: both splits, `variants` per task, stochastic
+/// actions, session seed index 0.
+fn evaluate_run(
+    trainer: &Trainer,
+    info: &RunInfo,
+    variants: u32,
+    on_task: &mut dyn FnMut(&TaskResult),
+) -> anyhow::Result<EvalReport> {
+    let setup = EvalSetup {
+        splits: &["train", "test"],
+        variants,
+        deterministic: false,
+        seed: 0,
+        preset: info.source.preset.clone(),
+        frames: trainer.state.frames,
+    };
+    let make_pool = |slots| pool_for(&info.benchmark, slots);
+    evaluate(&trainer.model, &make_pool, &EvalOptions { setup, trace: false }, on_task)
+}
+
 pub fn run_training(
     trainer: &mut Trainer,
     run: &RunDir,
@@ -72,20 +92,7 @@ pub fn run_training(
         let finished = iteration == total;
         // An interval of 0 never fires: iterations here start at 1.
         if iteration.is_multiple_of(c.eval_interval as u64) && !finished {
-            let report = evaluate(
-                &trainer.model,
-                &|slots| pool_for(&info.benchmark, slots),
-                &EvalOptions {
-                    splits: &["train", "test"],
-                    variants: options.interim_eval_variants,
-                    deterministic: false,
-                    seed: 0,
-                    preset: info.source.preset.clone(),
-                    frames: trainer.state.frames,
-                    trace: false,
-                },
-                &mut |_| {},
-            )?;
+            let report = evaluate_run(trainer, info, options.interim_eval_variants, &mut |_| {})?;
             scalars.extend(eval_scalars(&report));
         }
         let pairs: Vec<(&str, f64)> = scalars.iter().map(|(k, v)| (k.as_str(), *v)).collect();
@@ -113,20 +120,8 @@ pub fn run_training(
         (info.benchmark.train_tasks.len() + info.benchmark.test_tasks.len()) as u64,
         "final evaluation (tasks)",
     );
-    let report = evaluate(
-        &trainer.model,
-        &|slots| pool_for(&info.benchmark, slots),
-        &EvalOptions {
-            splits: &["train", "test"],
-            variants: trainer.envs.benchmark().num_variants,
-            deterministic: false,
-            seed: 0,
-            preset: info.source.preset.clone(),
-            frames: trainer.state.frames,
-            trace: false,
-        },
-        &mut |_| eval_progress.inc(1),
-    )?;
+    let variants = trainer.envs.benchmark().num_variants;
+    let report = evaluate_run(trainer, info, variants, &mut |_| eval_progress.inc(1))?;
     eval_progress.finish();
     events.scalars(
         trainer.state.frames as i64,

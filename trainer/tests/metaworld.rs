@@ -6,7 +6,7 @@ use sdvt_core::config::{BenchmarkSpec, Config, MetaWorldSet};
 use sdvt_core::{Dims, SdvtModel};
 use sdvt_trainer::env::{Benchmark, EnvPool, TaskInstance};
 use sdvt_trainer::eval::v3::{evaluate_v3, V3Options};
-use sdvt_trainer::eval::{evaluate, EvalOptions};
+use sdvt_trainer::eval::{evaluate, EvalOptions, EvalSetup};
 use sdvt_trainer::metaworld::{MetaWorldPool, PoolOptions};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -68,6 +68,11 @@ fn tiny_model(benchmark: &str, num_train_tasks: usize, dims: Dims) -> SdvtModel 
     let sets: Vec<String> = common::tiny(EXTRA);
     let (config, _) = Config::resolve("sdvt-lw", Some("cpu"), &spec, &sets).unwrap();
     SdvtModel::new(&config, dims, Device::Cpu, 3)
+}
+
+/// An untrained sdvt-lw agent's evaluation of `variants` per task of `splits`, seed index 0.
+fn setup<'a>(splits: &'a [&'a str], variants: u32, deterministic: bool) -> EvalSetup<'a> {
+    EvalSetup { splits, variants, deterministic, seed: 0, preset: "sdvt-lw".into(), frames: 0 }
 }
 
 /// A short ML1 run writes checkpoints that the core loads, with the benchmark's seed and
@@ -221,21 +226,9 @@ fn both_protocols_count_episodes_per_task_and_variant() {
     let make = |slots: usize| -> anyhow::Result<Box<dyn EnvPool>> {
         Ok(Box::new(MetaWorldPool::new(&ml1(), 9, slots, &options(2))?))
     };
-    let paper = evaluate(
-        &model,
-        &make,
-        &EvalOptions {
-            splits: &["train", "test"],
-            variants: 3,
-            deterministic: false,
-            seed: 0,
-            preset: "sdvt-lw".into(),
-            frames: 0,
-            trace: false,
-        },
-        &mut |_| {},
-    )
-    .unwrap();
+    let paper =
+        evaluate(&model, &make, &EvalOptions { setup: setup(&["train", "test"], 3, false), trace: false }, &mut |_| {})
+            .unwrap();
     assert_eq!(paper.tasks.len(), 2);
     for t in &paper.tasks {
         assert_eq!(t.episodes.len(), 3);
@@ -245,16 +238,7 @@ fn both_protocols_count_episodes_per_task_and_variant() {
     let v3 = evaluate_v3(
         &model,
         &make,
-        &V3Options {
-            splits: &["test"],
-            variants: 3,
-            adaptation_episodes: 2,
-            evaluation_episodes: 3,
-            deterministic: false,
-            seed: 0,
-            preset: "sdvt-lw".into(),
-            frames: 0,
-        },
+        &V3Options { setup: setup(&["test"], 3, false), adaptation_episodes: 2, evaluation_episodes: 3 },
         &mut |_| {},
     )
     .unwrap();
@@ -329,16 +313,7 @@ fn v3_tally_is_per_environment_instance() {
     let report = evaluate_v3(
         &model,
         &make,
-        &V3Options {
-            splits: &["test"],
-            variants: 2,
-            adaptation_episodes: 2,
-            evaluation_episodes: 3,
-            deterministic: true,
-            seed: 0,
-            preset: "sdvt-lw".into(),
-            frames: 0,
-        },
+        &V3Options { setup: setup(&["test"], 2, true), adaptation_episodes: 2, evaluation_episodes: 3 },
         &mut |_| {},
     )
     .unwrap();

@@ -11,7 +11,7 @@
 
 pub mod v3;
 
-use crate::env::{EnvPool, TaskInstance};
+use crate::env::{Benchmark, EnvPool, TaskInstance};
 use crate::rollout::{run_meta_episodes, Observer, Transition};
 use sdvt_core::noise::session_seed;
 use sdvt_core::protocol::{AgentState, StepOutcome};
@@ -70,14 +70,10 @@ pub struct ReportHeader {
 }
 
 impl ReportHeader {
-    #[allow(clippy::too_many_arguments)]
     pub fn new(
         protocol: &str,
         benchmark: &sdvt_core::checkpoint::BenchmarkRecord,
-        preset: &str,
-        frames: u64,
-        deterministic: bool,
-        seed: u64,
+        setup: &EvalSetup,
         max_episode_steps: usize,
     ) -> Self {
         Self {
@@ -85,10 +81,10 @@ impl ReportHeader {
             benchmark: benchmark.name.clone(),
             benchmark_seed: benchmark.seed,
             versions: benchmark.versions.clone(),
-            preset: preset.into(),
-            frames,
-            deterministic,
-            seed,
+            preset: setup.preset.clone(),
+            frames: setup.frames,
+            deterministic: setup.deterministic,
+            seed: setup.seed,
             max_episode_steps,
         }
     }
@@ -129,13 +125,22 @@ pub struct EvalReport {
     pub trace: Vec<TraceStep>,
 }
 
-pub struct EvalOptions<'a> {
+/// What both protocols are asked: which tasks and variants, how the agents act and are seeded,
+/// and which agent the report names.
+pub struct EvalSetup<'a> {
     pub splits: &'a [&'a str],
+    /// Variants per task, one pool slot each.
     pub variants: u32,
     pub deterministic: bool,
+    /// The meta-episode index in every agent's session seed.
     pub seed: u64,
     pub preset: String,
     pub frames: u64,
+}
+
+/// The paper protocol's options.
+pub struct EvalOptions<'a> {
+    pub setup: EvalSetup<'a>,
     /// Keep every step in [`EvalReport::trace`].
     pub trace: bool,
 }
@@ -246,6 +251,38 @@ fn scores(episodes: &[EpisodeResult]) -> Scores {
     }
 }
 
+/// The pool an evaluation runs on, one slot per variant, and its benchmark.
+fn open_pool(
+    make_pool: &dyn Fn(usize) -> anyhow::Result<Box<dyn EnvPool>>,
+    setup: &EvalSetup,
+) -> anyhow::Result<(Box<dyn EnvPool>, Benchmark)> {
+    let pool = make_pool(setup.variants as usize)?;
+    let benchmark = pool.benchmark().clone();
+    anyhow::ensure!(
+        setup.variants >= 1 && setup.variants <= benchmark.num_variants,
+        "--variants must be in 1..={}",
+        benchmark.num_variants
+    );
+    Ok((pool, benchmark))
+}
+
+/// Gives slot v variant v of `task` and returns a fresh agent per variant, seeded with
+/// `session_seed(benchmark seed, task name, variant, setup.seed)`.
+fn agents_for_task(
+    model: &SdvtModel,
+    pool: &mut dyn EnvPool,
+    task: usize,
+    setup: &EvalSetup,
+) -> anyhow::Result<Vec<AgentState>> {
+    let (seed, name) = (pool.benchmark().record.seed, pool.benchmark().task_names()[task].clone());
+    (0..setup.variants)
+        .map(|variant| {
+            pool.set_task(variant as usize, TaskInstance { task, variant })?;
+            Ok(AgentState::new(model, session_seed(seed, &name, variant, setup.seed), setup.deterministic))
+        })
+        .collect()
+}
+
 /// Evaluate `model` on the splits; `make_pool(slots)` builds an environment pool with one slot
 /// per variant. `on_task` is called after each task (progress).
 pub fn evaluate(
@@ -254,28 +291,17 @@ pub fn evaluate(
     options: &EvalOptions,
     on_task: &mut dyn FnMut(&TaskResult),
 ) -> anyhow::Result<EvalReport> {
-    let mut pool = make_pool(options.variants as usize)?;
-    let benchmark = pool.benchmark().clone();
-    anyhow::ensure!(
-        options.variants >= 1 && options.variants <= benchmark.num_variants,
-        "--variants must be in 1..={}",
-        benchmark.num_variants
-    );
+    let setup = &options.setup;
+    let (mut pool, benchmark) = open_pool(make_pool, setup)?;
     let names = benchmark.task_names();
     let c = &model.config;
     let mut tasks = Vec::new();
     let mut split_means = Vec::new();
     let mut trace = Vec::new();
-    for &split in options.splits {
-        let range = benchmark.split_indices(split)?;
+    for &split in setup.splits {
         let first = tasks.len();
-        for task in range {
-            let mut agents = Vec::new();
-            for variant in 0..options.variants {
-                pool.set_task(variant as usize, TaskInstance { task, variant })?;
-                let seed = session_seed(benchmark.record.seed, &names[task], variant, options.seed);
-                agents.push(AgentState::new(model, seed, options.deterministic));
-            }
+        for task in benchmark.split_indices(split)? {
+            let mut agents = agents_for_task(model, pool.as_mut(), task, setup)?;
             let mut observer = EvalObserver {
                 trace: options.trace.then(Vec::new),
                 horizon: c.max_episode_steps,
@@ -290,7 +316,7 @@ pub fn evaluate(
                 false,
                 &mut observer,
             )?;
-            let episodes: Vec<EpisodeResult> = (0..options.variants as usize)
+            let episodes: Vec<EpisodeResult> = (0..setup.variants as usize)
                 .map(|i| EpisodeResult {
                     variant: i as u32,
                     rollout_returns: observer.returns[i].clone(),
@@ -327,15 +353,7 @@ pub fn evaluate(
         ));
     }
     Ok(EvalReport {
-        header: ReportHeader::new(
-            PAPER_PROTOCOL,
-            &benchmark.record,
-            &options.preset,
-            options.frames,
-            options.deterministic,
-            options.seed,
-            c.max_episode_steps,
-        ),
+        header: ReportHeader::new(PAPER_PROTOCOL, &benchmark.record, setup, c.max_episode_steps),
         max_rollouts_per_task: c.max_rollouts_per_task,
         tasks,
         split_means,

@@ -13,9 +13,8 @@
 //! favours short, successful episodes); [`V3TaskResult::builtin_tally_success_rate`]
 //! reproduces that count for comparison.
 
-use super::{composition_rows, mean, EvalTable, ReportHeader};
-use crate::env::{EnvPool, TaskInstance};
-use sdvt_core::noise::session_seed;
+use super::{agents_for_task, composition_rows, mean, open_pool, EvalSetup, EvalTable, ReportHeader};
+use crate::env::EnvPool;
 use sdvt_core::protocol::{step, AgentState, StepRequest};
 use sdvt_core::SdvtModel;
 use serde::{Deserialize, Serialize};
@@ -24,16 +23,12 @@ use std::fmt::Write as _;
 pub const V3_PROTOCOL: &str = "metaworld-v3 (metalearning_evaluation: held-out goals, adaptation episodes, then \
     evaluation episodes that end on success; tallied per environment instance)";
 
+/// The v3 protocol's options; its goal variants per task are `setup.variants` (v3's reference
+/// baselines use 40 of the 50).
 pub struct V3Options<'a> {
-    pub splits: &'a [&'a str],
-    /// Goal variants per task (v3's reference baselines use 40 of the 50).
-    pub variants: u32,
+    pub setup: EvalSetup<'a>,
     pub adaptation_episodes: usize,
     pub evaluation_episodes: usize,
-    pub deterministic: bool,
-    pub seed: u64,
-    pub preset: String,
-    pub frames: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -229,27 +224,17 @@ pub fn evaluate_v3(
     on_task: &mut dyn FnMut(&V3TaskResult),
 ) -> anyhow::Result<V3Report> {
     anyhow::ensure!(options.evaluation_episodes >= 1, "at least one evaluation episode");
-    let mut pool = make_pool(options.variants as usize)?;
-    let benchmark = pool.benchmark().clone();
-    anyhow::ensure!(
-        options.variants >= 1 && options.variants <= benchmark.num_variants,
-        "--variants must be in 1..={}",
-        benchmark.num_variants
-    );
+    let setup = &options.setup;
+    let (mut pool, benchmark) = open_pool(make_pool, setup)?;
     let names = benchmark.task_names();
     let horizon = model.config.max_episode_steps;
     let mut tasks = Vec::new();
     let mut split_means = Vec::new();
-    for &split in options.splits {
+    for &split in setup.splits {
         let first = tasks.len();
         for task in benchmark.split_indices(split)? {
-            let mut agents = Vec::new();
-            for variant in 0..options.variants {
-                pool.set_task(variant as usize, TaskInstance { task, variant })?;
-                let seed = session_seed(benchmark.record.seed, &names[task], variant, options.seed);
-                agents.push(AgentState::new(model, seed, options.deterministic));
-            }
-            let mut instances: Vec<V3Instance> = (0..options.variants)
+            let mut agents = agents_for_task(model, pool.as_mut(), task, setup)?;
+            let mut instances: Vec<V3Instance> = (0..setup.variants)
                 .map(|variant| V3Instance {
                     variant,
                     adaptation_returns: Vec::new(),
@@ -292,18 +277,10 @@ pub fn evaluate_v3(
         ));
     }
     Ok(V3Report {
-        header: ReportHeader::new(
-            V3_PROTOCOL,
-            &benchmark.record,
-            &options.preset,
-            options.frames,
-            options.deterministic,
-            options.seed,
-            horizon,
-        ),
+        header: ReportHeader::new(V3_PROTOCOL, &benchmark.record, setup, horizon),
         adaptation_episodes: options.adaptation_episodes,
         evaluation_episodes: options.evaluation_episodes,
-        variants: options.variants,
+        variants: setup.variants,
         tasks,
         split_means,
     })
