@@ -1,9 +1,11 @@
 //! The trainer: environments, rollout collection, PPO, the VAE updates, virtual training,
-//! evaluation, logging and checkpointing. `sdvt-train` (src/main.rs) is its command line.
+//! evaluation, logging and checkpointing. `sdvt-train` (src/main.rs, its subcommands in
+//! [`cli`]) is its command line.
 
 pub mod adam;
 pub mod bare;
 pub mod benchmark;
+pub mod cli;
 pub mod env;
 pub mod eval;
 pub mod logging;

@@ -1,0 +1,130 @@
+//! `sdvt-train eval CHECKPOINT`: the paper protocol or Meta-World v3's on the checkpoint's
+//! recorded benchmark; writes JSON, markdown and a composition heatmap (and with `--trace`
+//! every step as CSV).
+
+use crate::benchmark::{pool_for, recorded_num_variants};
+use crate::eval::v3::{evaluate_v3, V3Options};
+use crate::eval::{evaluate, write_eval, write_trace_csv, EvalOptions, EvalSetup, EvalTable};
+use crate::logging::Progress;
+use crate::metaworld;
+use clap::Args;
+use sdvt_core::checkpoint;
+use std::path::{Path, PathBuf};
+use tch::Device;
+
+#[derive(Args)]
+pub struct EvalArgs {
+    checkpoint: PathBuf,
+    /// paper (all variants, n_roll x H, final-rollout success) or metaworld-v3 (adaptation
+    /// episodes, then evaluation episodes that end on success).
+    #[arg(long, default_value = "paper")]
+    protocol: String,
+    /// train, test or all (default: all for paper, test for metaworld-v3).
+    #[arg(long)]
+    split: Option<String>,
+    /// metaworld-v3: adaptation episodes per goal.
+    #[arg(long, default_value_t = 10)]
+    adaptation_episodes: usize,
+    /// metaworld-v3: evaluation episodes per goal (they end on success).
+    #[arg(long, default_value_t = 3)]
+    evaluation_episodes: usize,
+    /// Meta-World worker processes (default: min(variants, 10)).
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Act with the policy mean (the belief still uses the seeded streams).
+    #[arg(long)]
+    deterministic: bool,
+    /// Meta-episode index in the session seed (session_seed(benchmark seed, task, variant, N)).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Variants per task (default: all of the benchmark's).
+    #[arg(long)]
+    variants: Option<u32>,
+    /// Output directory (default: <checkpoint>/../../eval).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[arg(long, default_value_t = 1)]
+    threads: i32,
+    /// paper protocol: also write every step (observation, action, reward, success) as
+    /// `<name>-trace.csv`, to see what the policy does.
+    #[arg(long)]
+    trace: bool,
+}
+
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let EvalArgs {
+        checkpoint,
+        protocol,
+        split,
+        adaptation_episodes,
+        evaluation_episodes,
+        workers,
+        deterministic,
+        seed,
+        variants,
+        out,
+        threads,
+        trace,
+    } = args;
+    tch::set_num_threads(threads);
+    metaworld::set_default_workers(workers.unwrap_or(0));
+    let loaded = checkpoint::load(&checkpoint, Device::Cpu)?;
+    let benchmark = loaded.manifest.info.benchmark.clone();
+    anyhow::ensure!(
+        protocol == "paper" || protocol == "metaworld-v3",
+        "unknown protocol `{protocol}` (paper or metaworld-v3)"
+    );
+    let split = split.unwrap_or_else(|| if protocol == "paper" { "all" } else { "test" }.into());
+    let splits: Vec<&str> = match split.as_str() {
+        "all" => vec!["train", "test"],
+        "train" => vec!["train"],
+        "test" => vec!["test"],
+        other => anyhow::bail!("unknown split `{other}` (train, test or all)"),
+    };
+    let num_variants = recorded_num_variants(&benchmark)?;
+    let variants = variants.unwrap_or(num_variants);
+    let task_count: usize = splits
+        .iter()
+        .map(|s| if *s == "train" { benchmark.train_tasks.len() } else { benchmark.test_tasks.len() })
+        .sum();
+    let progress = Progress::counter(task_count as u64, &format!("evaluating tasks ({protocol} protocol)"));
+    let out = out.unwrap_or_else(|| checkpoint.parent().and_then(|p| p.parent()).unwrap_or(&checkpoint).join("eval"));
+    let mode = if deterministic { "deterministic" } else { "stochastic" };
+    let setup = EvalSetup {
+        splits: &splits,
+        variants,
+        deterministic,
+        seed,
+        preset: loaded.manifest.info.source.preset.clone(),
+        frames: loaded.manifest.info.frames,
+    };
+    let make_pool = |slots| pool_for(&benchmark, slots);
+    if protocol == "metaworld-v3" {
+        anyhow::ensure!(!trace, "--trace is for the paper protocol");
+        let options = V3Options { setup, adaptation_episodes, evaluation_episodes };
+        let report = evaluate_v3(&loaded.model, &make_pool, &options, &mut |_| progress.inc(1))?;
+        progress.finish();
+        return publish_eval(&report, &out, &format!("eval-metaworld-v3-{split}-{mode}-seed{seed}"));
+    }
+    let options = EvalOptions { setup, trace };
+    let report = evaluate(&loaded.model, &make_pool, &options, &mut |_| progress.inc(1))?;
+    progress.finish();
+    let stem = format!("eval-{split}-{mode}-seed{seed}");
+    publish_eval(&report, &out, &stem)?;
+    if trace {
+        let path = out.join(format!("{stem}-trace.csv"));
+        write_trace_csv(&report.trace, &path)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+/// Write an evaluation's files, then print its table and where the files are.
+fn publish_eval(report: &impl EvalTable, out: &Path, stem: &str) -> anyhow::Result<()> {
+    let files = write_eval(report, out, stem)?;
+    println!("{}", report.markdown());
+    for f in files {
+        println!("wrote {}", f.display());
+    }
+    Ok(())
+}
