@@ -196,12 +196,12 @@ fn trainer_end_to_end(
     raw_steps_per_s: f64,
     sets: &[String],
 ) -> anyhow::Result<()> {
-    use sdvt_core::config::{BenchmarkSpec, Config};
+    use sdvt_core::config::{BenchmarkName, BenchmarkSpec, Config};
     use sdvt_trainer::env::EnvPool;
     use sdvt_trainer::native::NativePool;
     tch::set_num_threads(1);
     let split = Split::default_for(version)?;
-    let spec = BenchmarkSpec { name: "native".into(), num_train_tasks: split.train.len() };
+    let spec = BenchmarkSpec { name: BenchmarkName::Native.to_string(), num_train_tasks: split.train.len() };
     let (config, _) = Config::resolve("sdvt-lw", Some("cpu"), &spec, sets)?;
     let pool = NativePool::new(World::builtin(version)?, split, config.seed, config.num_processes)?;
     let dims = sdvt_core::Dims { obs_dim: pool.benchmark().obs_dim, action_dim: pool.benchmark().action_dim };

@@ -4,6 +4,7 @@
 use super::{NativeEnv, Split, Subtask, Task, World, WorldVersion, ACTION_DIM, NUM_VARIANTS};
 use crate::env::{Benchmark, EnvPool, TaskInstance};
 use sdvt_core::checkpoint::BenchmarkRecord;
+use sdvt_core::config::BenchmarkName;
 
 /// The keys of a benchmark record's `versions` that name the native world version and mark an
 /// oracle observation. A record without `native_world` predates version 2 and ran on v1.
@@ -89,7 +90,7 @@ impl NativePool {
         oracle: Option<Oracle>,
     ) -> anyhow::Result<Self> {
         let mut record = BenchmarkRecord {
-            name: "native".into(),
+            name: BenchmarkName::Native.to_string(),
             seed,
             train_tasks: split.train.iter().map(|t| t.name.clone()).collect(),
             test_tasks: split.test.iter().map(|t| t.name.clone()).collect(),
