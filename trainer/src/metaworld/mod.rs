@@ -3,14 +3,8 @@
 //! The GIL would serialise environments stepped from threads, so a [`MetaWorldPool`] starts W
 //! copies of this program (`sdvt-train metaworld-worker`, a hidden subcommand) that embed
 //! Python through pyo3 ([`worker`]) and each host a contiguous block of slots. Parent and
-//! worker talk in frames over the child's stdin/stdout:
-//!
-//! * request: `u8 op`, `u32 len` (little endian), `len` payload bytes;
-//! * answer: `u8 status` (0 ok, 1 a Python exception), `u32 len`, payload (on status 1, the
-//!   Python traceback as UTF-8).
-//!
-//! A step sends every worker its slots' clipped actions (`f32` LE) before reading any answer,
-//! so the workers simulate in parallel; an answer is `[n x 39 obs][n rewards][n success]`.
+//! worker talk in frames over the child's stdin/stdout ([`frame`]). A step sends every worker
+//! its slots' clipped actions before reading any answer, so the workers simulate in parallel.
 //!
 //! Seeding goes through the benchmark: `metaworld.ML10(seed)` (ML45, ML1) draws the 50 goal
 //! variants per class from its seed; `env.reset(seed=...)` would not fix them. The first
@@ -26,14 +20,16 @@
 //! status. The run then stops with an error: the periodic checkpoints are written atomically,
 //! so the last one stays intact and `sdvt-train resume` continues from it.
 
-pub mod v3_eval;
+pub mod frame;
 pub mod worker;
 
 use crate::env::{Benchmark, EnvPool, TaskInstance};
 use anyhow::{anyhow, bail, Context};
+use frame::{read_frame, write_frame, Op, Status};
 use sdvt_core::checkpoint::BenchmarkRecord;
+use sdvt_core::config::{BenchmarkName, MetaWorldSet};
 use std::collections::{BTreeMap, HashMap};
-use std::io::{BufReader, BufWriter, Read, Write};
+use std::io::{BufReader, BufWriter};
 use std::path::PathBuf;
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -53,32 +49,18 @@ pub const EXPECTED_MUJOCO: &str = "3.3.0";
 /// The paper's number of worker processes.
 pub const DEFAULT_WORKERS: usize = 10;
 
-pub(crate) const OP_INIT: u8 = 0;
-pub(crate) const OP_SET_TASK: u8 = 1;
-pub(crate) const OP_RESET: u8 = 2;
-pub(crate) const OP_STEP: u8 = 3;
-pub(crate) const OP_CRASH: u8 = 9;
-
-/// `metaworld:ML10` -> `ML10`, `metaworld:ML1/reach-v3` -> `ML1/reach-v3`; None if not Meta-World.
-pub fn parse_name(name: &str) -> Option<&str> {
-    let rest = name.strip_prefix("metaworld:")?;
-    (rest == "ML10" || rest == "ML45" || rest.strip_prefix("ML1/").is_some_and(|t| !t.is_empty())).then_some(rest)
-}
-
-/// N_train of a Meta-World benchmark name (for K), or an error naming the known ones.
-pub fn num_train_tasks(name: &str) -> anyhow::Result<usize> {
-    match parse_name(name) {
-        Some("ML10") => Ok(10),
-        Some("ML45") => Ok(45),
-        Some(_) => {
-            let task = name.trim_start_matches("metaworld:ML1/");
+/// N_train of a Meta-World benchmark (for K); an ML1 task must be spelt as v3 names its tasks.
+pub fn num_train_tasks(set: &MetaWorldSet) -> anyhow::Result<usize> {
+    match set {
+        MetaWorldSet::Ml10 => Ok(10),
+        MetaWorldSet::Ml45 => Ok(45),
+        MetaWorldSet::Ml1(task) => {
             anyhow::ensure!(
-                task == task.to_lowercase() && task.ends_with("-v3"),
+                *task == task.to_lowercase() && task.ends_with("-v3"),
                 "Meta-World task names are lower-case and end in -v3 (e.g. metaworld:ML1/reach-v3), not `{task}`"
             );
             Ok(1)
         }
-        None => bail!("`{name}` is not a Meta-World benchmark (metaworld:ML1/<task>, metaworld:ML10, metaworld:ML45)"),
     }
 }
 
@@ -180,31 +162,17 @@ impl WorkerProc {
         }
     }
 
-    fn send(&mut self, op: u8, parts: &[&[u8]]) -> anyhow::Result<()> {
-        let len: usize = parts.iter().map(|p| p.len()).sum();
+    fn send(&mut self, op: Op, parts: &[&[u8]]) -> anyhow::Result<()> {
         let stdin = self.stdin.as_mut().expect("stdin is open until drop");
-        let result = (|| {
-            stdin.write_all(&[op])?;
-            stdin.write_all(&(len as u32).to_le_bytes())?;
-            for p in parts {
-                stdin.write_all(p)?;
-            }
-            stdin.flush()
-        })();
-        result.map_err(|e| self.broken("receiving a request", e))
+        write_frame(stdin, op as u8, parts).map_err(|e| self.broken("receiving a request", e))
     }
 
     /// Read one answer into `buf`; a Python exception becomes an error with its traceback.
     fn recv(&mut self, buf: &mut Vec<u8>) -> anyhow::Result<()> {
-        let mut header = [0u8; 5];
-        let result = (|| {
-            self.stdout.read_exact(&mut header)?;
-            let len = u32::from_le_bytes(header[1..5].try_into().unwrap()) as usize;
-            buf.resize(len, 0);
-            self.stdout.read_exact(buf)
-        })();
-        result.map_err(|e| self.broken("answering", e))?;
-        if header[0] != 0 {
+        let status = read_frame(&mut self.stdout, buf)
+            .and_then(|tag| tag.ok_or_else(|| std::io::ErrorKind::UnexpectedEof.into()))
+            .map_err(|e| self.broken("answering", e))?;
+        if status != Status::Ok as u8 {
             bail!(
                 "Meta-World worker {} (pid {}) raised:\n{}",
                 self.index,
@@ -215,7 +183,7 @@ impl WorkerProc {
         Ok(())
     }
 
-    fn call(&mut self, op: u8, parts: &[&[u8]], buf: &mut Vec<u8>) -> anyhow::Result<()> {
+    fn call(&mut self, op: Op, parts: &[&[u8]], buf: &mut Vec<u8>) -> anyhow::Result<()> {
         self.send(op, parts)?;
         self.recv(buf)
     }
@@ -269,10 +237,11 @@ fn f32s_from(bytes: &[u8], out: &mut [f32]) {
 }
 
 impl MetaWorldPool {
-    /// Start workers for `name` (`metaworld:ML10`, ...) with benchmark seed `seed`.
-    pub fn new(name: &str, seed: u64, slots: usize, options: &PoolOptions) -> anyhow::Result<Self> {
-        let bench = parse_name(name).ok_or_else(|| anyhow!("`{name}` is not a Meta-World benchmark"))?;
-        num_train_tasks(name)?;
+    /// Start workers for the benchmark `set` with benchmark seed `seed`.
+    pub fn new(set: &MetaWorldSet, seed: u64, slots: usize, options: &PoolOptions) -> anyhow::Result<Self> {
+        // A task name v3 does not use is refused before any worker starts.
+        num_train_tasks(set)?;
+        let bench = set.short_name();
         anyhow::ensure!(slots >= 1, "a Meta-World pool needs at least one slot");
         let exe = worker_exe(options)?;
         let requested = options.workers.unwrap_or_else(|| match WORKERS.load(Ordering::Relaxed) {
@@ -292,14 +261,14 @@ impl MetaWorldPool {
         }
         let request = |n: usize| {
             let mut json = serde_json::json!({
-                "benchmark": bench, "seed": seed, "slots": n, "reward_version": reward_version,
+                "benchmark": &bench, "seed": seed, "slots": n, "reward_version": reward_version,
             });
             if let Some(cache) = options.env_cache {
                 json["cache"] = cache.into();
             }
             json.to_string().into_bytes()
         };
-        let key = (bench.to_string(), seed);
+        let key = (bench.clone(), seed);
         let cached = task_list_cache().lock().unwrap().get(&key).cloned();
         let mut buf = Vec::new();
         let parse = |buf: &[u8]| -> anyhow::Result<(InitInfo, Vec<u8>)> {
@@ -314,7 +283,7 @@ impl MetaWorldPool {
             None => {
                 // The first worker builds the benchmark from its seed; the others get its tasks.
                 let json = request(workers[0].slots);
-                workers[0].call(OP_INIT, &[&(json.len() as u32).to_le_bytes(), &json, &[]], &mut buf)?;
+                workers[0].call(Op::Init, &[&(json.len() as u32).to_le_bytes(), &json, &[]], &mut buf)?;
                 let (info, lists) = parse(&buf)?;
                 anyhow::ensure!(!lists.is_empty(), "the first worker sent no task lists");
                 first_info = Some(info);
@@ -326,7 +295,7 @@ impl MetaWorldPool {
         let start = usize::from(first_info.is_some());
         for w in workers.iter_mut().skip(start) {
             let json = request(w.slots);
-            w.send(OP_INIT, &[&(json.len() as u32).to_le_bytes(), &json, &task_lists])?;
+            w.send(Op::Init, &[&(json.len() as u32).to_le_bytes(), &json, &task_lists])?;
         }
         let mut info = first_info;
         for w in workers.iter_mut().skip(start) {
@@ -344,7 +313,7 @@ impl MetaWorldPool {
         let mut versions = info.versions;
         versions.insert("metaworld_max_path_length".into(), MAX_PATH_LENGTH.to_string());
         let record = BenchmarkRecord {
-            name: name.into(),
+            name: BenchmarkName::MetaWorld(set.clone()).to_string(),
             seed,
             train_tasks: info.train_tasks,
             test_tasks: info.test_tasks,
@@ -356,12 +325,12 @@ impl MetaWorldPool {
 
     /// A pool for a recorded benchmark (run.json or a checkpoint manifest): same seed and
     /// reward version; warns loudly when the installed versions differ from the recorded ones.
-    pub fn for_record(record: &BenchmarkRecord, slots: usize) -> anyhow::Result<Self> {
+    pub fn for_record(set: &MetaWorldSet, record: &BenchmarkRecord, slots: usize) -> anyhow::Result<Self> {
         let options = PoolOptions {
             reward_version: record.versions.get("metaworld_reward_version").cloned(),
             ..Default::default()
         };
-        let pool = Self::new(&record.name, record.seed, slots, &options)?;
+        let pool = Self::new(set, record.seed, slots, &options)?;
         let ours = &pool.benchmark.record;
         anyhow::ensure!(
             ours.train_tasks == record.train_tasks && ours.test_tasks == record.test_tasks,
@@ -388,7 +357,7 @@ impl MetaWorldPool {
     /// Make worker `w` raise a Python exception at its next request (tests).
     pub fn crash_worker(&mut self, w: usize) -> anyhow::Result<()> {
         let mut buf = Vec::new();
-        self.workers[w].call(OP_CRASH, &[], &mut buf)
+        self.workers[w].call(Op::Crash, &[], &mut buf)
     }
 
     /// Kill worker `w`'s process (tests).
@@ -435,12 +404,12 @@ impl EnvPool for MetaWorldPool {
         payload[..4].copy_from_slice(&(local as u32).to_le_bytes());
         payload[4..8].copy_from_slice(&(instance.task as u32).to_le_bytes());
         payload[8..].copy_from_slice(&instance.variant.to_le_bytes());
-        self.workers[w].call(OP_SET_TASK, &[&payload], &mut self.buf)
+        self.workers[w].call(Op::SetTask, &[&payload], &mut self.buf)
     }
 
     fn reset(&mut self, slot: usize, obs: &mut [f32]) -> anyhow::Result<()> {
         let (w, local) = self.owner[slot];
-        self.workers[w].call(OP_RESET, &[&(local as u32).to_le_bytes()], &mut self.buf)?;
+        self.workers[w].call(Op::Reset, &[&(local as u32).to_le_bytes()], &mut self.buf)?;
         anyhow::ensure!(self.buf.len() == OBS_DIM * 4, "reset answer of {} bytes", self.buf.len());
         f32s_from(&self.buf, obs);
         Ok(())
@@ -450,7 +419,7 @@ impl EnvPool for MetaWorldPool {
     fn reset_all(&mut self, obs: &mut [f32]) -> anyhow::Result<()> {
         for w in self.workers.iter_mut() {
             for local in 0..w.slots {
-                w.send(OP_RESET, &[&(local as u32).to_le_bytes()])?;
+                w.send(Op::Reset, &[&(local as u32).to_le_bytes()])?;
             }
         }
         for w in self.workers.iter_mut() {
@@ -476,7 +445,7 @@ impl EnvPool for MetaWorldPool {
             let range = w.first_slot * ACTION_DIM..(w.first_slot + w.slots) * ACTION_DIM;
             self.action_bytes.clear();
             self.action_bytes.extend(actions[range].iter().flat_map(|a| a.to_le_bytes()));
-            w.send(OP_STEP, &[&self.action_bytes])?;
+            w.send(Op::Step, &[&self.action_bytes])?;
         }
         let mut flags = Vec::new();
         for w in self.workers.iter_mut() {

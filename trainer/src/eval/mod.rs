@@ -5,14 +5,20 @@
 //! rollout return), RF (last rollout's return), and the terminal omega (composition heatmap).
 //! Agents are seeded with `session_seed(benchmark seed, task, variant, seed)`, as the server and
 //! the Python client do, so the same checkpoint and seed give the same episodes everywhere.
+//!
+//! Meta-World v3's own protocol is in [`v3`]; both reports share their header and are written
+//! as JSON, markdown and a composition heatmap by [`write_eval`].
 
-use crate::env::{EnvPool, TaskInstance};
+pub mod v3;
+
+use crate::env::{Benchmark, EnvPool, TaskInstance};
 use crate::rollout::{run_meta_episodes, Observer, Transition};
 use sdvt_core::noise::session_seed;
 use sdvt_core::protocol::{AgentState, StepOutcome};
 use sdvt_core::SdvtModel;
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
 
 pub const PAPER_PROTOCOL: &str =
     "paper (section 5.1 of the SDVT paper: all variants, n_roll x H steps, no early termination, final-rollout success)";
@@ -64,14 +70,10 @@ pub struct ReportHeader {
 }
 
 impl ReportHeader {
-    #[allow(clippy::too_many_arguments)]
     pub fn new(
         protocol: &str,
         benchmark: &sdvt_core::checkpoint::BenchmarkRecord,
-        preset: &str,
-        frames: u64,
-        deterministic: bool,
-        seed: u64,
+        setup: &EvalSetup,
         max_episode_steps: usize,
     ) -> Self {
         Self {
@@ -79,10 +81,10 @@ impl ReportHeader {
             benchmark: benchmark.name.clone(),
             benchmark_seed: benchmark.seed,
             versions: benchmark.versions.clone(),
-            preset: preset.into(),
-            frames,
-            deterministic,
-            seed,
+            preset: setup.preset.clone(),
+            frames: setup.frames,
+            deterministic: setup.deterministic,
+            seed: setup.seed,
             max_episode_steps,
         }
     }
@@ -123,13 +125,22 @@ pub struct EvalReport {
     pub trace: Vec<TraceStep>,
 }
 
-pub struct EvalOptions<'a> {
+/// What both protocols are asked: which tasks and variants, how the agents act and are seeded,
+/// and which agent the report names.
+pub struct EvalSetup<'a> {
     pub splits: &'a [&'a str],
+    /// Variants per task, one pool slot each.
     pub variants: u32,
     pub deterministic: bool,
+    /// The meta-episode index in every agent's session seed.
     pub seed: u64,
     pub preset: String,
     pub frames: u64,
+}
+
+/// The paper protocol's options.
+pub struct EvalOptions<'a> {
+    pub setup: EvalSetup<'a>,
     /// Keep every step in [`EvalReport::trace`].
     pub trace: bool,
 }
@@ -240,6 +251,38 @@ fn scores(episodes: &[EpisodeResult]) -> Scores {
     }
 }
 
+/// The pool an evaluation runs on, one slot per variant, and its benchmark.
+fn open_pool(
+    make_pool: &dyn Fn(usize) -> anyhow::Result<Box<dyn EnvPool>>,
+    setup: &EvalSetup,
+) -> anyhow::Result<(Box<dyn EnvPool>, Benchmark)> {
+    let pool = make_pool(setup.variants as usize)?;
+    let benchmark = pool.benchmark().clone();
+    anyhow::ensure!(
+        setup.variants >= 1 && setup.variants <= benchmark.num_variants,
+        "--variants must be in 1..={}",
+        benchmark.num_variants
+    );
+    Ok((pool, benchmark))
+}
+
+/// Gives slot v variant v of `task` and returns a fresh agent per variant, seeded with
+/// `session_seed(benchmark seed, task name, variant, setup.seed)`.
+fn agents_for_task(
+    model: &SdvtModel,
+    pool: &mut dyn EnvPool,
+    task: usize,
+    setup: &EvalSetup,
+) -> anyhow::Result<Vec<AgentState>> {
+    let (seed, name) = (pool.benchmark().record.seed, pool.benchmark().task_names()[task].clone());
+    (0..setup.variants)
+        .map(|variant| {
+            pool.set_task(variant as usize, TaskInstance { task, variant })?;
+            Ok(AgentState::new(model, session_seed(seed, &name, variant, setup.seed), setup.deterministic))
+        })
+        .collect()
+}
+
 /// Evaluate `model` on the splits; `make_pool(slots)` builds an environment pool with one slot
 /// per variant. `on_task` is called after each task (progress).
 pub fn evaluate(
@@ -248,28 +291,17 @@ pub fn evaluate(
     options: &EvalOptions,
     on_task: &mut dyn FnMut(&TaskResult),
 ) -> anyhow::Result<EvalReport> {
-    let mut pool = make_pool(options.variants as usize)?;
-    let benchmark = pool.benchmark().clone();
-    anyhow::ensure!(
-        options.variants >= 1 && options.variants <= benchmark.num_variants,
-        "--variants must be in 1..={}",
-        benchmark.num_variants
-    );
+    let setup = &options.setup;
+    let (mut pool, benchmark) = open_pool(make_pool, setup)?;
     let names = benchmark.task_names();
     let c = &model.config;
     let mut tasks = Vec::new();
     let mut split_means = Vec::new();
     let mut trace = Vec::new();
-    for &split in options.splits {
-        let range = benchmark.split_indices(split)?;
+    for &split in setup.splits {
         let first = tasks.len();
-        for task in range {
-            let mut agents = Vec::new();
-            for variant in 0..options.variants {
-                pool.set_task(variant as usize, TaskInstance { task, variant })?;
-                let seed = session_seed(benchmark.record.seed, &names[task], variant, options.seed);
-                agents.push(AgentState::new(model, seed, options.deterministic));
-            }
+        for task in benchmark.split_indices(split)? {
+            let mut agents = agents_for_task(model, pool.as_mut(), task, setup)?;
             let mut observer = EvalObserver {
                 trace: options.trace.then(Vec::new),
                 horizon: c.max_episode_steps,
@@ -284,7 +316,7 @@ pub fn evaluate(
                 false,
                 &mut observer,
             )?;
-            let episodes: Vec<EpisodeResult> = (0..options.variants as usize)
+            let episodes: Vec<EpisodeResult> = (0..setup.variants as usize)
                 .map(|i| EpisodeResult {
                     variant: i as u32,
                     rollout_returns: observer.returns[i].clone(),
@@ -321,20 +353,60 @@ pub fn evaluate(
         ));
     }
     Ok(EvalReport {
-        header: ReportHeader::new(
-            PAPER_PROTOCOL,
-            &benchmark.record,
-            &options.preset,
-            options.frames,
-            options.deterministic,
-            options.seed,
-            c.max_episode_steps,
-        ),
+        header: ReportHeader::new(PAPER_PROTOCOL, &benchmark.record, setup, c.max_episode_steps),
         max_rollouts_per_task: c.max_rollouts_per_task,
         tasks,
         split_means,
         trace,
     })
+}
+
+/// What an evaluation report gives its files: a markdown table, heatmap rows and a title.
+pub trait EvalTable: serde::Serialize {
+    fn markdown(&self) -> String;
+    /// Row labels, terminal omega per row, and how many leading rows are train tasks.
+    fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize);
+    fn heatmap_title(&self) -> String;
+}
+
+impl EvalTable for EvalReport {
+    fn markdown(&self) -> String {
+        EvalReport::markdown(self)
+    }
+
+    fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize) {
+        composition_rows(self.tasks.iter().map(|t| (&t.task, &t.split, &t.composition)))
+    }
+
+    fn heatmap_title(&self) -> String {
+        self.header.heatmap_title("")
+    }
+}
+
+/// Heatmap rows of (task, split, terminal omega) triples, train tasks first.
+pub fn composition_rows<'a>(
+    tasks: impl Iterator<Item = (&'a String, &'a String, &'a Vec<f64>)>,
+) -> (Vec<String>, Vec<Vec<f64>>, usize) {
+    let (mut names, mut values, mut train) = (Vec::new(), Vec::new(), 0);
+    for (task, split, composition) in tasks {
+        names.push(format!("{task} ({split})"));
+        values.push(composition.clone());
+        train += usize::from(split == "train");
+    }
+    (names, values, train)
+}
+
+/// Write an evaluation's JSON, markdown table and composition heatmap into `dir`.
+pub fn write_eval(report: &impl EvalTable, dir: &Path, stem: &str) -> anyhow::Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(dir)?;
+    let json = dir.join(format!("{stem}.json"));
+    let md = dir.join(format!("{stem}.md"));
+    let png = dir.join(format!("{stem}-composition.png"));
+    std::fs::write(&json, serde_json::to_vec_pretty(report)?)?;
+    std::fs::write(&md, report.markdown())?;
+    let (names, values, train_count) = report.composition_rows();
+    crate::plots::composition_heatmap(&png, &report.heatmap_title(), &names, &values, train_count)?;
+    Ok(vec![json, md, png])
 }
 
 /// Writes `steps` as CSV, one row per step: task, variant, rollout, step, obs_0.., action_0..,
