@@ -31,6 +31,8 @@ pub struct EvalArgs {
     /// Meta-World worker processes (default: min(variants, 10)).
     #[arg(long)]
     workers: Option<usize>,
+    #[command(flatten)]
+    ray: super::RayFlags,
     /// Act with the policy mean (the belief still uses the seeded streams).
     #[arg(long)]
     deterministic: bool,
@@ -59,6 +61,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         adaptation_episodes,
         evaluation_episodes,
         workers,
+        ray,
         deterministic,
         seed,
         variants,
@@ -68,6 +71,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     } = args;
     tch::set_num_threads(threads);
     metaworld::set_default_workers(workers.unwrap_or(0));
+    ray.apply();
     let loaded = checkpoint::load(&checkpoint, Device::Cpu)?;
     let benchmark = loaded.manifest.info.benchmark.clone();
     anyhow::ensure!(

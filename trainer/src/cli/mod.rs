@@ -46,13 +46,15 @@ enum Command {
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {
+    let outcome = match cli.command {
         None => train::run(cli.train),
         Some(Command::Resume(args)) => resume::run(args),
         Some(Command::Eval(args)) => eval::run(args),
         Some(Command::Init(args)) => init::run(args),
         Some(Command::MetaworldWorker) => crate::metaworld::worker::worker_main(),
-    }
+    };
+    crate::metaworld::ray::shutdown();
+    outcome
 }
 
 // The flags of a training run, given again on resume (a doc comment here would become the
@@ -77,6 +79,40 @@ pub struct RunFlags {
     /// Meta-World worker processes (default: min(slots, 10), the paper's 10).
     #[arg(long)]
     pub workers: Option<usize>,
+    #[command(flatten)]
+    pub ray: RayFlags,
+}
+
+/// Where Meta-World's workers run: local processes, or Ray actors (docs/ray.md).
+#[derive(Args, Clone, Debug)]
+pub struct RayFlags {
+    /// Meta-World workers as Ray actors on this cluster (HOST:PORT, auto, ray://..., or local for a
+    /// new one here) instead of local processes; the learner stays in this process.
+    #[arg(long)]
+    pub ray_address: Option<String>,
+    /// Ray: actors, each stepping its environments as one batch per call (default: as --workers).
+    #[arg(long, requires = "ray_address", conflicts_with = "envs_per_actor")]
+    pub env_actors: Option<usize>,
+    /// Ray: environments (slots) per actor instead, so ceil(slots / M) actors.
+    #[arg(long, requires = "ray_address")]
+    pub envs_per_actor: Option<usize>,
+    /// Ray: CPUs each actor asks for.
+    #[arg(long, default_value_t = 1.0)]
+    pub cpus_per_actor: f64,
+}
+
+impl RayFlags {
+    /// Make new Meta-World pools place their workers as these flags say.
+    pub fn apply(&self) {
+        crate::metaworld::set_default_placement(self.ray_address.clone().map(|address| {
+            crate::metaworld::ray::RayPlacement {
+                address,
+                actors: self.env_actors,
+                envs_per_actor: self.envs_per_actor,
+                cpus_per_actor: self.cpus_per_actor,
+            }
+        }));
+    }
 }
 
 fn run_options(flags: &RunFlags) -> RunOptions {

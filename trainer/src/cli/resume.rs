@@ -17,6 +17,7 @@ pub struct ResumeArgs {
 pub fn run(args: ResumeArgs) -> anyhow::Result<()> {
     let (run, info) = RunDir::open(&args.run_dir)?;
     metaworld::set_default_workers(args.run.workers.unwrap_or(0));
+    args.run.ray.apply();
     let mut trainer = build_trainer(&info, &args.run, None)?;
     let iteration = run.restore(&mut trainer)?;
     eprintln!("resuming {} at iteration {iteration} ({} frames)", args.run_dir.display(), trainer.state.frames);

@@ -68,6 +68,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     );
     let name: BenchmarkName = args.benchmark.parse().with_context(|| format!("--benchmark {}", args.benchmark))?;
     metaworld::set_default_workers(args.run.workers.unwrap_or(0));
+    args.run.ray.apply();
     let setup = match &name {
         BenchmarkName::MetaWorld(set) => metaworld_setup(&args, &name, set)?,
         BenchmarkName::Native => native_setup(&args)?,

@@ -16,11 +16,15 @@
 //! class is used, so nothing ends an episode on success; v3 refuses to step past 500, and the
 //! rollout loop resets explicitly after every rollout.
 //!
+//! With `--ray-address` the workers are Ray actors instead, spread over a cluster's nodes and
+//! answering the same frames ([`ray`]); a lost actor is replaced without stopping the run.
+//!
 //! A worker that raises is reported with its Python traceback, one that dies with its exit
 //! status. The run then stops with an error: the periodic checkpoints are written atomically,
 //! so the last one stays intact and `sdvt-train resume` continues from it.
 
 pub mod frame;
+pub mod ray;
 pub mod worker;
 
 use crate::env::{Benchmark, EnvPool, TaskInstance};
@@ -71,6 +75,13 @@ pub fn set_default_workers(workers: usize) {
     WORKERS.store(workers, Ordering::Relaxed);
 }
 
+static PLACEMENT: Mutex<Option<ray::RayPlacement>> = Mutex::new(None);
+
+/// Where new pools put their workers: Ray actors on a cluster, or (None) local processes.
+pub fn set_default_placement(placement: Option<ray::RayPlacement>) {
+    *PLACEMENT.lock().unwrap() = placement;
+}
+
 /// How a pool starts its workers.
 #[derive(Debug, Clone, Default)]
 pub struct PoolOptions {
@@ -82,6 +93,8 @@ pub struct PoolOptions {
     pub env_cache: Option<usize>,
     /// v1 or v2 (default v2).
     pub reward_version: Option<String>,
+    /// Ray actors instead of processes (default: `set_default_placement`).
+    pub ray: Option<ray::RayPlacement>,
 }
 
 fn worker_exe(options: &PoolOptions) -> anyhow::Result<PathBuf> {
@@ -115,17 +128,49 @@ fn task_list_cache() -> &'static TaskListCache {
     CACHE.get_or_init(Default::default)
 }
 
+/// A worker and the slots it hosts.
+struct Worker {
+    link: Link,
+    first_slot: usize,
+    slots: usize,
+}
+
+/// How the pool talks to a worker.
+enum Link {
+    Process(WorkerProc),
+    Ray(ray::RayActor),
+}
+
+impl Worker {
+    fn send(&mut self, op: Op, parts: &[&[u8]]) -> anyhow::Result<()> {
+        match &mut self.link {
+            Link::Process(p) => p.send(op, parts),
+            Link::Ray(a) => a.send(op, parts),
+        }
+    }
+
+    fn recv(&mut self, buf: &mut Vec<u8>) -> anyhow::Result<()> {
+        match &mut self.link {
+            Link::Process(p) => p.recv(buf),
+            Link::Ray(a) => a.recv(buf),
+        }
+    }
+
+    fn call(&mut self, op: Op, parts: &[&[u8]], buf: &mut Vec<u8>) -> anyhow::Result<()> {
+        self.send(op, parts)?;
+        self.recv(buf)
+    }
+}
+
 struct WorkerProc {
     index: usize,
     child: Child,
     stdin: Option<BufWriter<ChildStdin>>,
     stdout: BufReader<ChildStdout>,
-    first_slot: usize,
-    slots: usize,
 }
 
 impl WorkerProc {
-    fn spawn(exe: &PathBuf, index: usize, first_slot: usize, slots: usize) -> anyhow::Result<Self> {
+    fn spawn(exe: &PathBuf, index: usize) -> anyhow::Result<Self> {
         let mut child = Command::new(exe)
             .arg("metaworld-worker")
             .stdin(Stdio::piped())
@@ -135,7 +180,7 @@ impl WorkerProc {
             .with_context(|| format!("starting Meta-World worker {index} ({} metaworld-worker)", exe.display()))?;
         let stdin = Some(BufWriter::new(child.stdin.take().expect("piped stdin")));
         let stdout = BufReader::new(child.stdout.take().expect("piped stdout"));
-        Ok(Self { index, child, stdin, stdout, first_slot, slots })
+        Ok(Self { index, child, stdin, stdout })
     }
 
     fn pid(&self) -> u32 {
@@ -183,10 +228,6 @@ impl WorkerProc {
         Ok(())
     }
 
-    fn call(&mut self, op: Op, parts: &[&[u8]], buf: &mut Vec<u8>) -> anyhow::Result<()> {
-        self.send(op, parts)?;
-        self.recv(buf)
-    }
 }
 
 impl Drop for WorkerProc {
@@ -221,7 +262,7 @@ struct InitInfo {
 /// Meta-World v3 environments in worker processes; one slot per parallel meta-episode.
 pub struct MetaWorldPool {
     benchmark: Benchmark,
-    workers: Vec<WorkerProc>,
+    workers: Vec<Worker>,
     /// slot -> (worker, local slot).
     owner: Vec<(usize, usize)>,
     buf: Vec<u8>,
@@ -243,19 +284,30 @@ impl MetaWorldPool {
         num_train_tasks(set)?;
         let bench = set.short_name();
         anyhow::ensure!(slots >= 1, "a Meta-World pool needs at least one slot");
-        let exe = worker_exe(options)?;
-        let requested = options.workers.unwrap_or_else(|| match WORKERS.load(Ordering::Relaxed) {
-            0 => DEFAULT_WORKERS,
-            n => n,
+        let placement = options.ray.clone().or_else(|| PLACEMENT.lock().unwrap().clone());
+        let requested = placement.as_ref().and_then(|p| p.actors_for(slots)).or(options.workers).unwrap_or_else(|| {
+            match WORKERS.load(Ordering::Relaxed) {
+                0 => DEFAULT_WORKERS,
+                n => n,
+            }
         });
         let count = requested.clamp(1, slots);
+        let exe = if placement.is_none() { Some(worker_exe(options)?) } else { None };
+        if let Some(p) = &placement {
+            ray::connect(&p.address)?;
+        }
         let reward_version = options.reward_version.clone().unwrap_or_else(|| DEFAULT_REWARD_VERSION.into());
         let mut workers = Vec::with_capacity(count);
         let mut owner = Vec::with_capacity(slots);
         let mut first = 0;
         for w in 0..count {
             let n = slots / count + usize::from(w < slots % count);
-            workers.push(WorkerProc::spawn(&exe, w, first, n)?);
+            let link = match (&placement, &exe) {
+                (Some(p), _) => Link::Ray(ray::RayActor::start(w, p.cpus_per_actor)?),
+                (None, Some(exe)) => Link::Process(WorkerProc::spawn(exe, w)?),
+                (None, None) => unreachable!("processes have their executable"),
+            };
+            workers.push(Worker { link, first_slot: first, slots: n });
             owner.extend((0..n).map(|local| (w, local)));
             first += n;
         }
@@ -298,9 +350,18 @@ impl MetaWorldPool {
             w.send(Op::Init, &[&(json.len() as u32).to_le_bytes(), &json, &task_lists])?;
         }
         let mut info = first_info;
-        for w in workers.iter_mut().skip(start) {
-            w.recv(&mut buf)?;
+        for (w, worker) in workers.iter_mut().enumerate().skip(start) {
+            worker.recv(&mut buf)?;
             let (i, _) = parse(&buf)?;
+            // Every worker (on whichever node) must run the versions the run records.
+            if let Some(first) = &info {
+                anyhow::ensure!(
+                    first.versions == i.versions,
+                    "Meta-World worker {w} runs {:?}, worker 0 runs {:?}: every node needs the same packages",
+                    i.versions,
+                    first.versions
+                );
+            }
             info.get_or_insert(i);
         }
         let info = info.expect("at least one worker");
@@ -345,9 +406,22 @@ impl MetaWorldPool {
         Ok(pool)
     }
 
-    /// Process ids of the workers (memory measurements).
+    /// Process ids of the worker processes (memory measurements; none for Ray actors).
     pub fn worker_pids(&self) -> Vec<u32> {
-        self.workers.iter().map(|w| w.pid()).collect()
+        let pid = |w: &Worker| match &w.link {
+            Link::Process(p) => Some(p.pid()),
+            Link::Ray(_) => None,
+        };
+        self.workers.iter().filter_map(pid).collect()
+    }
+
+    /// Ray actors replaced so far (0 for processes).
+    pub fn replacements(&self) -> usize {
+        let replaced = |w: &Worker| match &w.link {
+            Link::Ray(a) => a.replacements(),
+            Link::Process(_) => 0,
+        };
+        self.workers.iter().map(replaced).sum()
     }
 
     pub fn num_workers(&self) -> usize {
@@ -360,11 +434,16 @@ impl MetaWorldPool {
         self.workers[w].call(Op::Crash, &[], &mut buf)
     }
 
-    /// Kill worker `w`'s process (tests).
+    /// Kill worker `w`'s process or actor (tests).
     pub fn kill_worker(&mut self, w: usize) -> anyhow::Result<()> {
-        self.workers[w].child.kill()?;
-        let _ = self.workers[w].child.wait();
-        Ok(())
+        match &mut self.workers[w].link {
+            Link::Process(p) => {
+                p.child.kill()?;
+                let _ = p.child.wait();
+                Ok(())
+            }
+            Link::Ray(a) => a.kill(),
+        }
     }
 }
 

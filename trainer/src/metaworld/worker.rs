@@ -28,8 +28,8 @@ fn describe(py: Python<'_>, err: &PyErr) -> String {
 }
 
 /// The embedded interpreter must use the standard library of the Python it was built against,
-/// not whichever `python3` comes first on PATH.
-fn use_build_python_home() {
+/// not whichever `python3` comes first on PATH (call before the interpreter starts).
+pub fn use_build_python_home() {
     if std::env::var_os("PYTHONHOME").is_none() {
         if let Some(home) = option_env!("SDVT_PYTHON_HOME") {
             std::env::set_var("PYTHONHOME", home);
@@ -38,6 +38,17 @@ fn use_build_python_home() {
 }
 
 fn load_module(py: Python<'_>) -> Result<Bound<'_, PyModule>, String> {
+    embedded_module(py, MODULE, c"sdvt_metaworld_worker.py", c"sdvt_metaworld_worker")
+}
+
+/// A Python module compiled into this binary (`code`), loaded with the venv's site-packages
+/// first on sys.path; an error is the Python traceback with a hint.
+pub fn embedded_module<'py>(
+    py: Python<'py>,
+    code: &str,
+    file: &std::ffi::CStr,
+    name: &std::ffi::CStr,
+) -> Result<Bound<'py, PyModule>, String> {
     let sys = py.import("sys").map_err(|e| describe(py, &e))?;
     if let Some(site) = site_packages() {
         let path = sys.getattr("path").map_err(|e| describe(py, &e))?;
@@ -45,10 +56,10 @@ fn load_module(py: Python<'_>) -> Result<Bound<'_, PyModule>, String> {
         // Process the directory's .pth files too.
         py.import("site").and_then(|s| s.call_method1("addsitedir", (site.as_str(),))).map_err(|e| describe(py, &e))?;
     }
-    let code = CString::new(MODULE).expect("no NUL in the worker module");
-    PyModule::from_code(py, &code, c"sdvt_metaworld_worker.py", c"sdvt_metaworld_worker").map_err(|e| {
+    let code = CString::new(code).expect("no NUL in an embedded module");
+    PyModule::from_code(py, &code, file, name).map_err(|e| {
         format!(
-            "{}\n(loading the Meta-World worker module with site-packages {:?}; the venv's packages are \
+            "{}\n(loading the embedded module {file:?} with site-packages {:?}; the venv's packages are \
                  installed by `bash tools/setup.sh`)",
             describe(py, &e),
             site_packages()
