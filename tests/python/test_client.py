@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import functools
+import io
 import json
 import os
 import signal
@@ -308,6 +310,8 @@ def test_sdvt_eval_cli_writes_json_markdown_and_heatmap(metaworld_server, tmp_pa
     proc = subprocess.run([*cmd, *extra], check=False, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert "| reach-v3 | train | 2 |" in proc.stdout and "trials" in proc.stderr  # the progress bar
+    # It says so while the worker builds ML10 and the env, before any trial has finished.
+    assert "0/2 [" in proc.stderr and "envs: 1 building, 0 playing; last started: reach-v3 v0" in proc.stderr
     report = json.loads((out / "eval.json").read_text())
     assert report["protocol"] == "paper" and report["tasks"][0]["episodes"][0]["variant"] == 0
     assert report["episodes_per_trial"] == {"rollouts": 3} and report["tasks"][0]["count"] == 2
@@ -438,7 +442,7 @@ def test_spaces_other_than_box_are_refused_saying_what_is_supported(pendulum_ser
     with pytest.raises(TypeError, match="only Box observation and action spaces"):
         sc.rollout("CartPole-v1", server=pendulum_server.grpc, horizon=5)
     vector = gym.make_vec("Pendulum-v1", num_envs=2, vectorization_mode="sync")
-    with pytest.raises(TypeError, match="VectorEnv"):
+    with pytest.raises(TypeError, match="VectorEnv: use sdvt_client.rollout_vector"):
         sc.rollout(vector, server=pendulum_server.grpc, horizon=5)
 
 
@@ -549,5 +553,193 @@ def test_evaluate_over_gymnasium_env_ids_with_variants_as_seeds(pendulum_server,
         alone = sc.rollout("Pendulum-v1", episode["variant"], server=grpc_addr, n_roll=2)
         assert episode["rollout_returns"] == alone.rollout_returns, episode["variant"]
     assert len({tuple(e["rollout_returns"]) for e in row.episodes}) == 3, "the seeds differ"
-    with pytest.raises(ValueError, match="env ids as tasks="):
+    with pytest.raises(ValueError, match="env ids or factories as tasks="):
         sc.evaluate("gymnasium", "all", [0], server=grpc_addr, progress=False)
+
+
+def _pendulum_with_time_limit(steps: int):
+    """A factory (picklable, for AsyncVectorEnv) of Pendulum truncating after `steps` steps."""
+    return functools.partial(gym.make, "Pendulum-v1", max_episode_steps=steps)
+
+
+@pytest.mark.parametrize(
+    ("vectorization", "autoreset"),
+    [("sync", "NextStep"), ("sync", "Disabled"), ("async", "NextStep")],
+    ids=["sync-next-step", "sync-disabled", "async-next-step"],
+)
+def test_a_vector_env_plays_each_sub_env_as_its_own_rollout(pendulum_server, vectorization, autoreset):
+    """Sub-envs truncating at 7, 11 and 15 steps (H = 15) end their rollouts at different
+    rounds; each sub-env's meta-episode equals the single-env rollout with its seed."""
+    limits = [7, 11, 15]
+    factories = [_pendulum_with_time_limit(k) for k in limits]
+    make = gym.vector.SyncVectorEnv if vectorization == "sync" else gym.vector.AsyncVectorEnv
+    vec_env = make(factories, autoreset_mode=gym.vector.AutoresetMode(autoreset))
+    try:
+        results = sc.rollout_vector(vec_env, server=pendulum_server.grpc, n_roll=3, horizon=15, seeds=[3, 4, 5])
+    finally:
+        vec_env.close()
+    assert [r.seed for r in results] == [3, 4, 5] and {r.task for r in results} == {"Pendulum-v1"}
+    for limit, factory, result in zip(limits, factories, results, strict=True):
+        assert result.rollout_lengths == [limit] * 3
+        alone = sc.rollout(factory, server=pendulum_server.grpc, n_roll=3, horizon=15, seed=result.seed)
+        assert result.rollout_returns == alone.rollout_returns
+        np.testing.assert_array_equal(result.omega, alone.omega)
+    assert len({tuple(r.rollout_returns) for r in results}) == 3
+
+
+def test_a_vector_env_defaults_to_the_seeds_of_its_variants(pendulum_server):
+    vec_env = gym.make_vec("Pendulum-v1", num_envs=2, vectorization_mode="sync")
+    results = sc.rollout_vector(vec_env, server=pendulum_server.grpc, n_roll=2, horizon=10)
+    for i, result in enumerate(results):
+        alone = sc.rollout("Pendulum-v1", i, server=pendulum_server.grpc, n_roll=2, horizon=10)
+        assert (result.task, result.variant, result.seed) == ("Pendulum-v1", i, alone.seed)
+        assert result.rollout_returns == alone.rollout_returns
+
+
+def test_vector_envs_of_other_spaces_or_same_step_autoreset_are_refused(pendulum_server):
+    with pytest.raises(TypeError, match="only Box observation and action spaces"):
+        sc.rollout_vector(gym.make_vec("CartPole-v1", num_envs=2), server=pendulum_server.grpc)
+    as_dict = gym.spaces.Dict({"state": gym.make("Pendulum-v1").observation_space})
+
+    def dict_pendulum():
+        return gym.wrappers.TransformObservation(gym.make("Pendulum-v1"), lambda o: {"state": o}, as_dict)
+
+    with pytest.raises(TypeError, match="Dict.* only Box observation"):
+        sc.rollout_vector(gym.vector.SyncVectorEnv([dict_pendulum] * 2), server=pendulum_server.grpc)
+    same_step = gym.make_vec(
+        "Pendulum-v1", num_envs=2, vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+    )
+    with pytest.raises(ValueError, match="SAME_STEP"):
+        sc.rollout_vector(same_step, server=pendulum_server.grpc)
+
+
+def short_pendulum():
+    """A top-level env factory (picklable): Pendulum truncating after 12 steps."""
+    return gym.make("Pendulum-v1", max_episode_steps=12)
+
+
+def test_evaluate_over_gymnasium_env_factories_named_in_the_table(pendulum_server):
+    grpc_addr = pendulum_server.grpc
+    heavy = functools.partial(gym.make, "Pendulum-v1", g=15.0)
+    tasks = [short_pendulum, ("pendulum-g15", heavy), "Pendulum-v1"]
+    events = []
+    kwargs = {"server": grpc_addr, "n_roll": 2, "workers": 1, "progress": events.append}
+    table = sc.evaluate("gymnasium", "all", [0, 5], tasks=tasks, **kwargs)
+    assert [row.task for row in table.tasks] == ["short_pendulum", "pendulum-g15", "Pendulum-v1"]
+    # Trial (name, v) is the rollout of the factory with the session seed of (name, v).
+    with sc.Client(grpc_addr) as client:
+        benchmark_seed = client.model().benchmark_seed
+    for row, factory in zip(table.tasks, [short_pendulum, heavy, "Pendulum-v1"], strict=True):
+        for episode in row.episodes:
+            seed = sc.session_seed(benchmark_seed, row.task, episode["variant"], 0)
+            alone = sc.rollout(factory, server=grpc_addr, n_roll=2, seed=seed)
+            assert episode["rollout_returns"] == alone.rollout_returns, (row.task, episode["variant"])
+    short = table.task("short_pendulum").episodes[0]
+    assert [len(e["final_omega"]) for e in table.tasks[0].episodes] == [5, 5] and short["steps"] == 2 * 12
+    assert table.task("pendulum-g15").scores != table.task("Pendulum-v1").scores, "the factory's own env"
+
+    # Progress: every trial is reported started, then built, then finished, by one worker in order.
+    trials = [(e["task"], e["variant"]) for e in events if e["event"] == "finished"]
+    assert len(trials) == 6
+    for trial in trials:
+        stages = [e["event"] for e in events if (e["task"], e["variant"]) == trial]
+        assert stages == ["started", "built", "finished"], (trial, stages)
+    # The first env is reported built before the first trial ends (the bar moves meanwhile).
+    assert [e["event"] for e in events[:2]] == ["started", "built"] and events[1]["build_s"] >= 0
+    assert events.index(next(e for e in events if e["event"] == "finished")) > 1
+
+
+def test_evaluate_refuses_env_factories_the_worker_processes_cannot_get(pendulum_server):
+    kwargs = {"server": pendulum_server.grpc, "n_roll": 1, "progress": False}
+    with pytest.raises(TypeError, match="cannot be sent to the spawned worker processes"):
+        sc.evaluate("gymnasium", "all", [0], tasks=[("pendulum", lambda: gym.make("Pendulum-v1"))], **kwargs)
+    with pytest.raises(TypeError, match="with a name .* or \\(name, factory\\) pairs"):
+        sc.evaluate("gymnasium", "all", [0], tasks=[lambda: gym.make("Pendulum-v1")], **kwargs)
+    with pytest.raises(ValueError, match="two Gymnasium tasks are named 'short_pendulum'"):
+        sc.evaluate("gymnasium", "all", [0], tasks=[short_pendulum, short_pendulum], **kwargs)
+
+
+@pytest.fixture
+def inverted_pendulum_server(start_server, tmp_path):
+    """A model for Gymnasium's MuJoCo InvertedPendulum (4 observations, 1 action): it renders
+    offscreen through EGL, where Pendulum would need pygame."""
+    ckpt = tmp_path / "inverted-pendulum"
+    cmd = [str(TRAIN_BIN), "init", "--obs-dim", "4", "--action-dim", "1", "--profile", "cpu", *SMALL]
+    subprocess.run([*cmd, "--out", str(ckpt)], check=True, capture_output=True)
+    return start_server("--model", f"inverted-pendulum={ckpt}")
+
+
+class FrameLog(gym.Wrapper):
+    """Keeps every frame the env renders."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.frames = []
+
+    def render(self):
+        self.frames.append(self.env.render())
+        return self.frames[-1]
+
+
+def test_camera_frames_are_logged_as_foxglove_compressed_images(inverted_pendulum_server, tmp_path, monkeypatch):
+    from PIL import Image
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    env = FrameLog(gym.make("InvertedPendulum-v5", render_mode="rgb_array", width=64, height=48))
+    path = tmp_path / "camera.mcap"
+    try:
+        result = sc.rollout(
+            env, server=inverted_pendulum_server.grpc, n_roll=2, horizon=12, seed=1, mcap_path=path, render_every=5
+        )
+    finally:
+        env.close()
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        frames = [
+            (message.sequence, message.log_time, schema.name, image)
+            for schema, _, message, image in reader.iter_decoded_messages(topics=["/camera"])
+        ]
+    # A frame at steps 0, 5, 10, ... of the meta-episode (s_0 and one step per env step; the
+    # pole may fall before H), stamped in simulation time.
+    steps = sum(result.rollout_lengths)
+    step_ns = round(gym.make("InvertedPendulum-v5").unwrapped.dt * 1e9)
+    assert [seq for seq, *_ in frames] == list(range(0, steps + 1, 5)) and len(frames) >= 2
+    assert [log for _, log, *_ in frames] == [seq * step_ns for seq, *_ in frames]
+    assert {name for *_, name, _ in frames} == {"foxglove.CompressedImage"}
+    for (seq, log, _, image), rendered in zip(frames, env.frames, strict=True):
+        assert image.format == "png" and image.frame_id == "camera"
+        assert image.timestamp.seconds * 10**9 + image.timestamp.nanos == log
+        decoded = np.asarray(Image.open(io.BytesIO(image.data)))
+        assert decoded.shape == (48, 64, 3)
+        np.testing.assert_array_equal(decoded, rendered)  # lossless: the frame the env rendered
+    assert len({f[3].data for f in frames}) > 1, "the scene moves"
+    # The step channels are as without a camera.
+    assert len(sc.read_mcap(path)) == steps + 1
+
+
+def rendered_inverted_pendulum():
+    """A top-level factory (for evaluate's worker processes) of an InvertedPendulum rendering
+    through EGL."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    return gym.make("InvertedPendulum-v5", render_mode="rgb_array", width=32, height=24)
+
+
+def test_evaluate_logs_camera_frames_into_each_trials_file(inverted_pendulum_server, tmp_path):
+    kwargs = {"server": inverted_pendulum_server.grpc, "n_roll": 1, "workers": 1, "progress": False}
+    table = sc.evaluate(
+        "gymnasium", "all", [0, 1], tasks=[rendered_inverted_pendulum], mcap_dir=tmp_path, render_every=4, **kwargs
+    )
+    for episode in table.tasks[0].episodes:
+        with open(episode["mcap_path"], "rb") as f:
+            logged = [m.sequence for _, _, m in make_reader(f).iter_messages(topics=["/camera"])]
+        assert logged == list(range(0, episode["steps"] + 1, 4)), episode["variant"]
+    with pytest.raises(ValueError, match="pass mcap_dir"):
+        sc.evaluate("gymnasium", "all", [0], tasks=[rendered_inverted_pendulum], render_every=4, **kwargs)
+
+
+def test_camera_frames_need_an_rgb_array_env_and_a_log(inverted_pendulum_server, tmp_path):
+    server = inverted_pendulum_server.grpc
+    with pytest.raises(ValueError, match="render_mode='rgb_array'"):
+        sc.rollout("InvertedPendulum-v5", server=server, horizon=3, mcap_path=tmp_path / "x.mcap", render_every=2)
+    with pytest.raises(ValueError, match="pass mcap_path"):
+        sc.rollout("InvertedPendulum-v5", server=server, horizon=3, render_every=2)
