@@ -7,17 +7,23 @@
 //!    H = 500, n_roll = 10), a few iterations, frames per second and the split of one
 //!    iteration into env stepping, rollout inference (collection minus stepping), PPO and VAE.
 //!
+//! 3. With `--ray-address ADDR` (or `local`), instead: the raw stepping of P local worker
+//!    processes against P Ray actors (docs/ray.md) in `--rounds` alternating rounds, each
+//!    figure the median of its rounds and the ratio the median of the rounds' ratios, and the
+//!    step rate per actor.
+//!
 //! Usage: `metaworld-bench [--workers P] [--seconds S] [--iterations N] [--threads T]
-//! [--benchmark metaworld:ML45]`. `--threads` is libtorch's intra-op threads, 1 by default as in
+//! [--benchmark metaworld:ML45] [--ray-address ADDR --rounds R --envs-per-worker M]`. `--threads` is libtorch's intra-op threads, 1 by default as in
 //! `sdvt-train`: with 2, OpenMP's spinning threads take CPU from the workers while they step.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use sdvt_core::config::{BenchmarkName, Config};
+use sdvt_core::config::{BenchmarkName, Config, MetaWorldSet};
 use sdvt_core::{Dims, SdvtModel};
 use sdvt_trainer::bare::BareForward;
 use sdvt_trainer::benchmark::default_spec;
 use sdvt_trainer::env::{Benchmark, EnvPool, TaskInstance};
+use sdvt_trainer::metaworld::ray::RayPlacement;
 use sdvt_trainer::metaworld::{self, MetaWorldPool, PoolOptions};
 use sdvt_trainer::train::Trainer;
 use std::cell::Cell;
@@ -79,6 +85,90 @@ impl EnvPool for Timed {
     }
 }
 
+/// Reset `pool`, then step it for `seconds` with `actions` (500 steps of them; a reset after
+/// the 500th), calling `between` after every step; returns (env steps over all slots, seconds
+/// in the env).
+fn step_for(
+    pool: &mut MetaWorldPool,
+    actions: &[f32],
+    seconds: f64,
+    mut between: impl FnMut(),
+) -> anyhow::Result<(u64, f64)> {
+    let slots = pool.num_slots();
+    let mut obs = vec![0.0f32; slots * metaworld::OBS_DIM];
+    let (mut rewards, mut success) = (vec![0.0f32; slots], vec![false; slots]);
+    pool.reset_all(&mut obs)?;
+    let (clock, mut steps, mut t, mut env_s) = (Instant::now(), 0u64, 0usize, 0.0);
+    while clock.elapsed().as_secs_f64() < seconds {
+        let a = &actions[t * slots * metaworld::ACTION_DIM..(t + 1) * slots * metaworld::ACTION_DIM];
+        let step_clock = Instant::now();
+        pool.step(a, &mut obs, &mut rewards, &mut success)?;
+        t += 1;
+        if t == 500 {
+            pool.reset_all(&mut obs)?;
+            t = 0;
+        }
+        env_s += step_clock.elapsed().as_secs_f64();
+        between();
+        steps += slots as u64;
+    }
+    Ok((steps, env_s))
+}
+
+/// `slots` slots over the workers `options` asks for, each slot on its own ML10 train class.
+fn ready_pool(set: &MetaWorldSet, slots: usize, options: &PoolOptions) -> anyhow::Result<MetaWorldPool> {
+    let mut pool = MetaWorldPool::new(set, 0, slots, options)?;
+    let n_train = pool.benchmark().record.train_tasks.len();
+    for slot in 0..slots {
+        pool.set_task(slot, TaskInstance { task: slot % n_train, variant: slot as u32 })?;
+    }
+    Ok(pool)
+}
+
+fn median(values: &[f64]) -> f64 {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let n = sorted.len();
+    if n % 2 == 1 {
+        sorted[n / 2]
+    } else {
+        0.5 * (sorted[n / 2 - 1] + sorted[n / 2])
+    }
+}
+
+/// Local worker processes against Ray actors, the same number of each and `--envs-per-worker`
+/// slots in each, in alternating rounds.
+fn compare_with_ray(set: &MetaWorldSet, workers: usize, seconds: f64, address: &str) -> anyhow::Result<()> {
+    let rounds: usize = arg("--rounds").map_or(Ok(3), |v| v.parse())?;
+    let envs_per_worker: usize = arg("--envs-per-worker").map_or(Ok(1), |v| v.parse())?;
+    let slots = workers * envs_per_worker;
+    let local = PoolOptions { workers: Some(workers), ..Default::default() };
+    let placement =
+        RayPlacement { address: address.into(), actors: Some(workers), envs_per_actor: None, cpus_per_actor: 1.0 };
+    let on_ray = PoolOptions { ray: Some(placement), ..Default::default() };
+    let mut pools = [ready_pool(set, slots, &local)?, ready_pool(set, slots, &on_ray)?];
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let actions: Vec<f32> = (0..slots * metaworld::ACTION_DIM * 500).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let (mut rates, mut ratios) = ([Vec::new(), Vec::new()], Vec::new());
+    for round in 0..rounds {
+        for (k, pool) in pools.iter_mut().enumerate() {
+            let (steps, _) = step_for(pool, &actions, seconds, || {})?;
+            rates[k].push(steps as f64 / seconds);
+        }
+        ratios.push(rates[0][round] / rates[1][round]);
+        println!("round {round}: local {:.0} env steps/s, Ray {:.0} env steps/s", rates[0][round], rates[1][round]);
+    }
+    let (local_rate, ray_rate) = (median(&rates[0]), median(&rates[1]));
+    println!(
+        "raw Meta-World v3 stepping, {workers} workers x {envs_per_worker} envs, median of {rounds} rounds of {seconds} s: local processes \
+         {local_rate:.0} env steps/s, Ray actors {ray_rate:.0} env steps/s; local / Ray = {:.3} (median of the \
+         rounds' ratios); per actor {:.0} env steps/s",
+        median(&ratios),
+        ray_rate / workers as f64
+    );
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     let workers: usize = arg("--workers").map_or(Ok(metaworld::DEFAULT_WORKERS), |v| v.parse())?;
     let seconds: f64 = arg("--seconds").map_or(Ok(20.0), |v| v.parse())?;
@@ -87,16 +177,15 @@ fn main() -> anyhow::Result<()> {
     tch::set_num_threads(threads);
     let name: BenchmarkName = arg("--benchmark").as_deref().unwrap_or("metaworld:ML10").parse()?;
     let BenchmarkName::MetaWorld(set) = &name else { anyhow::bail!("--benchmark {name} is not Meta-World") };
+    if let Some(address) = arg("--ray-address") {
+        let outcome = compare_with_ray(set, workers, seconds, &address);
+        metaworld::ray::shutdown();
+        return outcome;
+    }
     let options = PoolOptions { workers: Some(workers), ..Default::default() };
     let started = Instant::now();
-    let mut pool = MetaWorldPool::new(set, 0, workers, &options)?;
+    let mut pool = ready_pool(set, workers, &options)?;
     println!("{name}: {workers} workers started in {:.1} s", started.elapsed().as_secs_f64());
-    let n_train = pool.benchmark().record.train_tasks.len();
-    let mut obs = vec![0.0f32; workers * metaworld::OBS_DIM];
-    for slot in 0..workers {
-        pool.set_task(slot, TaskInstance { task: slot % n_train, variant: slot as u32 })?;
-    }
-    pool.reset_all(&mut obs)?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let actions: Vec<f32> = (0..workers * metaworld::ACTION_DIM * 500).map(|_| rng.random_range(-1.0..1.0)).collect();
     let spec = default_spec(&name)?;
@@ -107,24 +196,12 @@ fn main() -> anyhow::Result<()> {
     // simulator's processes evict the forward's weights from the caches between steps, and the
     // trainer's rollout inference pays for that too.
     let mut forward = BareForward::new(&model, workers);
-    let (mut rewards, mut success) = (vec![0.0f32; workers], vec![false; workers]);
-    let (clock, mut steps, mut t) = (Instant::now(), 0u64, 0usize);
-    let (mut env_s, mut forward_s) = (0.0, 0.0);
-    while clock.elapsed().as_secs_f64() < seconds {
-        let a = &actions[t * workers * 4..(t + 1) * workers * 4];
-        let step_clock = Instant::now();
-        pool.step(a, &mut obs, &mut rewards, &mut success)?;
-        t += 1;
-        if t == 500 {
-            pool.reset_all(&mut obs)?;
-            t = 0;
-        }
-        env_s += step_clock.elapsed().as_secs_f64();
+    let mut forward_s = 0.0;
+    let (steps, env_s) = step_for(&mut pool, &actions, seconds, || {
         let forward_clock = Instant::now();
         forward.run(&model);
         forward_s += forward_clock.elapsed().as_secs_f64();
-        steps += workers as u64;
-    }
+    })?;
     let forward_between_steps_s = forward_s / (steps / workers as u64).max(1) as f64;
     let rss: Vec<f64> = pool.worker_pids().iter().map(|&p| rss_mib(p)).collect();
     let raw_steps_per_s = steps as f64 / env_s;

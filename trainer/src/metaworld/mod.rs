@@ -227,7 +227,6 @@ impl WorkerProc {
         }
         Ok(())
     }
-
 }
 
 impl Drop for WorkerProc {
