@@ -28,6 +28,18 @@ def server_binary() -> Path:
     return Path(found)
 
 
+def terminate(proc: subprocess.Popen, timeout_s: float) -> int:
+    """SIGTERM `proc`, SIGKILL it if it has not exited after `timeout_s`; its exit status."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
 class LocalServer:
     """Start `sdvt-server ARGS` (e.g. `["--model", "m=ckpt"]`) with both ports on 127.0.0.1:0.
     `grpc` and `http` are the addresses it bound; its stderr goes to `log`."""
@@ -61,15 +73,9 @@ class LocalServer:
 
     def stop(self) -> int | None:
         """Terminate (then kill after 15 s); returns the exit status."""
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        status = terminate(self.proc, 15)
         self._log_file.close()
-        return self.proc.returncode
+        return status
 
     def __enter__(self) -> Self:
         return self

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Self
 
 from .failover import REPLICATED_HEADER, SESSION_KEY_HEADER
-from .local_server import LocalServer
+from .local_server import LocalServer, terminate
 
 # Server slots declared in the config: replicas beyond the first ones are added at run time
 # through HAProxy's admin socket, into a disabled slot (no reload, so the stick table stays).
@@ -236,13 +236,7 @@ class Replicas:
         for server in self.replicas.values():
             server.stop()
         self.replicas.clear()
-        if self.proxy.poll() is None:
-            self.proxy.terminate()
-            try:
-                self.proxy.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proxy.kill()
-                self.proxy.wait()
+        terminate(self.proxy, 10)
         self._proxy_log.close()
 
     def __enter__(self) -> Self:
