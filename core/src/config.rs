@@ -160,6 +160,19 @@ fn default_imagined_reward_max() -> f64 {
     10.0
 }
 
+/// How virtual training draws its imaginary tasks (docs/method.md, "Virtual training"; the
+/// preset key `virtual_dist`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VirtualDist {
+    /// SDVT: subtask compositions drawn around the running mean composition.
+    Rms,
+    /// LDM: mixtures of earlier tasks' latents.
+    Ldm,
+    /// No virtual training.
+    None,
+}
+
 /// Every hyperparameter, under the reference's argument name. See `presets/common.toml` for
 /// the meaning and the paper's symbol of each key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -230,7 +243,7 @@ pub struct Config {
 
     pub virtual_ratio: f64,
     pub virtual_ratio_increment: f64,
-    pub virtual_dist: String,
+    pub virtual_dist: VirtualDist,
     pub scale_virtual_ratio_to_run: bool,
     /// Imagined rewards are clipped to [0, this] (common.toml; absent in checkpoints written
     /// before the key existed, which used 10).
@@ -352,9 +365,6 @@ impl Config {
         }
         if self.max_episode_steps == 0 || self.max_rollouts_per_task == 0 {
             return invalid("max_episode_steps", "H and n_roll must be positive");
-        }
-        if !["rms", "ldm", "none"].contains(&self.virtual_dist.as_str()) {
-            return invalid("virtual_dist", "must be one of rms, ldm, none");
         }
         if self.tbptt_stepsize == 0 {
             return invalid("tbptt_stepsize", "must be positive");

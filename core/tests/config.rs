@@ -1,5 +1,5 @@
 //! Presets, profiles and overrides: precedence, typed values, and errors that name the key.
-use sdvt_core::config::{BenchmarkSpec, Config, ConfigError, METHOD_PRESETS};
+use sdvt_core::config::{BenchmarkSpec, Config, ConfigError, VirtualDist, METHOD_PRESETS};
 
 fn bench(name: &str, n_train: usize) -> BenchmarkSpec {
     BenchmarkSpec { name: name.into(), num_train_tasks: n_train }
@@ -43,7 +43,7 @@ fn presets_carry_table_3_and_section_4_7_values() {
     assert_eq!((vb.vae_mixture, vb.vae_mixture_num, vb.kl_weight, vb.dropout_rate), (false, 1, 0.1, 0.0));
     assert_eq!(vb.policy_num_steps(), 5000, "VariBAD uses SDVT's policy_num_steps (fairness)");
     let ldm = resolve("ldm", None, "metaworld:ML10", &[]).unwrap();
-    assert_eq!((ldm.dropout_rate, ldm.virtual_ratio, ldm.virtual_dist.as_str()), (0.7, 0.1, "ldm"));
+    assert_eq!((ldm.dropout_rate, ldm.virtual_ratio, ldm.virtual_dist), (0.7, 0.1, VirtualDist::Ldm));
     let rl2 = resolve("rl2", None, "metaworld:ML10", &[]).unwrap();
     assert!(rl2.disable_decoder && rl2.rlloss_through_encoder);
 }
@@ -70,7 +70,7 @@ fn precedence_is_preset_then_profile_then_benchmark_then_set() {
     .unwrap();
     assert_eq!((c.latent_dim, c.max_episode_steps, c.policy_num_steps()), (3, 20, 200));
     assert_eq!(c.encoder_mixture_layers, vec![32, 16]);
-    assert_eq!(c.virtual_dist, "none");
+    assert_eq!(c.virtual_dist, VirtualDist::None);
     assert_eq!(c.lr_vae, 1.0);
     assert_eq!(c.encoder_gru_hidden_size, 64, "from the cpu profile");
 }
@@ -82,6 +82,8 @@ fn errors_name_the_key() {
     let err = resolve("sdvt", None, "native", &["latent_dim=five"]).unwrap_err();
     assert!(matches!(&err, ConfigError::WrongType { key, .. } if key == "latent_dim"), "{err}");
     assert!(err.to_string().contains("`latent_dim`"));
+    let err = resolve("sdvt", None, "native", &["virtual_dist=\"gauss\""]).unwrap_err();
+    assert!(err.to_string().contains("`virtual_dist`") && err.to_string().contains("rms"), "{err}");
     let err = resolve("sdvt", None, "native", &["num_vae_updates=-3"]).unwrap_err();
     assert!(err.to_string().contains("`num_vae_updates`"), "{err}");
     let err = resolve("sdvt", None, "native", &["vae_extrapolate=1"]).unwrap_err();

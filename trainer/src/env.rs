@@ -5,6 +5,7 @@
 //! (`crate::benchmark`) picks one by name.
 
 use sdvt_core::checkpoint::BenchmarkRecord;
+use serde::{Deserialize, Serialize};
 
 /// One task instance: an index into the benchmark's task list (train tasks first, then test)
 /// and a parametric variant.
@@ -28,14 +29,39 @@ impl Benchmark {
         self.record.train_tasks.iter().chain(&self.record.test_tasks).cloned().collect()
     }
 
-    /// Task indices of a split ("train" or "test").
-    pub fn split_indices(&self, split: &str) -> anyhow::Result<std::ops::Range<usize>> {
+    /// Task indices of one half of the split (train tasks come first).
+    pub fn split_indices(&self, tasks: TaskSet) -> std::ops::Range<usize> {
         let n_train = self.record.train_tasks.len();
-        match split {
-            "train" => Ok(0..n_train),
-            "test" => Ok(n_train..n_train + self.record.test_tasks.len()),
-            other => anyhow::bail!("unknown split `{other}` (train or test)"),
+        match tasks {
+            TaskSet::Train => 0..n_train,
+            TaskSet::Test => n_train..n_train + self.record.test_tasks.len(),
         }
+    }
+}
+
+/// One half of a benchmark's split: the train tasks or the unseen test tasks (written
+/// "train" and "test" in reports).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TaskSet {
+    Train,
+    Test,
+}
+
+impl TaskSet {
+    pub const BOTH: [TaskSet; 2] = [TaskSet::Train, TaskSet::Test];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TaskSet::Train => "train",
+            TaskSet::Test => "test",
+        }
+    }
+}
+
+impl std::fmt::Display for TaskSet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
     }
 }
 

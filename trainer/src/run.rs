@@ -2,6 +2,7 @@
 //! metrics.jsonl), periodic checkpoints and evaluations, and the final evaluation.
 
 use crate::benchmark::pool_for;
+use crate::env::TaskSet;
 use crate::eval::{evaluate, write_eval, EvalOptions, EvalReport, EvalSetup, TaskResult};
 use crate::logging::{EventWriter, MetricsLog, Progress};
 use crate::run_dir::{RunDir, RunInfo};
@@ -57,7 +58,7 @@ fn evaluate_run(
     on_task: &mut dyn FnMut(&TaskResult),
 ) -> anyhow::Result<EvalReport> {
     let setup = EvalSetup {
-        splits: &["train", "test"],
+        splits: &TaskSet::BOTH,
         variants,
         deterministic: false,
         seed: 0,

@@ -16,6 +16,7 @@ use crate::rollout::{run_meta_episodes, Observer, Transition};
 use crate::storage::{gae_returns, RolloutStorage};
 use crate::vae_buffer::VaeBuffer;
 use crate::virtual_training::VirtualTasks;
+use sdvt_core::config::VirtualDist;
 use sdvt_core::losses::{vae_loss, VaeNoise};
 use sdvt_core::noise::NoiseStream;
 use sdvt_core::normaliser::RunningMeanStd;
@@ -169,14 +170,14 @@ impl Trainer {
         let variants = self.envs.benchmark().num_variants as usize;
 
         // 1. Virtual or real: one draw for the whole iteration (the reference's flag).
-        let wants_virtual = c.virtual_dist != "none" && self.rng.uniform() < self.state.virtual_ratio as f32;
-        let virtual_tasks = match (wants_virtual, c.virtual_dist.as_str(), &self.state.ldm_latents) {
-            (true, "rms", _) => {
+        let wants_virtual = c.virtual_dist != VirtualDist::None && self.rng.uniform() < self.state.virtual_ratio as f32;
+        let virtual_tasks = match (wants_virtual, c.virtual_dist, &self.state.ldm_latents) {
+            (true, VirtualDist::Rms, _) => {
                 let seeds: Vec<u64> = (0..slots).map(|_| self.rng.next_u64()).collect();
                 let composition_mean = self.composition_mean();
                 Some(VirtualTasks::compositions(&self.model, &composition_mean, &seeds))
             }
-            (true, "ldm", Some(latents)) => {
+            (true, VirtualDist::Ldm, Some(latents)) => {
                 let seeds: Vec<u64> = (0..slots).map(|_| self.rng.next_u64()).collect();
                 let earlier = Tensor::from_slice(latents).reshape([-1, c.latent_dim as i64]);
                 Some(VirtualTasks::mixtures(&earlier, &seeds))
@@ -235,7 +236,7 @@ impl Trainer {
             for episode in &episodes {
                 self.vae_buffer.insert(episode.shallow_clone());
             }
-            if c.virtual_dist == "ldm" {
+            if c.virtual_dist == VirtualDist::Ldm {
                 let latents: Vec<f32> =
                     agents.iter().flat_map(|a| a.belief.as_ref().map(|b| b.mu.clone()).unwrap_or_default()).collect();
                 self.state.ldm_latents = Some(latents);

@@ -4,7 +4,7 @@
 mod common;
 use sdvt_core::config::{BenchmarkSpec, Config, MetaWorldSet};
 use sdvt_core::{Dims, SdvtModel};
-use sdvt_trainer::env::{Benchmark, EnvPool, TaskInstance};
+use sdvt_trainer::env::{Benchmark, EnvPool, TaskInstance, TaskSet};
 use sdvt_trainer::eval::v3::{evaluate_v3, V3Options};
 use sdvt_trainer::eval::{evaluate, EvalOptions, EvalSetup};
 use sdvt_trainer::metaworld::{MetaWorldPool, PoolOptions};
@@ -71,7 +71,7 @@ fn tiny_model(benchmark: &str, num_train_tasks: usize, dims: Dims) -> SdvtModel 
 }
 
 /// An untrained sdvt-lw agent's evaluation of `variants` per task of `splits`, seed index 0.
-fn setup<'a>(splits: &'a [&'a str], variants: u32, deterministic: bool) -> EvalSetup<'a> {
+fn setup(splits: &[TaskSet], variants: u32, deterministic: bool) -> EvalSetup<'_> {
     EvalSetup { splits, variants, deterministic, seed: 0, preset: "sdvt-lw".into(), frames: 0 }
 }
 
@@ -227,7 +227,7 @@ fn both_protocols_count_episodes_per_task_and_variant() {
         Ok(Box::new(MetaWorldPool::new(&ml1(), 9, slots, &options(2))?))
     };
     let paper =
-        evaluate(&model, &make, &EvalOptions { setup: setup(&["train", "test"], 3, false), trace: false }, &mut |_| {})
+        evaluate(&model, &make, &EvalOptions { setup: setup(&TaskSet::BOTH, 3, false), trace: false }, &mut |_| {})
             .unwrap();
     assert_eq!(paper.tasks.len(), 2);
     for t in &paper.tasks {
@@ -238,7 +238,7 @@ fn both_protocols_count_episodes_per_task_and_variant() {
     let v3 = evaluate_v3(
         &model,
         &make,
-        &V3Options { setup: setup(&["test"], 3, false), adaptation_episodes: 2, evaluation_episodes: 3 },
+        &V3Options { setup: setup(&[TaskSet::Test], 3, false), adaptation_episodes: 2, evaluation_episodes: 3 },
         &mut |_| {},
     )
     .unwrap();
@@ -313,7 +313,7 @@ fn v3_tally_is_per_environment_instance() {
     let report = evaluate_v3(
         &model,
         &make,
-        &V3Options { setup: setup(&["test"], 2, true), adaptation_episodes: 2, evaluation_episodes: 3 },
+        &V3Options { setup: setup(&[TaskSet::Test], 2, true), adaptation_episodes: 2, evaluation_episodes: 3 },
         &mut |_| {},
     )
     .unwrap();

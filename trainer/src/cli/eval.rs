@@ -3,11 +3,12 @@
 //! every step as CSV).
 
 use crate::benchmark::{pool_for, recorded_num_variants};
+use crate::env::TaskSet;
 use crate::eval::v3::{evaluate_v3, V3Options};
 use crate::eval::{evaluate, write_eval, write_trace_csv, EvalOptions, EvalSetup, EvalTable};
 use crate::logging::Progress;
 use crate::metaworld;
-use clap::Args;
+use clap::{Args, ValueEnum};
 use sdvt_core::checkpoint;
 use std::path::{Path, PathBuf};
 use tch::Device;
@@ -17,11 +18,11 @@ pub struct EvalArgs {
     checkpoint: PathBuf,
     /// paper (all variants, n_roll x H, final-rollout success) or metaworld-v3 (adaptation
     /// episodes, then evaluation episodes that end on success).
-    #[arg(long, default_value = "paper")]
-    protocol: String,
+    #[arg(long, value_enum, default_value_t = Protocol::Paper)]
+    protocol: Protocol,
     /// train, test or all (default: all for paper, test for metaworld-v3).
-    #[arg(long)]
-    split: Option<String>,
+    #[arg(long, value_enum)]
+    split: Option<SplitArg>,
     /// metaworld-v3: adaptation episodes per goal.
     #[arg(long, default_value_t = 10)]
     adaptation_episodes: usize,
@@ -53,6 +54,33 @@ pub struct EvalArgs {
     trace: bool,
 }
 
+/// The evaluation protocols (docs/method.md, "Evaluation protocol").
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Protocol {
+    Paper,
+    MetaworldV3,
+}
+
+impl std::fmt::Display for Protocol {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.to_possible_value().expect("no skipped variants").get_name())
+    }
+}
+
+/// `--split`: one half of the benchmark's split, or both.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum SplitArg {
+    Train,
+    Test,
+    All,
+}
+
+impl std::fmt::Display for SplitArg {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.to_possible_value().expect("no skipped variants").get_name())
+    }
+}
+
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let EvalArgs {
         checkpoint,
@@ -74,22 +102,23 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     ray.apply();
     let loaded = checkpoint::load(&checkpoint, Device::Cpu)?;
     let benchmark = loaded.manifest.info.benchmark.clone();
-    anyhow::ensure!(
-        protocol == "paper" || protocol == "metaworld-v3",
-        "unknown protocol `{protocol}` (paper or metaworld-v3)"
-    );
-    let split = split.unwrap_or_else(|| if protocol == "paper" { "all" } else { "test" }.into());
-    let splits: Vec<&str> = match split.as_str() {
-        "all" => vec!["train", "test"],
-        "train" => vec!["train"],
-        "test" => vec!["test"],
-        other => anyhow::bail!("unknown split `{other}` (train, test or all)"),
+    let split = split.unwrap_or(match protocol {
+        Protocol::Paper => SplitArg::All,
+        Protocol::MetaworldV3 => SplitArg::Test,
+    });
+    let splits: Vec<TaskSet> = match split {
+        SplitArg::All => TaskSet::BOTH.to_vec(),
+        SplitArg::Train => vec![TaskSet::Train],
+        SplitArg::Test => vec![TaskSet::Test],
     };
     let num_variants = recorded_num_variants(&benchmark)?;
     let variants = variants.unwrap_or(num_variants);
     let task_count: usize = splits
         .iter()
-        .map(|s| if *s == "train" { benchmark.train_tasks.len() } else { benchmark.test_tasks.len() })
+        .map(|s| match s {
+            TaskSet::Train => benchmark.train_tasks.len(),
+            TaskSet::Test => benchmark.test_tasks.len(),
+        })
         .sum();
     let progress = Progress::counter(task_count as u64, &format!("evaluating tasks ({protocol} protocol)"));
     let out = out.unwrap_or_else(|| checkpoint.parent().and_then(|p| p.parent()).unwrap_or(&checkpoint).join("eval"));
@@ -103,7 +132,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         frames: loaded.manifest.info.frames,
     };
     let make_pool = |slots| pool_for(&benchmark, slots);
-    if protocol == "metaworld-v3" {
+    if protocol == Protocol::MetaworldV3 {
         anyhow::ensure!(!trace, "--trace is for the paper protocol");
         let options = V3Options { setup, adaptation_episodes, evaluation_episodes };
         let report = evaluate_v3(&loaded.model, &make_pool, &options, &mut |_| progress.inc(1))?;

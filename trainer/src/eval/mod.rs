@@ -11,7 +11,7 @@
 
 pub mod v3;
 
-use crate::env::{Benchmark, EnvPool, TaskInstance};
+use crate::env::{Benchmark, EnvPool, TaskInstance, TaskSet};
 use crate::rollout::{run_meta_episodes, Observer, Transition};
 use sdvt_core::noise::session_seed;
 use sdvt_core::protocol::{AgentState, StepOutcome};
@@ -47,7 +47,7 @@ pub struct Scores {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TaskResult {
     pub task: String,
-    pub split: String,
+    pub split: TaskSet,
     pub scores: Scores,
     /// Terminal omega averaged over variants.
     pub composition: Vec<f64>,
@@ -119,7 +119,7 @@ pub struct EvalReport {
     pub max_rollouts_per_task: usize,
     pub tasks: Vec<TaskResult>,
     /// Means over the tasks of each split.
-    pub split_means: Vec<(String, Scores)>,
+    pub split_means: Vec<(TaskSet, Scores)>,
     /// Every step, when [`EvalOptions::trace`] asked for it (written apart, as CSV).
     #[serde(skip)]
     pub trace: Vec<TraceStep>,
@@ -128,7 +128,7 @@ pub struct EvalReport {
 /// What both protocols are asked: which tasks and variants, how the agents act and are seeded,
 /// and which agent the report names.
 pub struct EvalSetup<'a> {
-    pub splits: &'a [&'a str],
+    pub splits: &'a [TaskSet],
     /// Variants per task, one pool slot each.
     pub variants: u32,
     pub deterministic: bool,
@@ -300,7 +300,7 @@ pub fn evaluate(
     let mut trace = Vec::new();
     for &split in setup.splits {
         let first = tasks.len();
-        for task in benchmark.split_indices(split)? {
+        for task in benchmark.split_indices(split) {
             let mut agents = agents_for_task(model, pool.as_mut(), task, setup)?;
             let mut observer = EvalObserver {
                 trace: options.trace.then(Vec::new),
@@ -326,13 +326,8 @@ pub fn evaluate(
                 .collect();
             let k = model.encoder.num_subtasks;
             let composition = (0..k).map(|j| mean(episodes.iter().map(|e| e.final_omega[j] as f64))).collect();
-            let result = TaskResult {
-                task: names[task].clone(),
-                split: split.into(),
-                scores: scores(&episodes),
-                composition,
-                episodes,
-            };
+            let result =
+                TaskResult { task: names[task].clone(), split, scores: scores(&episodes), composition, episodes };
             on_task(&result);
             tasks.push(result);
             for mut step in observer.trace.into_iter().flatten() {
@@ -343,7 +338,7 @@ pub fn evaluate(
         let split_tasks = &tasks[first..];
         let avg = |f: fn(&Scores) -> f64| mean(split_tasks.iter().map(|t| f(&t.scores)));
         split_means.push((
-            split.to_string(),
+            split,
             Scores {
                 final_success: avg(|s| s.final_success),
                 mean_success: avg(|s| s.mean_success),
@@ -375,7 +370,7 @@ impl EvalTable for EvalReport {
     }
 
     fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize) {
-        composition_rows(self.tasks.iter().map(|t| (&t.task, &t.split, &t.composition)))
+        composition_rows(self.tasks.iter().map(|t| (&t.task, t.split, &t.composition)))
     }
 
     fn heatmap_title(&self) -> String {
@@ -385,13 +380,13 @@ impl EvalTable for EvalReport {
 
 /// Heatmap rows of (task, split, terminal omega) triples, train tasks first.
 pub fn composition_rows<'a>(
-    tasks: impl Iterator<Item = (&'a String, &'a String, &'a Vec<f64>)>,
+    tasks: impl Iterator<Item = (&'a String, TaskSet, &'a Vec<f64>)>,
 ) -> (Vec<String>, Vec<Vec<f64>>, usize) {
     let (mut names, mut values, mut train) = (Vec::new(), Vec::new(), 0);
     for (task, split, composition) in tasks {
         names.push(format!("{task} ({split})"));
         values.push(composition.clone());
-        train += usize::from(split == "train");
+        train += usize::from(split == TaskSet::Train);
     }
     (names, values, train)
 }

@@ -14,7 +14,7 @@
 //! reproduces that count for comparison.
 
 use super::{agents_for_task, composition_rows, mean, open_pool, EvalSetup, EvalTable, ReportHeader};
-use crate::env::EnvPool;
+use crate::env::{EnvPool, TaskSet};
 use sdvt_core::protocol::{step, AgentState, StepRequest};
 use sdvt_core::SdvtModel;
 use serde::{Deserialize, Serialize};
@@ -49,7 +49,7 @@ pub struct V3Instance {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct V3TaskResult {
     pub task: String,
-    pub split: String,
+    pub split: TaskSet,
     /// Mean over instances of their success rates.
     pub success_rate: f64,
     /// Mean return of the evaluation episodes.
@@ -72,7 +72,7 @@ pub struct V3Report {
     pub variants: u32,
     pub tasks: Vec<V3TaskResult>,
     /// (split, success rate, evaluation return): means over the split's tasks.
-    pub split_means: Vec<(String, f64, f64)>,
+    pub split_means: Vec<(TaskSet, f64, f64)>,
 }
 
 #[derive(Default, Clone)]
@@ -232,7 +232,7 @@ pub fn evaluate_v3(
     let mut split_means = Vec::new();
     for &split in setup.splits {
         let first = tasks.len();
-        for task in benchmark.split_indices(split)? {
+        for task in benchmark.split_indices(split) {
             let mut agents = agents_for_task(model, pool.as_mut(), task, setup)?;
             let mut instances: Vec<V3Instance> = (0..setup.variants)
                 .map(|variant| V3Instance {
@@ -258,7 +258,7 @@ pub fn evaluate_v3(
                 .collect();
             let result = V3TaskResult {
                 task: names[task].clone(),
-                split: split.into(),
+                split,
                 success_rate: mean(instances.iter().map(|i| i.success_rate)),
                 evaluation_return: mean(instances.iter().flat_map(|i| i.evaluation_returns.iter().copied())),
                 adaptation_return: mean(instances.iter().flat_map(|i| i.adaptation_returns.iter().copied())),
@@ -271,7 +271,7 @@ pub fn evaluate_v3(
         }
         let split_tasks = &tasks[first..];
         split_means.push((
-            split.to_string(),
+            split,
             mean(split_tasks.iter().map(|t| t.success_rate)),
             mean(split_tasks.iter().map(|t| t.evaluation_return)),
         ));
@@ -337,7 +337,7 @@ impl EvalTable for V3Report {
     }
 
     fn composition_rows(&self) -> (Vec<String>, Vec<Vec<f64>>, usize) {
-        composition_rows(self.tasks.iter().map(|t| (&t.task, &t.split, &t.composition)))
+        composition_rows(self.tasks.iter().map(|t| (&t.task, t.split, &t.composition)))
     }
 
     fn heatmap_title(&self) -> String {
