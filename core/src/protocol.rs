@@ -75,6 +75,37 @@ pub enum StepRequest<'a> {
     Final { reward: f32, terminal_obs: &'a [f32] },
 }
 
+/// The four kinds of step (docs/design.md, "Step protocol"), before their fields are checked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum StepKind {
+    First,
+    Ordinary,
+    RolloutEnd,
+    Final,
+}
+
+impl StepKind {
+    /// The kind a step's flags say, for an agent that has (or has not yet) started.
+    fn of(started: bool, final_step: bool, episode_start: bool) -> Self {
+        match (started, final_step, episode_start) {
+            (false, _, _) => StepKind::First,
+            (true, true, _) => StepKind::Final,
+            (true, false, true) => StepKind::RolloutEnd,
+            (true, false, false) => StepKind::Ordinary,
+        }
+    }
+
+    /// Its name in error messages.
+    fn name(self) -> &'static str {
+        match self {
+            StepKind::First => "first",
+            StepKind::Ordinary => "ordinary",
+            StepKind::RolloutEnd => "rollout-end",
+            StepKind::Final => "final",
+        }
+    }
+}
+
 impl<'a> StepRequest<'a> {
     /// Classify and validate the fields of a step for an agent that has (or has not yet) started.
     pub fn from_fields(
@@ -86,39 +117,35 @@ impl<'a> StepRequest<'a> {
         started: bool,
         obs_dim: usize,
     ) -> Result<Self, ProtocolError> {
-        let kind = match (started, final_step, episode_start) {
-            (false, _, _) => "first",
-            (true, true, _) => "final",
-            (true, false, true) => "rollout-end",
-            (true, false, false) => "ordinary",
-        };
+        let step_kind = StepKind::of(started, final_step, episode_start);
+        let kind = step_kind.name();
         let require =
             |present: bool, field| if present { Ok(()) } else { Err(ProtocolError::MissingField { field, kind }) };
         let forbid =
             |present: bool, field| if present { Err(ProtocolError::UnexpectedField { field, kind }) } else { Ok(()) };
-        match kind {
-            "first" => {
+        match step_kind {
+            StepKind::First => {
                 require(episode_start, "episode_start")?;
                 forbid(final_step, "final")?;
                 forbid(reward.is_some(), "reward")?;
                 forbid(terminal_obs.is_some(), "terminal_obs")?;
             }
-            "final" => {
+            StepKind::Final => {
                 forbid(episode_start, "episode_start")?;
                 forbid(obs.is_some(), "obs")?;
                 require(reward.is_some(), "reward")?;
                 require(terminal_obs.is_some(), "terminal_obs")?;
             }
-            "rollout-end" => {
+            StepKind::RolloutEnd => {
                 require(reward.is_some(), "reward")?;
                 require(terminal_obs.is_some(), "terminal_obs")?;
             }
-            _ => {
+            StepKind::Ordinary => {
                 require(reward.is_some(), "reward")?;
                 forbid(terminal_obs.is_some(), "terminal_obs")?;
             }
         }
-        if kind != "final" {
+        if step_kind != StepKind::Final {
             require(obs.is_some(), "obs")?;
         }
         for (field, values) in [("obs", obs), ("terminal_obs", terminal_obs)] {
@@ -130,11 +157,11 @@ impl<'a> StepRequest<'a> {
             return Err(ProtocolError::NonFinite { field: "reward" });
         }
         let (reward, obs_or_empty, terminal) = (reward.unwrap_or(0.0), obs.unwrap_or(&[]), terminal_obs.unwrap_or(&[]));
-        Ok(match kind {
-            "first" => StepRequest::First { obs: obs_or_empty },
-            "final" => StepRequest::Final { reward, terminal_obs: terminal },
-            "rollout-end" => StepRequest::RolloutEnd { obs: obs_or_empty, reward, terminal_obs: terminal },
-            _ => StepRequest::Ordinary { obs: obs_or_empty, reward },
+        Ok(match step_kind {
+            StepKind::First => StepRequest::First { obs: obs_or_empty },
+            StepKind::Final => StepRequest::Final { reward, terminal_obs: terminal },
+            StepKind::RolloutEnd => StepRequest::RolloutEnd { obs: obs_or_empty, reward, terminal_obs: terminal },
+            StepKind::Ordinary => StepRequest::Ordinary { obs: obs_or_empty, reward },
         })
     }
 
