@@ -4,6 +4,7 @@
 
 use crate::auth::Auth;
 use crate::batcher::{BatchConfig, Engine};
+use crate::batching::BatchPolicy;
 use crate::config::Settings;
 use crate::connections::{self, Gate, Port};
 use crate::models::Registry;
@@ -59,11 +60,13 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         );
     }
     let engine = Engine::start(BatchConfig {
-        max_batch: settings.max_batch,
-        max_wait: settings.max_wait,
-        adaptive_wait: settings.adaptive_wait,
+        policy: BatchPolicy {
+            max_batch: settings.max_batch,
+            max_wait: settings.max_wait,
+            adaptive_wait: settings.adaptive_wait,
+            dense_max_batch: settings.dense_max_batch,
+        },
         torch_threads: settings.torch_threads,
-        dense_max_batch: settings.dense_max_batch,
         device,
         inference_cpu: settings.inference_cpu,
         fail_forward_on_obs: settings.fail_forward_on_obs,

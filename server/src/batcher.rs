@@ -1,18 +1,16 @@
 //! The libtorch side of the server: two dedicated OS threads own every tensor.
 //!
+//! The policy (which route, how long to wait, dense or libtorch) is [`crate::batching`]'s; this
+//! module executes it.
+//!
 //! * The inference thread (the batcher) owns the weights of every loaded generation. Steps
-//!   (and session creations, which compute the prior belief) arrive on a channel; it gathers up
-//!   to `max_batch` of them, waiting at most `max_wait` after the first (and, with adaptive
-//!   waiting, no longer once the batch is as large as the recent ones), groups them by model
-//!   generation and runs ONE `sdvt_core::protocol::step` per group: on the generation's
-//!   `DenseModel` copy for CPU groups of at most `dense_max_batch` steps (by default every
-//!   group: the copy gives a row the same bits in any batch, docs/serving.md, "Determinism"),
-//!   else on libtorch. It also loads checkpoints.
-//! * At rest (no step queued or running, and no other session's step finished in the last
-//!   [`REST`]) a step with a dense copy runs at once on the caller's thread instead: handing it
-//!   to the inference thread and its answer back costs two thread wake-ups, about 100 µs on a
-//!   VM, a third of the step. With several sessions busy, steps queue and are batched as
-//!   before (running them inline would serialise them on the transport's threads).
+//!   (and session creations, which compute the prior belief) arrive on a channel; it gathers
+//!   them while [`BatchPolicy::next`] says wait, groups them by model generation and runs ONE
+//!   `sdvt_core::protocol::step` per group, on the backend [`BatchPolicy::backend`] picks. It
+//!   also loads checkpoints.
+//! * At rest ([`batching::at_rest`], and no step queued or running) a step with a dense copy
+//!   runs at once on the caller's thread instead. With several sessions busy, steps queue and
+//!   are batched (running them inline would serialise them on the transport's threads).
 //!   It writes each session's new state back itself, so a client that goes away mid-step never
 //!   leaves its session stuck; steps whose client left before their batch ran are dropped.
 //! * The replay thread runs `sdvt_core::protocol::replay` for posted trajectories (long jobs
@@ -22,6 +20,7 @@
 //!
 //! Results go back on oneshot channels.
 
+use crate::batching::{self, Backend, BatchPolicy, Gathering, Plan, Recent};
 use crate::errors::{ApiError, Code};
 use crate::metrics::METRICS;
 use crate::models::ModelMeta;
@@ -41,13 +40,9 @@ use tokio::sync::oneshot;
 
 #[derive(Debug, Clone)]
 pub struct BatchConfig {
-    pub max_batch: usize,
-    pub max_wait: Duration,
-    pub adaptive_wait: bool,
+    pub policy: BatchPolicy,
     /// libtorch's intra-op threads.
     pub torch_threads: i32,
-    /// CPU batches of at most this many steps run on the dense copy (0: never).
-    pub dense_max_batch: usize,
     pub device: tch::Device,
     /// Pin the inference thread to this CPU (keeps the weights in its caches).
     pub inference_cpu: Option<usize>,
@@ -143,9 +138,6 @@ pub struct Engine {
     fail_forward_on_obs: Option<f32>,
 }
 
-/// A step of another session that finished this recently means several sessions are busy.
-const REST: Duration = Duration::from_millis(1);
-
 /// When the last step finished and whose it was.
 struct StepClock {
     start: Instant,
@@ -170,8 +162,9 @@ impl StepClock {
     }
 
     fn resting_for(&self, session: usize) -> bool {
-        self.last_session.load(Ordering::Acquire) == session
-            || self.now().saturating_sub(self.last_done.load(Ordering::Acquire)) >= REST.as_nanos() as u64
+        let last_session = self.last_session.load(Ordering::Acquire);
+        let last_done = Duration::from_nanos(self.last_done.load(Ordering::Acquire));
+        batching::at_rest(last_session, last_done, Duration::from_nanos(self.now()), session)
     }
 }
 
@@ -283,9 +276,6 @@ fn copy_model(src: &SdvtModel) -> Result<SdvtModel, ApiError> {
 
 static NEXT_KEY: AtomicU64 = AtomicU64::new(1);
 
-/// How many recent batch sizes adaptive waiting looks at.
-const RECENT: usize = 16;
-
 /// One loaded generation's weights on the inference thread.
 struct Generation {
     meta: Weak<ModelMeta>,
@@ -298,8 +288,7 @@ struct Batcher {
     config: BatchConfig,
     models: HashMap<u64, Generation>,
     replays: mpsc::Sender<ReplayJob>,
-    recent: [usize; RECENT],
-    recent_at: usize,
+    recent: Recent,
     pending: Arc<AtomicUsize>,
     clock: Arc<StepClock>,
 }
@@ -311,19 +300,15 @@ impl Batcher {
         pending: Arc<AtomicUsize>,
         clock: Arc<StepClock>,
     ) -> Self {
-        Self { config, models: HashMap::new(), replays, recent: [1; RECENT], recent_at: 0, pending, clock }
+        Self { config, models: HashMap::new(), replays, recent: Recent::default(), pending, clock }
     }
 
-    /// What a batch of `rows` steps runs on: the dense copy for small CPU batches.
+    /// What a batch of `rows` steps runs on ([`BatchPolicy::backend`]).
     fn backend<'a>(&self, generation: &'a Generation, rows: usize) -> &'a dyn StepModel {
-        match &generation.dense {
-            Some(dense) if rows <= self.config.dense_max_batch => dense.as_ref(),
+        match (self.config.policy.backend(generation.dense.is_some(), rows), &generation.dense) {
+            (Backend::Dense, Some(dense)) => dense.as_ref(),
             _ => &generation.model,
         }
-    }
-
-    fn largest_recent_batch(&self) -> usize {
-        self.recent.iter().copied().max().unwrap_or(1)
     }
 
     fn run(mut self, rx: mpsc::Receiver<Job>) {
@@ -334,14 +319,16 @@ impl Batcher {
                 Err(e) => tracing::warn!(cpu, error = %e, "cannot pin the inference thread"),
             }
         }
-        let mut steps = Vec::with_capacity(self.config.max_batch);
+        let max_batch = self.config.policy.max_batch;
+        let mut steps = Vec::with_capacity(max_batch);
         let mut creates = Vec::new();
         let mut loads = Vec::new();
         while let Ok(first) = rx.recv() {
-            let deadline = match &first {
-                Job::Step(job) => job.enqueued + self.config.max_wait,
-                _ => Instant::now() + self.config.max_wait,
+            let enqueued = match &first {
+                Job::Step(job) => Some(job.enqueued),
+                _ => None,
             };
+            let deadline = self.config.policy.deadline(enqueued, Instant::now());
             let mut open = true;
             let mut push = |job: Job, steps: &mut Vec<StepJob>| match job {
                 Job::Step(job) => steps.push(job),
@@ -349,9 +336,9 @@ impl Batcher {
                 Job::Load(job) => loads.push(job),
             };
             push(first, &mut steps);
-            let expected = self.largest_recent_batch();
+            let expected = self.recent.largest();
             loop {
-                while steps.len() < self.config.max_batch {
+                while steps.len() < max_batch {
                     match rx.try_recv() {
                         Ok(job) => push(job, &mut steps),
                         Err(TryRecvError::Empty) => break,
@@ -361,13 +348,15 @@ impl Batcher {
                         }
                     }
                 }
-                let full = steps.len() >= self.config.max_batch;
-                let enough = self.config.adaptive_wait && steps.len() >= expected;
-                let now = Instant::now();
-                if !open || full || enough || steps.is_empty() || now >= deadline {
+                if !open {
                     break;
                 }
-                match rx.recv_timeout(deadline - now) {
+                let batch = Gathering { steps: steps.len(), deadline, expected };
+                let wait = match self.config.policy.next(&batch, Instant::now()) {
+                    Plan::Run => break,
+                    Plan::Wait(wait) => wait,
+                };
+                match rx.recv_timeout(wait) {
                     Ok(job) => push(job, &mut steps),
                     Err(RecvTimeoutError::Timeout) => break,
                     Err(RecvTimeoutError::Disconnected) => {
@@ -383,8 +372,7 @@ impl Batcher {
                 self.create(std::mem::take(&mut creates));
             }
             if !steps.is_empty() {
-                self.recent[self.recent_at] = steps.len();
-                self.recent_at = (self.recent_at + 1) % RECENT;
+                self.recent.record(steps.len());
                 self.steps(&mut steps);
             }
             self.models.retain(|_, generation| generation.meta.strong_count() > 0);
@@ -399,8 +387,8 @@ impl Batcher {
             let loaded = checkpoint::load(&job.path, self.config.device).map_err(|e| {
                 ApiError::precondition("model", format!("model `{}`: cannot load the checkpoint: {e}", job.id))
             })?;
-            let dense = (self.config.device == tch::Device::Cpu && self.config.dense_max_batch > 0)
-                .then(|| Arc::new(DenseModel::new(&loaded.model)));
+            let dense =
+                self.config.policy.dense_copy(self.config.device).then(|| Arc::new(DenseModel::new(&loaded.model)));
             // A replay steps one row at a time: the dense copy where there is one (read-only, so
             // shared with this thread); libtorch's tensors need a copy of their own.
             let replica: Box<dyn StepModel + Send> = match &dense {

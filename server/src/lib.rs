@@ -4,7 +4,8 @@
 //! * [`config`]: flags, `SDVT_*` environment variables, the TOML file;
 //! * [`models`]: the model registry (reloadable generations);
 //! * [`sessions`]: the session store (TTL, tombstones, cap) and [`snapshot`]: snapshot bytes;
-//! * [`batcher`]: the inference thread (cross-session batching) and the replay thread;
+//! * [`batching`]: the batching policy (pure) and [`batcher`]: the inference thread that
+//!   executes it (cross-session batching), and the replay thread;
 //! * [`validation`]: checks done before a step is queued;
 //! * [`errors`]: the one error type, mapped to gRPC and HTTP;
 //! * [`service`]: the API independent of the transport; [`grpc`] and [`rest`] serve it;
@@ -14,6 +15,7 @@
 pub mod app;
 pub mod auth;
 pub mod batcher;
+pub mod batching;
 pub mod config;
 pub mod connections;
 pub mod errors;
