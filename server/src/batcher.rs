@@ -25,7 +25,7 @@ use crate::errors::{ApiError, Code};
 use crate::metrics::METRICS;
 use crate::models::ModelMeta;
 use crate::sessions::{abort_step, complete_step, SessionCell};
-use crate::validation::StepInput;
+use crate::validation::ValidStep;
 use sdvt_core::checkpoint;
 use sdvt_core::protocol::{self, AgentState, Belief, DenseModel, StepModel, StepOutcome, StepRecord, StepRequest};
 use sdvt_core::SdvtModel;
@@ -85,7 +85,7 @@ pub struct StepJob {
     pub model: Arc<ModelMeta>,
     /// A copy of the session's state; the batcher steps it and writes it back.
     pub agent: AgentState,
-    pub input: StepInput,
+    pub step: ValidStep,
     pub seq: u64,
     pub enqueued: Instant,
     pub reply: oneshot::Sender<Result<StepReply, ApiError>>,
@@ -581,20 +581,15 @@ fn run_group(
     fail_on_obs: Option<f32>,
 ) -> Result<Vec<StepOutcome>, (usize, ApiError)> {
     if let Some(value) = fail_on_obs {
-        let first_obs = |job: &StepJob| job.input.obs.as_ref().and_then(|obs| obs.first().copied());
         assert!(
-            !group.iter().any(|job| first_obs(job) == Some(value)),
+            !group.iter().any(|job| job.step.first_obs() == Some(value)),
             "injected failure (--test-fail-forward-on-obs)"
         );
     }
-    let obs_dim = model.shape().obs_dim;
     let mut requests = Vec::with_capacity(group.len());
     let mut agents = Vec::with_capacity(group.len());
-    for (i, job) in group.iter_mut().enumerate() {
-        let StepJob { input, agent, .. } = job;
-        let input: &StepInput = input;
-        let request = input.request(agent.started, obs_dim).map_err(|e| (i, ApiError::protocol(&e, "")))?;
-        requests.push(request);
+    for StepJob { step, agent, .. } in group.iter_mut() {
+        requests.push(step.request());
         agents.push(agent);
     }
     protocol::step(model, &mut agents, &requests, false).map_err(|(i, e)| (i, ApiError::protocol(&e, "")))

@@ -100,14 +100,14 @@ impl Service {
         let (reply, rx) = oneshot::channel();
         let job = {
             let mut session = lock(&cell);
-            check_step(&session, epoch, seq, &input, &self.limits)?;
+            let step = check_step(&session, epoch, seq, input, &self.limits)?;
             session.in_flight = true;
             session.last_active = received;
             StepJob {
                 session: cell.clone(),
                 model: session.model.meta.clone(),
                 agent: session.agent.clone(),
-                input,
+                step,
                 seq,
                 enqueued: received,
                 reply,

@@ -1,7 +1,8 @@
 //! Request validation that happens before anything is queued, so one bad request never
 //! reaches (or delays) a batch: the session's epoch, in-flight flag and sequence number, then
 //! the step's fields through the core's `StepRequest::from_fields` and `AgentState::check`,
-//! then their ranges (docs/serving.md, "Numeric ranges").
+//! then their ranges (docs/serving.md, "Numeric ranges"). A step that passes becomes a
+//! [`ValidStep`], which the batcher runs without checking it again.
 
 use crate::errors::ApiError;
 use crate::sessions::Session;
@@ -87,7 +88,7 @@ impl Default for InputLimits {
     }
 }
 
-/// The fields of one step, owned (they travel to the inference thread).
+/// The fields of one step as a transport received them (gRPC and REST both make one).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct StepInput {
     pub obs: Option<Vec<f32>>,
@@ -97,18 +98,41 @@ pub struct StepInput {
     pub final_step: bool,
 }
 
-impl StepInput {
-    /// Classify and check the fields for an agent that has (or has not) started.
-    pub fn request(&self, started: bool, obs_dim: usize) -> Result<StepRequest<'_>, ProtocolError> {
-        StepRequest::from_fields(
-            self.obs.as_deref(),
-            self.reward,
-            self.terminal_obs.as_deref(),
-            self.episode_start,
-            self.final_step,
-            started,
-            obs_dim,
-        )
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Kind {
+    First,
+    Ordinary,
+    RolloutEnd,
+    Final,
+}
+
+/// A step [`check_step`] accepted for its session's agent: classified, its vectors of the
+/// model's width, its values finite and in range. Only `check_step` makes one, and the session
+/// is in flight until the step ends, so the agent it was checked against is the one it steps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ValidStep {
+    kind: Kind,
+    /// Empty where the kind has none (as in `StepRequest::from_fields`).
+    obs: Vec<f32>,
+    reward: f32,
+    terminal_obs: Vec<f32>,
+}
+
+impl ValidStep {
+    /// The core's request for this step (owned fields, borrowed for one forward pass).
+    pub fn request(&self) -> StepRequest<'_> {
+        let (obs, reward, terminal_obs) = (self.obs.as_slice(), self.reward, self.terminal_obs.as_slice());
+        match self.kind {
+            Kind::First => StepRequest::First { obs },
+            Kind::Ordinary => StepRequest::Ordinary { obs, reward },
+            Kind::RolloutEnd => StepRequest::RolloutEnd { obs, reward, terminal_obs },
+            Kind::Final => StepRequest::Final { reward, terminal_obs },
+        }
+    }
+
+    /// The first observation value (the forward-failure test hook keys on it).
+    pub fn first_obs(&self) -> Option<f32> {
+        self.obs.first().copied()
     }
 }
 
@@ -118,9 +142,9 @@ pub fn check_step(
     session: &Session,
     epoch: u64,
     seq: u64,
-    input: &StepInput,
+    input: StepInput,
     limits: &InputLimits,
-) -> Result<(), ApiError> {
+) -> Result<ValidStep, ApiError> {
     let id = &session.id;
     if epoch == 0 {
         return Err(ApiError::invalid(
@@ -160,11 +184,30 @@ pub fn check_step(
     if session.agent.finished {
         return Err(ApiError::protocol(&ProtocolError::Finished, ""));
     }
-    let request = input
-        .request(session.agent.started, session.model.meta.dims.obs_dim)
-        .map_err(|e| ApiError::protocol(&e, ""))?;
+    let request = StepRequest::from_fields(
+        input.obs.as_deref(),
+        input.reward,
+        input.terminal_obs.as_deref(),
+        input.episode_start,
+        input.final_step,
+        session.agent.started,
+        session.model.meta.dims.obs_dim,
+    )
+    .map_err(|e| ApiError::protocol(&e, ""))?;
     session.agent.check(&request).map_err(|e| ApiError::protocol(&e, ""))?;
-    limits.check(input.obs.as_deref(), input.reward, input.terminal_obs.as_deref(), "")
+    let kind = match request {
+        StepRequest::First { .. } => Kind::First,
+        StepRequest::Ordinary { .. } => Kind::Ordinary,
+        StepRequest::RolloutEnd { .. } => Kind::RolloutEnd,
+        StepRequest::Final { .. } => Kind::Final,
+    };
+    limits.check(input.obs.as_deref(), input.reward, input.terminal_obs.as_deref(), "")?;
+    Ok(ValidStep {
+        kind,
+        obs: input.obs.unwrap_or_default(),
+        reward: input.reward.unwrap_or(0.0),
+        terminal_obs: input.terminal_obs.unwrap_or_default(),
+    })
 }
 
 #[cfg(test)]
