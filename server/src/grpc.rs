@@ -5,7 +5,7 @@
 use crate::auth::Auth;
 use crate::connections::Conn;
 use crate::errors::{ApiError, Code};
-use crate::logging::RequestIdLayer;
+use crate::logging;
 use crate::metrics::METRICS;
 use crate::proto::policy_service_server::{PolicyService, PolicyServiceServer};
 use crate::proto::{self, StepResponse};
@@ -337,7 +337,7 @@ pub async fn serve(
     let mut builder = tonic::transport::Server::builder()
         .http2_keepalive_interval(options.keepalive)
         .http2_keepalive_timeout(options.keepalive.map(|k| k.min(Duration::from_secs(20))))
-        .layer(RequestIdLayer { transport: "grpc" })
+        .layer(logging::request_layers("grpc"))
         .layer(OversizeLayer { limit: options.max_message_bytes });
     let health_for_shutdown = health.clone();
     let shutdown = async move {

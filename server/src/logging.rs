@@ -1,16 +1,19 @@
-//! JSON logs on stderr (tracing), and a tower layer that gives every HTTP request (REST and
-//! gRPC alike) a request id: the client's `x-request-id` if it sent a sane one, else a new one.
-//! The id is echoed in the response's `x-request-id` and is a field of every log line written
-//! while the request is handled.
+//! JSON logs on stderr (tracing), and the tower-http layers that give every HTTP request (REST
+//! and gRPC alike) a request id: the client's `x-request-id` if it sent a sane one, else a new
+//! one. The id is echoed in the response's `x-request-id` and is a field of every log line
+//! written while the request is handled.
 
 use http::{HeaderValue, Request, Response};
-use std::future::Future;
-use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::LazyLock;
-use std::task::{Context, Poll};
-use std::time::Instant;
-use tracing::Instrument;
+use std::time::Duration;
+use tower::layer::util::{Identity, Stack};
+use tower::util::MapRequestLayer;
+use tower::ServiceBuilder;
+use tower_http::classify::{ServerErrorsAsFailures, SharedClassifier};
+use tower_http::request_id::{MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer};
+use tower_http::trace::{DefaultOnBodyChunk, MakeSpan, OnResponse, TraceLayer};
+use tracing::Span;
 
 pub const REQUEST_ID: &str = "x-request-id";
 
@@ -45,76 +48,95 @@ pub fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
 static PREFIX: LazyLock<u32> = LazyLock::new(rand::random);
 static COUNTER: AtomicU64 = AtomicU64::new(0);
 
-fn new_request_id() -> String {
-    format!("{:08x}-{:010x}", *PREFIX, COUNTER.fetch_add(1, Ordering::Relaxed))
-}
+/// New request ids: a random prefix per process, then a counter.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct NewRequestId;
 
-fn client_request_id(value: &HeaderValue) -> Option<String> {
-    let s = value.to_str().ok()?;
-    (!s.is_empty() && s.len() <= 128 && s.bytes().all(|b| b.is_ascii_graphic())).then(|| s.to_owned())
-}
-
-#[derive(Clone, Copy, Debug)]
-pub struct RequestIdLayer {
-    pub transport: &'static str,
-}
-
-impl<S> tower::Layer<S> for RequestIdLayer {
-    type Service = RequestIdService<S>;
-
-    fn layer(&self, inner: S) -> Self::Service {
-        RequestIdService { inner, transport: self.transport }
+impl MakeRequestId for NewRequestId {
+    fn make_request_id<B>(&mut self, _: &Request<B>) -> Option<RequestId> {
+        let id = format!("{:08x}-{:010x}", *PREFIX, COUNTER.fetch_add(1, Ordering::Relaxed));
+        Some(RequestId::new(HeaderValue::from_str(&id).expect("request ids are visible ASCII")))
     }
 }
 
-#[derive(Clone, Debug)]
-pub struct RequestIdService<S> {
-    inner: S,
+fn sane(value: &HeaderValue) -> bool {
+    let s = value.as_bytes();
+    !s.is_empty() && s.len() <= 128 && s.iter().all(|b| b.is_ascii_graphic())
+}
+
+/// Keeps the client's first `x-request-id` if it is sane (1 to 128 visible ASCII characters),
+/// else none, so that tower-http gives the request a new one.
+fn sane_request_id<B>(mut request: Request<B>) -> Request<B> {
+    let headers = request.headers_mut();
+    let first = headers.get(REQUEST_ID).cloned();
+    headers.remove(REQUEST_ID);
+    if let Some(id) = first.filter(sane) {
+        headers.insert(REQUEST_ID, id);
+    }
+    request
+}
+
+/// The span of a request: every log line written while it is handled carries its id.
+#[derive(Clone, Copy, Debug)]
+pub struct RequestSpan {
     transport: &'static str,
 }
 
-impl<S, B, RB> tower::Service<Request<B>> for RequestIdService<S>
-where
-    S: tower::Service<Request<B>, Response = Response<RB>>,
-    S::Future: Send + 'static,
-    S::Error: 'static,
-{
-    type Response = Response<RB>;
-    type Error = S::Error;
-    type Future = Pin<Box<dyn Future<Output = Result<Response<RB>, S::Error>> + Send>>;
-
-    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
-        self.inner.poll_ready(cx)
-    }
-
-    fn call(&mut self, mut request: Request<B>) -> Self::Future {
-        let id = request.headers().get(REQUEST_ID).and_then(client_request_id).unwrap_or_else(new_request_id);
-        let header = HeaderValue::from_str(&id).expect("request ids are visible ASCII");
-        request.headers_mut().insert(REQUEST_ID, header.clone());
-        let span = tracing::info_span!(
+impl<B> MakeSpan<B> for RequestSpan {
+    fn make_span(&mut self, request: &Request<B>) -> Span {
+        let id = request.headers().get(REQUEST_ID).and_then(|v| v.to_str().ok()).unwrap_or_default();
+        tracing::info_span!(
             "request",
             request_id = %id,
             transport = self.transport,
             method = %request.method(),
             path = %request.uri().path()
-        );
-        let started = Instant::now();
-        let future = span.in_scope(|| self.inner.call(request));
-        Box::pin(
-            async move {
-                let mut response = future.await?;
-                response.headers_mut().insert(REQUEST_ID, header);
-                let status = response.status().as_u16();
-                let grpc_status = response.headers().get("grpc-status").and_then(|v| v.to_str().ok()).unwrap_or("");
-                let latency_us = started.elapsed().as_micros() as u64;
-                if status >= 400 || !(grpc_status.is_empty() || grpc_status == "0") {
-                    tracing::info!(status, grpc_status, latency_us, "request failed");
-                } else {
-                    tracing::debug!(status, latency_us, "request done");
-                }
-                Ok(response)
-            }
-            .instrument(span),
         )
     }
+}
+
+/// One log line per request: INFO when it failed (HTTP 400 and above, or a gRPC status in the
+/// headers other than OK), else DEBUG.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LogResponse;
+
+impl<B> OnResponse<B> for LogResponse {
+    fn on_response(self, response: &Response<B>, latency: Duration, _: &Span) {
+        let status = response.status().as_u16();
+        let grpc_status = response.headers().get("grpc-status").and_then(|v| v.to_str().ok()).unwrap_or("");
+        let latency_us = latency.as_micros() as u64;
+        if status >= 400 || !(grpc_status.is_empty() || grpc_status == "0") {
+            tracing::info!(status, grpc_status, latency_us, "request failed");
+        } else {
+            tracing::debug!(status, latency_us, "request done");
+        }
+    }
+}
+
+type Trace =
+    TraceLayer<SharedClassifier<ServerErrorsAsFailures>, RequestSpan, (), LogResponse, DefaultOnBodyChunk, (), ()>;
+
+/// The request-id and tracing layers of a transport, outermost first: keep a sane client id,
+/// set a new one otherwise, open the request's span (and log its end), echo the id.
+pub type RequestLayers<B> = Stack<
+    PropagateRequestIdLayer,
+    Stack<
+        Trace,
+        Stack<SetRequestIdLayer<NewRequestId>, Stack<MapRequestLayer<fn(Request<B>) -> Request<B>>, Identity>>,
+    >,
+>;
+
+pub fn request_layers<B>(transport: &'static str) -> RequestLayers<B> {
+    let trace = TraceLayer::new_for_http()
+        .make_span_with(RequestSpan { transport })
+        .on_request(())
+        .on_response(LogResponse)
+        .on_eos(())
+        .on_failure(());
+    ServiceBuilder::new()
+        .layer(MapRequestLayer::new(sane_request_id::<B> as fn(Request<B>) -> Request<B>))
+        .layer(SetRequestIdLayer::x_request_id(NewRequestId))
+        .layer(trace)
+        .layer(PropagateRequestIdLayer::x_request_id())
+        .into_inner()
 }

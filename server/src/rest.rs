@@ -6,7 +6,7 @@
 use crate::auth::Auth;
 use crate::connections::{Conn, Port};
 use crate::errors::{quoted, ApiError, Code};
-use crate::logging::RequestIdLayer;
+use crate::logging;
 use crate::metrics::METRICS;
 use crate::proto;
 use crate::service::Service;
@@ -531,7 +531,7 @@ pub fn router(state: AppState) -> Router {
         .method_not_allowed_fallback(other_method)
         .layer(DefaultBodyLimit::max(state.max_body_bytes))
         .layer(RequestBodyTimeoutLayer::new(state.body_timeout))
-        .layer(RequestIdLayer { transport: "rest" })
+        .layer(logging::request_layers("rest"))
         .with_state(state)
 }
 

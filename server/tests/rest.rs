@@ -22,6 +22,11 @@ async fn every_rest_endpoint_works_over_http1() {
     assert_eq!((ready["status"].as_str(), ready["models"].as_u64()), (Some("ready"), Some(1)));
     let echoed = http.get(server.url("/healthz")).header("x-request-id", "abc-123").send().await.unwrap();
     assert_eq!(echoed.headers()["x-request-id"], "abc-123");
+    // An id that is not 1 to 128 visible ASCII characters is replaced by the server's own.
+    let long = "a".repeat(129);
+    let replaced = http.get(server.url("/healthz")).header("x-request-id", &long).send().await.unwrap();
+    let id = replaced.headers()["x-request-id"].to_str().unwrap();
+    assert!(id != long && !id.is_empty(), "{id}");
 
     let models: Value = get("/v1/models").await.unwrap().json().await.unwrap();
     let model = &models["models"][0];
