@@ -144,5 +144,9 @@ fn connections_beyond_the_limit_are_closed_counted_and_logged_and_room_comes_bac
     };
     assert!(counter(&text, "sdvt_connections_refused_total", "http") >= 1.0, "{text}");
     assert!(counter(&text, "sdvt_connections_refused_total", "grpc") >= 1.0, "{text}");
-    assert!(server.stderr().contains("--max-connections"), "a log line says why");
+    // The log is read by another thread: wait for the line rather than race it.
+    while !server.stderr().contains("--max-connections") {
+        assert!(Instant::now() < deadline, "a log line says why: {}", server.stderr());
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
