@@ -414,15 +414,6 @@ impl MetaWorldPool {
         self.workers.iter().filter_map(pid).collect()
     }
 
-    /// Ray actors replaced so far (0 for processes).
-    pub fn replacements(&self) -> usize {
-        let replaced = |w: &Worker| match &w.link {
-            Link::Ray(a) => a.replacements(),
-            Link::Process(_) => 0,
-        };
-        self.workers.iter().map(replaced).sum()
-    }
-
     pub fn num_workers(&self) -> usize {
         self.workers.len()
     }

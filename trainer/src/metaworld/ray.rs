@@ -164,11 +164,6 @@ impl RayActor {
         })
     }
 
-    /// How many times this actor was replaced.
-    pub fn replacements(&self) -> usize {
-        self.replacements
-    }
-
     fn new_actor(cpus: f64) -> anyhow::Result<Py<PyAny>> {
         Python::with_gil(|py| {
             let actor = module(py)?.call_method1("start", (WORKER_MODULE, cpus));
@@ -235,10 +230,6 @@ impl RayActor {
             _ => self.versions = Some(versions),
         }
         Ok(())
-    }
-
-    pub fn versions(&self) -> Option<&serde_json::Value> {
-        self.versions.as_ref()
     }
 
     /// Start a new actor and bring it to the lost one's state; then resubmit what was in flight.
