@@ -1,5 +1,5 @@
-//! No import cycle between the top-level modules of a crate (docs/design.md, "Trainer
-//! modules"): a cycle means two modules that can only be understood, and changed, together.
+//! The import graph between the top-level modules of a crate (docs/design.md, "Module
+//! graph"): a cycle means two modules that can only be understood, and changed, together.
 //!
 //! The graph is read from the sources as text: a file under `src/NAME.rs` or `src/NAME/`
 //! belongs to module NAME, and every `crate::OTHER` path in its code (a `use`, a `crate::{..}`
@@ -8,8 +8,11 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
+/// Each top-level module and the top-level modules it names.
+pub type Graph = BTreeMap<String, BTreeSet<String>>;
+
 /// The crate's code with comments, string and char literals blanked out.
-fn code_only(text: &str) -> String {
+pub fn code_only(text: &str) -> String {
     let bytes = text.as_bytes();
     let mut out = String::with_capacity(text.len());
     let mut i = 0;
@@ -83,7 +86,7 @@ fn group_heads(group: &str) -> Vec<&str> {
 }
 
 /// The top-level modules a piece of code names through `prefix` (`crate::` or `super::`).
-fn named_modules<'a>(code: &'a str, prefix: &str) -> Vec<&'a str> {
+pub fn named_modules<'a>(code: &'a str, prefix: &str) -> Vec<&'a str> {
     let mut names = Vec::new();
     for (at, _) in code.match_indices(prefix) {
         let before = code[..at].chars().next_back();
@@ -112,13 +115,13 @@ fn rust_files(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
 }
 
 /// Edges between the top-level modules of the library whose root is `src/lib.rs`.
-fn module_graph(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
+pub fn module_graph(src: &Path) -> Graph {
     let root = code_only(&std::fs::read_to_string(src.join("lib.rs")).unwrap());
     let modules: BTreeSet<String> = root
         .split(';')
         .filter_map(|item| item.trim().trim_start_matches("pub ").strip_prefix("mod ").map(|m| m.trim().to_string()))
         .collect();
-    let mut graph: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    let mut graph = Graph::new();
     for module in &modules {
         let mut files = Vec::new();
         if src.join(module).is_dir() {
@@ -139,7 +142,7 @@ fn module_graph(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
     graph
 }
 
-fn reachable(graph: &BTreeMap<String, BTreeSet<String>>, from: &str) -> BTreeSet<String> {
+fn reachable(graph: &Graph, from: &str) -> BTreeSet<String> {
     let (mut seen, mut todo) = (BTreeSet::new(), vec![from.to_string()]);
     while let Some(module) = todo.pop() {
         todo.extend(graph[&module].iter().filter(|next| seen.insert(next.to_string())).cloned());
@@ -149,7 +152,7 @@ fn reachable(graph: &BTreeMap<String, BTreeSet<String>>, from: &str) -> BTreeSet
 
 /// The groups of modules that import each other round a cycle (the strongly connected
 /// components with more than one module).
-fn cycles(graph: &BTreeMap<String, BTreeSet<String>>) -> BTreeSet<BTreeSet<String>> {
+pub fn cycles(graph: &Graph) -> BTreeSet<BTreeSet<String>> {
     let reach: BTreeMap<&String, BTreeSet<String>> = graph.keys().map(|m| (m, reachable(graph, m))).collect();
     reach
         .iter()
@@ -158,23 +161,21 @@ fn cycles(graph: &BTreeMap<String, BTreeSet<String>>) -> BTreeSet<BTreeSet<Strin
         .collect()
 }
 
-#[test]
-fn the_reader_sees_paths_in_code_only() {
-    let code = code_only(
-        "use crate::{env::{A, B}, eval};\n// crate::logging\nlet s = \"crate::plots\"; let c = '{';\n\
-         fn f<'a>(x: &'a str) { crate::run::go(); super::ppo::step(); }",
-    );
-    assert_eq!(named_modules(&code, "crate::"), ["env", "eval", "run"]);
-    assert_eq!(named_modules(&code, "super::"), ["ppo"]);
-    let graph = [("a", &["b"][..]), ("b", &["c"]), ("c", &["a"]), ("d", &["a"])]
-        .map(|(m, to)| (m.to_string(), to.iter().map(|t| t.to_string()).collect()))
-        .into();
-    assert_eq!(cycles(&graph), [["a", "b", "c"].map(String::from).into()].into());
-}
+#[cfg(test)]
+mod tests {
+    use super::*;
 
-#[test]
-fn the_trainer_modules_import_each_other_without_a_cycle() {
-    let graph = module_graph(&Path::new(env!("CARGO_MANIFEST_DIR")).join("src"));
-    assert!(graph.contains_key("env") && graph["run"].contains("eval"), "the graph reads the crate: {graph:?}");
-    assert_eq!(cycles(&graph), BTreeSet::new(), "modules that import each other round a cycle; graph: {graph:?}");
+    #[test]
+    fn the_reader_sees_paths_in_code_only() {
+        let code = code_only(
+            "use crate::{env::{A, B}, eval};\n// crate::logging\nlet s = \"crate::plots\"; let c = '{';\n\
+             fn f<'a>(x: &'a str) { crate::run::go(); super::ppo::step(); }",
+        );
+        assert_eq!(named_modules(&code, "crate::"), ["env", "eval", "run"]);
+        assert_eq!(named_modules(&code, "super::"), ["ppo"]);
+        let graph = [("a", &["b"][..]), ("b", &["c"]), ("c", &["a"]), ("d", &["a"])]
+            .map(|(m, to)| (m.to_string(), to.iter().map(|t| t.to_string()).collect()))
+            .into();
+        assert_eq!(cycles(&graph), [["a", "b", "c"].map(String::from).into()].into());
+    }
 }

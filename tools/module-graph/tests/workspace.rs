@@ -1,0 +1,16 @@
+//! No import cycle between the top-level modules of any sdvt crate (docs/design.md, "Module
+//! graph").
+use sdvt_module_graph::{cycles, module_graph, Graph};
+use std::collections::BTreeSet;
+use std::path::Path;
+
+fn graph_of(krate: &str) -> Graph {
+    module_graph(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(krate).join("src"))
+}
+
+#[test]
+fn the_trainer_modules_import_each_other_without_a_cycle() {
+    let graph = graph_of("trainer");
+    assert!(graph.contains_key("env") && graph["run"].contains("eval"), "the graph reads the crate: {graph:?}");
+    assert_eq!(cycles(&graph), BTreeSet::new(), "modules that import each other round a cycle; graph: {graph:?}");
+}
