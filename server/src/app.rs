@@ -6,7 +6,8 @@ use crate::auth::Auth;
 use crate::batcher::{BatchConfig, Engine};
 use crate::batching::BatchPolicy;
 use crate::config::Settings;
-use crate::connections::{self, Gate, Port};
+use crate::connections::{self, Gate};
+use crate::metrics::Port;
 use crate::models::Registry;
 use crate::service::{reaper, Service};
 use crate::sessions::SessionStore;
@@ -53,23 +54,23 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
     // docs/serving.md, "Determinism": only the dense copy gives a row the same bits in any batch.
     if device != tch::Device::Cpu {
         tracing::info!("steps run on libtorch on {device:?}: a session's outputs may depend on the batches it shares");
-    } else if settings.dense_max_batch < settings.max_batch {
+    } else if let Some(dense_max_batch) = settings.dense_max_batch.filter(|&d| d < settings.max_batch) {
         tracing::warn!(
-            dense_max_batch = settings.dense_max_batch,
+            dense_max_batch,
             "batches larger than --dense-max-batch run on libtorch: a session's outputs then depend on the load"
         );
     }
     let engine = Engine::start(BatchConfig {
         policy: BatchPolicy {
             max_batch: settings.max_batch,
-            max_wait: settings.max_wait,
+            max_wait: Duration::from_micros(settings.max_wait_us),
             adaptive_wait: settings.adaptive_wait,
-            dense_max_batch: settings.dense_max_batch,
+            dense_max_batch: settings.dense_max_batch.unwrap_or(usize::MAX),
         },
         torch_threads: settings.torch_threads,
         device,
         inference_cpu: settings.inference_cpu,
-        fail_forward_on_obs: settings.fail_forward_on_obs,
+        fail_forward_on_obs: settings.test_fail_forward_on_obs,
     })
     .context("starting the inference threads")?;
     let mut models = Vec::new();
@@ -80,9 +81,9 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
     }
     let service = Arc::new(Service::new(
         Registry::new(models),
-        SessionStore::new(settings.session_ttl, settings.max_sessions),
+        SessionStore::new(Duration::from_millis(settings.session_ttl_ms), settings.max_sessions),
         engine,
-        settings.limits,
+        settings.limits(),
         SnapshotKey::new(settings.snapshot_key.as_deref()),
     ));
     if service.snapshot_key.generated {
@@ -99,7 +100,8 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         .await
         .with_context(|| format!("--http-addr {}", settings.http_addr))?;
     let http_addr = http_listener.local_addr()?;
-    let gate = Gate::new(max_connections, settings.header_timeout);
+    let header_timeout = Duration::from_millis(settings.header_timeout_ms);
+    let gate = Gate::new(max_connections, header_timeout);
 
     let (stop, stopped) = tokio::sync::watch::channel(false);
     let until_stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
@@ -108,7 +110,7 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
     let auth = Auth::new(settings.token.as_deref());
     let options = grpc::GrpcOptions {
         max_message_bytes: settings.max_message_bytes,
-        keepalive: settings.keepalive,
+        keepalive: settings.keepalive(),
         auth: auth.clone(),
     };
     let grpc_incoming = connections::admit(grpc_listener, gate.clone(), Port::Grpc);
@@ -118,9 +120,9 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         service: service.clone(),
         auth,
         max_body_bytes: settings.max_message_bytes,
-        body_timeout: settings.body_timeout,
+        body_timeout: Duration::from_millis(settings.body_timeout_ms),
     };
-    let http = rest::HttpOptions { header_timeout: settings.header_timeout, keepalive: settings.keepalive };
+    let http = rest::HttpOptions { header_timeout, keepalive: settings.keepalive() };
     let http_incoming = connections::admit(http_listener, gate, Port::Http);
     let mut rest_task = tokio::spawn(rest::serve(state, http_incoming, http, until_stopped(stopped.clone())));
     let reaper_task = tokio::spawn(reaper(service.clone()));

@@ -1,57 +1,61 @@
-//! Settings: command-line flags, `SDVT_*` environment variables and an optional TOML file
-//! (`--config`). Precedence: flag > environment > file > built-in default. File keys are the
-//! flag names with `_` for `-`; relative paths in the file are relative to the file.
+//! Settings (docs/serving.md, "Settings"): one typed struct, [`Settings`], whose `Default`
+//! states every default once, in three layers: the defaults, then an optional TOML file
+//! (`--config`; keys are the flag names with `_` for `-`, relative paths relative to the file),
+//! then `SDVT_*` environment variables and flags, which clap reads into [`Cli`] (a flag beats
+//! its variable). The help shows each default, taken from `Settings::default()`.
 
+use crate::models::valid_model_name;
 use crate::snapshot::SnapshotKey;
 use crate::validation::InputLimits;
 use anyhow::{bail, Context};
-use clap::Parser;
-use serde::Deserialize;
+use clap::{CommandFactory, Parser};
+use serde::de::Error as _;
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use serde_value::Value;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::str::FromStr;
 use std::time::Duration;
-
-pub const DEFAULT_GRPC_ADDR: &str = "127.0.0.1:50051";
-pub const DEFAULT_HTTP_ADDR: &str = "127.0.0.1:8080";
-pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 4 * 1024 * 1024;
-/// Every CPU batch runs on the model's dense copy, so that a session's outputs do not depend
-/// on the batches its steps land in (docs/serving.md, "Determinism"; see `--dense-max-batch`).
-pub const DEFAULT_DENSE_MAX_BATCH: usize = usize::MAX;
 
 /// sdvt-server: serves SDVT checkpoints with server-side belief sessions over gRPC (sdvt.v1)
 /// and REST (/v1).
-#[derive(Debug, Clone, Default, Parser)]
-#[command(name = "sdvt-server", version, about)]
+///
+/// The override layer: every setting of [`Settings`] as an `Option` (absent: not given), named
+/// as there; [`Settings::resolve`] lays the given ones over the file's.
+#[derive(Debug, Clone, Default, Parser, Serialize)]
+#[command(name = "sdvt-server", version, about, long_about = None)]
 pub struct Cli {
     /// A TOML file with any of the settings below (keys: flag names with `_`).
     #[arg(long, env = "SDVT_CONFIG", value_name = "FILE")]
+    #[serde(skip)]
     pub config: Option<PathBuf>,
-    /// gRPC listen address (port 0: any free port) [default: 127.0.0.1:50051]
+    /// gRPC listen address (port 0: any free port)
     #[arg(long, env = "SDVT_GRPC_ADDR", value_name = "IP:PORT")]
     pub grpc_addr: Option<SocketAddr>,
-    /// REST listen address (port 0: any free port) [default: 127.0.0.1:8080]
+    /// REST listen address (port 0: any free port)
     #[arg(long, env = "SDVT_HTTP_ADDR", value_name = "IP:PORT")]
     pub http_addr: Option<SocketAddr>,
     /// A model to serve, as NAME=CHECKPOINT_DIR (repeatable; SDVT_MODEL is comma-separated).
     #[arg(long = "model", env = "SDVT_MODEL", value_name = "NAME=PATH", value_delimiter = ',')]
+    #[serde(rename = "model")]
     pub models: Vec<String>,
     /// Serve every checkpoint directory inside DIR, named by its directory name.
     #[arg(long, env = "SDVT_MODELS_DIR", value_name = "DIR")]
     pub models_dir: Option<PathBuf>,
-    /// Device the models run on: cpu, cuda or cuda:N [default: cpu]
+    /// Device the models run on: cpu, cuda or cuda:N
     #[arg(long, env = "SDVT_DEVICE")]
     pub device: Option<String>,
-    /// Most steps in one forward pass [default: 256]
+    /// Most steps in one forward pass
     #[arg(long, env = "SDVT_MAX_BATCH")]
     pub max_batch: Option<usize>,
-    /// Longest wait for more steps after the first of a batch, in microseconds [default: 200]
+    /// Longest wait for more steps after the first of a batch, in microseconds
     #[arg(long, env = "SDVT_MAX_WAIT_US")]
     pub max_wait_us: Option<u64>,
-    /// Stop waiting early once a batch is as large as the recent ones (true|false) [default: true]
+    /// Stop waiting early once a batch is as large as the recent ones (true|false)
     #[arg(long, env = "SDVT_ADAPTIVE_WAIT", value_name = "BOOL")]
     pub adaptive_wait: Option<bool>,
-    /// libtorch intra-op threads of the batches libtorch runs [default: 1, leaving the other
-    /// CPUs to the transport]
+    /// libtorch intra-op threads of the batches libtorch runs (1 leaves the other CPUs to the
+    /// transport)
     #[arg(long, env = "SDVT_TORCH_THREADS")]
     pub torch_threads: Option<i32>,
     /// On the CPU, batches of at most this many steps run on a dense copy of the acting
@@ -68,45 +72,44 @@ pub struct Cli {
     #[arg(long, env = "SDVT_IO_THREADS")]
     pub io_threads: Option<usize>,
     /// Idle sessions expire after this many milliseconds; closed ones answer
-    /// FAILED_PRECONDITION for as long [default: 600000]
+    /// FAILED_PRECONDITION for as long
     #[arg(long, env = "SDVT_SESSION_TTL_MS")]
     pub session_ttl_ms: Option<u64>,
-    /// Most open sessions [default: 100000]
+    /// Most open sessions
     #[arg(long, env = "SDVT_MAX_SESSIONS")]
     pub max_sessions: Option<usize>,
-    /// Largest request message (gRPC) or body (REST), in bytes [default: 4194304]
+    /// Largest request message (gRPC) or body (REST), in bytes
     #[arg(long, env = "SDVT_MAX_MESSAGE_BYTES")]
     pub max_message_bytes: Option<usize>,
     /// Require `authorization: Bearer TOKEN` on everything except the health endpoints.
     #[arg(long, env = "SDVT_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
-    /// Log filter (tracing EnvFilter syntax), JSON lines on stderr [default: info]
+    /// Log filter (tracing EnvFilter syntax), JSON lines on stderr
     #[arg(long, env = "SDVT_LOG")]
     pub log: Option<String>,
-    /// HTTP/2 keepalive ping interval in seconds (both ports; 0 disables) [default: 30]
+    /// HTTP/2 keepalive ping interval in seconds (both ports; 0 disables)
     #[arg(long, env = "SDVT_KEEPALIVE_S")]
     pub keepalive_s: Option<u64>,
     /// Most open connections, both ports together; more are closed at once (capped by the
-    /// descriptor limit) [default: 10000]
+    /// descriptor limit)
     #[arg(long, env = "SDVT_MAX_CONNECTIONS")]
     pub max_connections: Option<usize>,
     /// A new connection must send its first bytes, and a REST request its head (also the next
-    /// one on a kept-alive connection), within this many milliseconds [default: 10000]
+    /// one on a kept-alive connection), within this many milliseconds
     #[arg(long, env = "SDVT_HEADER_TIMEOUT_MS")]
     pub header_timeout_ms: Option<u64>,
     /// A REST request body may pause at most this many milliseconds between two pieces;
-    /// beyond it, HTTP 408 [default: 30000]
+    /// beyond it, HTTP 408
     #[arg(long, env = "SDVT_BODY_TIMEOUT_MS")]
     pub body_timeout_ms: Option<u64>,
     /// Largest magnitude of an observation value a step or trajectory may carry; beyond it,
-    /// INVALID_ARGUMENT naming the field and index [default: 1e6]
+    /// INVALID_ARGUMENT naming the field and index
     #[arg(long, env = "SDVT_MAX_ABS_OBS")]
     pub max_abs_obs: Option<f32>,
-    /// Largest magnitude of a reward [default: 1e6]
+    /// Largest magnitude of a reward
     #[arg(long, env = "SDVT_MAX_ABS_REWARD")]
     pub max_abs_reward: Option<f32>,
     /// Most step records in one ComputeComposition / POST /v1/compositions request
-    /// [default: 20000]
     #[arg(long, env = "SDVT_MAX_TRAJECTORY_STEPS")]
     pub max_trajectory_steps: Option<usize>,
     /// The key that signs session snapshots (at least 16 bytes); servers that share it restore
@@ -116,94 +119,71 @@ pub struct Cli {
     /// Test hook, not for deployments (docs/serving.md, "Failures inside a forward pass"): a
     /// forward pass with a step whose first observation value is exactly this one panics.
     #[arg(long, hide = true)]
+    #[serde(skip)]
     pub test_fail_forward_on_obs: Option<f32>,
 }
 
-/// The TOML configuration file.
-#[derive(Debug, Clone, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FileConfig {
-    pub grpc_addr: Option<SocketAddr>,
-    pub http_addr: Option<SocketAddr>,
-    #[serde(default)]
-    pub model: Vec<String>,
-    pub models_dir: Option<PathBuf>,
-    pub device: Option<String>,
-    pub max_batch: Option<usize>,
-    pub max_wait_us: Option<u64>,
-    pub adaptive_wait: Option<bool>,
-    pub torch_threads: Option<i32>,
-    pub dense_max_batch: Option<usize>,
-    pub inference_cpu: Option<usize>,
-    pub io_threads: Option<usize>,
-    pub session_ttl_ms: Option<u64>,
-    pub max_sessions: Option<usize>,
-    pub max_message_bytes: Option<usize>,
-    pub token: Option<String>,
-    pub log: Option<String>,
-    pub keepalive_s: Option<u64>,
-    pub max_connections: Option<usize>,
-    pub header_timeout_ms: Option<u64>,
-    pub body_timeout_ms: Option<u64>,
-    pub max_abs_obs: Option<f32>,
-    pub max_abs_reward: Option<f32>,
-    pub max_trajectory_steps: Option<usize>,
-    pub snapshot_key: Option<String>,
+/// The command line: [`Cli`]'s, each setting's help ending in its default from
+/// `Settings::default()` (settings without one say in words what their absence means).
+pub fn command() -> clap::Command {
+    let defaults = serde_json::to_value(Settings::default()).expect("the defaults serialise");
+    Cli::command().mut_args(|arg| {
+        let default = arg.get_long().and_then(|long| shown(&defaults[long.replace('-', "_")]));
+        match (default, arg.get_help()) {
+            (Some(default), Some(help)) => {
+                let help = format!("{help} [default: {default}]");
+                arg.help(help)
+            }
+            _ => arg,
+        }
+    })
 }
 
-/// One model to serve.
+/// A default as the help writes it; None where there is none to write.
+fn shown(value: &serde_json::Value) -> Option<String> {
+    match value {
+        serde_json::Value::Null => None,
+        serde_json::Value::Array(items) if items.is_empty() => None,
+        serde_json::Value::String(text) => Some(text.clone()),
+        other => Some(other.to_string()),
+    }
+}
+
+/// One model to serve, written NAME=PATH.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ModelSpec {
     pub name: String,
     pub path: PathBuf,
 }
 
-/// The resolved settings.
-#[derive(Debug, Clone)]
-pub struct Settings {
-    pub grpc_addr: SocketAddr,
-    pub http_addr: SocketAddr,
-    pub models: Vec<ModelSpec>,
-    pub device: String,
-    pub max_batch: usize,
-    pub max_wait: Duration,
-    pub adaptive_wait: bool,
-    pub torch_threads: i32,
-    pub dense_max_batch: usize,
-    pub inference_cpu: Option<usize>,
-    /// None: one per CPU but one (the inference thread's).
-    pub io_threads: Option<usize>,
-    pub session_ttl: Duration,
-    pub max_sessions: usize,
-    pub max_message_bytes: usize,
-    pub token: Option<String>,
-    pub log: String,
-    pub keepalive: Option<Duration>,
-    pub max_connections: usize,
-    pub header_timeout: Duration,
-    pub body_timeout: Duration,
-    pub limits: InputLimits,
-    pub snapshot_key: Option<String>,
-    pub fail_forward_on_obs: Option<f32>,
-}
+impl FromStr for ModelSpec {
+    type Err = anyhow::Error;
 
-/// Model names appear in URLs: letters, digits, `.`, `_` and `-`.
-pub fn valid_model_name(name: &str) -> bool {
-    !name.is_empty() && name.len() <= 128 && name.bytes().all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b))
-}
-
-fn parse_model_spec(spec: &str, base: Option<&Path>) -> anyhow::Result<ModelSpec> {
-    let (name, path) = spec.split_once('=').with_context(|| format!("model `{spec}`: expected NAME=PATH"))?;
-    let name = name.trim();
-    if !valid_model_name(name) {
-        bail!("model name `{name}`: use letters, digits, `.`, `_` and `-`");
+    fn from_str(spec: &str) -> anyhow::Result<ModelSpec> {
+        let (name, path) = spec.split_once('=').with_context(|| format!("model `{spec}`: expected NAME=PATH"))?;
+        let name = name.trim();
+        if !valid_model_name(name) {
+            bail!("model name `{name}`: use letters, digits, `.`, `_` and `-`");
+        }
+        Ok(ModelSpec { name: name.to_owned(), path: PathBuf::from(path.trim()) })
     }
-    let path = PathBuf::from(path.trim());
-    let path = match base {
-        Some(base) if path.is_relative() => base.join(path),
-        _ => path,
-    };
-    Ok(ModelSpec { name: name.to_owned(), path })
+}
+
+impl Serialize for ModelSpec {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::Error;
+        let path = self
+            .path
+            .to_str()
+            .ok_or_else(|| S::Error::custom(format!("model `{}`: the path is not UTF-8", self.name)))?;
+        serializer.serialize_str(&format!("{}={path}", self.name))
+    }
+}
+
+/// The `model` list; an empty entry (`SDVT_MODEL="a=x,"`) names nothing.
+fn model_specs<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Vec<ModelSpec>, D::Error> {
+    let specs = Vec::<String>::deserialize(deserializer)?;
+    specs.iter().filter(|s| !s.trim().is_empty()).map(|s| s.parse().map_err(D::Error::custom)).collect()
 }
 
 /// Every checkpoint directory (one holding manifest.json) inside `dir`, sorted by name.
@@ -226,75 +206,153 @@ fn scan_models_dir(dir: &Path) -> anyhow::Result<Vec<ModelSpec>> {
     Ok(specs)
 }
 
+/// The settings, each named and measured as its flag (see [`Cli`] for what it does); the TOML
+/// file is this struct, any field left out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Settings {
+    pub grpc_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    /// After [`Settings::resolve`], also every model found in `models_dir`.
+    #[serde(rename = "model", deserialize_with = "model_specs")]
+    pub models: Vec<ModelSpec>,
+    pub models_dir: Option<PathBuf>,
+    pub device: String,
+    pub max_batch: usize,
+    pub max_wait_us: u64,
+    pub adaptive_wait: bool,
+    pub torch_threads: i32,
+    /// None: every batch.
+    pub dense_max_batch: Option<usize>,
+    pub inference_cpu: Option<usize>,
+    /// None: one per CPU but one (the inference thread's).
+    pub io_threads: Option<usize>,
+    pub session_ttl_ms: u64,
+    pub max_sessions: usize,
+    pub max_message_bytes: usize,
+    pub token: Option<String>,
+    pub log: String,
+    pub keepalive_s: u64,
+    pub max_connections: usize,
+    pub header_timeout_ms: u64,
+    pub body_timeout_ms: u64,
+    pub max_abs_obs: f32,
+    pub max_abs_reward: f32,
+    pub max_trajectory_steps: usize,
+    pub snapshot_key: Option<String>,
+    /// A flag only, never in the file.
+    #[serde(skip)]
+    pub test_fail_forward_on_obs: Option<f32>,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            grpc_addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            http_addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            models: Vec::new(),
+            models_dir: None,
+            device: "cpu".into(),
+            max_batch: 256,
+            max_wait_us: 200,
+            adaptive_wait: true,
+            // The other CPUs are the transport's.
+            torch_threads: 1,
+            // Every CPU batch runs on the model's dense copy, so that a session's outputs do
+            // not depend on the batches its steps land in (docs/serving.md, "Determinism").
+            dense_max_batch: None,
+            inference_cpu: None,
+            io_threads: None,
+            session_ttl_ms: 600_000,
+            max_sessions: 100_000,
+            max_message_bytes: 4 * 1024 * 1024,
+            token: None,
+            log: "info".into(),
+            keepalive_s: 30,
+            max_connections: 10_000,
+            header_timeout_ms: 10_000,
+            body_timeout_ms: 30_000,
+            max_abs_obs: InputLimits::DEFAULT_MAX_ABS,
+            max_abs_reward: InputLimits::DEFAULT_MAX_ABS,
+            max_trajectory_steps: InputLimits::DEFAULT_MAX_TRAJECTORY_STEPS,
+            snapshot_key: None,
+            test_fail_forward_on_obs: None,
+        }
+    }
+}
+
 impl Settings {
-    /// Resolve flags and environment (already merged by clap) over the file and the defaults.
+    /// The defaults, the file's settings over them, the given flags and variables over those;
+    /// then the models found in `models_dir` are added and the whole is checked.
     pub fn resolve(cli: Cli) -> anyhow::Result<Settings> {
-        let (file, base) = match &cli.config {
-            Some(path) => {
-                let text = std::fs::read_to_string(path).with_context(|| format!("--config {}", path.display()))?;
-                let file: FileConfig = toml::from_str(&text).with_context(|| format!("--config {}", path.display()))?;
-                (file, path.parent().map(Path::to_path_buf))
-            }
-            None => (FileConfig::default(), None),
+        let file = match &cli.config {
+            Some(path) => Settings::from_file(path)?,
+            None => Settings::default(),
         };
-        let mut models = Vec::new();
-        let (model_specs, spec_base) =
-            if cli.models.is_empty() { (file.model.clone(), base.as_deref()) } else { (cli.models.clone(), None) };
-        for spec in model_specs.iter().filter(|s| !s.trim().is_empty()) {
-            models.push(parse_model_spec(spec, spec_base)?);
+        let mut settings = file.overlaid(&cli)?;
+        settings.test_fail_forward_on_obs = cli.test_fail_forward_on_obs;
+        if let Some(dir) = &settings.models_dir {
+            let found = scan_models_dir(dir)?;
+            settings.models.extend(found);
         }
-        let models_dir = match (&cli.models_dir, &file.models_dir, &base) {
-            (Some(dir), _, _) => Some(dir.clone()),
-            (None, Some(dir), Some(base)) if dir.is_relative() => Some(base.join(dir)),
-            (None, dir, _) => dir.clone(),
-        };
-        if let Some(dir) = &models_dir {
-            models.extend(scan_models_dir(dir)?);
-        }
-        if models.is_empty() {
+        if settings.models.is_empty() {
             bail!("no model to serve: give --model NAME=PATH or --models-dir DIR");
         }
-        let mut names: Vec<&str> = models.iter().map(|m| m.name.as_str()).collect();
+        let mut names: Vec<&str> = settings.models.iter().map(|m| m.name.as_str()).collect();
         names.sort_unstable();
         if let Some(pair) = names.windows(2).find(|w| w[0] == w[1]) {
             bail!("model `{}` is given twice", pair[0]);
         }
-        let settings = Settings {
-            grpc_addr: cli.grpc_addr.or(file.grpc_addr).unwrap_or_else(|| DEFAULT_GRPC_ADDR.parse().expect("valid")),
-            http_addr: cli.http_addr.or(file.http_addr).unwrap_or_else(|| DEFAULT_HTTP_ADDR.parse().expect("valid")),
-            models,
-            device: cli.device.or(file.device).unwrap_or_else(|| "cpu".into()),
-            max_batch: cli.max_batch.or(file.max_batch).unwrap_or(256),
-            max_wait: Duration::from_micros(cli.max_wait_us.or(file.max_wait_us).unwrap_or(200)),
-            adaptive_wait: cli.adaptive_wait.or(file.adaptive_wait).unwrap_or(true),
-            torch_threads: cli.torch_threads.or(file.torch_threads).unwrap_or(1),
-            dense_max_batch: cli.dense_max_batch.or(file.dense_max_batch).unwrap_or(DEFAULT_DENSE_MAX_BATCH),
-            inference_cpu: cli.inference_cpu.or(file.inference_cpu),
-            io_threads: cli.io_threads.or(file.io_threads),
-            session_ttl: Duration::from_millis(cli.session_ttl_ms.or(file.session_ttl_ms).unwrap_or(600_000)),
-            max_sessions: cli.max_sessions.or(file.max_sessions).unwrap_or(100_000),
-            max_message_bytes: cli.max_message_bytes.or(file.max_message_bytes).unwrap_or(DEFAULT_MAX_MESSAGE_BYTES),
-            token: cli.token.or(file.token),
-            log: cli.log.or(file.log).unwrap_or_else(|| "info".into()),
-            keepalive: Some(cli.keepalive_s.or(file.keepalive_s).unwrap_or(30))
-                .filter(|&s| s > 0)
-                .map(Duration::from_secs),
-            max_connections: cli.max_connections.or(file.max_connections).unwrap_or(10_000),
-            header_timeout: Duration::from_millis(cli.header_timeout_ms.or(file.header_timeout_ms).unwrap_or(10_000)),
-            body_timeout: Duration::from_millis(cli.body_timeout_ms.or(file.body_timeout_ms).unwrap_or(30_000)),
-            limits: InputLimits {
-                max_abs_obs: cli.max_abs_obs.or(file.max_abs_obs).unwrap_or(InputLimits::DEFAULT_MAX_ABS),
-                max_abs_reward: cli.max_abs_reward.or(file.max_abs_reward).unwrap_or(InputLimits::DEFAULT_MAX_ABS),
-                max_trajectory_steps: cli
-                    .max_trajectory_steps
-                    .or(file.max_trajectory_steps)
-                    .unwrap_or(InputLimits::DEFAULT_MAX_TRAJECTORY_STEPS),
-            },
-            snapshot_key: cli.snapshot_key.or(file.snapshot_key),
-            fail_forward_on_obs: cli.test_fail_forward_on_obs,
-        };
         settings.validate()?;
         Ok(settings)
+    }
+
+    /// The defaults with the file's settings over them, its relative paths made relative to it.
+    fn from_file(path: &Path) -> anyhow::Result<Settings> {
+        let context = || format!("--config {}", path.display());
+        let text = std::fs::read_to_string(path).with_context(context)?;
+        let mut file: Settings = toml::from_str(&text).with_context(context)?;
+        let base = path.parent().unwrap_or(Path::new(""));
+        for spec in &mut file.models {
+            spec.path = base.join(&spec.path);
+        }
+        file.models_dir = file.models_dir.map(|dir| base.join(dir));
+        Ok(file)
+    }
+
+    /// These settings with the ones `cli` was given in place of theirs, key by key (both
+    /// structs name each setting alike), so that a setting is added in two places, not three.
+    fn overlaid(&self, cli: &Cli) -> anyhow::Result<Settings> {
+        let (Value::Map(mut merged), Value::Map(given)) = (serde_value::to_value(self)?, serde_value::to_value(cli)?)
+        else {
+            unreachable!("structs serialise to maps");
+        };
+        for (key, value) in given {
+            match value {
+                Value::Option(Some(value)) => {
+                    merged.insert(key, *value);
+                }
+                Value::Seq(values) if !values.is_empty() => {
+                    merged.insert(key, Value::Seq(values));
+                }
+                _ => {}
+            }
+        }
+        Ok(Value::Map(merged).deserialize_into()?)
+    }
+
+    /// The bounds on what steps and trajectories carry.
+    pub fn limits(&self) -> InputLimits {
+        InputLimits {
+            max_abs_obs: self.max_abs_obs,
+            max_abs_reward: self.max_abs_reward,
+            max_trajectory_steps: self.max_trajectory_steps,
+        }
+    }
+
+    /// The HTTP/2 keepalive ping interval; None: no pings.
+    pub fn keepalive(&self) -> Option<Duration> {
+        Some(self.keepalive_s).filter(|&s| s > 0).map(Duration::from_secs)
     }
 
     fn validate(&self) -> anyhow::Result<()> {
@@ -310,7 +368,7 @@ impl Settings {
         if self.io_threads == Some(0) {
             bail!("--io-threads must be at least 1");
         }
-        if self.session_ttl.is_zero() {
+        if self.session_ttl_ms == 0 {
             bail!("--session-ttl-ms must be at least 1");
         }
         if self.max_sessions == 0 {
@@ -319,20 +377,18 @@ impl Settings {
         if self.max_connections == 0 {
             bail!("--max-connections must be at least 1");
         }
-        if self.header_timeout.is_zero() || self.body_timeout.is_zero() {
+        if self.header_timeout_ms == 0 || self.body_timeout_ms == 0 {
             bail!("--header-timeout-ms and --body-timeout-ms must be at least 1");
         }
         if self.max_message_bytes < 1024 {
             bail!("--max-message-bytes must be at least 1024");
         }
-        for (flag, bound) in
-            [("--max-abs-obs", self.limits.max_abs_obs), ("--max-abs-reward", self.limits.max_abs_reward)]
-        {
+        for (flag, bound) in [("--max-abs-obs", self.max_abs_obs), ("--max-abs-reward", self.max_abs_reward)] {
             if !(bound > 0.0 && bound.is_finite()) {
                 bail!("{flag} must be a positive finite number (got {bound})");
             }
         }
-        if self.limits.max_trajectory_steps == 0 {
+        if self.max_trajectory_steps == 0 {
             bail!("--max-trajectory-steps must be at least 1");
         }
         if self.snapshot_key.as_ref().is_some_and(|k| k.len() < SnapshotKey::MIN_BYTES) {
@@ -353,33 +409,44 @@ impl Settings {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use clap::FromArgMatches;
+    use std::collections::BTreeSet;
 
     fn cli(args: &[&str]) -> Cli {
-        Cli::try_parse_from(std::iter::once("sdvt-server").chain(args.iter().copied())).expect("parses")
+        let matches = command().try_get_matches_from(std::iter::once("sdvt-server").chain(args.iter().copied()));
+        Cli::from_arg_matches(&matches.expect("parses")).expect("parses")
     }
 
     #[test]
     fn flags_override_the_file_and_the_file_overrides_defaults() {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("server.toml");
-        std::fs::write(&file, "model = [\"m=ckpt\"]\nmax_batch = 8\nmax_wait_us = 50\ntoken = \"file-token\"\n")
-            .unwrap();
-        let s = Settings::resolve(cli(&["--config", file.to_str().unwrap(), "--max-batch", "32"])).unwrap();
+        let text =
+            "model = [\"m=ckpt\"]\nmax_batch = 8\nmax_wait_us = 50\ntoken = \"file-token\"\nmodels_dir = \"none\"\n";
+        std::fs::write(&file, text).unwrap();
+        let err = Settings::resolve(cli(&["--config", file.to_str().unwrap()])).unwrap_err();
+        assert!(format!("{err:#}").contains(&dir.path().join("none").display().to_string()), "relative to the file");
+        let empty = dir.path().to_str().unwrap();
+        let s =
+            Settings::resolve(cli(&["--config", file.to_str().unwrap(), "--max-batch", "32", "--models-dir", empty]))
+                .unwrap();
         assert_eq!(s.max_batch, 32);
-        assert_eq!(s.max_wait, Duration::from_micros(50));
+        assert_eq!(s.max_wait_us, 50);
         assert_eq!(s.token.as_deref(), Some("file-token"));
         assert_eq!(s.models, vec![ModelSpec { name: "m".into(), path: dir.path().join("ckpt") }]);
-        assert_eq!(s.grpc_addr.to_string(), DEFAULT_GRPC_ADDR);
-        assert_eq!(s.session_ttl, Duration::from_secs(600));
-        assert_eq!((s.torch_threads, s.dense_max_batch), (1, DEFAULT_DENSE_MAX_BATCH));
-        let s = Settings::resolve(cli(&["--model", "a=x", "--dense-max-batch", "0"])).unwrap();
-        assert_eq!(s.dense_max_batch, 0, "0 turns the dense copy off");
+        assert_eq!(s.grpc_addr, Settings::default().grpc_addr);
+        assert_eq!(s.session_ttl_ms, 600_000);
+        assert_eq!((s.torch_threads, s.dense_max_batch), (1, None));
+        let s = Settings::resolve(cli(&["--model", "a=x", "--model", "b=y", "--dense-max-batch", "0"])).unwrap();
+        assert_eq!(s.dense_max_batch, Some(0), "0 turns the dense copy off");
+        assert_eq!(s.models.iter().map(|m| m.path.to_str().unwrap()).collect::<Vec<_>>(), ["x", "y"]);
     }
 
     #[test]
     fn bad_settings_are_refused() {
         assert!(Settings::resolve(cli(&[])).is_err(), "no model");
-        assert!(Settings::resolve(cli(&["--model", "bad name=x"])).is_err());
+        let err = Settings::resolve(cli(&["--model", "bad name=x"])).unwrap_err();
+        assert!(format!("{err:#}").contains("model name `bad name`"), "{err:#}");
         assert!(Settings::resolve(cli(&["--model", "a=x", "--model", "a=y"])).is_err());
         assert!(Settings::resolve(cli(&["--model", "a=x", "--max-batch", "0"])).is_err());
         let dir = tempfile::tempdir().unwrap();
@@ -387,15 +454,44 @@ mod tests {
         std::fs::write(&file, "model = [\"a=x\"]\nunknown_key = 1\n").unwrap();
         let err = Settings::resolve(cli(&["--config", file.to_str().unwrap()])).unwrap_err();
         assert!(format!("{err:#}").contains("unknown_key"), "{err:#}");
+        std::fs::write(&file, "model = [\"a=x\"]\ntest_fail_forward_on_obs = 1.0\n").unwrap();
+        assert!(Settings::resolve(cli(&["--config", file.to_str().unwrap()])).is_err(), "a flag only");
+        std::fs::write(&file, "model = [\"a=x\"]\nmax_batch = \"many\"\n").unwrap();
+        let err = Settings::resolve(cli(&["--config", file.to_str().unwrap()])).unwrap_err();
+        assert!(format!("{err:#}").contains("max_batch"), "{err:#}");
         let err = Settings::resolve(cli(&["--model", "a=x", "--token", ""])).unwrap_err();
         assert!(format!("{err:#}").contains("is empty"), "{err:#}");
         assert!(Settings::resolve(cli(&["--model", "a=x", "--max-abs-obs", "0"])).is_err());
-        assert!(Settings::resolve(cli(&["--model", "a=x", "--max-abs-reward", "inf"])).is_err());
+        let err = Settings::resolve(cli(&["--model", "a=x", "--max-abs-reward", "inf"])).unwrap_err();
+        assert!(format!("{err:#}").contains("--max-abs-reward must be a positive finite number"), "{err:#}");
         let s = Settings::resolve(cli(&["--model", "a=x", "--max-abs-reward", "20"])).unwrap();
-        assert_eq!(s.limits, InputLimits { max_abs_reward: 20.0, ..InputLimits::default() });
+        assert_eq!(s.limits(), InputLimits { max_abs_reward: 20.0, ..InputLimits::default() });
         assert!(Settings::resolve(cli(&["--model", "a=x", "--max-trajectory-steps", "0"])).is_err());
         let pinned = ["--model", "a=x", "--inference-cpu", "0", "--torch-threads", "2"];
         let err = Settings::resolve(cli(&pinned)).unwrap_err();
         assert!(format!("{err:#}").contains("--torch-threads 1"), "{err:#}");
+    }
+
+    /// Every setting has its flag and every flag (but `--config` and the hidden test hook) its
+    /// setting; the help states each default once, as `Settings::default()` has it.
+    #[test]
+    fn the_help_states_each_default_as_settings_default_has_it() {
+        let defaults = serde_json::to_value(Settings::default()).unwrap();
+        let keys: BTreeSet<String> = defaults.as_object().unwrap().keys().cloned().collect();
+        let command = command();
+        let settings = command.get_arguments().filter(|a| !a.is_hide_set() && a.get_long() != Some("config"));
+        let flags: BTreeSet<String> = settings.filter_map(|a| a.get_long()).map(|l| l.replace('-', "_")).collect();
+        assert_eq!(flags, keys);
+        for arg in command.get_arguments().filter(|a| a.get_long().is_some_and(|l| l != "config")) {
+            let long = arg.get_long().unwrap();
+            let help = arg.get_help().map(ToString::to_string).unwrap_or_default();
+            let stated: Vec<&str> = help.match_indices("[default: ").map(|(i, _)| &help[i..]).collect();
+            match shown(&defaults[long.replace('-', "_")]) {
+                Some(default) => assert_eq!(stated, [format!("[default: {default}]")], "--{long}: {help}"),
+                None => assert!(stated.len() <= 1, "--{long}: {help}"),
+            }
+        }
+        let help = command.clone().render_help().to_string();
+        assert!(help.contains("[default: 127.0.0.1:50051]") && help.contains("[default: 256]"), "{help}");
     }
 }

@@ -4,7 +4,7 @@
 //! counted in the metrics and logged (at most one line per port every 10 s), so that a flood
 //! of idle sockets cannot exhaust descriptors and make both ports unreachable unnoticed.
 
-use crate::metrics::METRICS;
+use crate::metrics::{Port, METRICS};
 use std::io;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -22,28 +22,6 @@ const RESERVED_DESCRIPTORS: u64 = 256;
 const ACCEPT_ERROR_PAUSE: Duration = Duration::from_millis(50);
 /// At most one warning per port and cause in this interval.
 const WARNING_INTERVAL: Duration = Duration::from_secs(10);
-
-/// Which port a connection came to (the `port` label of the connection metrics).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Port {
-    Grpc,
-    Http,
-}
-
-impl Port {
-    pub const ALL: [Port; 2] = [Port::Grpc, Port::Http];
-
-    pub fn label(self) -> &'static str {
-        match self {
-            Port::Grpc => "grpc",
-            Port::Http => "http",
-        }
-    }
-
-    pub fn index(self) -> usize {
-        self as usize
-    }
-}
 
 /// The limits both ports share.
 #[derive(Clone)]

@@ -10,7 +10,7 @@ use crate::metrics::METRICS;
 use crate::proto::policy_service_server::{PolicyService, PolicyServiceServer};
 use crate::proto::{self, StepResponse};
 use crate::service::{self, Service};
-use crate::validation::StepInput;
+use crate::validation::Step;
 use futures_util::stream::{FuturesUnordered, Stream, StreamExt};
 use http::{HeaderValue, Request, Response};
 use sdvt_core::protocol::StepRecord;
@@ -39,19 +39,9 @@ fn fail(error: ApiError) -> Status {
     error.to_status()
 }
 
+/// A repeated field, empty meaning absent (proto3 cannot tell the two apart).
 fn non_empty(values: Vec<f32>) -> Option<Vec<f32>> {
     (!values.is_empty()).then_some(values)
-}
-
-/// The protocol fields of a step (repeated fields: empty means absent).
-fn step_input(request: &mut proto::StepRequest) -> StepInput {
-    StepInput {
-        obs: non_empty(std::mem::take(&mut request.obs)),
-        reward: request.reward,
-        terminal_obs: non_empty(std::mem::take(&mut request.terminal_obs)),
-        episode_start: request.episode_start,
-        final_step: request.r#final,
-    }
 }
 
 fn record(r: proto::StepRecord) -> StepRecord {
@@ -71,9 +61,18 @@ fn oversized(status: &Status) -> bool {
 }
 
 impl GrpcApi {
-    async fn step_one(&self, mut request: proto::StepRequest) -> Result<StepResponse, ApiError> {
-        let input = step_input(&mut request);
-        self.service.step(&request.session_id, request.epoch, request.seq, input).await
+    async fn step_one(&self, request: proto::StepRequest) -> Result<StepResponse, ApiError> {
+        // The message's fields are those of the one step type (REST's body is that type).
+        let step = Step {
+            epoch: request.epoch,
+            seq: request.seq,
+            obs: non_empty(request.obs),
+            reward: request.reward,
+            terminal_obs: non_empty(request.terminal_obs),
+            episode_start: request.episode_start,
+            final_step: request.r#final,
+        };
+        self.service.step(&request.session_id, step).await
     }
 }
 

@@ -1,6 +1,6 @@
 //! The sdvt-server binary (see the crate documentation and `sdvt-server --help`).
-use clap::Parser;
-use sdvt_server::config::{Cli, Settings};
+use clap::FromArgMatches;
+use sdvt_server::config::{self, Cli, Settings};
 use std::process::ExitCode;
 
 // Small allocations on the transport path (h2 frames, protobuf messages) are frequent and
@@ -10,7 +10,8 @@ use std::process::ExitCode;
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> ExitCode {
-    let settings = match Settings::resolve(Cli::parse()) {
+    let cli = Cli::from_arg_matches(&config::command().get_matches()).unwrap_or_else(|e| e.exit());
+    let settings = match Settings::resolve(cli) {
         Ok(settings) => settings,
         Err(e) => {
             eprintln!("sdvt-server: {e:#}");

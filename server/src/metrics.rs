@@ -1,12 +1,34 @@
 //! Prometheus metrics (text exposition format 0.0.4, written by hand): counters and
-//! histograms are lock-free atomics in one process-wide registry.
+//! histograms are lock-free atomics in one process-wide registry; [`Port`] is the label of the
+//! per-port connection counters.
 
-use crate::connections::Port;
 use crate::errors::Code;
 use std::fmt::Write as _;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::LazyLock;
 use std::time::Duration;
+
+/// Which port a connection came to (the `port` label of the connection metrics).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Port {
+    Grpc,
+    Http,
+}
+
+impl Port {
+    pub const ALL: [Port; 2] = [Port::Grpc, Port::Http];
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Port::Grpc => "grpc",
+            Port::Http => "http",
+        }
+    }
+
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
 
 /// A histogram with fixed upper bounds (non-cumulative counts, summed when rendered).
 pub struct Histogram {

@@ -5,7 +5,6 @@
 //! lives, so reloading a model swaps the registry's `Arc` and never disturbs open sessions (of
 //! that model or any other).
 
-use crate::config::valid_model_name;
 use crate::errors::{quoted, ApiError};
 use crate::proto;
 use sdvt_core::checkpoint::Manifest;
@@ -15,6 +14,11 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock, Weak};
+
+/// Model names appear in URLs: letters, digits, `.`, `_` and `-`.
+pub fn valid_model_name(name: &str) -> bool {
+    !name.is_empty() && name.len() <= 128 && name.bytes().all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b))
+}
 
 /// One loaded checkpoint (one generation of a model).
 #[derive(Debug)]

@@ -4,13 +4,13 @@
 //! `{"error": {"code", "message", "field"}}`.
 
 use crate::auth::Auth;
-use crate::connections::{Conn, Port};
+use crate::connections::Conn;
 use crate::errors::{quoted, ApiError, Code};
 use crate::logging;
-use crate::metrics::METRICS;
+use crate::metrics::{Port, METRICS};
 use crate::proto;
 use crate::service::Service;
-use crate::validation::StepInput;
+use crate::validation::{integer, Step};
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, FromRequest, Path, Request, State};
 use axum::http::{header, HeaderValue, Method, StatusCode, Uri};
@@ -114,22 +114,6 @@ impl<T: DeserializeOwned> FromRequest<AppState> for JsonBody<T> {
 
 // ---- request bodies ----
 
-/// A non-negative integer field. JSON Schema counts `7.0` as an integer (openapi.yaml says
-/// `type: integer`), so an integral number written with a fraction is taken too.
-fn integer<'de, D: serde::Deserializer<'de>, T: TryFrom<u64>>(deserializer: D) -> Result<T, D::Error> {
-    use serde::de::Error;
-    let number = serde_json::Number::deserialize(deserializer)?;
-    let value = match (number.as_u64(), number.as_f64()) {
-        (Some(value), _) => Some(value),
-        // 2^64 is the first float above u64::MAX.
-        (None, Some(f)) if f >= 0.0 && f.fract() == 0.0 && f < 18_446_744_073_709_551_616.0 => Some(f as u64),
-        _ => None,
-    };
-    value
-        .and_then(|v| T::try_from(v).ok())
-        .ok_or_else(|| D::Error::custom(format!("expected a non-negative integer in range, got {number}")))
-}
-
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CreateSessionBody {
@@ -139,22 +123,6 @@ pub struct CreateSessionBody {
     pub seed: u64,
     #[serde(default)]
     pub deterministic: bool,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct StepBody {
-    #[serde(deserialize_with = "integer")]
-    pub epoch: u64,
-    #[serde(deserialize_with = "integer")]
-    pub seq: u64,
-    pub obs: Option<Vec<f32>>,
-    pub reward: Option<f32>,
-    pub terminal_obs: Option<Vec<f32>>,
-    #[serde(default)]
-    pub episode_start: bool,
-    #[serde(default, rename = "final")]
-    pub final_step: bool,
 }
 
 #[derive(Debug, Deserialize)]
@@ -442,16 +410,9 @@ async fn create_session(
 async fn step(
     State(state): State<AppState>,
     Path(id): Path<String>,
-    JsonBody(body): JsonBody<StepBody>,
+    JsonBody(step): JsonBody<Step>,
 ) -> ApiResult<StepJson> {
-    let input = StepInput {
-        obs: body.obs,
-        reward: body.reward,
-        terminal_obs: body.terminal_obs,
-        episode_start: body.episode_start,
-        final_step: body.final_step,
-    };
-    let r = state.service.step(&id, body.epoch, body.seq, input).await?;
+    let r = state.service.step(&id, step).await?;
     Ok(Json(StepJson {
         session_id: r.session_id,
         seq: r.seq,

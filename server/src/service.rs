@@ -8,7 +8,7 @@ use crate::models::{model_info, Registry, SessionModel};
 use crate::proto;
 use crate::sessions::{abort_step, lock, new_session_id, Session, SessionStore};
 use crate::snapshot::{SnapshotKey, SnapshotV1};
-use crate::validation::{check_step, InputLimits, StepInput};
+use crate::validation::{check_step, InputLimits, Step};
 use sdvt_core::protocol::{Belief, StepRecord};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -88,19 +88,14 @@ impl Service {
         Ok(proto::CreateSessionResponse { session_id: id, epoch: 1, prior: Some(belief(&prior)), model: Some(info) })
     }
 
-    pub async fn step(
-        &self,
-        session_id: &str,
-        epoch: u64,
-        seq: u64,
-        input: StepInput,
-    ) -> Result<proto::StepResponse, ApiError> {
+    pub async fn step(&self, session_id: &str, step: Step) -> Result<proto::StepResponse, ApiError> {
         let received = Instant::now();
         let cell = self.sessions.get(session_id)?;
         let (reply, rx) = oneshot::channel();
         let job = {
             let mut session = lock(&cell);
-            let step = check_step(&session, epoch, seq, input, &self.limits)?;
+            let seq = step.seq;
+            let step = check_step(&session, step, &self.limits)?;
             session.in_flight = true;
             session.last_active = received;
             StepJob {

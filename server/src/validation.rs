@@ -2,11 +2,14 @@
 //! reaches (or delays) a batch: the session's epoch, in-flight flag and sequence number, then
 //! the step's fields through the core's `StepRequest::from_fields` and `AgentState::check`,
 //! then their ranges (docs/serving.md, "Numeric ranges"). A step that passes becomes a
-//! [`ValidStep`], which the batcher runs without checking it again.
+//! [`ValidStep`], which the batcher runs without checking it again. A step arrives as a
+//! [`Step`], the one type gRPC, REST and this check share (with [`integer`], how request bodies
+//! read their integer fields).
 
 use crate::errors::ApiError;
 use crate::sessions::Session;
 use sdvt_core::protocol::{ProtocolError, StepRecord, StepRequest};
+use serde::Deserialize;
 
 /// The largest magnitudes a step may carry. Far above any simulator's observations and
 /// rewards, and far enough below `f32::MAX` that the networks' first layers (a few hundred
@@ -88,14 +91,39 @@ impl Default for InputLimits {
     }
 }
 
-/// The fields of one step as a transport received them (gRPC and REST both make one).
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct StepInput {
+/// One step as a transport received it, the one type of both: gRPC builds it from a
+/// `StepRequest` (an empty repeated field is absent), REST deserialises its JSON body into it
+/// (`openapi.yaml`, `StepRequest`), and [`check_step`] turns it into a [`ValidStep`].
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Step {
+    #[serde(deserialize_with = "integer")]
+    pub epoch: u64,
+    #[serde(deserialize_with = "integer")]
+    pub seq: u64,
     pub obs: Option<Vec<f32>>,
     pub reward: Option<f32>,
     pub terminal_obs: Option<Vec<f32>>,
+    #[serde(default)]
     pub episode_start: bool,
+    #[serde(default, rename = "final")]
     pub final_step: bool,
+}
+
+/// A non-negative integer field of a JSON body. JSON Schema counts `7.0` as an integer
+/// (openapi.yaml says `type: integer`), so an integral number written with a fraction is taken too.
+pub fn integer<'de, D: serde::Deserializer<'de>, T: TryFrom<u64>>(deserializer: D) -> Result<T, D::Error> {
+    use serde::de::Error;
+    let number = serde_json::Number::deserialize(deserializer)?;
+    let value = match (number.as_u64(), number.as_f64()) {
+        (Some(value), _) => Some(value),
+        // 2^64 is the first float above u64::MAX.
+        (None, Some(f)) if f >= 0.0 && f.fract() == 0.0 && f < 18_446_744_073_709_551_616.0 => Some(f as u64),
+        _ => None,
+    };
+    value
+        .and_then(|v| T::try_from(v).ok())
+        .ok_or_else(|| D::Error::custom(format!("expected a non-negative integer in range, got {number}")))
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -138,14 +166,8 @@ impl ValidStep {
 
 /// Check a step against its session. Order: epoch, a step in flight, sequence number, a
 /// finished meta-episode, then the fields, then their ranges.
-pub fn check_step(
-    session: &Session,
-    epoch: u64,
-    seq: u64,
-    input: StepInput,
-    limits: &InputLimits,
-) -> Result<ValidStep, ApiError> {
-    let id = &session.id;
+pub fn check_step(session: &Session, step: Step, limits: &InputLimits) -> Result<ValidStep, ApiError> {
+    let (id, epoch, seq) = (&session.id, step.epoch, step.seq);
     if epoch == 0 {
         return Err(ApiError::invalid(
             "epoch",
@@ -185,11 +207,11 @@ pub fn check_step(
         return Err(ApiError::protocol(&ProtocolError::Finished, ""));
     }
     let request = StepRequest::from_fields(
-        input.obs.as_deref(),
-        input.reward,
-        input.terminal_obs.as_deref(),
-        input.episode_start,
-        input.final_step,
+        step.obs.as_deref(),
+        step.reward,
+        step.terminal_obs.as_deref(),
+        step.episode_start,
+        step.final_step,
         session.agent.started,
         session.model.meta.dims.obs_dim,
     )
@@ -201,12 +223,12 @@ pub fn check_step(
         StepRequest::RolloutEnd { .. } => Kind::RolloutEnd,
         StepRequest::Final { .. } => Kind::Final,
     };
-    limits.check(input.obs.as_deref(), input.reward, input.terminal_obs.as_deref(), "")?;
+    limits.check(step.obs.as_deref(), step.reward, step.terminal_obs.as_deref(), "")?;
     Ok(ValidStep {
         kind,
-        obs: input.obs.unwrap_or_default(),
-        reward: input.reward.unwrap_or(0.0),
-        terminal_obs: input.terminal_obs.unwrap_or_default(),
+        obs: step.obs.unwrap_or_default(),
+        reward: step.reward.unwrap_or(0.0),
+        terminal_obs: step.terminal_obs.unwrap_or_default(),
     })
 }
 

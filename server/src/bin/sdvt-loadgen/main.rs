@@ -658,7 +658,8 @@ async fn run(args: Args) -> anyhow::Result<()> {
             );
         }
     }
-    let dense_max_batch = args.dense_max_batch.unwrap_or(sdvt_server::config::DEFAULT_DENSE_MAX_BATCH);
+    // Unset: every batch, as on the server.
+    let dense_max_batch = args.dense_max_batch.unwrap_or(usize::MAX);
     let (threads, dense) = (args.torch_threads, |rows| rows <= dense_max_batch);
     // The raw forward's model, loaded once: libtorch with the server's threads, and its dense
     // copy for the batches the server runs on one.
