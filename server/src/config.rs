@@ -22,7 +22,7 @@ use std::time::Duration;
 ///
 /// The override layer: every setting of [`Settings`] as an `Option` (absent: not given), named
 /// as there; [`Settings::resolve`] lays the given ones over the file's.
-#[derive(Debug, Clone, Default, Parser, Serialize)]
+#[derive(Debug, Clone, Parser, Serialize)]
 #[command(name = "sdvt-server", version, about, long_about = None)]
 pub struct Cli {
     /// A TOML file with any of the settings below (keys: flag names with `_`).
@@ -139,7 +139,8 @@ pub fn command() -> clap::Command {
     })
 }
 
-/// A default as the help writes it; None where there is none to write.
+/// A default as the help writes it (JSON's text of it, strings unquoted); None where there is
+/// none to write.
 fn shown(value: &serde_json::Value) -> Option<String> {
     match value {
         serde_json::Value::Null => None,

@@ -1,12 +1,13 @@
 //! sdvt-server: serves SDVT checkpoints with server-side belief sessions (docs/design.md,
 //! "Session protocol"; the rules for unexpected input in docs/serving.md).
 //!
-//! * [`config`]: flags, `SDVT_*` environment variables, the TOML file;
+//! * [`config`]: the settings (defaults, the TOML file, `SDVT_*` variables and flags);
 //! * [`models`]: the model registry (reloadable generations);
 //! * [`sessions`]: the session store (TTL, tombstones, cap) and [`snapshot`]: snapshot bytes;
 //! * [`batching`]: the batching policy (pure) and [`batcher`]: the inference thread that
 //!   executes it (cross-session batching), and the replay thread;
-//! * [`validation`]: checks done before a step is queued;
+//! * [`validation`]: the step type both transports make, and the checks done before a step
+//!   is queued;
 //! * [`errors`]: the one error type, mapped to gRPC and HTTP;
 //! * [`service`]: the API independent of the transport; [`grpc`] and [`rest`] serve it;
 //! * [`connections`]: the connection limit and deadlines both ports share;
