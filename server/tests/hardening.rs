@@ -278,13 +278,17 @@ async fn compositions_whose_client_has_gone_are_not_computed() {
     let mut c = server.client().await;
     let compose = |steps| proto::ComputeCompositionRequest { model: "m".into(), steps, seed: 0, top: 0 };
     expect_error(c.compute_composition(compose(trajectory(20_001))).await, Code::InvalidArgument, Some("steps"));
-    // Six long requests abandoned at once (a 200 ms deadline each; one takes about 0.9 s on a
-    // 2-core machine), then a short one.
+    // Six long requests abandoned at once, then a short one. Each has a quarter of the time one
+    // takes here and now (on the dense copy, from about 0.1 s on an idle 2-core machine to
+    // about 1 s on a loaded one), so that it is past its deadline on any machine.
+    let started = std::time::Instant::now();
+    c.compute_composition(compose(trajectory(20_000))).await.unwrap();
+    let deadline = started.elapsed() / 4;
     let mut abandoned = Vec::new();
     for _ in 0..6 {
         let mut client = c.clone();
         let mut request = tonic::Request::new(compose(trajectory(20_000)));
-        request.set_timeout(std::time::Duration::from_millis(200));
+        request.set_timeout(deadline);
         abandoned.push(tokio::spawn(async move { client.compute_composition(request).await }));
     }
     for task in abandoned {
