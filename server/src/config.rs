@@ -209,7 +209,7 @@ fn scan_models_dir(dir: &Path) -> anyhow::Result<Vec<ModelSpec>> {
 
 /// The settings, each named and measured as its flag (see [`Cli`] for what it does); the TOML
 /// file is this struct, any field left out.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Settings {
     pub grpc_addr: SocketAddr,

@@ -111,7 +111,8 @@ pub struct Step {
 }
 
 /// A non-negative integer field of a JSON body. JSON Schema counts `7.0` as an integer
-/// (openapi.yaml says `type: integer`), so an integral number written with a fraction is taken too.
+/// (openapi.yaml says `type: integer`), so an integral number written with a fraction is taken
+/// too.
 pub fn integer<'de, D: serde::Deserializer<'de>, T: TryFrom<u64>>(deserializer: D) -> Result<T, D::Error> {
     use serde::de::Error;
     let number = serde_json::Number::deserialize(deserializer)?;
