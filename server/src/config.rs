@@ -324,7 +324,11 @@ impl Settings {
     /// These settings with the ones `cli` was given in place of theirs, key by key (both
     /// structs name each setting alike), so that a setting is added in two places, not three.
     fn overlaid(&self, cli: &Cli) -> anyhow::Result<Settings> {
-        let (Value::Map(mut merged), Value::Map(given)) = (serde_value::to_value(self)?, serde_value::to_value(cli)?)
+        // serde-value, not JSON or TOML: it keeps u64 beyond i64 and non-finite floats, so a
+        // flag's value reaches `validate` as given. Paths pass as text.
+        let text = "the settings' paths must be UTF-8";
+        let (Value::Map(mut merged), Value::Map(given)) =
+            (serde_value::to_value(self).context(text)?, serde_value::to_value(cli).context(text)?)
         else {
             unreachable!("structs serialise to maps");
         };
