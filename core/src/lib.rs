@@ -3,13 +3,15 @@
 //! * [`config`]: presets, size profiles, benchmark defaults and `--set` overrides;
 //! * [`encoder`], [`decoder`], [`policy`] and [`model`]: the networks;
 //! * [`losses`]: every ELBO term and the combined VAE loss;
-//! * [`protocol`]: the step protocol (batched single-step API) used for acting;
+//! * [`protocol`]: the step protocol (batched single-step API) used for acting, on the libtorch
+//!   model or on its dense CPU copy (`dense`: packed weights, kernels, the helper thread);
 //! * [`noise`]: the seeded random streams and the session-seed function;
 //! * [`checkpoint`]: the self-describing, verified checkpoint format.
 
 pub mod checkpoint;
 pub mod config;
 pub mod decoder;
+mod dense;
 pub mod device;
 pub mod encoder;
 pub mod losses;
@@ -17,7 +19,6 @@ pub mod model;
 pub mod nets;
 pub mod noise;
 pub mod normaliser;
-mod panel_pool;
 pub mod policy;
 pub mod protocol;
 pub mod test_hooks;

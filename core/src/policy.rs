@@ -7,9 +7,7 @@
 //! tanh. std = exp(softclip(logstd)) in (policy_min_std, policy_max_std), state-independent.
 
 use crate::config::Config;
-use crate::nets::{
-    concat_rows, linear, normc_, to_vec, Activation, DenseEmbedding, DenseLinear, DenseMlp, Embedding, Mlp,
-};
+use crate::nets::{linear, normc_, Activation, Embedding, Mlp};
 use crate::normaliser::RunningMeanStd;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
@@ -37,26 +35,26 @@ pub struct PolicyInput<'a> {
 }
 
 #[derive(Debug)]
-struct Normalised {
-    mean: Tensor,
-    inv_std: Tensor,
+pub(crate) struct Normalised {
+    pub(crate) mean: Tensor,
+    pub(crate) inv_std: Tensor,
 }
 
 #[derive(Debug)]
 pub struct Policy {
-    state_features: Embedding,
-    latent_features: Embedding,
-    prob_features: Option<Embedding>,
-    actor: Mlp,
-    critic: Mlp,
-    critic_head: nn::Linear,
-    mean_head: nn::Linear,
+    pub(crate) state_features: Embedding,
+    pub(crate) latent_features: Embedding,
+    pub(crate) prob_features: Option<Embedding>,
+    pub(crate) actor: Mlp,
+    pub(crate) critic: Mlp,
+    pub(crate) critic_head: nn::Linear,
+    pub(crate) mean_head: nn::Linear,
     logstd: Tensor,
     min_std: f64,
     max_std: f64,
     through_encoder: bool,
     normalisers: PolicyNormalisers,
-    cached: Vec<Normalised>,
+    pub(crate) cached: Vec<Normalised>,
     device: Device,
 }
 
@@ -196,78 +194,5 @@ impl Policy {
     /// Entropy of the action distribution, summed over action dims (a scalar: std is state-independent).
     pub fn entropy(&self) -> Tensor {
         (self.std().log() + 0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln()).sum(None)
-    }
-}
-
-/// The policy's weights, input normalisers and std copied out of libtorch for the small-batch
-/// CPU step ([`crate::protocol::DenseModel`]); each method computes what its namesake on
-/// [`Policy`] computes, on row-major slices.
-#[derive(Debug, Clone)]
-pub struct DensePolicy {
-    /// (embedding, mean, 1 / std) of the state, latent and (if seen) omega groups.
-    features: Vec<(DenseEmbedding, Vec<f32>, Vec<f32>)>,
-    actor: DenseMlp,
-    mean_head: DenseLinear,
-    critic: DenseMlp,
-    critic_head: DenseLinear,
-    std: Vec<f32>,
-}
-
-impl Policy {
-    pub fn dense(&self) -> DensePolicy {
-        let embeddings = [Some(&self.state_features), Some(&self.latent_features), self.prob_features.as_ref()];
-        let features = embeddings
-            .into_iter()
-            .flatten()
-            .zip(&self.cached)
-            .map(|(e, n)| (DenseEmbedding::new(e), to_vec(&n.mean), to_vec(&n.inv_std)))
-            .collect();
-        DensePolicy {
-            features,
-            actor: DenseMlp::new(&self.actor),
-            mean_head: DenseLinear::new(&self.mean_head),
-            critic: DenseMlp::new(&self.critic),
-            critic_head: DenseLinear::new(&self.critic_head),
-            std: tch::no_grad(|| to_vec(&self.std())),
-        }
-    }
-}
-
-impl DensePolicy {
-    /// [`Policy::features`] of `rows` rows of state, latent [mu, logvar] and omega.
-    fn features(&self, rows: usize, state: &[f32], latent: &[f32], omega: &[f32]) -> Vec<f32> {
-        let blocks: Vec<Vec<f32>> = self
-            .features
-            .iter()
-            .zip([state, latent, omega])
-            .map(|((embedding, mean, inv_std), x)| {
-                let normalised: Vec<f32> = x
-                    .chunks_exact(mean.len())
-                    .flat_map(|row| row.iter().zip(mean).zip(inv_std).map(|((v, m), s)| (v - m) * s))
-                    .collect();
-                embedding.forward(&normalised)
-            })
-            .collect();
-        concat_rows(rows, &blocks.iter().map(Vec::as_slice).collect::<Vec<_>>())
-    }
-
-    /// [`Policy::action_mean`] and, with `with_value`, [`Policy::value`].
-    pub fn forward(
-        &self,
-        rows: usize,
-        state: &[f32],
-        latent: &[f32],
-        omega: &[f32],
-        with_value: bool,
-    ) -> (Vec<f32>, Option<Vec<f32>>) {
-        let features = self.features(rows, state, latent, omega);
-        let mean = self.mean_head.forward(&self.actor.forward(&features));
-        let value = with_value.then(|| self.critic_head.forward(&self.critic.forward(&features)));
-        (mean, value)
-    }
-
-    /// [`Policy::std`].
-    pub fn std(&self) -> &[f32] {
-        &self.std
     }
 }

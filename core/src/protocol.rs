@@ -11,11 +11,9 @@
 //! Every step consumes the same amount of noise from the agent's own stream (K Gumbel, L and A
 //! normals), so a row's result never depends on the rest of its batch.
 
-use crate::encoder::DenseEncoder;
+use crate::dense::{concat_rows, DenseEncoder, DensePolicy};
 use crate::model::SdvtModel;
-use crate::nets::concat_rows;
 use crate::noise::{NoiseStream, StepNoise};
-use crate::policy::DensePolicy;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
@@ -467,7 +465,11 @@ pub struct DenseModel {
 
 impl DenseModel {
     pub fn new(model: &SdvtModel) -> Self {
-        Self { shape: model.shape(), encoder: model.encoder.dense(), policy: model.policy.dense() }
+        Self {
+            shape: model.shape(),
+            encoder: DenseEncoder::new(&model.encoder),
+            policy: DensePolicy::new(&model.policy),
+        }
     }
 
     /// This copy with a helper thread taking a share of each large product: for a step while
@@ -487,7 +489,7 @@ impl StepModel for WithHelper<'_> {
     }
 
     fn forward_rows(&self, input: &PackedRows) -> Vec<f32> {
-        let _helper = crate::panel_pool::engage();
+        let _helper = crate::dense::engage();
         self.0.forward_rows(input)
     }
 }
