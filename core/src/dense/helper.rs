@@ -481,12 +481,13 @@ mod loom_checks {
             for job in &jobs {
                 // SAFETY: the only caller.
                 let shared = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| unsafe { handoff.share(job) }));
-                assert_eq!(shared.is_err(), caller_fails);
+                // A failing caller goes on only when the helper took every part.
+                assert!(shared.is_ok() || caller_fails);
                 // SAFETY (both): loom checks the accesses.
                 job.alive.with_mut(|alive| unsafe { *alive = false });
                 for v in &job.out {
                     let computed = v.with_mut(|v| unsafe { *v });
-                    assert!(computed == 1 || caller_fails && computed == 0, "a part computed {computed} times");
+                    assert!(computed == 1 || shared.is_err() && computed == 0, "a part computed {computed} times");
                 }
             }
             stop.store(true, Release);

@@ -14,3 +14,13 @@ fn the_trainer_modules_import_each_other_without_a_cycle() {
     assert!(graph.contains_key("env") && graph["run"].contains("eval"), "the graph reads the crate: {graph:?}");
     assert_eq!(cycles(&graph), BTreeSet::new(), "modules that import each other round a cycle; graph: {graph:?}");
 }
+
+#[test]
+fn the_core_modules_import_each_other_without_a_cycle() {
+    let graph = graph_of("core");
+    assert!(
+        graph["protocol"].contains("dense") && graph["dense"].contains("nets"),
+        "the graph reads the crate: {graph:?}"
+    );
+    assert_eq!(cycles(&graph), BTreeSet::new(), "modules that import each other round a cycle; graph: {graph:?}");
+}
