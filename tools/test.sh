@@ -10,5 +10,8 @@ cargo clippy --release --workspace --all-targets --locked -- -D warnings
 ruff check .
 ruff format --check .
 cargo test --release --workspace --locked
+# The model check of the dense helper's hand-off (docs/design.md, "Dense step"): its tests
+# alone, as loom's atomics panic outside a model.
+cargo test --release -p sdvt-core --locked --features loom --lib dense::helper::loom_checks
 python -m pytest -q tests/python
 echo "test: all checks passed in $(( $(date +%s) - start )) s after setup" >&2

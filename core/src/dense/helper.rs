@@ -53,10 +53,13 @@
 //! returning a product with columns missing. The `owner` mutex only serialises callers, so
 //! its poisoning by a caller that unwound is ignored.
 //!
-//! `loom_checks` below (`cargo test --release -p sdvt-core --features loom --lib dense::helper`;
-//! docs/design.md, "Dense step") model-checks this protocol under the C11 memory model: a
-//! caller sharing consecutive jobs with a helper, every access of the helper to a job ordered
-//! before `share` returned, every part computed exactly once.
+//! `loom_checks` below (`cargo test --release -p sdvt-core --features loom --lib
+//! dense::helper::loom_checks`; docs/design.md, "Dense step") model-checks this protocol under
+//! the C11 memory model: a caller sharing consecutive jobs with a helper, every access of the
+//! helper to a job ordered before `share` returned (or unwound), every part computed exactly
+//! once. Removing either fence, or making the caller's load of `busy_seq` Relaxed, makes loom
+//! report a concurrent access to the job within seconds (checked by hand: the fences have no
+//! switch, so the experiment is not a test).
 
 use super::kernels::PanelJob;
 use std::cell::Cell;
