@@ -133,7 +133,7 @@ impl<J: Parts> Handoff<J> {
     /// `last` is the number of the job this helper served last (steps a-d of the module docs).
     pub(super) fn serve_once(&self, last: &mut u64) -> bool {
         let seq = self.task_seq.load(Acquire);
-        if seq % 2 == 0 || seq == *last {
+        if seq.is_multiple_of(2) || seq == *last {
             return false;
         }
         *last = seq;
@@ -293,7 +293,7 @@ pub(super) fn compute(job: &PanelJob) {
             // SAFETY: only the owner of the engaged helper shares (ENGAGED is set while this
             // thread holds `owner`). The lifetime is widened for the pool's type alone: the
             // helper reads the job only until `share` returns (the module docs).
-            unsafe { pool.handoff.share(&*(job as *const PanelJob<'_> as *const PanelJob<'static>)) }
+            unsafe { pool.handoff.share(&*std::ptr::from_ref(job).cast::<PanelJob<'static>>()) }
         }
         // SAFETY: one thread computes every panel.
         _ => (0..job.panel_count()).for_each(|p| unsafe { job.panel(p) }),
