@@ -40,9 +40,9 @@
 //! fence comes first, the caller's load (4) sees `busy_seq = open` or a later value; the only
 //! later value before `share` returns is the 0 of (d), whose Release store the caller's
 //! Acquire load reads, so everything the helper did in the job happens before `share`
-//! returns. Without the fences both loads could read the old values (store buffering), the
-//! caller return while the helper runs the job on the caller's stack. Each part is claimed
-//! by one `fetch_add` on `next`, so exactly one thread computes it.
+//! returns. Without the fences both loads could read the old values (store buffering), and
+//! the caller could return while the helper runs the job on the caller's stack. Each part is
+//! claimed by one `fetch_add` on `next`, so exactly one thread computes it.
 //!
 //! Unwinding. On the caller's side a panic inside (3) runs the guard of (4): the job is
 //! closed and the caller waits for the helper before its stack frame (which holds the job)
@@ -57,9 +57,10 @@
 //! dense::helper::loom_checks`; docs/design.md, "Dense step") model-checks this protocol under
 //! the C11 memory model: a caller sharing consecutive jobs with a helper, every access of the
 //! helper to a job ordered before `share` returned (or unwound), every part computed exactly
-//! once. Removing either fence, or making the caller's load of `busy_seq` Relaxed, makes loom
-//! report a concurrent access to the job within seconds (checked by hand: the fences have no
-//! switch, so the experiment is not a test).
+//! once. Removing either fence, making the caller's load of `busy_seq` Relaxed, or letting the
+//! guard of (4) skip its work while unwinding, makes loom report a concurrent access to the
+//! job within seconds (checked by hand: the protocol has no switch for it, so the experiment
+//! is not a test; with the last change the std test below crashes too).
 
 use super::kernels::PanelJob;
 use std::cell::Cell;
