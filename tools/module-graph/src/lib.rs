@@ -114,13 +114,22 @@ fn rust_files(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
     }
 }
 
+/// The modules a crate root declares, in a file (`mod a;`) or inline (`pub mod a { .. }`).
+fn declared_modules(root: &str) -> BTreeSet<String> {
+    root.match_indices("mod ")
+        .filter(|(at, _)| !root[..*at].chars().next_back().is_some_and(|c| c.is_alphanumeric() || c == '_'))
+        .filter_map(|(at, _)| {
+            let name = ident(root[at + 4..].trim_start());
+            let after = root[at + 4..].trim_start()[name.len()..].trim_start();
+            (!name.is_empty() && (after.starts_with(';') || after.starts_with('{'))).then(|| name.to_string())
+        })
+        .collect()
+}
+
 /// Edges between the top-level modules of the library whose root is `src/lib.rs`.
 pub fn module_graph(src: &Path) -> Graph {
     let root = code_only(&std::fs::read_to_string(src.join("lib.rs")).unwrap());
-    let modules: BTreeSet<String> = root
-        .split(';')
-        .filter_map(|item| item.trim().trim_start_matches("pub ").strip_prefix("mod ").map(|m| m.trim().to_string()))
-        .collect();
+    let modules = declared_modules(&root);
     let mut graph = Graph::new();
     for module in &modules {
         let mut files = Vec::new();
@@ -177,5 +186,9 @@ mod tests {
             .map(|(m, to)| (m.to_string(), to.iter().map(|t| t.to_string()).collect()))
             .into();
         assert_eq!(cycles(&graph), [["a", "b", "c"].map(String::from).into()].into());
+        let root = code_only(
+            "pub mod a;\nmod b;\npub mod proto {\n    x!(\"\");\n}\npub(crate) mod c;\nfn f() { let model = 1; }",
+        );
+        assert_eq!(declared_modules(&root), ["a", "b", "c", "proto"].map(String::from).into());
     }
 }

@@ -1,0 +1,138 @@
+"""Two revisions of sdvt measured in one window (docs/design.md, "Budgets"): the serving
+benchmark and `native-bench`, each revision built from its own git worktree, so that a refactor
+can show it did not slow anything down beyond the machine's noise.
+
+1. Serving: the AFTER revision's `sdvt-loadgen` starts its own `sdvt-server` and measures it
+   against the BEFORE revision's `sdvt-server` (`--baseline`), alternating round by round on
+   the same untrained SDVT-LW `paper` checkpoint; every figure is a median over rounds and each
+   ratio the median of the rounds' ratios (after / before).
+2. `native-bench`: both revisions' binaries in alternating rounds (before, after, before, ...);
+   raw env steps/s and the trainer's end-to-end frames/s, medians and the ratio.
+
+Run `python bench/revisions/run.py BEFORE [--after REV] --json FILE` after `. tools/env.sh`.
+Each revision is checked out under $SDVT_CACHE/revisions/<sha>/ and built into its own target
+directory there (seeded from $CARGO_TARGET_DIR the first time, so libtorch's bindings are not
+rebuilt). Extra arguments after `--` go to sdvt-loadgen (e.g. `-- --seconds 5 --rounds 5`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import statistics
+import subprocess
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+CACHE = Path(os.environ.get("SDVT_CACHE", Path.home() / ".cache" / "sdvt"))
+TARGET = Path(os.environ.get("CARGO_TARGET_DIR", CACHE / "target"))
+NATIVE_FIGURES = {
+    "env_steps_per_s": re.compile(r"all train tasks: ([0-9.]+) env steps/s"),
+    "trainer_frames_per_s": re.compile(r"trainer end to end .*?: ([0-9.]+) frames/s"),
+}
+
+
+def run(cmd: list[str], **kwargs) -> subprocess.CompletedProcess:
+    print("$", " ".join(map(str, cmd)), flush=True)
+    return subprocess.run(cmd, check=True, **kwargs)
+
+
+def build(rev: str) -> tuple[str, Path]:
+    """The revision's commit and the folder holding its release binaries."""
+    sha = run(["git", "-C", str(ROOT), "rev-parse", "--verify", f"{rev}^{{commit}}"], capture_output=True, text=True)
+    sha = sha.stdout.strip()
+    home = CACHE / "revisions" / sha[:12]
+    src, target = home / "src", home / "target"
+    if not (src / ".git").exists():
+        shutil.rmtree(src, ignore_errors=True)
+        run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--force", str(src), sha])
+    if not target.exists() and TARGET.exists():
+        run(["cp", "-a", str(TARGET), str(target)])
+    env = {**os.environ, "CARGO_TARGET_DIR": str(target)}
+    run(["cargo", "build", "--release", "--locked", "-p", "sdvt-server", "-p", "sdvt-trainer"], cwd=src, env=env)
+    return sha, target / "release"
+
+
+def serving(before: Path, after: Path, work: Path, loadgen_args: list[str]) -> dict:
+    checkpoint = work / "paper"
+    init = [str(after / "sdvt-train"), "init", "--obs-dim", "39", "--action-dim", "4", "--profile", "paper"]
+    run([*init, "--out", str(checkpoint)], capture_output=True)
+    server = subprocess.Popen(
+        [str(before / "sdvt-server"), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--log", "warn",
+         "--model", f"paper={checkpoint}"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        first = server.stdout.readline() if server.stdout else ""
+        addr = re.search(r"grpc=(\S+)", first)
+        if not addr:
+            raise RuntimeError(f"the before server's first line has no grpc address: {first!r}")
+        out = work / "serving.json"
+        run(
+            [str(after / "sdvt-loadgen"), "--checkpoint", str(checkpoint), "--label", "after",
+             "--baseline", addr.group(1), "--baseline-pid", str(server.pid), "--baseline-label", "before",
+             "--json", str(out), *loadgen_args],
+        )  # fmt: skip
+        return json.loads(out.read_text())
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+
+
+def native(before: Path, after: Path, rounds: int, seconds: float, iterations: int) -> dict:
+    samples: dict[str, dict[str, list[float]]] = {"before": {}, "after": {}}
+    for _ in range(rounds):
+        for label, binaries in (("before", before), ("after", after)):
+            cmd = [str(binaries / "native-bench"), "--seconds", str(seconds), "--iterations", str(iterations)]
+            text = run(cmd, capture_output=True, text=True).stdout
+            for name, pattern in NATIVE_FIGURES.items():
+                found = pattern.search(text)
+                if not found:
+                    raise RuntimeError(f"native-bench printed no {name}:\n{text}")
+                samples[label].setdefault(name, []).append(float(found.group(1)))
+    figures = {}
+    for name in NATIVE_FIGURES:
+        b, a = samples["before"][name], samples["after"][name]
+        figures[name] = {
+            "before": b,
+            "after": a,
+            "median_before": statistics.median(b),
+            "median_after": statistics.median(a),
+            "median_ratio": statistics.median(x / y for x, y in zip(a, b)),
+        }
+    return figures
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("before", help="the revision measured as the baseline")
+    parser.add_argument("--after", default="HEAD", help="the revision compared with it [default: HEAD]")
+    parser.add_argument("--native-rounds", type=int, default=3)
+    parser.add_argument("--native-seconds", type=float, default=5.0, help="native-bench --seconds")
+    parser.add_argument("--native-iterations", type=int, default=3, help="native-bench --iterations")
+    parser.add_argument("--skip-serving", action="store_true")
+    parser.add_argument("--json", type=Path, help="write every figure here")
+    parser.add_argument("loadgen_args", nargs="*", help="after --: more sdvt-loadgen arguments")
+    options = parser.parse_args()
+    (before_sha, before), (after_sha, after) = build(options.before), build(options.after)
+    figures: dict = {"before": before_sha, "after": after_sha, "loadgen_args": options.loadgen_args}
+    figures["native_bench"] = native(
+        before, after, options.native_rounds, options.native_seconds, options.native_iterations
+    )
+    if not options.skip_serving:
+        with tempfile.TemporaryDirectory(prefix="sdvt-revisions-") as work:
+            figures["serving"] = serving(before, after, Path(work), options.loadgen_args)
+    for name, f in figures["native_bench"].items():
+        print(f"native-bench {name}: before {f['median_before']:.0f}, after {f['median_after']:.0f}, "
+              f"after/before {f['median_ratio']:.3f}")  # fmt: skip
+    if options.json:
+        options.json.write_text(json.dumps(figures, indent=2))
+        print(f"figures: {options.json}")
+
+
+if __name__ == "__main__":
+    main()
