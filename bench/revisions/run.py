@@ -57,13 +57,14 @@ def build(rev: str) -> tuple[str, Path]:
     return sha, target / "release"
 
 
-def serving(before: Path, after: Path, work: Path, loadgen_args: list[str]) -> dict:
+def serving(before: Path, after: Path, work: Path, before_args: list[str], loadgen_args: list[str]) -> dict:
     checkpoint = work / "paper"
-    init = [str(after / "sdvt-train"), "init", "--obs-dim", "39", "--action-dim", "4", "--profile", "paper"]
+    # Made by the older revision: a newer server reads older checkpoints, not the reverse.
+    init = [str(before / "sdvt-train"), "init", "--obs-dim", "39", "--action-dim", "4", "--profile", "paper"]
     run([*init, "--out", str(checkpoint)], capture_output=True)
     server = subprocess.Popen(
         [str(before / "sdvt-server"), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--log", "warn",
-         "--model", f"paper={checkpoint}"],
+         "--model", f"paper={checkpoint}", *before_args],
         stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -114,19 +115,29 @@ def main() -> None:
     parser.add_argument("--native-rounds", type=int, default=3)
     parser.add_argument("--native-seconds", type=float, default=5.0, help="native-bench --seconds")
     parser.add_argument("--native-iterations", type=int, default=3, help="native-bench --iterations")
+    parser.add_argument(
+        "--before-arg",
+        action="append",
+        default=[],
+        help="an argument for the BEFORE revision's sdvt-server (repeatable), e.g. to give it a default the "
+        "AFTER revision changed: --before-arg=--dense-max-batch=1000000",
+    )
     parser.add_argument("--skip-serving", action="store_true")
+    parser.add_argument("--skip-native", action="store_true")
     parser.add_argument("--json", type=Path, help="write every figure here")
     parser.add_argument("loadgen_args", nargs="*", help="after --: more sdvt-loadgen arguments")
     options = parser.parse_args()
     (before_sha, before), (after_sha, after) = build(options.before), build(options.after)
     figures: dict = {"before": before_sha, "after": after_sha, "loadgen_args": options.loadgen_args}
-    figures["native_bench"] = native(
-        before, after, options.native_rounds, options.native_seconds, options.native_iterations
-    )
+    figures["before_args"] = options.before_arg
+    if not options.skip_native:
+        figures["native_bench"] = native(
+            before, after, options.native_rounds, options.native_seconds, options.native_iterations
+        )
     if not options.skip_serving:
         with tempfile.TemporaryDirectory(prefix="sdvt-revisions-") as work:
-            figures["serving"] = serving(before, after, Path(work), options.loadgen_args)
-    for name, f in figures["native_bench"].items():
+            figures["serving"] = serving(before, after, Path(work), options.before_arg, options.loadgen_args)
+    for name, f in figures.get("native_bench", {}).items():
         print(f"native-bench {name}: before {f['median_before']:.0f}, after {f['median_after']:.0f}, "
               f"after/before {f['median_ratio']:.3f}")  # fmt: skip
     if options.json:
