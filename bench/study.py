@@ -34,7 +34,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-METHODS = ["sdvt", "sdvt-lw", "sd", "sd-lw", "ldm", "varibad", "rl2", "oracle"]
+METHODS = ["sdvt", "sdvt-lw", "sd", "sd-lw", "ldm", "varibad", "rl2", "maml", "pearl", "oracle"]
 # The trainer arguments of each method: its preset, except the oracle, an upper bound rather than
 # a method: SDVT-LW told the hidden goal and the task's subtasks in its observation.
 METHOD_ARGS = {"oracle": ["--preset", "sdvt-lw", "--oracle"]}
@@ -226,6 +226,8 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
 def _heatmap(plt, reports: list[dict], path: Path, method: str) -> None:
     tasks = [f"{t['task']} ({t['split']})" for t in reports[0]["tasks"]]
     k = len(reports[0]["tasks"][0]["composition"])
+    if k == 0:  # MAML and PEARL have no subtasks
+        return
     values = [
         [sum(r["tasks"][i]["composition"][j] for r in reports) / len(reports) for j in range(k)]
         for i in range(len(tasks))

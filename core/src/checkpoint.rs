@@ -20,7 +20,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use tch::{Device, Tensor};
+use tch::{nn, Device, Tensor};
 
 pub const FORMAT_VERSION: u32 = 1;
 pub const WEIGHTS_FILE: &str = "model.safetensors";
@@ -41,6 +41,8 @@ pub enum CheckpointError {
     Malformed { file: PathBuf, reason: String },
     #[error("{}: checkpoint format version {found}, this build reads version {FORMAT_VERSION}", file.display())]
     UnsupportedVersion { file: PathBuf, found: u32 },
+    #[error("{}: holds a `{preset}` agent; {reader}", file.display())]
+    OtherKind { file: PathBuf, preset: String, reader: &'static str },
     #[error("{}: already exists; checkpoints are never overwritten", dir.display())]
     Exists { dir: PathBuf },
 }
@@ -80,6 +82,7 @@ pub struct Manifest {
     pub format_version: u32,
     #[serde(flatten)]
     pub info: CheckpointInfo,
+    #[serde(deserialize_with = "Config::deserialize_stored")]
     pub config: Config,
     pub dims: Dims,
     /// K and L, for readers (they equal config.vae_mixture_num and config.latent_dim).
@@ -114,9 +117,9 @@ fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
     file.sync_all().map_err(io_err(path))
 }
 
-/// Serialise the model's weights, sorted by name, as safetensors bytes.
-fn weights_bytes(model: &SdvtModel, scratch: &Path) -> Result<Vec<u8>, CheckpointError> {
-    let mut named: Vec<(String, Tensor)> = model.vs.variables().into_iter().collect();
+/// Serialise a VarStore's weights, sorted by name, as safetensors bytes.
+fn weights_bytes(vs: &nn::VarStore, scratch: &Path) -> Result<Vec<u8>, CheckpointError> {
+    let mut named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     named.sort_by(|a, b| a.0.cmp(&b.0));
     let named: Vec<(String, Tensor)> = named.into_iter().map(|(n, t)| (n, t.detach().to_device(Device::Cpu))).collect();
     Tensor::write_safetensors(&named, scratch)
@@ -127,6 +130,30 @@ fn weights_bytes(model: &SdvtModel, scratch: &Path) -> Result<Vec<u8>, Checkpoin
 /// Write `model` as a new checkpoint directory `dir` (atomically). Returns the checkpoint's
 /// sha256 (of manifest.json).
 pub fn save(model: &SdvtModel, info: &CheckpointInfo, dir: &Path) -> Result<String, CheckpointError> {
+    write_dir(&model.vs, dir, |files| {
+        let normalisers = model.policy.normalisers().clone();
+        serde_json::to_vec_pretty(&Manifest {
+            format_version: FORMAT_VERSION,
+            info: info.clone(),
+            config: model.config.clone(),
+            dims: model.dims,
+            num_subtasks: model.config.vae_mixture_num,
+            latent_dim: model.config.latent_dim,
+            composition_mean: normalisers.prob.as_ref().map(|p| p.mean.clone()),
+            normalisers,
+            files,
+        })
+    })
+}
+
+/// Write a checkpoint directory (atomically): the VarStore's weights, then the manifest that
+/// `manifest(files)` serialises around their records, then its hash. Returns the sha256 of
+/// manifest.json. Every model kind's `save` goes through here.
+pub(crate) fn write_dir(
+    vs: &nn::VarStore,
+    dir: &Path,
+    manifest: impl FnOnce(BTreeMap<String, FileRecord>) -> serde_json::Result<Vec<u8>>,
+) -> Result<String, CheckpointError> {
     if dir.exists() {
         return Err(CheckpointError::Exists { dir: dir.to_path_buf() });
     }
@@ -140,24 +167,12 @@ pub fn save(model: &SdvtModel, info: &CheckpointInfo, dir: &Path) -> Result<Stri
     fs::create_dir(&tmp).map_err(io_err(&tmp))?;
 
     let weights_path = tmp.join(WEIGHTS_FILE);
-    let weights = weights_bytes(model, &weights_path)?;
+    let weights = weights_bytes(vs, &weights_path)?;
     write_synced(&weights_path, &weights)?;
     let mut files = BTreeMap::new();
     files.insert(WEIGHTS_FILE.to_owned(), FileRecord { sha256: sha256_hex(&weights), bytes: weights.len() as u64 });
 
-    let normalisers = model.policy.normalisers().clone();
-    let manifest = Manifest {
-        format_version: FORMAT_VERSION,
-        info: info.clone(),
-        config: model.config.clone(),
-        dims: model.dims,
-        num_subtasks: model.config.vae_mixture_num,
-        latent_dim: model.config.latent_dim,
-        composition_mean: normalisers.prob.as_ref().map(|p| p.mean.clone()),
-        normalisers,
-        files,
-    };
-    let manifest_bytes = serde_json::to_vec_pretty(&manifest)
+    let manifest_bytes = manifest(files)
         .map_err(|e| CheckpointError::Malformed { file: tmp.join(MANIFEST_FILE), reason: e.to_string() })?;
     write_synced(&tmp.join(MANIFEST_FILE), &manifest_bytes)?;
     let sha = sha256_hex(&manifest_bytes);
@@ -179,9 +194,26 @@ pub struct Verified {
     pub contents: HashMap<String, Vec<u8>>,
 }
 
+/// What every manifest holds, whatever its model: read first, to verify the files and to
+/// send the manifest to the reader of its kind.
+#[derive(Deserialize)]
+pub(crate) struct Envelope {
+    format_version: u32,
+    pub source: ConfigSource,
+    files: BTreeMap<String, FileRecord>,
+}
+
+/// A verified directory before its manifest is read as a particular kind.
+pub(crate) struct VerifiedFiles {
+    pub envelope: Envelope,
+    pub manifest_bytes: Vec<u8>,
+    pub sha256: String,
+    pub contents: HashMap<String, Vec<u8>>,
+}
+
 /// Read and verify manifest.sha256 and manifest.json, and the hash and size of every file the
 /// manifest lists.
-pub fn verify(dir: &Path) -> Result<Verified, CheckpointError> {
+pub(crate) fn verify_files(dir: &Path) -> Result<VerifiedFiles, CheckpointError> {
     let hash_path = dir.join(MANIFEST_HASH_FILE);
     let manifest_path = dir.join(MANIFEST_FILE);
     let read = |path: &Path| -> Result<Vec<u8>, CheckpointError> {
@@ -205,13 +237,13 @@ pub fn verify(dir: &Path) -> Result<Verified, CheckpointError> {
     if actual != expected {
         return Err(CheckpointError::HashMismatch { file: manifest_path, expected: expected.into(), actual });
     }
-    let manifest: Manifest = serde_json::from_slice(&manifest_bytes)
+    let envelope: Envelope = serde_json::from_slice(&manifest_bytes)
         .map_err(|e| CheckpointError::Malformed { file: manifest_path.clone(), reason: e.to_string() })?;
-    if manifest.format_version != FORMAT_VERSION {
-        return Err(CheckpointError::UnsupportedVersion { file: manifest_path, found: manifest.format_version });
+    if envelope.format_version != FORMAT_VERSION {
+        return Err(CheckpointError::UnsupportedVersion { file: manifest_path, found: envelope.format_version });
     }
     let mut contents = HashMap::new();
-    for (name, record) in &manifest.files {
+    for (name, record) in &envelope.files {
         let path = dir.join(name);
         let bytes = read(&path)?;
         if bytes.len() as u64 != record.bytes {
@@ -227,22 +259,107 @@ pub fn verify(dir: &Path) -> Result<Verified, CheckpointError> {
         }
         contents.insert(name.clone(), bytes);
     }
-    Ok(Verified { manifest, sha256: expected.to_owned(), contents })
+    Ok(VerifiedFiles { envelope, manifest_bytes, sha256: expected.to_owned(), contents })
 }
 
-/// Load and verify a checkpoint onto `device`.
-pub fn load(dir: &Path, device: Device) -> Result<Checkpoint, CheckpointError> {
-    let Verified { manifest, sha256, contents } = verify(dir)?;
+/// The method preset of a verified checkpoint, to pick its reader.
+pub fn preset_of(dir: &Path) -> Result<String, CheckpointError> {
+    Ok(verify_files(dir)?.envelope.source.preset)
+}
+
+pub use crate::config::BASELINE_PRESETS;
+
+/// The manifest of a baseline outside the SDVT family (MAML, PEARL): the shared directory
+/// format with the model's variables as its weights and no normalisers or subtask fields.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BaselineManifest {
+    pub format_version: u32,
+    #[serde(flatten)]
+    pub info: CheckpointInfo,
+    #[serde(deserialize_with = "Config::deserialize_stored")]
+    pub config: Config,
+    pub dims: Dims,
+    pub files: BTreeMap<String, FileRecord>,
+}
+
+/// Write a baseline's variables as a new checkpoint directory (atomically); returns its sha256.
+pub(crate) fn save_baseline(
+    vs: &nn::VarStore,
+    config: &Config,
+    dims: Dims,
+    info: &CheckpointInfo,
+    dir: &Path,
+) -> Result<String, CheckpointError> {
+    write_dir(vs, dir, |files| {
+        serde_json::to_vec_pretty(&BaselineManifest {
+            format_version: FORMAT_VERSION,
+            info: info.clone(),
+            config: config.clone(),
+            dims,
+            files,
+        })
+    })
+}
+
+/// A verified baseline checkpoint: its manifest, sha256 and file contents.
+pub(crate) struct VerifiedBaseline {
+    pub manifest: BaselineManifest,
+    pub contents: HashMap<String, Vec<u8>>,
+    pub sha256: String,
+}
+
+/// Verify a checkpoint of baseline `preset` and read its manifest; the caller builds the model
+/// and loads the weights from the verified contents.
+pub(crate) fn read_baseline(dir: &Path, preset: &str) -> Result<VerifiedBaseline, CheckpointError> {
+    let verified = verify_files(dir)?;
+    let manifest_path = dir.join(MANIFEST_FILE);
+    if verified.envelope.source.preset != preset {
+        return Err(CheckpointError::OtherKind {
+            file: manifest_path,
+            preset: verified.envelope.source.preset,
+            reader: "this reader is for another preset's checkpoints",
+        });
+    }
+    let manifest: BaselineManifest = serde_json::from_slice(&verified.manifest_bytes)
+        .map_err(|e| CheckpointError::Malformed { file: manifest_path, reason: e.to_string() })?;
+    Ok(VerifiedBaseline { manifest, contents: verified.contents, sha256: verified.sha256 })
+}
+
+/// Read and verify an SDVT-family checkpoint (every preset but the [`BASELINE_PRESETS`], whose
+/// checkpoints the `maml` and `pearl` modules read).
+pub fn verify(dir: &Path) -> Result<Verified, CheckpointError> {
+    let VerifiedFiles { envelope, manifest_bytes, sha256, contents } = verify_files(dir)?;
+    let manifest_path = dir.join(MANIFEST_FILE);
+    if BASELINE_PRESETS.contains(&envelope.source.preset.as_str()) {
+        return Err(CheckpointError::OtherKind {
+            file: manifest_path,
+            preset: envelope.source.preset,
+            reader:
+                "MAML and PEARL checkpoints have readers of their own in sdvt-core (the server does not serve them yet)",
+        });
+    }
+    let manifest: Manifest = serde_json::from_slice(&manifest_bytes)
+        .map_err(|e| CheckpointError::Malformed { file: manifest_path, reason: e.to_string() })?;
+    Ok(Verified { manifest, sha256, contents })
+}
+
+/// Copy the verified weights file into `vs`: every stored tensor must be one of its variables,
+/// of the same shape and kind, and every variable must be stored.
+pub(crate) fn load_weights(
+    vs: &nn::VarStore,
+    dir: &Path,
+    contents: &HashMap<String, Vec<u8>>,
+    preset: &str,
+) -> Result<(), CheckpointError> {
     let weights_path = dir.join(WEIGHTS_FILE);
     let weights = contents.get(WEIGHTS_FILE).ok_or_else(|| CheckpointError::Missing { file: weights_path.clone() })?;
     let malformed = |reason: String| CheckpointError::Malformed { file: weights_path.clone(), reason };
     let stored = safetensors::SafeTensors::deserialize(weights).map_err(|e| malformed(e.to_string()))?;
-
-    let mut model = SdvtModel::new(&manifest.config, manifest.dims, device, 0);
-    let variables = model.vs.variables();
+    let variables = vs.variables();
     let stored_names: Vec<String> = stored.names().into_iter().cloned().collect();
     if let Some(extra) = stored_names.iter().find(|n| !variables.contains_key(n.as_str())) {
-        return Err(malformed(format!("tensor `{extra}` does not belong to a {} model", manifest.info.source.preset)));
+        return Err(malformed(format!("tensor `{extra}` does not belong to a {preset} model")));
     }
     for (name, var) in &variables {
         let view = stored.tensor(name).map_err(|_| malformed(format!("tensor `{name}` is missing")))?;
@@ -258,6 +375,14 @@ pub fn load(dir: &Path, device: Device) -> Result<Checkpoint, CheckpointError> {
         }
         tch::no_grad(|| var.shallow_clone().copy_(&tensor));
     }
+    Ok(())
+}
+
+/// Load and verify a checkpoint onto `device`.
+pub fn load(dir: &Path, device: Device) -> Result<Checkpoint, CheckpointError> {
+    let Verified { manifest, sha256, contents } = verify(dir)?;
+    let mut model = SdvtModel::new(&manifest.config, manifest.dims, device, 0);
+    load_weights(&model.vs, dir, &contents, &manifest.info.source.preset)?;
     let normalisers = manifest.normalisers.clone();
     let expected = model.policy.normalisers();
     let dims_match = normalisers.state.dim() == expected.state.dim()

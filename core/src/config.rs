@@ -30,7 +30,14 @@ pub enum ConfigError {
     PresetFile { file: String, reason: String },
 }
 
-pub const METHOD_PRESETS: [&str; 7] = ["sdvt", "sdvt-lw", "sd", "sd-lw", "ldm", "varibad", "rl2"];
+pub const METHOD_PRESETS: [&str; 9] = ["sdvt", "sdvt-lw", "sd", "sd-lw", "ldm", "varibad", "rl2", "maml", "pearl"];
+/// The baselines outside the SDVT family, with models and checkpoints of their own
+/// (`crate::maml`, `crate::pearl`).
+pub const MAML_PRESET: &str = "maml";
+pub const PEARL_PRESET: &str = "pearl";
+pub const BASELINE_PRESETS: [&str; 2] = [MAML_PRESET, PEARL_PRESET];
+/// The presets that share SDVT's encoder, decoders and policy (all but MAML and PEARL).
+pub const SDVT_FAMILY_PRESETS: [&str; 7] = ["sdvt", "sdvt-lw", "sd", "sd-lw", "ldm", "varibad", "rl2"];
 pub const SIZE_PROFILES: [&str; 2] = ["paper", "cpu"];
 
 const COMMON: &str = include_str!("../presets/common.toml");
@@ -44,6 +51,8 @@ fn method_file(name: &str) -> Option<&'static str> {
         "ldm" => include_str!("../presets/methods/ldm.toml"),
         "varibad" => include_str!("../presets/methods/varibad.toml"),
         "rl2" => include_str!("../presets/methods/rl2.toml"),
+        "maml" => include_str!("../presets/methods/maml.toml"),
+        "pearl" => include_str!("../presets/methods/pearl.toml"),
         _ => return None,
     })
 }
@@ -156,10 +165,6 @@ impl BenchmarkSpec {
     }
 }
 
-fn default_imagined_reward_max() -> f64 {
-    10.0
-}
-
 /// How virtual training draws its imaginary tasks (docs/method.md, "Virtual training"; the
 /// preset key `virtual_dist`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -174,7 +179,8 @@ pub enum VirtualDist {
 }
 
 /// Every hyperparameter, under the reference's argument name. See `presets/common.toml` for
-/// the meaning and the paper's symbol of each key.
+/// the meaning and the paper's symbol of each key. Stored configurations are read with
+/// [`Config::deserialize_stored`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
@@ -245,10 +251,46 @@ pub struct Config {
     pub virtual_ratio_increment: f64,
     pub virtual_dist: VirtualDist,
     pub scale_virtual_ratio_to_run: bool,
-    /// Imagined rewards are clipped to [0, this] (common.toml; absent in checkpoints written
-    /// before the key existed, which used 10).
-    #[serde(default = "default_imagined_reward_max")]
     pub imagined_reward_max: f64,
+
+    pub maml_hidden_sizes: Vec<usize>,
+    pub maml_meta_batch_size: usize,
+    pub maml_episodes_per_task: usize,
+    pub maml_inner_lr: f64,
+    pub maml_num_grad_updates: usize,
+    pub maml_max_kl: f64,
+    pub maml_cg_iters: usize,
+    pub maml_cg_damping: f64,
+    pub maml_backtrack_ratio: f64,
+    pub maml_max_backtracks: usize,
+    pub maml_center_adv: bool,
+    pub maml_action_scale: f64,
+
+    pub pearl_latent_size: usize,
+    pub pearl_encoder_hidden_sizes: Vec<usize>,
+    pub pearl_net_hidden_sizes: Vec<usize>,
+    pub pearl_num_train_tasks: usize,
+    pub pearl_meta_batch_size: usize,
+    pub pearl_num_initial_steps: usize,
+    pub pearl_num_tasks_sample: usize,
+    pub pearl_num_steps_prior: usize,
+    pub pearl_num_extra_rl_steps_posterior: usize,
+    pub pearl_num_steps_per_epoch: usize,
+    pub pearl_batch_size: usize,
+    pub pearl_embedding_batch_size: usize,
+    pub pearl_reward_scale: f64,
+    pub pearl_lr: f64,
+    pub pearl_kl_lambda: f64,
+    pub pearl_soft_target_tau: f64,
+    pub pearl_replay_buffer_size: usize,
+}
+
+impl Default for Config {
+    /// `common.toml` as it is: every key's shared default.
+    fn default() -> Self {
+        let table = parse_table("common.toml", COMMON).expect("common.toml parses");
+        Value::Table(table).try_into().expect("common.toml holds every key")
+    }
 }
 
 /// Where a resolved configuration came from, recorded in checkpoints.
@@ -261,6 +303,20 @@ pub struct ConfigSource {
 }
 
 impl Config {
+    /// A stored configuration (a checkpoint manifest, run.json): a key written before it existed
+    /// takes its `common.toml` default; an unknown key is still refused. For
+    /// `#[serde(deserialize_with)]`.
+    pub fn deserialize_stored<'de, D: serde::Deserializer<'de>>(stored: D) -> Result<Config, D::Error> {
+        use serde::de::Error;
+        let stored = serde_json::Map::<String, serde_json::Value>::deserialize(stored)?;
+        let mut merged = match serde_json::to_value(Config::default()).map_err(D::Error::custom)? {
+            serde_json::Value::Object(map) => map,
+            _ => return Err(D::Error::custom("a configuration serialises as a map")),
+        };
+        merged.extend(stored);
+        serde_json::from_value(serde_json::Value::Object(merged)).map_err(D::Error::custom)
+    }
+
     /// Resolve `preset < profile < benchmark < overrides`. `profile = None` takes the
     /// benchmark's default profile. Overrides are `key=value` strings.
     pub fn resolve(
@@ -368,6 +424,30 @@ impl Config {
         }
         if self.tbptt_stepsize == 0 {
             return invalid("tbptt_stepsize", "must be positive");
+        }
+        if self.maml_hidden_sizes.is_empty() {
+            return invalid("maml_hidden_sizes", "needs at least one hidden layer");
+        }
+        if self.maml_meta_batch_size == 0 || self.maml_episodes_per_task == 0 {
+            return invalid("maml_meta_batch_size", "tasks and episodes per task must be positive");
+        }
+        if self.maml_max_kl.is_nan() || self.maml_max_kl <= 0.0 {
+            return invalid("maml_max_kl", "must be positive");
+        }
+        if !(0.0..1.0).contains(&self.maml_backtrack_ratio) || self.maml_backtrack_ratio == 0.0 {
+            return invalid("maml_backtrack_ratio", "must be in (0, 1)");
+        }
+        if self.pearl_latent_size == 0 || self.pearl_net_hidden_sizes.is_empty() {
+            return invalid("pearl_latent_size", "z and the SAC networks need a positive size");
+        }
+        if self.pearl_num_train_tasks == 0 || self.pearl_meta_batch_size == 0 || self.pearl_batch_size == 0 {
+            return invalid("pearl_meta_batch_size", "instances and batches must be positive");
+        }
+        if self.pearl_embedding_batch_size == 0 || self.pearl_replay_buffer_size == 0 {
+            return invalid("pearl_embedding_batch_size", "context batches and buffers must be positive");
+        }
+        if self.maml_action_scale.is_nan() || self.maml_action_scale <= 0.0 {
+            return invalid("maml_action_scale", "must be positive");
         }
         Ok(())
     }

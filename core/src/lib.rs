@@ -5,6 +5,8 @@
 //! * [`losses`]: every ELBO term and the combined VAE loss;
 //! * [`protocol`]: the step protocol (batched single-step API) used for acting, on the libtorch
 //!   model or on its dense CPU copy (`dense`: packed weights, kernels, the helper thread);
+//! * [`maml`]: MAML's Gaussian MLP policy and inner-loop adaptation (the baseline preset `maml`);
+//! * [`pearl`]: PEARL's context encoder and SAC networks (the baseline preset `pearl`);
 //! * [`noise`]: the seeded random streams and the session-seed function;
 //! * [`checkpoint`]: the self-describing, verified checkpoint format.
 
@@ -15,10 +17,12 @@ mod dense;
 pub mod device;
 pub mod encoder;
 pub mod losses;
+pub mod maml;
 pub mod model;
 pub mod nets;
 pub mod noise;
 pub mod normaliser;
+pub mod pearl;
 pub mod policy;
 pub mod protocol;
 pub mod test_hooks;

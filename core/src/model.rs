@@ -44,6 +44,12 @@ impl Dims {
     }
 }
 
+/// Held while a model seeds libtorch's global generator and draws its initial weights.
+pub(crate) fn init_lock() -> std::sync::MutexGuard<'static, ()> {
+    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    INIT.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 #[derive(Debug)]
 pub struct SdvtModel {
     pub config: Config,
@@ -61,8 +67,7 @@ impl SdvtModel {
     /// The generator is global, so construction holds a lock: models built concurrently get
     /// the same weights for the same seed.
     pub fn new(config: &Config, dims: Dims, device: Device, init_seed: u64) -> Self {
-        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-        let _guard = INIT.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let _guard = init_lock();
         tch::manual_seed(init_seed as i64);
         let vs = nn::VarStore::new(device);
         let root = vs.root();

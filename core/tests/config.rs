@@ -132,3 +132,53 @@ fn benchmark_names_parse_into_their_kind_and_print_back() {
         assert_eq!(bad.parse::<BenchmarkName>(), Err(ConfigError::UnknownBenchmark(bad.into())), "{bad}");
     }
 }
+
+#[test]
+fn the_maml_preset_carries_garages_maml_trpo_values() {
+    for benchmark in ["native", "metaworld:ML10", "metaworld:ML1/reach"] {
+        let c = resolve("maml", None, benchmark, &[]).unwrap();
+        assert_eq!(c.maml_hidden_sizes, vec![100, 100], "{benchmark}");
+        assert_eq!((c.maml_meta_batch_size, c.maml_episodes_per_task, c.maml_num_grad_updates), (20, 10, 1));
+        assert_eq!((c.maml_inner_lr, c.maml_max_kl, c.policy_gamma, c.policy_tau), (0.1, 0.01, 0.99, 1.0));
+        assert_eq!((c.maml_cg_iters, c.maml_max_backtracks, c.maml_backtrack_ratio), (10, 15, 0.8));
+        assert_eq!((c.maml_cg_damping, c.maml_action_scale, c.maml_center_adv), (1e-5, 10.0, true));
+        assert_eq!(c.virtual_dist, VirtualDist::None);
+    }
+    let err = resolve("maml", None, "native", &["maml_backtrack_ratio=1.0"]).unwrap_err();
+    assert_eq!(err.to_string(), "`maml_backtrack_ratio`: must be in (0, 1)");
+}
+
+#[derive(serde::Deserialize)]
+struct Stored {
+    #[serde(deserialize_with = "Config::deserialize_stored")]
+    config: Config,
+}
+
+#[test]
+fn a_stored_configuration_without_newer_keys_takes_their_defaults_and_unknown_keys_are_refused() {
+    let mut stored = serde_json::to_value(resolve("sdvt-lw", None, "native", &[]).unwrap()).unwrap();
+    let map = stored.as_object_mut().unwrap();
+    map.retain(|k, _| !k.starts_with("maml_") && k != "imagined_reward_max");
+    let read: Stored = serde_json::from_value(serde_json::json!({ "config": stored.clone() })).unwrap();
+    assert_eq!(read.config.maml_hidden_sizes, Config::default().maml_hidden_sizes);
+    assert_eq!(read.config.imagined_reward_max, 10.0);
+    assert_eq!(read.config.vae_mixture_num, 5, "stored keys win");
+    stored.as_object_mut().unwrap().insert("no_such_key".into(), 1.into());
+    let refused = serde_json::from_value::<Stored>(serde_json::json!({ "config": stored })).err().unwrap();
+    assert!(refused.to_string().contains("no_such_key"), "{refused}");
+}
+
+#[test]
+fn the_pearl_preset_carries_garages_values_and_the_cpu_profile_shrinks_them() {
+    let c = resolve("pearl", Some("paper"), "metaworld:ML10", &[]).unwrap();
+    assert_eq!((c.pearl_latent_size, c.pearl_num_train_tasks, c.pearl_meta_batch_size), (7, 10, 16));
+    assert_eq!((c.pearl_encoder_hidden_sizes.clone(), c.pearl_net_hidden_sizes.clone()), (vec![200; 3], vec![300; 3]));
+    assert_eq!((c.pearl_num_initial_steps, c.pearl_num_tasks_sample, c.pearl_num_steps_prior), (4000, 15, 750));
+    assert_eq!((c.pearl_num_extra_rl_steps_posterior, c.pearl_num_steps_per_epoch), (750, 4000));
+    assert_eq!((c.pearl_batch_size, c.pearl_embedding_batch_size, c.pearl_reward_scale), (256, 64, 10.0));
+    assert_eq!((c.pearl_lr, c.pearl_kl_lambda, c.pearl_soft_target_tau, c.policy_gamma), (3e-4, 0.1, 0.005, 0.99));
+    assert_eq!(resolve("pearl", Some("paper"), "metaworld:ML45", &[]).unwrap().pearl_num_train_tasks, 45);
+    assert_eq!(resolve("pearl", Some("paper"), "metaworld:ML1/reach", &[]).unwrap().pearl_num_train_tasks, 50);
+    let cpu = resolve("pearl", None, "native", &[]).unwrap();
+    assert_eq!((cpu.pearl_net_hidden_sizes.clone(), cpu.pearl_num_steps_per_epoch), (vec![128, 128], 200));
+}

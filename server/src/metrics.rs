@@ -161,93 +161,83 @@ impl Metrics {
     /// The exposition text; `gauges` adds the values the caller owns (sessions, models).
     pub fn render(&self, active_sessions: usize, models: &[(String, String, u64)]) -> String {
         let mut out = String::with_capacity(4096);
-        let counter = |out: &mut String, name: &str, help: &str, value: u64| {
-            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {value}");
-        };
-        let _ = writeln!(
-            out,
-            "# HELP sdvt_active_sessions Open sessions.\n# TYPE sdvt_active_sessions gauge\nsdvt_active_sessions {active_sessions}"
-        );
         let load = |a: &AtomicU64| a.load(Ordering::Relaxed);
-        counter(&mut out, "sdvt_steps_total", "Steps answered.", load(&self.steps_total));
-        counter(
-            &mut out,
-            "sdvt_steps_non_finite_total",
-            "Steps refused because the model's output was not finite (the session kept its state).",
-            load(&self.steps_non_finite_total),
-        );
-        counter(
-            &mut out,
-            "sdvt_steps_cancelled_total",
-            "Steps not computed because their client had gone (the session kept its state).",
-            load(&self.steps_cancelled_total),
-        );
-        counter(
-            &mut out,
-            "sdvt_compositions_cancelled_total",
-            "Compositions not computed, or stopped, because their client had gone.",
-            load(&self.compositions_cancelled_total),
-        );
-        counter(
-            &mut out,
-            "sdvt_forward_failures_total",
-            "Forward passes that failed; their steps got INTERNAL and their sessions kept their state.",
-            load(&self.forward_failures_total),
-        );
-        counter(&mut out, "sdvt_sessions_created_total", "Sessions created.", load(&self.sessions_created_total));
-        counter(&mut out, "sdvt_sessions_restored_total", "Sessions restored.", load(&self.sessions_restored_total));
-        counter(&mut out, "sdvt_sessions_closed_total", "Sessions closed.", load(&self.sessions_closed_total));
-        counter(&mut out, "sdvt_sessions_expired_total", "Idle sessions expired.", load(&self.sessions_expired_total));
-        counter(&mut out, "sdvt_model_reloads_total", "Successful model reloads.", load(&self.model_reloads_total));
-        let _ = writeln!(
-            out,
-            "# HELP sdvt_connections_open Connections open on both ports.\n# TYPE sdvt_connections_open gauge\nsdvt_connections_open {}",
-            load(&self.connections_open)
-        );
-        let by_port = |out: &mut String, name: &str, help: &str, values: &[AtomicU64; 2]| {
-            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter");
-            for port in Port::ALL {
-                let _ = writeln!(out, "{name}{{port=\"{}\"}} {}", port.label(), load(&values[port.index()]));
-            }
-        };
-        by_port(
-            &mut out,
-            "sdvt_connections_refused_total",
-            "Connections closed at once because the server held --max-connections.",
-            &self.connections_refused_total,
-        );
-        by_port(
-            &mut out,
-            "sdvt_connections_timed_out_total",
-            "Connections closed for sending too slowly (first bytes or a request head).",
-            &self.connections_timed_out_total,
-        );
-        by_port(
-            &mut out,
-            "sdvt_accept_errors_total",
-            "Failed accepts (e.g. out of descriptors).",
-            &self.accept_errors_total,
-        );
+        let single = |value: u64| [(String::new(), value.to_string())];
+        family(&mut out, "sdvt_active_sessions", "Open sessions.", "gauge", single(active_sessions as u64));
+        let counters = [
+            ("sdvt_steps_total", "Steps answered.", &self.steps_total),
+            (
+                "sdvt_steps_non_finite_total",
+                "Steps refused because the model's output was not finite (the session kept its state).",
+                &self.steps_non_finite_total,
+            ),
+            (
+                "sdvt_steps_cancelled_total",
+                "Steps not computed because their client had gone (the session kept its state).",
+                &self.steps_cancelled_total,
+            ),
+            (
+                "sdvt_compositions_cancelled_total",
+                "Compositions not computed, or stopped, because their client had gone.",
+                &self.compositions_cancelled_total,
+            ),
+            (
+                "sdvt_forward_failures_total",
+                "Forward passes that failed; their steps got INTERNAL and their sessions kept their state.",
+                &self.forward_failures_total,
+            ),
+            ("sdvt_sessions_created_total", "Sessions created.", &self.sessions_created_total),
+            ("sdvt_sessions_restored_total", "Sessions restored.", &self.sessions_restored_total),
+            ("sdvt_sessions_closed_total", "Sessions closed.", &self.sessions_closed_total),
+            ("sdvt_sessions_expired_total", "Idle sessions expired.", &self.sessions_expired_total),
+            ("sdvt_model_reloads_total", "Successful model reloads.", &self.model_reloads_total),
+        ];
+        for (name, help, value) in counters {
+            family(&mut out, name, help, "counter", single(load(value)));
+        }
+        let open = load(&self.connections_open);
+        family(&mut out, "sdvt_connections_open", "Connections open on both ports.", "gauge", single(open));
+        let per_port = [
+            (
+                "sdvt_connections_refused_total",
+                "Connections closed at once because the server held --max-connections.",
+                &self.connections_refused_total,
+            ),
+            (
+                "sdvt_connections_timed_out_total",
+                "Connections closed for sending too slowly (first bytes or a request head).",
+                &self.connections_timed_out_total,
+            ),
+            ("sdvt_accept_errors_total", "Failed accepts (e.g. out of descriptors).", &self.accept_errors_total),
+        ];
+        for (name, help, values) in per_port {
+            let rows = Port::ALL
+                .map(|port| (format!("{{port=\"{}\"}}", port.label()), load(&values[port.index()]).to_string()));
+            family(&mut out, name, help, "counter", rows);
+        }
         self.batch_size.render(&mut out, "sdvt_batch_size", "Steps per forward pass.");
         self.queue_wait.render(&mut out, "sdvt_queue_wait_seconds", "Time a step waited for its batch.");
         self.forward.render(&mut out, "sdvt_forward_seconds", "Time of one batched forward pass.");
         self.step_latency.render(&mut out, "sdvt_step_latency_seconds", "Server-side step latency.");
-        let _ = writeln!(out, "# HELP sdvt_errors_total Errors answered, by code.\n# TYPE sdvt_errors_total counter");
-        for (i, code) in Code::ALL.iter().enumerate() {
-            let _ = writeln!(out, "sdvt_errors_total{{code=\"{}\"}} {}", code.metric_label(), load(&self.errors[i]));
-        }
-        let _ = writeln!(
-            out,
-            "# HELP sdvt_model_open_sessions Open sessions per model.\n# TYPE sdvt_model_open_sessions gauge"
-        );
-        for (id, _, open) in models {
-            let _ = writeln!(out, "sdvt_model_open_sessions{{model=\"{id}\"}} {open}");
-        }
-        let _ = writeln!(out, "# HELP sdvt_model_info The checkpoint each model serves.\n# TYPE sdvt_model_info gauge");
-        for (id, sha, _) in models {
-            let _ = writeln!(out, "sdvt_model_info{{model=\"{id}\",checkpoint_sha256=\"{sha}\"}} 1");
-        }
+        let errors = Code::ALL
+            .iter()
+            .enumerate()
+            .map(|(i, code)| (format!("{{code=\"{}\"}}", code.metric_label()), load(&self.errors[i]).to_string()));
+        family(&mut out, "sdvt_errors_total", "Errors answered, by code.", "counter", errors);
+        let open_sessions = models.iter().map(|(id, _, open)| (format!("{{model=\"{id}\"}}"), open.to_string()));
+        family(&mut out, "sdvt_model_open_sessions", "Open sessions per model.", "gauge", open_sessions);
+        let info =
+            models.iter().map(|(id, sha, _)| (format!("{{model=\"{id}\",checkpoint_sha256=\"{sha}\"}}"), "1".into()));
+        family(&mut out, "sdvt_model_info", "The checkpoint each model serves.", "gauge", info);
         out
+    }
+}
+
+/// One metric family: its HELP and TYPE lines, then a sample per (labels, value) row.
+fn family(out: &mut String, name: &str, help: &str, kind: &str, rows: impl IntoIterator<Item = (String, String)>) {
+    let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}");
+    for (labels, value) in rows {
+        let _ = writeln!(out, "{name}{labels} {value}");
     }
 }
 
@@ -273,5 +263,24 @@ mod tests {
         h.render(&mut out, "x", "help");
         assert!(out.contains("x_bucket{le=\"+Inf\"} 5"), "{out}");
         assert!(out.contains("x_count 5"));
+    }
+
+    #[test]
+    fn every_family_is_its_help_and_type_lines_then_its_samples() {
+        let metrics = Metrics::new();
+        metrics.connections_refused_total[Port::Http.index()].fetch_add(2, Ordering::Relaxed);
+        let models = [("m".to_string(), "ab".to_string(), 3u64)];
+        let out = metrics.render(7, &models);
+        for expected in [
+            "# HELP sdvt_active_sessions Open sessions.\n# TYPE sdvt_active_sessions gauge\nsdvt_active_sessions 7\n",
+            "# TYPE sdvt_steps_total counter\nsdvt_steps_total 0\n# HELP sdvt_steps_non_finite_total",
+            "# TYPE sdvt_connections_refused_total counter\nsdvt_connections_refused_total{port=\"grpc\"} 0\n\
+             sdvt_connections_refused_total{port=\"http\"} 2\n",
+            "# TYPE sdvt_model_open_sessions gauge\nsdvt_model_open_sessions{model=\"m\"} 3\n",
+            "sdvt_model_info{model=\"m\",checkpoint_sha256=\"ab\"} 1\n",
+        ] {
+            assert!(out.contains(expected), "missing {expected:?} in\n{out}");
+        }
+        assert_eq!(out.matches("# TYPE ").count(), out.matches("# HELP ").count());
     }
 }

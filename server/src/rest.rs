@@ -339,13 +339,23 @@ fn method_not_allowed(method: &Method, path: &str, allow: &'static str) -> Respo
     response
 }
 
+/// The methods a `/v1/models/{segment}` path allows: its `:reload` action takes POST, a model
+/// itself GET and HEAD. The one rule behind every 405 on that route.
+fn model_segment_allows(segment: &str) -> &'static str {
+    if segment.ends_with(":reload") {
+        "POST"
+    } else {
+        "GET,HEAD"
+    }
+}
+
 /// `GET /v1/models/{id}`; `{id}:reload` is an action, for POST only.
 async fn get_model(
     State(state): State<AppState>,
     Path(id): Path<String>,
     uri: Uri,
 ) -> Result<Json<ModelJson>, Response> {
-    if id.ends_with(":reload") {
+    if model_segment_allows(&id) == "POST" {
         return Err(method_not_allowed(&Method::GET, uri.path(), "POST"));
     }
     Ok(Json(state.service.get_model(&id).map_err(IntoResponse::into_response)?.into()))
@@ -362,7 +372,7 @@ async fn model_action(
             Ok(Json(state.service.reload_model(id).await.map_err(IntoResponse::into_response)?.into()))
         }
         // A model itself takes only GET.
-        None => Err(method_not_allowed(&Method::POST, uri.path(), "GET,HEAD")),
+        None => Err(method_not_allowed(&Method::POST, uri.path(), model_segment_allows(&segment))),
         Some(_) => Err(ApiError::new(
             Code::NotFound,
             format!("no endpoint POST /v1/models/{}; use POST /v1/models/{{id}}:reload", quoted(&segment)),
@@ -375,8 +385,7 @@ async fn model_action(
 /// the route's one segment holds two resources: a model (GET) and its `:reload` action (POST).
 async fn other_method(method: Method, uri: Uri) -> Response {
     match uri.path().strip_prefix("/v1/models/") {
-        Some(segment) if segment.ends_with(":reload") => method_not_allowed(&method, uri.path(), "POST"),
-        Some(_) => method_not_allowed(&method, uri.path(), "GET,HEAD"),
+        Some(segment) => method_not_allowed(&method, uri.path(), model_segment_allows(segment)),
         None => wrong_method(&method, uri.path(), "the Allow header lists what is").into_response(),
     }
 }
@@ -539,4 +548,16 @@ pub async fn serve(
     }
     graceful.shutdown().await;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::model_segment_allows;
+
+    #[test]
+    fn a_models_reload_action_takes_post_and_the_model_get_and_head() {
+        assert_eq!(model_segment_allows("ml10:reload"), "POST");
+        assert_eq!(model_segment_allows("ml10"), "GET,HEAD");
+        assert_eq!(model_segment_allows("a:b"), "GET,HEAD");
+    }
 }

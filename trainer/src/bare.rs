@@ -122,3 +122,80 @@ pub fn print_comparison(parts: &[(&str, f64, f64, &str)]) {
         println!("  {name:<18} {ours:>8.3} s vs {bare:>8.3} s ({what}): {:.2}x", ours / bare.max(1e-9));
     }
 }
+
+/// Bare counterparts of MAML's parts: the policy MLP called directly on ready tensors.
+#[derive(Debug, Clone, Copy)]
+pub struct MamlBareTimings {
+    /// One forward of θ on `slots` rows (what every environment step of collection needs).
+    pub forward_per_step_s: f64,
+    /// One policy-gradient forward and backward over one task's batch of `rows` rows (what an
+    /// inner step needs; TRPO's step takes many such passes per task).
+    pub gradient_per_task_s: f64,
+}
+
+/// Time the bare MAML passes on `policy` (means over repeated calls).
+pub fn maml_bare_timings(policy: &sdvt_core::maml::MamlPolicy, slots: usize, rows: usize) -> MamlBareTimings {
+    use sdvt_core::maml::distribution;
+    let (s, a) = (policy.dims.obs_dim as i64, policy.dims.action_dim as i64);
+    let params = policy.params();
+    let obs = randn(&[slots as i64, s]);
+    let forward_per_step_s = mean_time(200, || {
+        let _ = tch::no_grad(|| distribution(&params, &obs).mean);
+    });
+    let (batch_obs, batch_actions, advantages) =
+        (randn(&[rows as i64, s]), randn(&[rows as i64, a]), randn(&[rows as i64]));
+    let gradient_per_task_s = mean_time(20, || {
+        let loss = -(distribution(&params, &batch_obs).log_prob(&batch_actions) * &advantages).mean(Kind::Float);
+        let _ = Tensor::run_backward(&[loss], &params, false, false);
+    });
+    MamlBareTimings { forward_per_step_s, gradient_per_task_s }
+}
+
+/// Bare counterparts of PEARL's parts: its networks called directly on ready tensors.
+#[derive(Debug, Clone, Copy)]
+pub struct PearlBareTimings {
+    /// One policy forward on `slots` rows of (s, z) (every environment step of collection).
+    pub forward_per_step_s: f64,
+    /// The passes of one gradient step: the posterior of the context batch, the Q, V and policy
+    /// losses on the RL batch, and one backward through their sum (no sampling, no optimiser).
+    pub gradient_step_s: f64,
+}
+
+pub fn pearl_bare_timings(agent: &sdvt_core::pearl::PearlAgent, slots: usize) -> PearlBareTimings {
+    let c = &agent.config;
+    let (s, a, l) = (agent.dims.obs_dim as i64, agent.dims.action_dim as i64, c.pearl_latent_size as i64);
+    let (t, b, n) = (c.pearl_meta_batch_size as i64, c.pearl_batch_size as i64, c.pearl_embedding_batch_size as i64);
+    let (obs, z, noise) = (randn(&[slots as i64, s]), randn(&[slots as i64, l]), randn(&[slots as i64, a]));
+    let forward_per_step_s = mean_time(200, || {
+        let _ = tch::no_grad(|| agent.act(&obs, &z, &noise).action);
+    });
+    let context = randn(&[t, n, sdvt_core::pearl::PearlAgent::context_width(agent.dims) as i64]);
+    let (batch_obs, actions, next_obs) = (randn(&[t * b, s]), randn(&[t * b, a]).tanh(), randn(&[t * b, s]));
+    let (rewards, z_noise, action_noise) = (randn(&[t * b]), randn(&[t, l]), randn(&[t * b, a]));
+    let gradient_step_s = mean_time(10, || {
+        let posterior = agent.posterior(&context);
+        let z = posterior.sample(&z_noise).repeat_interleave_self_int(b, 0, None);
+        let new = agent.act(&batch_obs, &z.detach(), &action_noise);
+        let (q1, q2) = agent.q_values(&batch_obs, &actions, &z);
+        let target = tch::no_grad(|| agent.target_value(&next_obs, &z)) + &rewards;
+        let (n1, n2) = agent.q_values(&batch_obs, &new.action, &z.detach());
+        let min_q = n1.minimum(&n2);
+        let v = agent.value(&batch_obs, &z.detach());
+        let loss = posterior.kl_to_prior().sum(Kind::Float)
+            + (&q1 - &target).square().mean(Kind::Float)
+            + (&q2 - &target).square().mean(Kind::Float)
+            + (v - (&min_q - &new.log_prob).detach()).square().mean(Kind::Float)
+            + (&new.log_prob - &min_q).mean(Kind::Float);
+        loss.backward();
+    });
+    PearlBareTimings { forward_per_step_s, gradient_step_s }
+}
+
+fn mean_time(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let start = Instant::now();
+    for _ in 0..reps {
+        f();
+    }
+    start.elapsed().as_secs_f64() / reps as f64
+}

@@ -342,6 +342,29 @@ impl MetricsLog {
         &self.path
     }
 
+    /// Drops the records of iterations after `iteration`: a run killed after logging an
+    /// iteration but before checkpointing it repeats that iteration when resumed, and its log
+    /// must hold each iteration once. The file is rewritten atomically (temporary file, rename).
+    pub fn forget_after(&mut self, iteration: u64) -> Result<()> {
+        let context = || format!("rewriting {}", self.path.display());
+        let text = fs::read_to_string(&self.path).with_context(context)?;
+        let kept: String = text
+            .lines()
+            .filter(|line| {
+                let logged = serde_json::from_str::<serde_json::Value>(line).ok().and_then(|r| r["iteration"].as_u64());
+                logged.is_some_and(|i| i <= iteration)
+            })
+            .flat_map(|line| [line, "\n"])
+            .collect();
+        if kept.len() == text.len() {
+            return Ok(());
+        }
+        let tmp = self.path.with_extension("jsonl.tmp");
+        fs::write(&tmp, kept).and_then(|()| fs::rename(&tmp, &self.path)).with_context(context)?;
+        *self = Self::open(self.path.parent().unwrap_or(Path::new(".")))?;
+        Ok(())
+    }
+
     /// Appends `record`, which must be a JSON object, as one line. The line goes out in a
     /// single unbuffered write, so a crash cannot leave half of it behind in a buffer.
     pub fn append(&mut self, record: &serde_json::Value) -> Result<()> {
@@ -619,6 +642,28 @@ mod tests {
         assert!(serde_json::from_str::<serde_json::Value>(lines[1]).is_err());
         assert_eq!(serde_json::from_str::<serde_json::Value>(lines[2]).unwrap(), json!({"frames": 200}));
         assert!(text.ends_with('\n'));
+    }
+
+    #[test]
+    fn a_resumed_log_forgets_the_iterations_after_its_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut log = MetricsLog::open(dir.path()).unwrap();
+        for i in 1..=4u64 {
+            log.append(&json!({"iteration": i})).unwrap();
+        }
+        let path = dir.path().join(MetricsLog::FILE_NAME);
+        OpenOptions::new().append(true).open(&path).unwrap().write_all(b"{\"iteration\": 5").unwrap();
+        let mut log = MetricsLog::open(dir.path()).unwrap();
+        log.forget_after(3).unwrap();
+        log.append(&json!({"iteration": 4})).unwrap();
+        let logged: Vec<u64> = fs::read_to_string(&path)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["iteration"].as_u64().unwrap())
+            .collect();
+        assert_eq!(logged, [1, 2, 3, 4]);
+        log.forget_after(4).unwrap();
+        assert_eq!(fs::read_to_string(&path).unwrap().lines().count(), 4, "nothing after 4: nothing dropped");
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! Meta-training on the native benchmark with real libtorch: which parameters each phase
 //! changes, virtual iterations, and exact resume.
 mod common;
-use sdvt_core::config::{BenchmarkSpec, Config, METHOD_PRESETS};
+use sdvt_core::config::{BenchmarkSpec, Config, SDVT_FAMILY_PRESETS};
 use sdvt_core::{Dims, ParamGroup, SdvtModel};
 use sdvt_trainer::env::EnvPool;
 use sdvt_trainer::native::NativePool;
@@ -45,7 +45,7 @@ fn changed(before: &HashMap<ParamGroup, Vec<Tensor>>, t: &Trainer, group: ParamG
 
 #[test]
 fn each_phase_trains_its_own_parameters_for_every_preset() {
-    for preset in METHOD_PRESETS {
+    for preset in SDVT_FAMILY_PRESETS {
         for vae_updates in ["num_vae_updates=2", "num_vae_updates=0"] {
             let info = info(preset, &[vae_updates, "virtual_ratio=0.0"]);
             let mut t = trainer(&info);

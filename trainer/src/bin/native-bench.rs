@@ -185,7 +185,110 @@ fn main() -> anyhow::Result<()> {
     let stepping_allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
     println!("allocations in 1,000,000 steps and 10,000 resets: {stepping_allocations}");
     anyhow::ensure!(stepping_allocations == 0, "stepping allocated");
-    trainer_end_to_end(version, iterations, total_steps as f64 / total_time, &sets)
+    let raw_steps_per_s = total_steps as f64 / total_time;
+    trainer_end_to_end(version, iterations, raw_steps_per_s, &sets)?;
+    maml_end_to_end(version, iterations.div_ceil(4), raw_steps_per_s)?;
+    pearl_end_to_end(version, iterations, raw_steps_per_s)
+}
+
+/// Meta-training iterations of PEARL (`cpu` profile) on one thread after the first (which also
+/// collects the initial steps), each part against its bare counterpart.
+fn pearl_end_to_end(version: WorldVersion, iterations: u64, raw_steps_per_s: f64) -> anyhow::Result<()> {
+    use sdvt_core::config::{BenchmarkName, BenchmarkSpec, Config};
+    use sdvt_trainer::env::EnvPool;
+    use sdvt_trainer::native::NativePool;
+    let split = Split::default_for(version)?;
+    let spec = BenchmarkSpec { name: BenchmarkName::Native.to_string(), num_train_tasks: split.train.len() };
+    let (c, _) = Config::resolve(sdvt_core::pearl::PRESET, Some("cpu"), &spec, &[])?;
+    let pool = NativePool::new(World::builtin(version)?, split, c.seed, c.num_processes)?;
+    let dims = sdvt_core::Dims { obs_dim: pool.benchmark().obs_dim, action_dim: pool.benchmark().action_dim };
+    let agent = sdvt_core::pearl::PearlAgent::new(&c, dims, tch::Device::Cpu, c.seed);
+    let mut trainer = sdvt_trainer::pearl::PearlTrainer::new(agent, Box::new(pool));
+    trainer.iteration()?;
+    let (mut collect, mut update) = (0.0, 0.0);
+    let start = Instant::now();
+    for _ in 0..iterations {
+        let stats = trainer.iteration()?;
+        (collect, update) = (collect + stats.collect_s, update + stats.update_s);
+    }
+    let (wall, n, frames) = (start.elapsed().as_secs_f64(), iterations as f64, trainer.frames_per_iteration() as f64);
+    println!(
+        "PEARL end to end (cpu profile, {} instances sampled, {} gradient steps, one thread): {:.0} frames/s over \
+         {iterations} iterations",
+        c.pearl_num_tasks_sample,
+        c.pearl_num_steps_per_epoch,
+        frames * n / wall
+    );
+    let bare = sdvt_trainer::bare::pearl_bare_timings(&trainer.agent, c.num_processes);
+    let steps_per_episode_round = (frames / c.max_episode_steps as f64 / c.pearl_num_tasks_sample as f64).round();
+    sdvt_trainer::bare::print_comparison(&[
+        (
+            "collection",
+            collect / n,
+            frames / raw_steps_per_s + bare.forward_per_step_s * steps_per_episode_round * c.max_episode_steps as f64,
+            "raw env + one bare forward per step of each round",
+        ),
+        (
+            "gradient steps",
+            update / n,
+            bare.gradient_step_s * c.pearl_num_steps_per_epoch as f64,
+            "bare forward and backward passes",
+        ),
+    ]);
+    Ok(())
+}
+
+/// Meta-training iterations of MAML (`cpu` profile) on one thread, each part against its bare
+/// counterpart.
+fn maml_end_to_end(version: WorldVersion, iterations: u64, raw_steps_per_s: f64) -> anyhow::Result<()> {
+    use sdvt_core::config::{BenchmarkName, BenchmarkSpec, Config};
+    use sdvt_trainer::env::EnvPool;
+    use sdvt_trainer::native::NativePool;
+    let split = Split::default_for(version)?;
+    let spec = BenchmarkSpec { name: BenchmarkName::Native.to_string(), num_train_tasks: split.train.len() };
+    let (c, _) = Config::resolve(sdvt_core::maml::PRESET, Some("cpu"), &spec, &[])?;
+    let pool = NativePool::new(World::builtin(version)?, split, c.seed, c.num_processes)?;
+    let dims = sdvt_core::Dims { obs_dim: pool.benchmark().obs_dim, action_dim: pool.benchmark().action_dim };
+    let policy = sdvt_core::maml::MamlPolicy::new(&c, dims, tch::Device::Cpu, c.seed);
+    let mut trainer = sdvt_trainer::maml::MamlTrainer::new(policy, Box::new(pool));
+    let (mut collect, mut adapt, mut update) = (0.0, 0.0, 0.0);
+    let start = Instant::now();
+    for _ in 0..iterations {
+        let stats = trainer.iteration()?;
+        (collect, adapt, update) = (collect + stats.collect_s, adapt + stats.adapt_s, update + stats.update_s);
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let n = iterations as f64;
+    let frames = trainer.frames_per_iteration() as f64;
+    println!(
+        "MAML end to end (cpu profile, {} tasks x {} episodes per phase, {} slots, one thread): {:.0} frames/s over \
+         {iterations} iterations",
+        c.maml_meta_batch_size,
+        c.maml_episodes_per_task,
+        c.num_processes,
+        frames * n / wall
+    );
+    let rows = c.maml_episodes_per_task * c.max_episode_steps;
+    let bare = sdvt_trainer::bare::maml_bare_timings(&trainer.policy, c.num_processes, rows);
+    let env_steps_per_phase = (c.maml_meta_batch_size * c.maml_episodes_per_task) as f64 / c.num_processes as f64;
+    let waves = env_steps_per_phase.ceil() * c.max_episode_steps as f64 * (c.maml_num_grad_updates + 1) as f64;
+    let inner_steps = (c.maml_meta_batch_size * c.maml_num_grad_updates) as f64;
+    sdvt_trainer::bare::print_comparison(&[
+        (
+            "collection",
+            collect / n,
+            frames / raw_steps_per_s + bare.forward_per_step_s * waves,
+            "raw env + one bare forward per wave step",
+        ),
+        ("inner steps", adapt / n, bare.gradient_per_task_s * inner_steps, "one bare gradient per task"),
+        (
+            "TRPO step",
+            update / n,
+            bare.gradient_per_task_s * c.maml_meta_batch_size as f64,
+            "one bare gradient per task",
+        ),
+    ]);
+    Ok(())
 }
 
 /// Meta-training iterations of SDVT-LW (`cpu` profile) on one thread, after one warm-up

@@ -7,9 +7,11 @@ use crate::env::TaskSet;
 use crate::eval::v3::{evaluate_v3, V3Options};
 use crate::eval::{evaluate, write_eval, write_trace_csv, EvalOptions, EvalSetup, EvalTable};
 use crate::logging::Progress;
+use crate::maml::eval::evaluate_maml;
 use crate::metaworld;
+use crate::pearl::eval::evaluate_pearl;
 use clap::{Args, ValueEnum};
-use sdvt_core::checkpoint;
+use sdvt_core::{checkpoint, maml, pearl};
 use std::path::{Path, PathBuf};
 use tch::Device;
 
@@ -100,8 +102,30 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     tch::set_num_threads(threads);
     metaworld::set_default_workers(workers.unwrap_or(0));
     ray.apply();
-    let loaded = checkpoint::load(&checkpoint, Device::Cpu)?;
-    let benchmark = loaded.manifest.info.benchmark.clone();
+    let preset = checkpoint::preset_of(&checkpoint)?;
+    if checkpoint::BASELINE_PRESETS.contains(&preset.as_str()) {
+        anyhow::ensure!(
+            protocol == Protocol::Paper,
+            "MAML and PEARL checkpoints are evaluated with --protocol paper only"
+        );
+        anyhow::ensure!(!trace, "--trace is for the SDVT family's checkpoints");
+    }
+    let agent = match preset.as_str() {
+        maml::PRESET => {
+            let (policy, manifest, _) = maml::load_checkpoint(&checkpoint, Device::Cpu)?;
+            (Agent::Maml(Box::new(policy)), manifest.info)
+        }
+        pearl::PRESET => {
+            let (agent, manifest, _) = pearl::load_checkpoint(&checkpoint, Device::Cpu)?;
+            (Agent::Pearl(Box::new(agent)), manifest.info)
+        }
+        _ => {
+            let loaded = checkpoint::load(&checkpoint, Device::Cpu)?;
+            (Agent::Sdvt(Box::new(loaded.model)), loaded.manifest.info)
+        }
+    };
+    let (agent, info) = agent;
+    let benchmark = info.benchmark.clone();
     let split = split.unwrap_or(match protocol {
         Protocol::Paper => SplitArg::All,
         Protocol::MetaworldV3 => SplitArg::Test,
@@ -128,19 +152,32 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         variants,
         deterministic,
         seed,
-        preset: loaded.manifest.info.source.preset.clone(),
-        frames: loaded.manifest.info.frames,
+        preset: info.source.preset.clone(),
+        frames: info.frames,
     };
     let make_pool = |slots| pool_for(&benchmark, slots);
+    let model = match agent {
+        Agent::Maml(policy) => {
+            let report = evaluate_maml(&policy, &make_pool, &setup, &mut |_| progress.inc(1))?;
+            progress.finish();
+            return publish_eval(&report, &out, &format!("eval-{split}-{mode}-seed{seed}"));
+        }
+        Agent::Pearl(agent) => {
+            let report = evaluate_pearl(&agent, &make_pool, &setup, &mut |_| progress.inc(1))?;
+            progress.finish();
+            return publish_eval(&report, &out, &format!("eval-{split}-{mode}-seed{seed}"));
+        }
+        Agent::Sdvt(model) => model,
+    };
     if protocol == Protocol::MetaworldV3 {
         anyhow::ensure!(!trace, "--trace is for the paper protocol");
         let options = V3Options { setup, adaptation_episodes, evaluation_episodes };
-        let report = evaluate_v3(&loaded.model, &make_pool, &options, &mut |_| progress.inc(1))?;
+        let report = evaluate_v3(&model, &make_pool, &options, &mut |_| progress.inc(1))?;
         progress.finish();
         return publish_eval(&report, &out, &format!("eval-metaworld-v3-{split}-{mode}-seed{seed}"));
     }
     let options = EvalOptions { setup, trace };
-    let report = evaluate(&loaded.model, &make_pool, &options, &mut |_| progress.inc(1))?;
+    let report = evaluate(&model, &make_pool, &options, &mut |_| progress.inc(1))?;
     progress.finish();
     let stem = format!("eval-{split}-{mode}-seed{seed}");
     publish_eval(&report, &out, &stem)?;
@@ -150,6 +187,13 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         println!("wrote {}", path.display());
     }
     Ok(())
+}
+
+/// A checkpoint's agent, by the reader its preset needs.
+enum Agent {
+    Sdvt(Box<sdvt_core::SdvtModel>),
+    Maml(Box<sdvt_core::maml::MamlPolicy>),
+    Pearl(Box<sdvt_core::pearl::PearlAgent>),
 }
 
 /// Write an evaluation's files, then print its table and where the files are.

@@ -9,16 +9,20 @@ mod train;
 use crate::benchmark::pool_for;
 use crate::env::EnvPool;
 use crate::eval::EvalReport;
-use crate::run::RunOptions;
+use crate::maml::MamlTrainer;
+use crate::pearl::PearlTrainer;
+use crate::run::{Learner, RunOptions};
 use crate::run_dir::{RunDir, RunInfo};
 use crate::train::Trainer;
 use clap::{Args, Parser, Subcommand};
+use sdvt_core::maml::{self, MamlPolicy};
+use sdvt_core::pearl::{self, PearlAgent};
 use sdvt_core::SdvtModel;
 
 #[derive(Parser)]
 #[command(
     name = "sdvt-train",
-    about = "Meta-train SDVT agents and their baselines (SD, SDVT-LW, SD-LW, LDM, VariBAD, RL2)",
+    about = "Meta-train SDVT agents and their baselines (SD, SDVT-LW, SD-LW, LDM, VariBAD, RL2, MAML, PEARL)",
     long_about = "Meta-train SDVT agents and their baselines.\n\n\
         Without a subcommand, trains: `sdvt-train --preset sdvt-lw --benchmark native --out runs/NAME`.\n\
         Configuration layers: method preset < size profile < benchmark < --set key=value.\n\
@@ -124,17 +128,20 @@ fn run_options(flags: &RunFlags) -> RunOptions {
     }
 }
 
-/// The trainer of a run: its model on the flags' device, and `pool` or else a pool for the
-/// run's recorded benchmark.
-fn build_trainer(info: &RunInfo, flags: &RunFlags, pool: Option<Box<dyn EnvPool>>) -> anyhow::Result<Trainer> {
+/// The learner of a run (MAML's or PEARL's for their presets, the SDVT family's otherwise): its
+/// model on the flags' device, and `pool` or else a pool for the run's recorded benchmark.
+fn build_trainer(info: &RunInfo, flags: &RunFlags, pool: Option<Box<dyn EnvPool>>) -> anyhow::Result<Box<dyn Learner>> {
     tch::set_num_threads(flags.threads);
     let pool = match pool {
         Some(pool) => pool,
         None => pool_for(&info.benchmark, info.config.num_processes)?,
     };
-    let model =
-        SdvtModel::new(&info.config, info.dims, sdvt_core::device::parse_device(&flags.device)?, info.config.seed);
-    Ok(Trainer::new(model, pool))
+    let (c, device) = (&info.config, sdvt_core::device::parse_device(&flags.device)?);
+    Ok(match info.source.preset.as_str() {
+        maml::PRESET => Box::new(MamlTrainer::new(MamlPolicy::new(c, info.dims, device, c.seed), pool)),
+        pearl::PRESET => Box::new(PearlTrainer::new(PearlAgent::new(c, info.dims, device, c.seed), pool)),
+        _ => Box::new(Trainer::new(SdvtModel::new(c, info.dims, device, c.seed), pool)),
+    })
 }
 
 /// Print the final evaluation (if the run got there) and where the run's files are.
@@ -142,7 +149,10 @@ fn print_outcome(run: &RunDir, report: Option<EvalReport>) {
     if let Some(report) = report {
         println!("{}", report.markdown());
         println!("evaluation:  {}", run.root.join("eval").join("final.md").display());
-        println!("heatmap:     {}", run.root.join("eval").join("final-composition.png").display());
+        let heatmap = run.root.join("eval").join("final-composition.png");
+        if heatmap.exists() {
+            println!("heatmap:     {}", heatmap.display());
+        }
     }
     if let Some(last) = run.complete_iterations().last() {
         println!("checkpoint:  {}", run.checkpoint_dir(*last).display());

@@ -19,9 +19,9 @@ pub fn run(args: ResumeArgs) -> anyhow::Result<()> {
     metaworld::set_default_workers(args.run.workers.unwrap_or(0));
     args.run.ray.apply();
     let mut trainer = build_trainer(&info, &args.run, None)?;
-    let iteration = run.restore(&mut trainer)?;
-    eprintln!("resuming {} at iteration {iteration} ({} frames)", args.run_dir.display(), trainer.state.frames);
-    let report = run_training(&mut trainer, &run, &info, &run_options(&args.run))?;
+    let iteration = trainer.restore(&run)?;
+    eprintln!("resuming {} at iteration {iteration} ({} frames)", args.run_dir.display(), trainer.counters().1);
+    let report = run_training(trainer.as_mut(), &run, &info, &run_options(&args.run))?;
     print_outcome(&run, report);
     Ok(())
 }

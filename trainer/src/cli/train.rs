@@ -15,7 +15,7 @@ use std::path::PathBuf;
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// Method preset: sdvt, sdvt-lw, sd, sd-lw, ldm, varibad, rl2.
+    /// Method preset: sdvt, sdvt-lw, sd, sd-lw, ldm, varibad, rl2, maml, pearl.
     #[arg(long, default_value = "sdvt-lw")]
     preset: String,
     /// Benchmark: native, metaworld:ML1/<task> (e.g. metaworld:ML1/reach-v3), metaworld:ML10, metaworld:ML45.
@@ -90,7 +90,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         trainer.frames_per_iteration(),
         out.display()
     );
-    let report = run_training(&mut trainer, &run, &info, &run_options(&args.run))?;
+    let report = run_training(trainer.as_mut(), &run, &info, &run_options(&args.run))?;
     print_outcome(&run, report);
     Ok(())
 }

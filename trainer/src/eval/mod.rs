@@ -13,7 +13,8 @@ pub mod v3;
 
 use crate::env::{Benchmark, EnvPool, TaskInstance, TaskSet};
 use crate::rollout::{run_meta_episodes, Observer, Transition};
-use sdvt_core::noise::session_seed;
+use crate::sampler::Collected;
+use sdvt_core::noise::{session_seed, NoiseStream};
 use sdvt_core::protocol::{AgentState, StepOutcome};
 use sdvt_core::SdvtModel;
 use serde::{Deserialize, Serialize};
@@ -127,6 +128,7 @@ pub struct EvalReport {
 
 /// What both protocols are asked: which tasks and variants, how the agents act and are seeded,
 /// and which agent the report names.
+#[derive(Clone)]
 pub struct EvalSetup<'a> {
     pub splits: &'a [TaskSet],
     /// Variants per task, one pool slot each.
@@ -241,13 +243,24 @@ pub(crate) fn mean(values: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
-fn scores(episodes: &[EpisodeResult]) -> Scores {
+fn scores_of(episodes: &[EpisodeResult]) -> Scores {
     let flag = |b: bool| if b { 1.0 } else { 0.0 };
     Scores {
         final_success: mean(episodes.iter().map(|e| flag(*e.rollout_success.last().unwrap_or(&false)))),
         mean_success: mean(episodes.iter().map(|e| mean(e.rollout_success.iter().map(|&s| flag(s))))),
         mean_return: mean(episodes.iter().map(|e| mean(e.rollout_returns.iter().copied()))),
         final_return: mean(episodes.iter().map(|e| *e.rollout_returns.last().unwrap_or(&0.0))),
+    }
+}
+
+/// The means of the tasks' scores (a split's row of the report).
+fn split_scores(tasks: &[TaskResult]) -> Scores {
+    let avg = |f: fn(&Scores) -> f64| mean(tasks.iter().map(|t| f(&t.scores)));
+    Scores {
+        final_success: avg(|s| s.final_success),
+        mean_success: avg(|s| s.mean_success),
+        mean_return: avg(|s| s.mean_return),
+        final_return: avg(|s| s.final_return),
     }
 }
 
@@ -327,7 +340,7 @@ pub fn evaluate(
             let k = model.encoder.num_subtasks;
             let composition = (0..k).map(|j| mean(episodes.iter().map(|e| e.final_omega[j] as f64))).collect();
             let result =
-                TaskResult { task: names[task].clone(), split, scores: scores(&episodes), composition, episodes };
+                TaskResult { task: names[task].clone(), split, scores: scores_of(&episodes), composition, episodes };
             on_task(&result);
             tasks.push(result);
             for mut step in observer.trace.into_iter().flatten() {
@@ -335,17 +348,7 @@ pub fn evaluate(
                 trace.push(step);
             }
         }
-        let split_tasks = &tasks[first..];
-        let avg = |f: fn(&Scores) -> f64| mean(split_tasks.iter().map(|t| f(&t.scores)));
-        split_means.push((
-            split,
-            Scores {
-                final_success: avg(|s| s.final_success),
-                mean_success: avg(|s| s.mean_success),
-                mean_return: avg(|s| s.mean_return),
-                final_return: avg(|s| s.final_return),
-            },
-        ));
+        split_means.push((split, split_scores(&tasks[first..])));
     }
     Ok(EvalReport {
         header: ReportHeader::new(PAPER_PROTOCOL, &benchmark.record, setup, c.max_episode_steps),
@@ -353,6 +356,63 @@ pub fn evaluate(
         tasks,
         split_means,
         trace,
+    })
+}
+
+/// Plays the n_roll rollouts of one task's meta-episodes, one per variant (job v is variant v
+/// in slot v; `streams[v]` is its session's noise stream), as one collection per rollout.
+pub(crate) type PlayRollouts<'a> =
+    dyn FnMut(&mut dyn EnvPool, &[TaskInstance], &mut [NoiseStream]) -> anyhow::Result<Vec<Collected>> + 'a;
+
+/// The paper protocol's report for an agent without subtasks (MAML, PEARL), its protocol line
+/// naming how the agent adapts (`adaptation`): every task of the
+/// splits, its variants' meta-episodes played by `play` with streams seeded like every agent's
+/// (`session_seed`).
+pub(crate) fn evaluate_by_task(
+    make_pool: &dyn Fn(usize) -> anyhow::Result<Box<dyn EnvPool>>,
+    setup: &EvalSetup,
+    adaptation: &str,
+    config: &sdvt_core::Config,
+    play: &mut PlayRollouts,
+    on_task: &mut dyn FnMut(&TaskResult),
+) -> anyhow::Result<EvalReport> {
+    let (mut pool, benchmark) = open_pool(make_pool, setup)?;
+    let names = benchmark.task_names();
+    let (mut tasks, mut split_means) = (Vec::new(), Vec::new());
+    for &split in setup.splits {
+        let first = tasks.len();
+        for task in benchmark.split_indices(split) {
+            let jobs: Vec<TaskInstance> = (0..setup.variants).map(|variant| TaskInstance { task, variant }).collect();
+            let mut streams: Vec<NoiseStream> = (0..setup.variants)
+                .map(|v| NoiseStream::new(session_seed(benchmark.record.seed, &names[task], v, setup.seed)))
+                .collect();
+            let rollouts = play(pool.as_mut(), &jobs, &mut streams)?;
+            let episodes: Vec<EpisodeResult> = (0..jobs.len())
+                .map(|v| EpisodeResult {
+                    variant: v as u32,
+                    rollout_returns: rollouts.iter().map(|r| r.returns[v]).collect(),
+                    rollout_success: rollouts.iter().map(|r| r.success[v]).collect(),
+                    final_omega: Vec::new(),
+                })
+                .collect();
+            let scores = scores_of(&episodes);
+            let result = TaskResult { task: names[task].clone(), split, scores, composition: Vec::new(), episodes };
+            on_task(&result);
+            tasks.push(result);
+        }
+        split_means.push((split, split_scores(&tasks[first..])));
+    }
+    Ok(EvalReport {
+        header: ReportHeader::new(
+            &format!("{PAPER_PROTOCOL}; {adaptation}"),
+            &benchmark.record,
+            setup,
+            config.max_episode_steps,
+        ),
+        max_rollouts_per_task: config.max_rollouts_per_task,
+        tasks,
+        split_means,
+        trace: Vec::new(),
     })
 }
 
@@ -400,6 +460,10 @@ pub fn write_eval(report: &impl EvalTable, dir: &Path, stem: &str) -> anyhow::Re
     std::fs::write(&json, serde_json::to_vec_pretty(report)?)?;
     std::fs::write(&md, report.markdown())?;
     let (names, values, train_count) = report.composition_rows();
+    // MAML has no subtasks, so no composition to draw.
+    if values.iter().all(Vec::is_empty) {
+        return Ok(vec![json, md]);
+    }
     crate::plots::composition_heatmap(&png, &report.heatmap_title(), &names, &values, train_count)?;
     Ok(vec![json, md, png])
 }
