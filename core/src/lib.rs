@@ -7,9 +7,11 @@
 //!   model or on its dense CPU copy (`dense`: packed weights, kernels, the helper thread);
 //! * [`maml`]: MAML's Gaussian MLP policy and inner-loop adaptation (the baseline preset `maml`);
 //! * [`pearl`]: PEARL's context encoder and SAC networks (the baseline preset `pearl`);
+//! * [`baselines`]: MAML and PEARL agents stepped by the step protocol (evaluation, serving);
 //! * [`noise`]: the seeded random streams and the session-seed function;
 //! * [`checkpoint`]: the self-describing, verified checkpoint format.
 
+pub mod baselines;
 pub mod checkpoint;
 pub mod config;
 pub mod decoder;

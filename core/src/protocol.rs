@@ -29,6 +29,8 @@ pub enum ProtocolError {
     NonFinite { field: &'static str },
     #[error("the meta-episode already ended with a final step")]
     Finished,
+    #[error("MAML adapts on rollouts of one length: this session's first rollout had {expected} steps, so `{field}` must be set on the step that brings this one to {expected} (it would have {got})")]
+    RolloutLength { field: &'static str, expected: usize, got: usize },
 }
 
 impl ProtocolError {
@@ -38,7 +40,8 @@ impl ProtocolError {
             ProtocolError::MissingField { field, .. }
             | ProtocolError::UnexpectedField { field, .. }
             | ProtocolError::WrongLength { field, .. }
-            | ProtocolError::NonFinite { field } => Some(field),
+            | ProtocolError::NonFinite { field }
+            | ProtocolError::RolloutLength { field, .. } => Some(field),
             ProtocolError::Finished => None,
         }
     }
@@ -176,7 +179,7 @@ impl<'a> StepRequest<'a> {
     }
 
     /// The transition this step encodes: (observation, rollout-end flag, reward), if any.
-    fn encoded(&self) -> Option<(&'a [f32], f32, f32)> {
+    pub(crate) fn encoded(&self) -> Option<(&'a [f32], f32, f32)> {
         match *self {
             StepRequest::First { .. } => None,
             StepRequest::Ordinary { obs, reward } => Some((obs, 0.0, reward)),
@@ -187,7 +190,7 @@ impl<'a> StepRequest<'a> {
     }
 
     /// The observation the policy acts on, if it acts.
-    fn acted_on(&self) -> Option<&'a [f32]> {
+    pub(crate) fn acted_on(&self) -> Option<&'a [f32]> {
         match *self {
             StepRequest::First { obs } | StepRequest::Ordinary { obs, .. } | StepRequest::RolloutEnd { obs, .. } => {
                 Some(obs)
@@ -255,9 +258,14 @@ impl AgentState {
 
     pub fn new<M: StepModel + ?Sized>(model: &M, seed: u64, deterministic: bool) -> Self {
         let shape = model.shape();
+        Self::fresh(shape.hidden_size, shape.action_dim, seed, deterministic)
+    }
+
+    /// A fresh agent of these widths (MAML and PEARL agents have no hidden state: width 0).
+    pub fn fresh(hidden_size: usize, action_dim: usize, seed: u64, deterministic: bool) -> Self {
         Self {
-            hidden: vec![0.0; shape.hidden_size],
-            last_action: vec![0.0; shape.action_dim],
+            hidden: vec![0.0; hidden_size],
+            last_action: vec![0.0; action_dim],
             belief: None,
             steps: 0,
             rollouts: 0,

@@ -13,6 +13,11 @@
 //!   are batched (running them inline would serialise them on the transport's threads).
 //!   It writes each session's new state back itself, so a client that goes away mid-step never
 //!   leaves its session stuck; steps whose client left before their batch ran are dropped.
+//! * MAML and PEARL sessions (docs/serving.md, "MAML and PEARL sessions") queue like every
+//!   step and are gathered into the same batches, but each runs as its own forward pass
+//!   (`sdvt_core::baselines::step` on libtorch): libtorch picks its kernels by shape, so a
+//!   row's bits would depend on the rows beside it, and adapted MAML sessions have weights of
+//!   their own anyway.
 //! * The replay thread runs `sdvt_core::protocol::replay` for posted trajectories (long jobs
 //!   that must not stall step batches), on each generation's dense copy on the CPU (a replay
 //!   steps one row at a time; the copy is read-only and shared), else on its own copy of the
@@ -26,7 +31,8 @@ use crate::metrics::METRICS;
 use crate::models::ModelMeta;
 use crate::sessions::{abort_step, complete_step, SessionCell};
 use crate::validation::ValidStep;
-use sdvt_core::checkpoint;
+use sdvt_core::baselines::{self, BaselineContext, BaselineModel};
+use sdvt_core::checkpoint::{self, CheckpointError};
 use sdvt_core::protocol::{self, AgentState, Belief, DenseModel, StepModel, StepOutcome, StepRecord, StepRequest};
 use sdvt_core::SdvtModel;
 use std::collections::HashMap;
@@ -85,6 +91,7 @@ pub struct StepJob {
     pub model: Arc<ModelMeta>,
     /// A copy of the session's state; the batcher steps it and writes it back.
     pub agent: AgentState,
+    pub baseline: Option<BaselineContext>,
     pub step: ValidStep,
     pub seq: u64,
     pub enqueued: Instant,
@@ -95,8 +102,11 @@ struct CreateJob {
     model: Arc<ModelMeta>,
     seed: u64,
     deterministic: bool,
-    reply: oneshot::Sender<Result<(AgentState, Belief), ApiError>>,
+    reply: oneshot::Sender<Result<NewAgent, ApiError>>,
 }
+
+/// A created session's agent, its context (MAML and PEARL) and its prior belief.
+pub type NewAgent = (AgentState, Option<BaselineContext>, Belief);
 
 struct LoadJob {
     id: String,
@@ -200,12 +210,7 @@ impl Engine {
     /// A fresh agent for a session and its prior belief: exactly the belief its first step
     /// will report (the heads at h = 0 with the noise the first step will draw, read from a
     /// copy of the session's stream, so the stream itself is not consumed).
-    pub async fn create(
-        &self,
-        model: Arc<ModelMeta>,
-        seed: u64,
-        deterministic: bool,
-    ) -> Result<(AgentState, Belief), ApiError> {
+    pub async fn create(&self, model: Arc<ModelMeta>, seed: u64, deterministic: bool) -> Result<NewAgent, ApiError> {
         let (reply, rx) = oneshot::channel();
         self.jobs.send(Job::Create(CreateJob { model, seed, deterministic, reply })).map_err(|_| gone())?;
         rx.await.map_err(|_| gone())?
@@ -223,7 +228,8 @@ impl Engine {
                 METRICS.queue_wait.observe_duration(job.enqueued.elapsed());
                 METRICS.batch_size.observe(1.0);
                 // The other CPUs are idle at rest: a helper thread takes half of the products.
-                step_jobs(&dense.with_helper(), vec![job], self.fail_forward_on_obs);
+                let model = dense.with_helper();
+                step_jobs(&|jobs: &mut [StepJob]| run_group(&model, jobs), vec![job], self.fail_forward_on_obs);
                 self.clock.done(session);
                 self.pending.fetch_sub(1, Ordering::AcqRel);
                 return Ok(());
@@ -276,12 +282,23 @@ fn copy_model(src: &SdvtModel) -> Result<SdvtModel, ApiError> {
 
 static NEXT_KEY: AtomicU64 = AtomicU64::new(1);
 
+/// What steps a generation's sessions (one per loaded generation: the variants' sizes do not
+/// matter).
+#[allow(clippy::large_enum_variant)]
+enum Weights {
+    /// The SDVT family, and its dense copy for small CPU batches (None on other devices or
+    /// when disabled).
+    Sdvt {
+        model: SdvtModel,
+        dense: Option<Arc<DenseModel>>,
+    },
+    Baseline(BaselineModel),
+}
+
 /// One loaded generation's weights on the inference thread.
 struct Generation {
     meta: Weak<ModelMeta>,
-    model: SdvtModel,
-    /// The acting weights for small CPU batches (None on other devices or when disabled).
-    dense: Option<Arc<DenseModel>>,
+    weights: Weights,
 }
 
 struct Batcher {
@@ -303,11 +320,11 @@ impl Batcher {
         Self { config, models: HashMap::new(), replays, recent: Recent::default(), pending, clock }
     }
 
-    /// What a batch of `rows` steps runs on ([`BatchPolicy::backend`]).
-    fn backend<'a>(&self, generation: &'a Generation, rows: usize) -> &'a dyn StepModel {
-        match (self.config.policy.backend(generation.dense.is_some(), rows), &generation.dense) {
+    /// What a batch of `rows` SDVT steps runs on ([`BatchPolicy::backend`]).
+    fn backend<'a>(&self, model: &'a SdvtModel, dense: &'a Option<Arc<DenseModel>>, rows: usize) -> &'a dyn StepModel {
+        match (self.config.policy.backend(dense.is_some(), rows), dense) {
             (Backend::Dense, Some(dense)) => dense.as_ref(),
-            _ => &generation.model,
+            _ => model,
         }
     }
 
@@ -384,32 +401,66 @@ impl Batcher {
 
     fn load(&mut self, job: LoadJob) {
         let result = contained("loading a checkpoint", || {
-            let loaded = checkpoint::load(&job.path, self.config.device).map_err(|e| {
+            let cannot = |e: CheckpointError| {
                 ApiError::precondition("model", format!("model `{}`: cannot load the checkpoint: {e}", job.id))
-            })?;
-            let dense =
-                self.config.policy.dense_copy(self.config.device).then(|| Arc::new(DenseModel::new(&loaded.model)));
-            // A replay steps one row at a time: the dense copy where there is one (read-only, so
-            // shared with this thread); libtorch's tensors need a copy of their own.
-            let replica: Box<dyn StepModel + Send> = match &dense {
-                Some(dense) => Box::new(dense.clone()),
-                None => Box::new(copy_model(&loaded.model)?),
             };
-            let meta = Arc::new(ModelMeta {
-                key: NEXT_KEY.fetch_add(1, Ordering::Relaxed),
-                id: job.id.clone(),
-                path: job.path.clone(),
-                sha256: loaded.sha256,
-                dims: loaded.model.dims,
-                hidden_size: loaded.model.encoder.hidden_size,
-                num_subtasks: loaded.model.encoder.num_subtasks,
-                latent_dim: loaded.model.encoder.latent_dim,
-                manifest: loaded.manifest,
-                dense: dense.clone(),
-            });
-            let install = ReplayJob::Install { meta: Arc::downgrade(&meta), key: meta.key, model: replica };
-            self.replays.send(install).map_err(|_| gone())?;
-            self.models.insert(meta.key, Generation { meta: Arc::downgrade(&meta), model: loaded.model, dense });
+            let meta = |sha256, info, config, manifest_json, dims, sizes: [usize; 3], dense, param_lens| {
+                let [hidden_size, num_subtasks, latent_dim] = sizes;
+                Arc::new(ModelMeta {
+                    key: NEXT_KEY.fetch_add(1, Ordering::Relaxed),
+                    id: job.id.clone(),
+                    path: job.path.clone(),
+                    sha256,
+                    info,
+                    config,
+                    manifest_json,
+                    dims,
+                    hidden_size,
+                    num_subtasks,
+                    latent_dim,
+                    dense,
+                    param_lens,
+                })
+            };
+            let (meta, weights) = match checkpoint::load(&job.path, self.config.device) {
+                Err(CheckpointError::OtherKind { .. }) => {
+                    let (model, manifest, sha256) =
+                        BaselineModel::load(&job.path, self.config.device).map_err(cannot)?;
+                    let actor = model.actor();
+                    let param_lens = match &model {
+                        BaselineModel::Maml(policy) => policy.params().iter().map(|p| p.numel()).collect(),
+                        BaselineModel::Pearl(_) => Vec::new(),
+                    };
+                    let json = serde_json::to_string(&manifest).unwrap_or_default();
+                    let sizes = [0, 0, actor.z_dim()];
+                    let meta =
+                        meta(sha256, manifest.info, manifest.config, json, manifest.dims, sizes, None, param_lens);
+                    (meta, Weights::Baseline(model))
+                }
+                loaded => {
+                    let loaded = loaded.map_err(cannot)?;
+                    let model = loaded.model;
+                    let dense =
+                        self.config.policy.dense_copy(self.config.device).then(|| Arc::new(DenseModel::new(&model)));
+                    let json = serde_json::to_string(&loaded.manifest).unwrap_or_default();
+                    let encoder = &model.encoder;
+                    let sizes = [encoder.hidden_size, encoder.num_subtasks, encoder.latent_dim];
+                    let m = loaded.manifest;
+                    let meta =
+                        meta(loaded.sha256, m.info, m.config, json, model.dims, sizes, dense.clone(), Vec::new());
+                    // A replay steps one row at a time: the dense copy where there is one
+                    // (read-only, so shared with this thread); libtorch's tensors need a copy of
+                    // their own.
+                    let replica: Box<dyn StepModel + Send> = match &dense {
+                        Some(dense) => Box::new(dense.clone()),
+                        None => Box::new(copy_model(&model)?),
+                    };
+                    let install = ReplayJob::Install { meta: Arc::downgrade(&meta), key: meta.key, model: replica };
+                    self.replays.send(install).map_err(|_| gone())?;
+                    (meta, Weights::Sdvt { model, dense })
+                }
+            };
+            self.models.insert(meta.key, Generation { meta: Arc::downgrade(&meta), weights });
             Ok(meta)
         })
         .unwrap_or_else(|()| Err(ApiError::internal(format!("loading model `{}` failed", job.id))));
@@ -424,13 +475,23 @@ impl Batcher {
                 }
                 continue;
             };
-            let model = self.backend(generation, group.len());
+            let (model, dense) = match &generation.weights {
+                Weights::Baseline(model) => {
+                    for job in group {
+                        let (agent, context) = baselines::new_agent(model.actor(), job.seed, job.deterministic);
+                        let _ = job.reply.send(Ok((agent, Some(context), baselines::prior(model.actor()))));
+                    }
+                    continue;
+                }
+                Weights::Sdvt { model, dense } => (model, dense),
+            };
+            let model = self.backend(model, dense, group.len());
             let agents: Vec<AgentState> =
                 group.iter().map(|job| AgentState::new(model, job.seed, job.deterministic)).collect();
             let result = contained("computing priors", || priors(model, &agents))
                 .unwrap_or_else(|()| Err(ApiError::internal("computing the session's prior failed")));
             for (i, (job, agent)) in group.into_iter().zip(agents).enumerate() {
-                let _ = job.reply.send(result.as_ref().map(|p| (agent, p[i].clone())).map_err(Clone::clone));
+                let _ = job.reply.send(result.as_ref().map(|p| (agent, None, p[i].clone())).map_err(Clone::clone));
             }
         }
     }
@@ -471,15 +532,28 @@ impl Batcher {
             }
             return;
         };
-        step_jobs(self.backend(generation, group.len()), group, self.config.fail_forward_on_obs);
+        let fail_on_obs = self.config.fail_forward_on_obs;
+        match &generation.weights {
+            Weights::Sdvt { model, dense } => {
+                let model = self.backend(model, dense, group.len());
+                step_jobs(&|jobs: &mut [StepJob]| run_group(model, jobs), group, fail_on_obs);
+            }
+            Weights::Baseline(model) => {
+                step_jobs(&|jobs: &mut [StepJob]| run_baseline_group(model, jobs), group, fail_on_obs)
+            }
+        }
     }
 }
+
+/// Computes the outcomes of a group's steps, in order, stepping the jobs' copies of their
+/// sessions' state; a refused step is given back by its index.
+type Forward<'a> = dyn Fn(&mut [StepJob]) -> Result<Vec<StepOutcome>, (usize, ApiError)> + 'a;
 
 /// One forward pass for steps of one model generation; each session's new state is written
 /// back and each step answered. A step the core refuses (validation makes this unexpected) is
 /// answered alone and the others run without it. A forward pass that panics fails the steps of
 /// this group only: each is answered INTERNAL and its session keeps its previous state.
-fn step_jobs(model: &dyn StepModel, mut group: Vec<StepJob>, fail_on_obs: Option<f32>) {
+fn step_jobs(run: &Forward, mut group: Vec<StepJob>, fail_on_obs: Option<f32>) {
     // Steps whose client has gone are not computed; their sessions stay as they were.
     group.retain(|job| {
         let gone = job.reply.is_closed();
@@ -491,7 +565,15 @@ fn step_jobs(model: &dyn StepModel, mut group: Vec<StepJob>, fail_on_obs: Option
     });
     while !group.is_empty() {
         let forward = Instant::now();
-        let result = contained("a forward pass", || run_group(model, &mut group, fail_on_obs));
+        let result = contained("a forward pass", || {
+            if let Some(value) = fail_on_obs {
+                assert!(
+                    !group.iter().any(|job| job.step.first_obs() == Some(value)),
+                    "injected failure (--test-fail-forward-on-obs)"
+                );
+            }
+            run(&mut group)
+        });
         let Ok(result) = result else {
             METRICS.forward_failures_total.fetch_add(1, Ordering::Relaxed);
             for job in group.drain(..) {
@@ -508,7 +590,7 @@ fn step_jobs(model: &dyn StepModel, mut group: Vec<StepJob>, fail_on_obs: Option
                 METRICS.forward.observe_duration(forward.elapsed());
                 METRICS.steps_total.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
                 for (job, outcome) in group.drain(..).zip(outcomes) {
-                    let StepJob { session, agent, seq, reply, .. } = job;
+                    let StepJob { session, agent, baseline, seq, reply, .. } = job;
                     if !(outcome.is_finite() && agent.is_finite()) {
                         // Keep the session's previous state: it can retry or close.
                         abort_step(&session);
@@ -524,7 +606,7 @@ fn step_jobs(model: &dyn StepModel, mut group: Vec<StepJob>, fail_on_obs: Option
                         rollouts: agent.rollouts,
                         finished: agent.finished,
                     };
-                    complete_step(&session, agent);
+                    complete_step(&session, agent, baseline);
                     // Let go of the session before answering: a client that closes it
                     // right after must find nothing else holding it.
                     drop(session);
@@ -575,17 +657,8 @@ fn contained<T>(what: &str, work: impl FnOnce() -> T) -> Result<T, ()> {
     })
 }
 
-fn run_group(
-    model: &dyn StepModel,
-    group: &mut [StepJob],
-    fail_on_obs: Option<f32>,
-) -> Result<Vec<StepOutcome>, (usize, ApiError)> {
-    if let Some(value) = fail_on_obs {
-        assert!(
-            !group.iter().any(|job| job.step.first_obs() == Some(value)),
-            "injected failure (--test-fail-forward-on-obs)"
-        );
-    }
+/// SDVT steps: one `protocol::step` for the whole group.
+fn run_group(model: &dyn StepModel, group: &mut [StepJob]) -> Result<Vec<StepOutcome>, (usize, ApiError)> {
     let mut requests = Vec::with_capacity(group.len());
     let mut agents = Vec::with_capacity(group.len());
     for StepJob { step, agent, .. } in group.iter_mut() {
@@ -593,6 +666,26 @@ fn run_group(
         agents.push(agent);
     }
     protocol::step(model, &mut agents, &requests, false).map_err(|(i, e)| (i, ApiError::protocol(&e, "")))
+}
+
+/// MAML and PEARL steps: one `baselines::step` per session (see the module's comment).
+fn run_baseline_group(model: &BaselineModel, group: &mut [StepJob]) -> Result<Vec<StepOutcome>, (usize, ApiError)> {
+    // Every step is checked before any runs: a refused one is answered alone and the group
+    // runs again without it, so none may have been stepped yet.
+    for (i, job) in group.iter().enumerate() {
+        let context =
+            job.baseline.as_ref().ok_or_else(|| (i, ApiError::internal("the session has no MAML or PEARL state")))?;
+        baselines::check(model.actor(), &job.agent, context, &job.step.request())
+            .map_err(|e| (i, ApiError::protocol(&e, "")))?;
+    }
+    let mut outcomes = Vec::with_capacity(group.len());
+    for (i, job) in group.iter_mut().enumerate() {
+        let context = job.baseline.as_mut().expect("checked above");
+        let outcome = baselines::step(model.actor(), &mut job.agent, context, &job.step.request())
+            .map_err(|e| (i, ApiError::protocol(&e, "")))?;
+        outcomes.push(outcome);
+    }
+    Ok(outcomes)
 }
 
 fn replay_loop(rx: mpsc::Receiver<ReplayJob>, threads: i32) {

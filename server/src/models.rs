@@ -1,15 +1,16 @@
 //! The model registry. libtorch weights live on the inference thread (its tensors are not
 //! `Sync`); everywhere else a loaded checkpoint is an `Arc<ModelMeta>`: its id, sha256, manifest,
-//! sizes and the dense copy of its acting weights. A session holds the `Arc` of the generation
+//! sizes and the dense copy of its acting weights. A model is an SDVT-family checkpoint or a
+//! MAML or PEARL one (docs/serving.md, "MAML and PEARL sessions"). A session holds the `Arc` of the generation
 //! it started with, and the inference thread keeps a generation's weights while any `Arc` to it
 //! lives, so reloading a model swaps the registry's `Arc` and never disturbs open sessions (of
 //! that model or any other).
 
 use crate::errors::{quoted, ApiError};
 use crate::proto;
-use sdvt_core::checkpoint::Manifest;
+use sdvt_core::checkpoint::{CheckpointInfo, BASELINE_PRESETS};
 use sdvt_core::protocol::DenseModel;
-use sdvt_core::Dims;
+use sdvt_core::{Config, Dims};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -29,7 +30,10 @@ pub struct ModelMeta {
     pub path: PathBuf,
     /// sha256 of manifest.json.
     pub sha256: String,
-    pub manifest: Manifest,
+    pub info: CheckpointInfo,
+    pub config: Config,
+    /// The checkpoint's manifest, as compact JSON.
+    pub manifest_json: String,
     pub dims: Dims,
     pub hidden_size: usize,
     pub num_subtasks: usize,
@@ -37,6 +41,16 @@ pub struct ModelMeta {
     /// The acting weights for small CPU batches (None on other devices or when disabled);
     /// shared with the inference thread, and used on the caller's thread at rest.
     pub dense: Option<Arc<DenseModel>>,
+    /// MAML: the length of each parameter tensor of θ, in order (a snapshot's adapted
+    /// parameters must match them); empty for other models.
+    pub param_lens: Vec<usize>,
+}
+
+impl ModelMeta {
+    /// A MAML or PEARL checkpoint: its sessions are stepped by `sdvt_core::baselines`.
+    pub fn is_baseline(&self) -> bool {
+        BASELINE_PRESETS.contains(&self.info.source.preset.as_str())
+    }
 }
 
 /// One served model: its checkpoint directory and the generation new sessions get.
@@ -160,7 +174,7 @@ impl Registry {
 }
 
 pub fn model_info(meta: &ModelMeta, open_sessions: u64) -> proto::ModelInfo {
-    let m = &meta.manifest;
+    let m = meta;
     proto::ModelInfo {
         id: meta.id.clone(),
         checkpoint_path: meta.path.display().to_string(),
@@ -179,7 +193,7 @@ pub fn model_info(meta: &ModelMeta, open_sessions: u64) -> proto::ModelInfo {
         frames: m.info.frames,
         max_episode_steps: m.config.max_episode_steps as u32,
         max_rollouts_per_task: m.config.max_rollouts_per_task as u32,
-        manifest_json: serde_json::to_string(m).unwrap_or_default(),
+        manifest_json: meta.manifest_json.clone(),
         open_sessions,
     }
 }

@@ -71,12 +71,13 @@ impl Service {
             return Err(self.sessions.full());
         }
         let meta = entry.current();
-        let (agent, prior) = self.engine.create(meta.clone(), seed, deterministic).await?;
+        let (agent, baseline, prior) = self.engine.create(meta.clone(), seed, deterministic).await?;
         let info = model_info(&meta, entry.open_sessions() + 1);
         let session = Session {
             id: new_session_id(),
             model: SessionModel::new(entry, meta),
             agent,
+            baseline,
             epoch: 1,
             next_seq: 0,
             in_flight: false,
@@ -102,6 +103,7 @@ impl Service {
                 session: cell.clone(),
                 model: session.model.meta.clone(),
                 agent: session.agent.clone(),
+                baseline: session.baseline.clone(),
                 step,
                 seq,
                 enqueued: received,
@@ -150,7 +152,7 @@ impl Service {
     pub fn snapshot(&self, session_id: &str) -> Result<proto::SnapshotSessionResponse, ApiError> {
         let cell = self.sessions.get(session_id)?;
         let s = lock(&cell);
-        let snapshot = SnapshotV1::capture(&s.id, &s.model.meta, &s.agent, s.epoch, s.next_seq);
+        let snapshot = SnapshotV1::capture(&s.id, &s.model.meta, &s.agent, s.baseline.as_ref(), s.epoch, s.next_seq);
         Ok(proto::SnapshotSessionResponse { snapshot: snapshot.encode(&self.snapshot_key), epoch: s.epoch })
     }
 
@@ -182,12 +184,13 @@ impl Service {
                 ),
             )
         })?;
-        let agent = snap.agent(&meta)?;
+        let (agent, baseline) = snap.agent(&meta)?;
         let epoch = snap.epoch.max(self.sessions.open_epoch(&snap.session_id).unwrap_or(0)) + 1;
         let session = Session {
             id: snap.session_id.clone(),
             model: SessionModel::new(entry, meta),
             agent,
+            baseline,
             epoch,
             next_seq: snap.next_seq,
             in_flight: false,
@@ -238,6 +241,15 @@ impl Service {
         }
         self.limits.check_records(&records, field)?;
         let generation = entry.current();
+        if generation.is_baseline() {
+            return Err(ApiError::precondition(
+                "model",
+                format!(
+                    "model `{}` is a {} checkpoint: it has no subtask composition to compute",
+                    entry.id, generation.info.source.preset
+                ),
+            ));
+        }
         let checkpoint_sha256 = generation.sha256.clone();
         let beliefs = self.engine.compose(generation, records, seed, field).await?;
         let composition = beliefs.last().map(|b| b.omega.clone()).unwrap_or_default();

@@ -7,6 +7,7 @@ use crate::errors::{quoted, ApiError, Code};
 use crate::metrics::METRICS;
 use crate::models::SessionModel;
 use rand::Rng;
+use sdvt_core::baselines::BaselineContext;
 use sdvt_core::protocol::AgentState;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -20,6 +21,9 @@ pub struct Session {
     pub model: SessionModel,
     /// GRU hidden state, last raw action, cached belief, noise stream, counters, flags.
     pub agent: AgentState,
+    /// A MAML or PEARL session's rollouts so far and what its rollout acts with (None for the
+    /// SDVT family).
+    pub baseline: Option<BaselineContext>,
     pub epoch: u64,
     /// The sequence number the next step must carry.
     pub next_seq: u64,
@@ -36,9 +40,10 @@ pub fn lock(cell: &SessionCell) -> MutexGuard<'_, Session> {
 }
 
 /// The inference thread finished this session's step: keep its new state.
-pub fn complete_step(cell: &SessionCell, agent: AgentState) {
+pub fn complete_step(cell: &SessionCell, agent: AgentState, baseline: Option<BaselineContext>) {
     let mut session = lock(cell);
     session.agent = agent;
+    session.baseline = baseline;
     session.next_seq = session.next_seq.saturating_add(1);
     session.in_flight = false;
     session.last_active = Instant::now();

@@ -6,7 +6,9 @@
 //!
 //! The payload is JSON ([`SnapshotV1`]): the session id, model id and checkpoint sha256, epoch,
 //! next sequence number, and the whole agent state (GRU hidden state, last raw action, cached
-//! belief, noise stream position, counters and flags). Floats survive exactly (shortest
+//! belief, noise stream position, counters and flags), and for MAML and PEARL sessions their
+//! rollouts so far, last observation, adapted parameters (MAML) and z (PEARL), in
+//! `baseline` (absent for the SDVT family, whose snapshots are unchanged). Floats survive exactly (shortest
 //! round-trip formatting). The trailer is an HMAC under the server's snapshot key
 //! (docs/serving.md, "Snapshots"), so that only bytes a server with the same key wrote restore:
 //! a checksum anyone can recompute would let a client restore any state under any id.
@@ -16,10 +18,12 @@ use crate::errors::ApiError;
 use crate::models::ModelMeta;
 use hmac::{Hmac, Mac};
 use rand::RngCore;
+use sdvt_core::baselines::{BaselineContext, Rollout};
 use sdvt_core::noise::{NoiseStream, StreamPosition};
 use sdvt_core::protocol::{AgentState, Belief};
 use serde::{Deserialize, Serialize};
 use sha2::Sha256;
+use std::sync::Arc;
 
 pub const MAGIC: &[u8; 8] = b"SDVTSNAP";
 pub const FORMAT_VERSION: u32 = 2;
@@ -78,10 +82,79 @@ pub struct SnapshotV1 {
     pub started: bool,
     pub finished: bool,
     pub deterministic: bool,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub baseline: Option<BaselineSnapshot>,
+}
+
+/// A MAML or PEARL session's [`BaselineContext`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BaselineSnapshot {
+    pub completed: Vec<Rollout>,
+    pub current: Rollout,
+    pub last_obs: Vec<f32>,
+    pub adapted: Option<Vec<Vec<f32>>>,
+    pub z: Vec<f32>,
+}
+
+impl BaselineSnapshot {
+    fn capture(context: &BaselineContext) -> Self {
+        Self {
+            completed: context.completed.iter().map(|r| r.as_ref().clone()).collect(),
+            current: context.current.clone(),
+            last_obs: context.last_obs.clone(),
+            adapted: context.adapted.as_ref().map(|a| a.as_ref().clone()),
+            z: context.z.clone(),
+        }
+    }
+
+    /// Check the context against the model and the agent's flags, and rebuild it.
+    fn context(&self, model: &ModelMeta, started: bool) -> Result<BaselineContext, String> {
+        let equal_rollouts = model.info.source.preset == sdvt_core::config::MAML_PRESET;
+        for rollout in self.completed.iter().chain([&self.current]) {
+            rollout.check(model.dims)?;
+        }
+        if equal_rollouts {
+            let first = self.completed.first().map(Rollout::len);
+            if first.is_some_and(|n| self.completed.iter().any(|r| r.len() != n) || self.current.len() >= n) {
+                return Err("MAML's rollouts differ in length".into());
+            }
+        }
+        let fits = |values: &[f32], expected: usize| values.len() == expected && values.iter().all(|v| v.is_finite());
+        if !fits(&self.last_obs, if started { model.dims.obs_dim } else { 0 }) {
+            return Err("last_obs does not fit the model".into());
+        }
+        let z_len = if started && !equal_rollouts { model.latent_dim } else { 0 };
+        if !fits(&self.z, z_len) {
+            return Err("z does not fit the model".into());
+        }
+        if let Some(adapted) = &self.adapted {
+            let shapes_fit = adapted.len() == model.param_lens.len()
+                && adapted.iter().zip(&model.param_lens).all(|(values, &n)| fits(values, n));
+            if !shapes_fit || self.completed.is_empty() {
+                return Err("the adapted parameters do not fit the model".into());
+            }
+        }
+        Ok(BaselineContext {
+            completed: self.completed.iter().cloned().map(Arc::new).collect(),
+            current: self.current.clone(),
+            last_obs: self.last_obs.clone(),
+            adapted: self.adapted.clone().map(Arc::new),
+            z: self.z.clone(),
+            equal_rollouts,
+        })
+    }
 }
 
 impl SnapshotV1 {
-    pub fn capture(session_id: &str, model: &ModelMeta, agent: &AgentState, epoch: u64, next_seq: u64) -> Self {
+    pub fn capture(
+        session_id: &str,
+        model: &ModelMeta,
+        agent: &AgentState,
+        baseline: Option<&BaselineContext>,
+        epoch: u64,
+        next_seq: u64,
+    ) -> Self {
         Self {
             session_id: session_id.to_owned(),
             model: model.id.clone(),
@@ -97,6 +170,7 @@ impl SnapshotV1 {
             started: agent.started,
             finished: agent.finished,
             deterministic: agent.deterministic,
+            baseline: baseline.map(BaselineSnapshot::capture),
         }
     }
 
@@ -137,8 +211,9 @@ impl SnapshotV1 {
         serde_json::from_slice(&body[HEADER..]).map_err(|e| bad(&e.to_string()))
     }
 
-    /// Check the state against the model it will run on and rebuild the agent.
-    pub fn agent(&self, model: &ModelMeta) -> Result<AgentState, ApiError> {
+    /// Check the state against the model it will run on and rebuild the agent (and its MAML or
+    /// PEARL context).
+    pub fn agent(&self, model: &ModelMeta) -> Result<(AgentState, Option<BaselineContext>), ApiError> {
         let bad = |reason: String| {
             ApiError::invalid("snapshot", format!("snapshot does not fit model `{}`: {reason}", model.id))
         };
@@ -167,7 +242,13 @@ impl SnapshotV1 {
         {
             return Err(bad("inconsistent counters or flags".into()));
         }
-        Ok(AgentState {
+        let baseline = match (&self.baseline, model.is_baseline()) {
+            (Some(snapshot), true) => Some(snapshot.context(model, self.started).map_err(bad)?),
+            (None, false) => None,
+            (Some(_), false) => return Err(bad("it holds MAML or PEARL state".into())),
+            (None, true) => return Err(bad("it lacks the MAML or PEARL state".into())),
+        };
+        let agent = AgentState {
             hidden: self.hidden.clone(),
             last_action: self.last_action.clone(),
             belief: self.belief.clone(),
@@ -177,7 +258,8 @@ impl SnapshotV1 {
             finished: self.finished,
             deterministic: self.deterministic,
             noise: NoiseStream::from_position(self.noise),
-        })
+        };
+        Ok((agent, baseline))
     }
 }
 
@@ -203,6 +285,7 @@ mod tests {
             started: true,
             finished: false,
             deterministic: true,
+            baseline: None,
         }
     }
 

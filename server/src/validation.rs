@@ -218,6 +218,9 @@ pub fn check_step(session: &Session, step: Step, limits: &InputLimits) -> Result
     )
     .map_err(|e| ApiError::protocol(&e, ""))?;
     session.agent.check(&request).map_err(|e| ApiError::protocol(&e, ""))?;
+    if let Some(context) = &session.baseline {
+        context.check(&request).map_err(|e| ApiError::protocol(&e, ""))?;
+    }
     let kind = match request {
         StepRequest::First { .. } => Kind::First,
         StepRequest::Ordinary { .. } => Kind::Ordinary,

@@ -13,9 +13,9 @@ pub mod v3;
 
 use crate::env::{Benchmark, EnvPool, TaskInstance, TaskSet};
 use crate::rollout::{run_meta_episodes, Observer, Transition};
-use crate::sampler::Collected;
-use sdvt_core::noise::{session_seed, NoiseStream};
-use sdvt_core::protocol::{AgentState, StepOutcome};
+use sdvt_core::baselines::{self, BaselineActor, BaselineContext};
+use sdvt_core::noise::session_seed;
+use sdvt_core::protocol::{AgentState, StepOutcome, StepRequest};
 use sdvt_core::SdvtModel;
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
@@ -359,21 +359,89 @@ pub fn evaluate(
     })
 }
 
-/// Plays the n_roll rollouts of one task's meta-episodes, one per variant (job v is variant v
-/// in slot v; `streams[v]` is its session's noise stream), as one collection per rollout.
-pub(crate) type PlayRollouts<'a> =
-    dyn FnMut(&mut dyn EnvPool, &[TaskInstance], &mut [NoiseStream]) -> anyhow::Result<Vec<Collected>> + 'a;
+/// One task's meta-episodes of a MAML or PEARL agent, one per variant (job v is variant v in
+/// slot v, `seeds[v]` its session seed), stepped through `sdvt_core::baselines::step` exactly
+/// as a server session steps it. Every rollout starts with `set_task` and a reset of every
+/// slot, as the trainer's collection does.
+fn play_baseline(
+    actor: &dyn BaselineActor,
+    pool: &mut dyn EnvPool,
+    jobs: &[TaskInstance],
+    seeds: &[u64],
+    deterministic: bool,
+    config: &sdvt_core::Config,
+) -> anyhow::Result<Vec<EpisodeResult>> {
+    let (obs_dim, action_dim) = (pool.benchmark().obs_dim, pool.benchmark().action_dim);
+    let (slots, horizon, rollouts) = (jobs.len(), config.max_episode_steps, config.max_rollouts_per_task);
+    let mut agents: Vec<_> = seeds.iter().map(|&seed| baselines::new_agent(actor, seed, deterministic)).collect();
+    let mut episodes: Vec<EpisodeResult> = (0..slots)
+        .map(|v| EpisodeResult {
+            variant: v as u32,
+            rollout_returns: Vec::new(),
+            rollout_success: Vec::new(),
+            final_omega: Vec::new(),
+        })
+        .collect();
+    let (mut obs, mut next_obs) = (vec![0.0f32; slots * obs_dim], vec![0.0f32; slots * obs_dim]);
+    let (mut rewards, mut success) = (vec![0.0f32; slots], vec![false; slots]);
+    let mut actions = vec![0.0f32; slots * action_dim];
+    let act = |slot: usize, request: StepRequest, agents: &mut [(AgentState, BaselineContext)], actions: &mut [f32]| {
+        let (agent, context) = &mut agents[slot];
+        let outcome =
+            baselines::step(actor, agent, context, &request).map_err(|e| anyhow::anyhow!("slot {slot}: {e}"))?;
+        if let Some(clipped) = outcome.action_clipped {
+            actions[slot * action_dim..(slot + 1) * action_dim].copy_from_slice(&clipped);
+        }
+        anyhow::Ok(())
+    };
+    let mut last = vec![(0.0f32, Vec::new()); slots];
+    for k in 0..rollouts {
+        for (slot, &job) in jobs.iter().enumerate() {
+            pool.set_task(slot, job)?;
+        }
+        pool.reset_all(&mut obs)?;
+        for slot in 0..slots {
+            let s = &obs[slot * obs_dim..(slot + 1) * obs_dim];
+            let request = match k {
+                0 => StepRequest::First { obs: s },
+                _ => StepRequest::RolloutEnd { obs: s, reward: last[slot].0, terminal_obs: &last[slot].1 },
+            };
+            act(slot, request, &mut agents, &mut actions)?;
+            episodes[slot].rollout_returns.push(0.0);
+            episodes[slot].rollout_success.push(false);
+        }
+        for t in 0..horizon {
+            pool.step(&actions, &mut next_obs, &mut rewards, &mut success)?;
+            for slot in 0..slots {
+                let episode = &mut episodes[slot];
+                *episode.rollout_returns.last_mut().expect("a rollout") += rewards[slot] as f64;
+                *episode.rollout_success.last_mut().expect("a rollout") |= success[slot];
+                let s = &next_obs[slot * obs_dim..(slot + 1) * obs_dim];
+                if t + 1 < horizon {
+                    act(slot, StepRequest::Ordinary { obs: s, reward: rewards[slot] }, &mut agents, &mut actions)?;
+                } else {
+                    last[slot] = (rewards[slot], s.to_vec());
+                }
+            }
+            std::mem::swap(&mut obs, &mut next_obs);
+        }
+    }
+    for (slot, (reward, terminal)) in last.iter().enumerate() {
+        act(slot, StepRequest::Final { reward: *reward, terminal_obs: terminal }, &mut agents, &mut actions)?;
+    }
+    Ok(episodes)
+}
 
 /// The paper protocol's report for an agent without subtasks (MAML, PEARL), its protocol line
-/// naming how the agent adapts (`adaptation`): every task of the
-/// splits, its variants' meta-episodes played by `play` with streams seeded like every agent's
+/// naming how the agent adapts (`adaptation`): every task of the splits, its variants'
+/// meta-episodes played by [`play_baseline`] with agents seeded like every agent
 /// (`session_seed`).
-pub(crate) fn evaluate_by_task(
+pub fn evaluate_baseline(
+    actor: &dyn BaselineActor,
     make_pool: &dyn Fn(usize) -> anyhow::Result<Box<dyn EnvPool>>,
     setup: &EvalSetup,
     adaptation: &str,
     config: &sdvt_core::Config,
-    play: &mut PlayRollouts,
     on_task: &mut dyn FnMut(&TaskResult),
 ) -> anyhow::Result<EvalReport> {
     let (mut pool, benchmark) = open_pool(make_pool, setup)?;
@@ -383,18 +451,9 @@ pub(crate) fn evaluate_by_task(
         let first = tasks.len();
         for task in benchmark.split_indices(split) {
             let jobs: Vec<TaskInstance> = (0..setup.variants).map(|variant| TaskInstance { task, variant }).collect();
-            let mut streams: Vec<NoiseStream> = (0..setup.variants)
-                .map(|v| NoiseStream::new(session_seed(benchmark.record.seed, &names[task], v, setup.seed)))
-                .collect();
-            let rollouts = play(pool.as_mut(), &jobs, &mut streams)?;
-            let episodes: Vec<EpisodeResult> = (0..jobs.len())
-                .map(|v| EpisodeResult {
-                    variant: v as u32,
-                    rollout_returns: rollouts.iter().map(|r| r.returns[v]).collect(),
-                    rollout_success: rollouts.iter().map(|r| r.success[v]).collect(),
-                    final_omega: Vec::new(),
-                })
-                .collect();
+            let seeds: Vec<u64> =
+                (0..setup.variants).map(|v| session_seed(benchmark.record.seed, &names[task], v, setup.seed)).collect();
+            let episodes = play_baseline(actor, pool.as_mut(), &jobs, &seeds, setup.deterministic, config)?;
             let scores = scores_of(&episodes);
             let result = TaskResult { task: names[task].clone(), split, scores, composition: Vec::new(), episodes };
             on_task(&result);
