@@ -121,7 +121,8 @@ paths:
       description: |
         Replays the trajectory (one meta-episode of step records, with the raw actions taken)
         through the model with the session seed `seed` and returns one belief per record, the
-        final omega and the heaviest subtasks.
+        final omega and the heaviest subtasks. MAML and PEARL models have no subtasks: their
+        compositions are refused (409).
       requestBody:
         required: true
         content:
@@ -137,6 +138,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthenticated" }
         "404": { $ref: "#/components/responses/NotFound" }
         "408": { $ref: "#/components/responses/RequestTimeout" }
+        "409": { $ref: "#/components/responses/FailedPrecondition" }
         "413": { $ref: "#/components/responses/PayloadTooLarge" }
         "500": { $ref: "#/components/responses/Internal" }
   /v1/sessions:
@@ -361,6 +363,10 @@ components:
       type: array
       items: { type: number, minimum: -3.4028234e+38, maximum: 3.4028234e+38 }
     Belief:
+      description: |
+        What the agent believes about the task. SDVT-family models fill all three; a PEARL
+        model's belief is its posterior over z (omega_y empty, mu_z and logvar_z of |z| values);
+        a MAML model's is empty (docs/serving.md, "MAML and PEARL sessions").
       type: object
       additionalProperties: false
       required: [omega_y, mu_z, logvar_z]

@@ -335,8 +335,7 @@ pub fn verify(dir: &Path) -> Result<Verified, CheckpointError> {
         return Err(CheckpointError::OtherKind {
             file: manifest_path,
             preset: envelope.source.preset,
-            reader:
-                "MAML and PEARL checkpoints have readers of their own in sdvt-core (the server does not serve them yet)",
+            reader: "MAML and PEARL checkpoints have readers of their own (sdvt_core::baselines::BaselineModel::load)",
         });
     }
     let manifest: Manifest = serde_json::from_slice(&manifest_bytes)

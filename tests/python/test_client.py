@@ -743,3 +743,56 @@ def test_camera_frames_need_an_rgb_array_env_and_a_log(inverted_pendulum_server,
         sc.rollout("InvertedPendulum-v5", server=server, horizon=3, mcap_path=tmp_path / "x.mcap", render_every=2)
     with pytest.raises(ValueError, match="pass mcap_path"):
         sc.rollout("InvertedPendulum-v5", server=server, horizon=3, render_every=2)
+
+
+# Tiny MAML and PEARL agents really trained on Meta-World ML10 for one iteration (H = 10,
+# n_roll = 2), so that their manifests record ML10 as a full run's do.
+BASELINE_SETTINGS = {
+    "maml": ["maml_meta_batch_size=2", "maml_episodes_per_task=2", "maml_hidden_sizes=[16]"],
+    "pearl": [
+        "pearl_num_train_tasks=2", "pearl_num_tasks_sample=1", "pearl_num_initial_steps=10",
+        "pearl_num_steps_prior=10", "pearl_num_extra_rl_steps_posterior=10", "pearl_num_steps_per_epoch=2",
+        "pearl_meta_batch_size=2", "pearl_batch_size=4", "pearl_embedding_batch_size=4", "pearl_latent_size=3",
+        "pearl_encoder_hidden_sizes=[16]", "pearl_net_hidden_sizes=[16]",
+    ],
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module", params=["maml", "pearl"])
+def baseline_checkpoint(request, tmp_path_factory):
+    preset = request.param
+    run = tmp_path_factory.mktemp(preset) / "run"
+    settings = ["max_episode_steps=10", "max_rollouts_per_task=2", "num_processes=2", "eval_interval=0"]
+    cmd = [str(TRAIN_BIN), "--preset", preset, "--benchmark", "metaworld:ML10", "--out", str(run)]
+    cmd += ["--max-iterations", "1", "--workers", "1", "--no-progress"]
+    cmd += [arg for s in settings + BASELINE_SETTINGS[preset] for arg in ("--set", s)]
+    subprocess.run(cmd, check=True, capture_output=True)
+    (checkpoint,) = sorted((run / "checkpoints").iterdir())
+    return preset, checkpoint
+
+
+def test_maml_and_pearl_are_served_and_evaluate_as_the_trainer_does(baseline_checkpoint, start_server, tmp_path):
+    preset, checkpoint = baseline_checkpoint
+    server = start_server("--model", f"{preset}={checkpoint}")
+    table = sc.evaluate("ML10", "train", range(2), workers=2, tasks=TASKS, server=server.grpc, progress=False)
+    trainer = _trainer_eval(checkpoint, tmp_path / "trainer")
+    assert trainer["preset"] == preset and preset.upper() in trainer["protocol"]
+    for row in table.tasks:
+        (theirs,) = [t for t in trainer["tasks"] if t["task"] == row.task]
+        for ours, ref in zip(row.episodes, theirs["episodes"], strict=True):
+            assert ours["rollout_success"] == ref["rollout_success"]
+            np.testing.assert_allclose(ours["rollout_returns"], ref["rollout_returns"], rtol=1e-5)
+            assert ours["final_omega"] == []
+    # One meta-episode with its MCAP log: PEARL's belief is its posterior over z, MAML's empty.
+    path = tmp_path / "reach.mcap"
+    result = sc.rollout("reach-v3", 0, server=server.grpc, n_roll=2, mcap_path=path)
+    assert len(result.rollout_returns) == 2 and result.omega.shape == (21, 0)
+    rec = sc.read_mcap(path)
+    assert rec.complete and len(rec) == 21
+    latent = {"maml": 0, "pearl": 3}[preset]
+    with sc.Client(server.grpc) as client:
+        assert (client.model().num_subtasks, client.model().latent_dim) == (0, latent)
+    # Compositions need subtasks.
+    with pytest.raises(sc.SdvtError) as err:
+        sc.composition(path, server=server.grpc)
+    assert err.value.code == "FAILED_PRECONDITION" and "no subtask composition" in err.value.message

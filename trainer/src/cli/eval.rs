@@ -11,7 +11,8 @@ use crate::maml::eval::evaluate_maml;
 use crate::metaworld;
 use crate::pearl::eval::evaluate_pearl;
 use clap::{Args, ValueEnum};
-use sdvt_core::{checkpoint, maml, pearl};
+use sdvt_core::baselines::BaselineModel;
+use sdvt_core::checkpoint;
 use std::path::{Path, PathBuf};
 use tch::Device;
 
@@ -110,21 +111,13 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         );
         anyhow::ensure!(!trace, "--trace is for the SDVT family's checkpoints");
     }
-    let agent = match preset.as_str() {
-        maml::PRESET => {
-            let (policy, manifest, _) = maml::load_checkpoint(&checkpoint, Device::Cpu)?;
-            (Agent::Maml(Box::new(policy)), manifest.info)
-        }
-        pearl::PRESET => {
-            let (agent, manifest, _) = pearl::load_checkpoint(&checkpoint, Device::Cpu)?;
-            (Agent::Pearl(Box::new(agent)), manifest.info)
-        }
-        _ => {
-            let loaded = checkpoint::load(&checkpoint, Device::Cpu)?;
-            (Agent::Sdvt(Box::new(loaded.model)), loaded.manifest.info)
-        }
+    let (agent, info) = if checkpoint::BASELINE_PRESETS.contains(&preset.as_str()) {
+        let (model, manifest, _) = BaselineModel::load(&checkpoint, Device::Cpu)?;
+        (Agent::Baseline(Box::new(model)), manifest.info)
+    } else {
+        let loaded = checkpoint::load(&checkpoint, Device::Cpu)?;
+        (Agent::Sdvt(Box::new(loaded.model)), loaded.manifest.info)
     };
-    let (agent, info) = agent;
     let benchmark = info.benchmark.clone();
     let split = split.unwrap_or(match protocol {
         Protocol::Paper => SplitArg::All,
@@ -157,13 +150,11 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     };
     let make_pool = |slots| pool_for(&benchmark, slots);
     let model = match agent {
-        Agent::Maml(policy) => {
-            let report = evaluate_maml(&policy, &make_pool, &setup, &mut |_| progress.inc(1))?;
-            progress.finish();
-            return publish_eval(&report, &out, &format!("eval-{split}-{mode}-seed{seed}"));
-        }
-        Agent::Pearl(agent) => {
-            let report = evaluate_pearl(&agent, &make_pool, &setup, &mut |_| progress.inc(1))?;
+        Agent::Baseline(model) => {
+            let report = match model.as_ref() {
+                BaselineModel::Maml(policy) => evaluate_maml(policy, &make_pool, &setup, &mut |_| progress.inc(1))?,
+                BaselineModel::Pearl(agent) => evaluate_pearl(agent, &make_pool, &setup, &mut |_| progress.inc(1))?,
+            };
             progress.finish();
             return publish_eval(&report, &out, &format!("eval-{split}-{mode}-seed{seed}"));
         }
@@ -192,8 +183,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
 /// A checkpoint's agent, by the reader its preset needs.
 enum Agent {
     Sdvt(Box<sdvt_core::SdvtModel>),
-    Maml(Box<sdvt_core::maml::MamlPolicy>),
-    Pearl(Box<sdvt_core::pearl::PearlAgent>),
+    Baseline(Box<BaselineModel>),
 }
 
 /// Write an evaluation's files, then print its table and where the files are.

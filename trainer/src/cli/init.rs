@@ -1,10 +1,13 @@
-//! `sdvt-train init`: an untrained checkpoint of any shape, for serving tests and benchmarks.
+//! `sdvt-train init`: an untrained checkpoint of any shape and preset (MAML and PEARL included),
+//! for serving tests and benchmarks.
 
 use crate::benchmark::default_spec;
 use anyhow::Context;
 use clap::Args;
 use sdvt_core::checkpoint::{self, BenchmarkRecord, CheckpointInfo};
 use sdvt_core::config::{BenchmarkName, Config};
+use sdvt_core::maml::{self, MamlPolicy};
+use sdvt_core::pearl::{self, PearlAgent};
 use sdvt_core::{Dims, SdvtModel};
 use std::path::PathBuf;
 use tch::Device;
@@ -35,7 +38,7 @@ pub fn run(args: InitArgs) -> anyhow::Result<()> {
     let name: BenchmarkName = benchmark.parse().with_context(|| format!("--benchmark {benchmark}"))?;
     let (config, source) = Config::resolve(&preset, Some(&profile), &default_spec(&name)?, &overrides)?;
     anyhow::ensure!(obs_dim > 0 && action_dim > 0, "--obs-dim and --action-dim must be positive");
-    let model = SdvtModel::new(&config, Dims { obs_dim, action_dim }, Device::Cpu, config.seed);
+    let dims = Dims { obs_dim, action_dim };
     let info = CheckpointInfo {
         source,
         benchmark: BenchmarkRecord { name: benchmark, seed: config.seed, ..Default::default() },
@@ -43,7 +46,13 @@ pub fn run(args: InitArgs) -> anyhow::Result<()> {
         wall_time_s: 0.0,
         git_commit: crate::run_dir::git_commit(),
     };
-    let sha = checkpoint::save(&model, &info, &out)?;
+    let sha = match preset.as_str() {
+        maml::PRESET => maml::save_checkpoint(&MamlPolicy::new(&config, dims, Device::Cpu, config.seed), &info, &out)?,
+        pearl::PRESET => {
+            pearl::save_checkpoint(&PearlAgent::new(&config, dims, Device::Cpu, config.seed), &info, &out)?
+        }
+        _ => checkpoint::save(&SdvtModel::new(&config, dims, Device::Cpu, config.seed), &info, &out)?,
+    };
     println!("wrote untrained {preset} ({profile}) checkpoint {} (sha256 {sha})", out.display());
     Ok(())
 }
