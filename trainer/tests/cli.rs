@@ -94,6 +94,16 @@ fn init_writes_an_untrained_checkpoint_of_any_shape() {
     let train = sdvt_trainer::native::Split::default_for(sdvt_trainer::native::WorldVersion::DEFAULT).unwrap().train;
     let k = checkpoint::load(&native, tch::Device::Cpu).unwrap().model.encoder.num_subtasks;
     assert_eq!(k, train.len(), "K = N_train of the default split");
+    // MAML and PEARL checkpoints, read back by their own reader.
+    for preset in ["maml", "pearl"] {
+        let path = dir.path().join(preset);
+        let args = ["init", "--obs-dim", "9", "--action-dim", "2", "--preset", preset, "--profile", "cpu"];
+        let out = run(&[&args[..], &["--out", path.to_str().unwrap()]].concat());
+        assert!(out.status.success(), "{}", stderr(&out));
+        let (model, manifest, _) = sdvt_core::baselines::BaselineModel::load(&path, tch::Device::Cpu).unwrap();
+        assert_eq!((manifest.info.source.preset.as_str(), model.actor().dims().obs_dim), (preset, 9));
+        assert!(checkpoint::load(&path, tch::Device::Cpu).is_err(), "not an SDVT-family checkpoint");
+    }
     let bad = run(&["init", "--obs-dim", "9", "--action-dim", "2", "--benchmark", "atari", "--out", "/tmp/never-d"]);
     assert!(!bad.status.success() && stderr(&bad).contains("--benchmark atari"), "{}", stderr(&bad));
 }
