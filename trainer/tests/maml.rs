@@ -9,8 +9,7 @@ use sdvt_trainer::eval::EvalSetup;
 use sdvt_trainer::maml::eval::evaluate_maml;
 use sdvt_trainer::maml::MamlTrainer;
 use sdvt_trainer::native::NativePool;
-use sdvt_trainer::run::{run_training, RunOptions};
-use sdvt_trainer::run_dir::{RunDir, RunInfo};
+use sdvt_trainer::run_dir::RunInfo;
 use std::process::Command;
 use tch::{Device, Tensor};
 
@@ -124,21 +123,7 @@ fn evaluation_adapts_between_rollouts_and_is_reproducible() {
 #[test]
 fn resume_continues_exactly() {
     let dir = tempfile::tempdir().unwrap();
-    let info = info(&[]);
-    let options = |n| RunOptions { progress: false, interim_eval_variants: 2, max_iterations: n, final_eval: false };
-
-    let straight_dir = RunDir::create(&dir.path().join("straight"), &info).unwrap();
-    let mut straight = trainer(&info);
-    run_training(&mut straight, &straight_dir, &info, &options(Some(4))).unwrap();
-
-    let split_dir = RunDir::create(&dir.path().join("split"), &info).unwrap();
-    let mut first = trainer(&info);
-    run_training(&mut first, &split_dir, &info, &options(Some(2))).unwrap();
-    drop(first);
-    let (reopened, info2) = RunDir::open(&dir.path().join("split")).unwrap();
-    let mut resumed = trainer(&info2);
-    assert_eq!(reopened.restore_maml(&mut resumed).unwrap(), 2);
-    run_training(&mut resumed, &reopened, &info2, &options(Some(2))).unwrap();
+    let (straight, resumed, _) = common::straight_and_resumed(dir.path(), &info(&[]), (2, 2), trainer);
 
     assert_eq!((straight.state.iteration, straight.state.frames), (resumed.state.iteration, resumed.state.frames));
     assert_eq!(straight.state.rng, resumed.state.rng);

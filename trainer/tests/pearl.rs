@@ -1,5 +1,6 @@
 //! The PEARL baseline on the native benchmark with real libtorch: what each part of a gradient
 //! step changes, the buffers, exact resume, the evaluation protocol, and the command line.
+mod common;
 use sdvt_core::config::{BenchmarkSpec, Config};
 use sdvt_core::pearl::{self, PearlAgent, PearlGroup};
 use sdvt_core::Dims;
@@ -8,7 +9,6 @@ use sdvt_trainer::eval::EvalSetup;
 use sdvt_trainer::native::NativePool;
 use sdvt_trainer::pearl::eval::evaluate_pearl;
 use sdvt_trainer::pearl::PearlTrainer;
-use sdvt_trainer::run::{run_training, RunOptions};
 use sdvt_trainer::run_dir::{RunDir, RunInfo};
 use std::collections::HashMap;
 use std::process::Command;
@@ -124,21 +124,8 @@ fn evaluation_draws_z_from_the_context_so_far_and_is_reproducible() {
 #[test]
 fn resume_continues_exactly() {
     let dir = tempfile::tempdir().unwrap();
-    let info = info();
-    let options = |n| RunOptions { progress: false, interim_eval_variants: 2, max_iterations: n, final_eval: false };
-    let straight_dir = RunDir::create(&dir.path().join("straight"), &info).unwrap();
-    let mut straight = trainer(&info);
-    run_training(&mut straight, &straight_dir, &info, &options(Some(4))).unwrap();
-
-    let split_dir = RunDir::create(&dir.path().join("split"), &info).unwrap();
-    let mut first = trainer(&info);
-    run_training(&mut first, &split_dir, &info, &options(Some(2))).unwrap();
-    drop(first);
-    let (reopened, info2) = RunDir::open(&dir.path().join("split")).unwrap();
-    assert_eq!(reopened.complete_iterations(), vec![2], "only the newest resume state is kept");
-    let mut resumed = trainer(&info2);
-    assert_eq!(reopened.restore_pearl(&mut resumed).unwrap(), 2);
-    run_training(&mut resumed, &reopened, &info2, &options(Some(2))).unwrap();
+    let (straight, resumed, reopened) = common::straight_and_resumed(dir.path(), &info(), (2, 2), trainer);
+    assert_eq!(reopened.complete_iterations(), vec![4], "only the newest resume state is kept");
 
     assert_eq!((straight.state.iteration, straight.state.frames), (resumed.state.iteration, resumed.state.frames));
     assert_eq!(straight.state.rng, resumed.state.rng);

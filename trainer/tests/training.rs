@@ -5,8 +5,7 @@ use sdvt_core::config::{BenchmarkSpec, Config, SDVT_FAMILY_PRESETS};
 use sdvt_core::{Dims, ParamGroup, SdvtModel};
 use sdvt_trainer::env::EnvPool;
 use sdvt_trainer::native::NativePool;
-use sdvt_trainer::run::{run_training, RunOptions};
-use sdvt_trainer::run_dir::{RunDir, RunInfo};
+use sdvt_trainer::run_dir::RunInfo;
 use sdvt_trainer::train::Trainer;
 use std::collections::HashMap;
 use tch::{Device, Tensor};
@@ -113,21 +112,7 @@ fn resume_continues_exactly() {
     for preset in ["sdvt", "rl2"] {
         let dir = tempfile::tempdir().unwrap();
         let info = info(preset, &["virtual_ratio=0.3"]);
-        let options =
-            |n| RunOptions { progress: false, interim_eval_variants: 2, max_iterations: n, final_eval: false };
-
-        let straight_dir = RunDir::create(&dir.path().join("straight"), &info).unwrap();
-        let mut straight = trainer(&info);
-        run_training(&mut straight, &straight_dir, &info, &options(Some(5))).unwrap();
-
-        let split_dir = RunDir::create(&dir.path().join("split"), &info).unwrap();
-        let mut first = trainer(&info);
-        run_training(&mut first, &split_dir, &info, &options(Some(3))).unwrap();
-        drop(first);
-        let (reopened, info2) = RunDir::open(&dir.path().join("split")).unwrap();
-        let mut resumed = trainer(&info2);
-        assert_eq!(reopened.restore(&mut resumed).unwrap(), 3);
-        run_training(&mut resumed, &reopened, &info2, &options(Some(2))).unwrap();
+        let (straight, resumed, _) = common::straight_and_resumed(dir.path(), &info, (3, 2), trainer);
 
         assert_eq!(straight.state.frames, resumed.state.frames);
         assert_eq!(straight.state.iteration, resumed.state.iteration);
