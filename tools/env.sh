@@ -38,3 +38,21 @@ if [ "$(cat "$SDVT_VENV/.sdvt-client-stamp" 2>/dev/null)" != "$SDVT_CLIENT_STAMP
     || "$SDVT_VENV/bin/python" -m pip install --no-deps --no-build-isolation -e "$SDVT_ROOT/client-py"
   echo "$SDVT_CLIENT_STAMP" >"$SDVT_VENV/.sdvt-client-stamp"
 fi
+
+# The native benchmark for Python (native-py/: the sdvt-native crate as the extension module
+# `sdvt_native`, docs/native-benchmark.md "From Python"): built by maturin (pinned in
+# tools/requirements-native.txt, installed on top of the venv so that its key, and with it
+# libtorch's bindings, stay as they are) into a wheel, installed when its sources changed.
+# A workspace of its own with its own target directory.
+SDVT_NATIVE_STAMP="$(cd "$SDVT_ROOT" && find native native-py tools/requirements-native.txt -type f \
+  \( -name '*.rs' -o -name '*.toml' -o -name '*.py' -o -name '*.txt' -o -name Cargo.lock \) -print0 \
+  | sort -z | xargs -0 sha256sum | sha256sum | cut -c1-16)"
+if [ "$(cat "$SDVT_VENV/.sdvt-native-stamp" 2>/dev/null)" != "$SDVT_NATIVE_STAMP" ]; then
+  echo "setup: building the native benchmark's Python module (native-py, maturin)" >&2
+  "$SDVT_VENV/bin/python" -m pip install --quiet -r "$SDVT_ROOT/tools/requirements-native.txt"
+  rm -rf "$SDVT_CACHE/wheels-native"
+  CARGO_TARGET_DIR="$SDVT_CACHE/target-native-py" "$SDVT_VENV/bin/maturin" build --quiet --release --locked \
+    --manifest-path "$SDVT_ROOT/native-py/Cargo.toml" -i "$SDVT_VENV/bin/python" -o "$SDVT_CACHE/wheels-native" >&2
+  "$SDVT_VENV/bin/python" -m pip install --quiet --force-reinstall --no-deps "$SDVT_CACHE"/wheels-native/sdvt_native-*.whl
+  echo "$SDVT_NATIVE_STAMP" >"$SDVT_VENV/.sdvt-native-stamp"
+fi

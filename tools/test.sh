@@ -7,6 +7,10 @@ bash tools/setup.sh
 start=$(date +%s)
 cargo fmt --all --check
 cargo clippy --release --workspace --all-targets --locked -- -D warnings
+# native-py (the native benchmark's Python module) is a workspace of its own (its Cargo.toml).
+cargo fmt --manifest-path native-py/Cargo.toml --check
+CARGO_TARGET_DIR="$SDVT_CACHE/target-native-py" \
+  cargo clippy --release --manifest-path native-py/Cargo.toml --locked -- -D warnings
 ruff check .
 ruff format --check .
 cargo test --release --workspace --locked

@@ -7,7 +7,8 @@ can show it did not slow anything down beyond the machine's noise.
    the same untrained SDVT-LW `paper` checkpoint; every figure is a median over rounds and each
    ratio the median of the rounds' ratios (after / before).
 2. `native-bench`: both revisions' binaries in alternating rounds (before, after, before, ...);
-   raw env steps/s and the trainer's end-to-end frames/s, medians and the ratio.
+   raw env steps/s, the SDVT trainer's, MAML's and PEARL's end-to-end frames/s and MAML's
+   inner-step and TRPO-step times, medians and the ratio.
 
 Run `python bench/revisions/run.py BEFORE [--after REV] --json FILE` after `. tools/env.sh`.
 Each revision is checked out under $SDVT_CACHE/revisions/<sha>/ and built into its own target
@@ -33,6 +34,10 @@ TARGET = Path(os.environ.get("CARGO_TARGET_DIR", CACHE / "target"))
 NATIVE_FIGURES = {
     "env_steps_per_s": re.compile(r"all train tasks: ([0-9.]+) env steps/s"),
     "trainer_frames_per_s": re.compile(r"trainer end to end .*?: ([0-9.]+) frames/s"),
+    "maml_frames_per_s": re.compile(r"MAML end to end .*?: ([0-9.]+) frames/s"),
+    "maml_inner_steps_s": re.compile(r"inner steps\s+([0-9.]+) s"),
+    "maml_trpo_step_s": re.compile(r"TRPO step\s+([0-9.]+) s"),
+    "pearl_frames_per_s": re.compile(r"PEARL end to end .*?: ([0-9.]+) frames/s"),
 }
 
 

@@ -1,6 +1,7 @@
 """Environments for rollouts: Meta-World v3 task instances built exactly as the trainer's
 workers build them (the benchmark object from the model's benchmark seed, the variant's frozen
-task, `seeded_rand_vec`, the recorded reward version), or any Gymnasium env.
+task, `seeded_rand_vec`, the recorded reward version), native benchmark tasks (`native:<task>`,
+the trainer's own Rust environment through `sdvt_native`), or any Gymnasium env.
 
 Meta-World traps handled here: `reset(seed=...)` alone does not fix goals (the benchmark's
 tasks do); task names are lower-case and end in `-v3`; the goal must be hidden (checked); the
@@ -10,6 +11,7 @@ env raises past its 500 steps, so every rollout ends with an explicit reset.
 from __future__ import annotations
 
 import functools
+import warnings
 from collections.abc import Callable
 from typing import Any, ClassVar
 
@@ -148,6 +150,50 @@ class MetaWorldTask(EnvAdapter):
             raise RuntimeError(f"{self.task}: the goal is visible in the observation")
 
 
+NATIVE_PREFIX = "native:"
+
+
+def import_native() -> Any:
+    try:
+        import sdvt_native
+    except ImportError as error:
+        raise ImportError(
+            "native tasks need the sdvt_native module (`pip install ./native-py` from the sdvt checkout; "
+            "the setup builds it)"
+        ) from error
+    return sdvt_native
+
+
+class NativeTask(EnvAdapter):
+    """One (task, variant) of the native benchmark of composed subtasks, built from the model's
+    benchmark record exactly as the trainer's evaluation builds it (the same Rust environment,
+    `sdvt_native`): its world version, its seed, and for calibration models the oracle's
+    observation. Any composition of the six subtasks runs, seen in training or not."""
+
+    def __init__(self, model: ModelInfo, task: str, variant: int = 0):
+        if model.benchmark != "native":
+            raise ValueError(
+                f"native tasks need a model trained on the native benchmark; `{model.id}` was trained on {model.benchmark}"
+            )
+        if not 0 <= variant < NUM_VARIANTS:
+            raise ValueError(f"variant must be in 0..{NUM_VARIANTS - 1}, got {variant}")
+        native = import_native()
+        self.task, self.variant = task, variant
+        self.env, same_world = native.for_record(
+            task, variant, model.benchmark_seed, model.train_tasks, model.test_tasks, model.versions
+        )
+        if not same_world:
+            warnings.warn(
+                f"model `{model.id}`: the native world file differs from the one it was trained on", stacklevel=2
+            )
+
+    def reset(self) -> tuple[np.ndarray, dict]:
+        return self.env.reset()
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        return self.env.step(action)
+
+
 EnvLike = Any  # a Gymnasium env (reset/step, observation_space, action_space)
 
 
@@ -222,12 +268,16 @@ def make_env(
     *,
     rescale_actions: bool = True,
 ) -> tuple[Any, str]:
-    """The env for a rollout and its display name: a Meta-World v3 task name, else a Gymnasium
+    """The env for a rollout and its display name: `native:<task>` (a composition of the native
+    benchmark, for a model trained on it; named `<task>`), a Meta-World v3 task name, else a Gymnasium
     env id (through `gymnasium.make`), a Gymnasium env, or a factory of one (wrapped in
     `GymnasiumEnv`); checks its sizes against the model before anything
     is sent."""
-    if isinstance(task, str) and is_metaworld_task(task):
-        env: Any = MetaWorldTask(model, task, variant or 0)
+    if isinstance(task, str) and task.startswith(NATIVE_PREFIX):
+        name = task[len(NATIVE_PREFIX) :]
+        env: Any = NativeTask(model, name, variant or 0)
+    elif isinstance(task, str) and is_metaworld_task(task):
+        env = MetaWorldTask(model, task, variant or 0)
         name = task
     else:
         if isinstance(task, str):

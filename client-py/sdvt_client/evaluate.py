@@ -1,5 +1,5 @@
-"""`evaluate(...)`: a Meta-World benchmark split against the server, under the paper's protocol
-or Meta-World v3's, parallel over local processes (default) or a Ray cluster.
+"""`evaluate(...)`: a Meta-World or native benchmark split against the server, under the paper's
+protocol or Meta-World v3's, parallel over local processes (default) or a Ray cluster.
 
 Each (task, variant) is one trial in its own session seeded with
 `session_seed(benchmark seed, task, variant, seed)`, on the variant built from the model's
@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from .client import Client, ModelInfo
-from .envs import MetaWorldTask, benchmark, benchmark_name, make_env
+from .envs import MetaWorldTask, NativeTask, benchmark, benchmark_name, make_env
 from .rollout import play
 from .seeds import session_seed
 
@@ -41,6 +41,8 @@ PAPER = "paper"
 # `evaluate("gymnasium", tasks=[env ids])`: Gymnasium envs, each variant a seed.
 GYMNASIUM = "gymnasium"
 METAWORLD_V3 = "metaworld-v3"
+# `evaluate("native")`: the native benchmark's split as the model records it (its own tasks).
+NATIVE = "native"
 PROTOCOL_TEXT = {
     PAPER: "paper (section 5.1 of the SDVT paper: all variants, n_roll x H steps, no early termination, final-rollout success)",
     METAWORLD_V3: "metaworld-v3 (metalearning_evaluation: held-out goals, adaptation episodes, then evaluation "
@@ -106,6 +108,8 @@ def run_job(job: Job) -> dict[str, Any]:
     if job.benchmark == GYMNASIUM:
         env, _ = make_env(job.factory or job.task, info, None)
         env.seed_first_reset(seed)
+    elif job.benchmark == NATIVE:
+        env = NativeTask(info, job.task, job.variant)
     else:
         env = MetaWorldTask(info, job.task, job.variant, benchmark_name=job.benchmark)
     _report(job, "built", build_s=time.perf_counter() - begun)
@@ -249,6 +253,11 @@ class EvalTable:
         count = f"{len(self.variants)} variant{'s' if len(self.variants) != 1 else ''} per task"
         if self.benchmark == GYMNASIUM:
             where = f"Benchmark: Gymnasium {self.versions.get('gymnasium', '?')} envs, {count} (a variant is a seed)"
+        elif self.benchmark == NATIVE:
+            where = (
+                f"Benchmark: native world {self.versions.get('native_world', 'v1')} (seed {self.benchmark_seed}, split "
+                f"{self.versions.get('native_split', '?')}), {count}"
+            )
         else:
             where = (
                 f"Benchmark: Meta-World {mw} {self.benchmark} (seed {self.benchmark_seed}, reward "
@@ -372,7 +381,9 @@ def version_warnings(model: ModelInfo) -> list[str]:
 
 def split_tasks(model: ModelInfo, bench: str, split: str) -> list[tuple[str, str]]:
     """(task, split) pairs of the benchmark: the model's recorded lists for its own benchmark."""
-    if benchmark_name(model) == bench and (model.train_tasks or model.test_tasks):
+    if bench == NATIVE and model.benchmark != NATIVE:
+        raise ValueError(f"model `{model.id}` was trained on {model.benchmark}, not the native benchmark")
+    if bench == NATIVE or (benchmark_name(model) == bench and (model.train_tasks or model.test_tasks)):
         train, test = model.train_tasks, model.test_tasks
     else:
         built = benchmark(bench, model.benchmark_seed)
@@ -442,6 +453,10 @@ def evaluate(
     as Ray tasks when `ray_address` is given ("local" starts a local Ray; the package must be
     importable on the cluster's workers and `server` reachable from them).
 
+    With benchmark "native" (the default None picks it for a model trained there), the split is
+    the model's own list of native tasks, each built from its benchmark record as `sdvt-train
+    eval` builds it, so both give the same episodes.
+
     With benchmark "gymnasium", `tasks` are Gymnasium env ids, zero-argument factories of an env
     (a table row is named by the factory's `__name__`), or `(name, factory)` pairs; each variant
     is a seed: trial (name, v) plays `rollout(factory or name, seed=session_seed(benchmark seed,
@@ -467,7 +482,7 @@ def evaluate(
     with Client(server) as client:
         info = client.model(model)
         address = client.address
-    bench = benchmark or benchmark_name(info)
+    bench = benchmark or benchmark_name(info) or (NATIVE if info.benchmark == NATIVE else None)
     if bench is None:
         raise ValueError(f"model `{info.id}` was trained on {info.benchmark}, not Meta-World: pass benchmark=")
     factories: dict[str, Callable[[], Any] | None] = {}
@@ -544,7 +559,7 @@ def evaluate(
     versions = dict(info.versions)
     if bench == GYMNASIUM:
         versions["gymnasium"] = _installed("gymnasium") or "?"
-    else:
+    elif bench != NATIVE:
         versions.setdefault("metaworld", _installed("metaworld") or "?")
         versions["metaworld_installed"] = _installed("metaworld") or "none"
     per_trial = (

@@ -30,7 +30,7 @@ pub struct TrainArgs {
     /// The new run directory.
     #[arg(long)]
     out: Option<PathBuf>,
-    /// native: a split file (train and test task lists, as trainer/data/native/v2/splits/default.toml)
+    /// native: a split file (train and test task lists, as native/data/v2/splits/default.toml)
     /// instead of the default split. Recorded in the run and its checkpoints, so resume and eval
     /// use the same tasks.
     #[arg(long, value_name = "FILE")]

@@ -1,55 +1,10 @@
 //! The native benchmark as an [`EnvPool`]: one [`NativeEnv`] per slot, in-process, and the
 //! calibration oracles that extend its observation.
 
-use super::{NativeEnv, Split, Subtask, Task, World, WorldVersion, ACTION_DIM, NUM_VARIANTS};
+use super::{record, NativeEnv, Observation, Oracle, Split, Task, World, WorldVersion, ACTION_DIM, NUM_VARIANTS};
 use crate::env::{Benchmark, EnvPool, TaskInstance};
 use sdvt_core::checkpoint::BenchmarkRecord;
 use sdvt_core::config::BenchmarkName;
-
-/// The keys of a benchmark record's `versions` that name the native world version and mark an
-/// oracle observation. A record without `native_world` predates version 2 and ran on v1.
-const WORLD_KEY: &str = "native_world";
-const ORACLE_KEY: &str = "native_oracle";
-
-/// What an oracle observation appends to the world's own (docs/native-benchmark.md,
-/// "Calibration oracles"). Oracles are not methods: they calibrate the world.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Oracle {
-    /// The hidden goal and the whole composition (a one-hot of the subtask at each position):
-    /// an upper bound on what inferring the task from rewards can reach (the VariBAD paper's
-    /// Oracle).
-    Full,
-    /// The hidden goal and only the subtask due now (a one-hot): trained on the train split
-    /// and run on the test split, it shows whether unseen compositions can be solved by
-    /// recombining the trained subtasks.
-    Current,
-}
-
-impl Oracle {
-    /// The value recorded under `native_oracle`.
-    pub fn record_value(self) -> &'static str {
-        match self {
-            Oracle::Full => "goal+subtasks",
-            Oracle::Current => "goal+current-subtask",
-        }
-    }
-
-    /// The oracle a record's value names.
-    pub fn from_record_value(value: &str) -> anyhow::Result<Oracle> {
-        [Oracle::Full, Oracle::Current].into_iter().find(|o| o.record_value() == value).ok_or_else(|| {
-            anyhow::anyhow!("unknown native oracle observation `{value}` (known: goal+subtasks, goal+current-subtask)")
-        })
-    }
-
-    /// The oracle a command-line value names: `full` or `current`.
-    pub fn from_cli(value: &str) -> anyhow::Result<Oracle> {
-        match value {
-            "full" => Ok(Oracle::Full),
-            "current" => Ok(Oracle::Current),
-            other => anyhow::bail!("unknown --oracle `{other}` (full or current)"),
-        }
-    }
-}
 
 /// The native benchmark of composed subtasks (pure Rust, in-process).
 pub struct NativePool {
@@ -57,21 +12,11 @@ pub struct NativePool {
     world: World,
     tasks: Vec<Task>,
     envs: Vec<NativeEnv>,
-    oracle: Option<Oracle>,
-    /// With the full oracle: per task, what it appends after the goal ([`task_code`]).
-    task_codes: Vec<Vec<f32>>,
+    /// The world's floats and what the oracle appends (docs/native-benchmark.md,
+    /// "Calibration oracles").
+    observation: Observation,
     /// The task index each slot runs.
     slot_tasks: Vec<usize>,
-}
-
-/// The full oracle's description of a task: for each position up to `positions`, a one-hot of
-/// its subtask (all zero past the task's end), so compositions are told apart by their parts.
-fn task_code(task: &Task, positions: usize) -> Vec<f32> {
-    let mut code = vec![0.0; positions * Subtask::ALL.len()];
-    for (position, subtask) in task.subtasks().iter().enumerate() {
-        code[position * Subtask::ALL.len() + subtask.index()] = 1.0;
-    }
-    code
 }
 
 impl NativePool {
@@ -89,62 +34,23 @@ impl NativePool {
         slots: usize,
         oracle: Option<Oracle>,
     ) -> anyhow::Result<Self> {
-        let mut record = BenchmarkRecord {
+        let record = BenchmarkRecord {
             name: BenchmarkName::Native.to_string(),
             seed,
             train_tasks: split.train.iter().map(|t| t.name.clone()).collect(),
             test_tasks: split.test.iter().map(|t| t.name.clone()).collect(),
-            versions: [
-                (WORLD_KEY.to_string(), world.version().name().to_string()),
-                ("native_world_sha256".to_string(), world.sha256()),
-                ("native_split".to_string(), split.name.clone()),
-                ("native_split_sha256".to_string(), split.sha256()),
-            ]
-            .into(),
+            versions: record::versions(&world, &split, oracle),
         };
         let tasks: Vec<Task> = split.train.into_iter().chain(split.test).collect();
         anyhow::ensure!(!tasks.is_empty(), "the split has no tasks");
         for task in &tasks {
             world.check_task(task)?;
         }
-        let positions = tasks.iter().map(|t| t.subtasks().len()).max().unwrap_or(0);
-        let (oracle_dim, task_codes) = match oracle {
-            None => (0, Vec::new()),
-            Some(o) => {
-                record.versions.insert(ORACLE_KEY.to_string(), o.record_value().to_string());
-                match o {
-                    Oracle::Full => {
-                        (2 + positions * Subtask::ALL.len(), tasks.iter().map(|t| task_code(t, positions)).collect())
-                    }
-                    Oracle::Current => (2 + Subtask::ALL.len(), Vec::new()),
-                }
-            }
-        };
+        let observation = Observation::new(&world, &tasks, oracle);
         let envs = (0..slots).map(|_| NativeEnv::new(&world, &tasks[0], 0, seed)).collect();
-        let benchmark = Benchmark {
-            record,
-            obs_dim: world.obs_dim() + oracle_dim,
-            action_dim: ACTION_DIM,
-            num_variants: NUM_VARIANTS,
-        };
-        Ok(Self { benchmark, world, tasks, envs, oracle, task_codes, slot_tasks: vec![0; slots] })
-    }
-
-    /// Writes what an oracle observation appends (the goal, then the task code or the current
-    /// subtask) after the world's own floats; nothing without an oracle.
-    fn write_oracle(&self, slot: usize, obs: &mut [f32]) {
-        let Some(oracle) = self.oracle else { return };
-        let env = &self.envs[slot];
-        let extra = &mut obs[self.world.obs_dim()..];
-        extra[..2].copy_from_slice(&env.goal());
-        match oracle {
-            Oracle::Full => extra[2..].copy_from_slice(&self.task_codes[self.slot_tasks[slot]]),
-            Oracle::Current => {
-                let one_hot = &mut extra[2..2 + Subtask::ALL.len()];
-                one_hot.fill(0.0);
-                one_hot[env.current_subtask().index()] = 1.0;
-            }
-        }
+        let benchmark =
+            Benchmark { record, obs_dim: observation.dim(), action_dim: ACTION_DIM, num_variants: NUM_VARIANTS };
+        Ok(Self { benchmark, world, tasks, envs, observation, slot_tasks: vec![0; slots] })
     }
 
     /// The default world and split.
@@ -154,10 +60,7 @@ impl NativePool {
 
     /// The world version a benchmark record names (v1 for records from before v2 existed).
     pub fn recorded_world(record: &BenchmarkRecord) -> anyhow::Result<WorldVersion> {
-        Ok(match record.versions.get(WORLD_KEY) {
-            None => WorldVersion::V1,
-            Some(name) => WorldVersion::from_name(name)?,
-        })
+        Ok(record::world_version(&record.versions)?)
     }
 
     /// The recorded world version with the tasks a benchmark record lists (the split a run
@@ -165,13 +68,12 @@ impl NativePool {
     /// included.
     pub fn for_record(record: &BenchmarkRecord, slots: usize) -> anyhow::Result<Self> {
         let world = World::builtin(Self::recorded_world(record)?)?;
-        let split_name = record.versions.get("native_split").map_or("recorded", String::as_str);
-        let split = Split::from_lists(split_name, &record.train_tasks, &record.test_tasks)?;
-        let oracle = record.versions.get(ORACLE_KEY).map(|v| Oracle::from_record_value(v)).transpose()?;
-        let mut pool = Self::with_observation(world, split, record.seed, slots, oracle)?;
-        if pool.benchmark.record.versions.get("native_world_sha256") != record.versions.get("native_world_sha256") {
+        let split = record::split(&record.train_tasks, &record.test_tasks, &record.versions)?;
+        let oracle = record::oracle(&record.versions)?;
+        if !record::same_world(&world, &record.versions) {
             eprintln!("warning: the native world file differs from the one this model was trained on");
         }
+        let mut pool = Self::with_observation(world, split, record.seed, slots, oracle)?;
         pool.benchmark.record = record.clone();
         Ok(pool)
     }
@@ -196,7 +98,7 @@ impl EnvPool for NativePool {
 
     fn reset(&mut self, slot: usize, obs: &mut [f32]) -> anyhow::Result<()> {
         self.envs[slot].reset(obs);
-        self.write_oracle(slot, obs);
+        self.observation.write_extras(&self.envs[slot], self.slot_tasks[slot], obs);
         Ok(())
     }
 
@@ -211,7 +113,7 @@ impl EnvPool for NativePool {
         for i in 0..self.envs.len() {
             let obs = &mut obs[i * s..(i + 1) * s];
             let (r, ok) = self.envs[i].step(&actions[i * a..(i + 1) * a], obs);
-            self.write_oracle(i, obs);
+            self.observation.write_extras(&self.envs[i], self.slot_tasks[i], obs);
             rewards[i] = r;
             success[i] = ok;
         }
@@ -221,7 +123,7 @@ impl EnvPool for NativePool {
 
 #[cfg(test)]
 mod tests {
-    use super::super::{scripted_action, V1_OBS_DIM};
+    use super::super::{scripted_action, Subtask, V1_OBS_DIM};
     use super::*;
 
     fn pool(oracle: Option<Oracle>) -> NativePool {
@@ -296,15 +198,15 @@ mod tests {
             assert_eq!(NativePool::for_record(&record, 1).unwrap().benchmark().obs_dim, d);
         }
         let mut bad = full.benchmark().record.clone();
-        bad.versions.insert(ORACLE_KEY.into(), "goal".into());
+        bad.versions.insert(record::ORACLE_KEY.into(), "goal".into());
         let err = NativePool::for_record(&bad, 1).err().unwrap().to_string();
-        assert!(err.contains("unknown native oracle observation `goal`"), "{err}");
+        assert!(err.contains("unknown native oracle `goal`"), "{err}");
     }
 
     #[test]
     fn records_name_their_world_and_records_from_before_v2_ran_on_v1() {
         let record = pool(None).benchmark().record.clone();
-        assert_eq!(record.versions[WORLD_KEY], "v2");
+        assert_eq!(record.versions[record::WORLD_KEY], "v2");
         assert_eq!(NativePool::for_record(&record, 1).unwrap().world.version(), WorldVersion::V2);
         // A v1 record written before the key existed: the v1 world, its 10-float observation.
         let v1 = NativePool::new(
@@ -315,12 +217,12 @@ mod tests {
         )
         .unwrap();
         let mut old = v1.benchmark().record.clone();
-        old.versions.remove(WORLD_KEY);
+        old.versions.remove(record::WORLD_KEY);
         let rebuilt = NativePool::for_record(&old, 1).unwrap();
         assert_eq!((rebuilt.world.version(), rebuilt.benchmark().obs_dim), (WorldVersion::V1, V1_OBS_DIM));
         assert_eq!(rebuilt.benchmark().record, old);
         let mut bad = record;
-        bad.versions.insert(WORLD_KEY.into(), "v9".into());
+        bad.versions.insert(record::WORLD_KEY.into(), "v9".into());
         let err = NativePool::for_record(&bad, 1).err().unwrap().to_string();
         assert!(err.contains("unknown native world `v9`"), "{err}");
         // A task longer than v2's progress bar is refused by name.

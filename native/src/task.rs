@@ -9,8 +9,8 @@ use sha2::{Digest, Sha256};
 use super::{NativeError, WorldVersion, MAX_SUBTASKS};
 
 /// The default split of each world version, compiled in.
-const DEFAULT_SPLIT_V1: &str = include_str!("../../data/native/v1/splits/default.toml");
-const DEFAULT_SPLIT_V2: &str = include_str!("../../data/native/v2/splits/default.toml");
+const DEFAULT_SPLIT_V1: &str = include_str!("../data/v1/splits/default.toml");
+const DEFAULT_SPLIT_V2: &str = include_str!("../data/v2/splits/default.toml");
 
 /// The six elementary subtasks. Their names and meanings are fixed by the benchmark's
 /// definition, so splits stay comparable; only the world around them is tunable (in data).
@@ -134,7 +134,7 @@ impl Split {
     }
 
     /// The default split of `version`, compiled into the binary
-    /// (`trainer/data/native/<version>/splits/default.toml`).
+    /// (`native/data/<version>/splits/default.toml`).
     pub fn default_for(version: WorldVersion) -> Result<Split, NativeError> {
         let text = match version {
             WorldVersion::V1 => DEFAULT_SPLIT_V1,

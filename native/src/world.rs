@@ -10,8 +10,8 @@ use sha2::{Digest, Sha256};
 use super::NativeError;
 
 /// The world files compiled into the binary, one per version.
-const WORLD_V1: &str = include_str!("../../data/native/v1/world.toml");
-const WORLD_V2: &str = include_str!("../../data/native/v2/world.toml");
+const WORLD_V1: &str = include_str!("../data/v1/world.toml");
+const WORLD_V2: &str = include_str!("../data/v2/world.toml");
 
 /// Draws per variant before the sampler gives up on `min_separation` and keeps the last draw.
 /// [`World::from_toml`] rejects worlds where that could plausibly happen (see `check_spawn`).
@@ -246,13 +246,13 @@ impl World {
     }
 
     /// The world file of `version` compiled into the binary
-    /// (`trainer/data/native/<version>/world.toml`).
+    /// (`native/data/<version>/world.toml`).
     pub fn builtin(version: WorldVersion) -> Result<World, NativeError> {
         let text = match version {
             WorldVersion::V1 => WORLD_V1,
             WorldVersion::V2 => WORLD_V2,
         };
-        let label = format!("world file trainer/data/native/{}/world.toml", version.name());
+        let label = format!("world file native/data/{}/world.toml", version.name());
         let world = World::parse_labeled(text, &label)?;
         debug_assert_eq!(world.version(), version);
         Ok(world)

@@ -1,0 +1,112 @@
+"""The native benchmark of composed subtasks as Gymnasium environments: the trainer's own Rust
+environment (the `sdvt-native` crate) through an extension module, not a Python port, so
+observations, rewards and success are the trainer's bit for bit (docs/native-benchmark.md,
+"From Python").
+
+`NativeTaskEnv("press-reach", variant=3)` is one (task, variant) of the 2-D arena: every reset
+returns the variant's same initial state (the goal is hidden, the layout fixed by the
+benchmark seed, the task name and the variant), there is no termination, and
+`info["success"]` says whether the task is done at that step. Registered with Gymnasium as
+`sdvt/Native-v2` and `sdvt/Native-v1` (100 steps per episode, the trainer's H):
+`gymnasium.make("sdvt/Native-v2", task="push-home", variant=0)`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+
+from ._native import NUM_VARIANTS, Env, subtask_names
+
+__all__ = ["NUM_VARIANTS", "NativeTaskEnv", "for_record", "subtask_names"]
+
+# The trainer's H on the native benchmark (core/presets/benchmarks/native.toml).
+MAX_EPISODE_STEPS = 100
+
+
+class NativeTaskEnv(gym.Env):
+    """One variant of one task of the native benchmark (see the module docstring). `world` is
+    `v2` (default) or `v1`; `oracle` (`full` or `current`) appends a calibration oracle's
+    observation, for which `train_tasks` and `test_tasks` give the split (default: the
+    world's default split)."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(
+        self,
+        task: str,
+        variant: int = 0,
+        *,
+        seed: int = 0,
+        world: str = "v2",
+        train_tasks: list[str] | None = None,
+        test_tasks: list[str] | None = None,
+        oracle: str | None = None,
+    ):
+        self._init(Env(task, variant, seed, world, train_tasks, test_tasks, oracle), seed)
+
+    def _init(self, env: Env, seed: int) -> None:
+        self.native = env
+        self.benchmark_seed = seed
+        # Bounds as the world file's arena and flags allow; the oracle's one-hots lie in [0, 1].
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(env.obs_dim,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(env.action_dim,), dtype=np.float32)
+
+    @classmethod
+    def _from_env(cls, env: Env, seed: int) -> NativeTaskEnv:
+        self = cls.__new__(cls)
+        self._init(env, seed)
+        return self
+
+    @property
+    def task(self) -> str:
+        return self.native.task
+
+    @property
+    def variant(self) -> int:
+        return self.native.variant
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        """`seed` is accepted for Gymnasium's interface and does not change the layout: a
+        variant's initial state is fixed (pick another variant for another layout)."""
+        super().reset(seed=seed)
+        return np.asarray(self.native.reset(), dtype=np.float32), self._info(False)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+        flat = np.asarray(action, dtype=np.float32).reshape(-1)
+        obs, reward, success = self.native.step(flat.tolist())
+        return np.asarray(obs, dtype=np.float32), float(reward), False, False, self._info(success)
+
+    def scripted_action(self) -> np.ndarray:
+        """The scripted calibration policy's action now (it solves every task)."""
+        return np.asarray(self.native.scripted_action(), dtype=np.float32)
+
+    def _info(self, success: bool) -> dict[str, Any]:
+        return {"success": bool(success), "stage": self.native.stage, "subtasks": self.native.subtasks}
+
+
+def for_record(
+    task: str,
+    variant: int,
+    seed: int,
+    train_tasks: list[str],
+    test_tasks: list[str],
+    versions: dict[str, str],
+) -> tuple[NativeTaskEnv, bool]:
+    """The env a trained model's benchmark record describes (seed, task lists and versions, as
+    the server's model info reports them): world, split and observation as the trainer's
+    evaluation builds them. Returns (env, whether the built-in world is the model's)."""
+    env, same_world = Env.for_record(task, variant, seed, list(train_tasks), list(test_tasks), dict(versions))
+    return NativeTaskEnv._from_env(env, seed), same_world
+
+
+for _version in ("v1", "v2"):
+    if f"sdvt/Native-{_version}" not in gym.registry:
+        gym.register(
+            id=f"sdvt/Native-{_version}",
+            entry_point=NativeTaskEnv,
+            kwargs={"task": "push", "world": _version},
+            max_episode_steps=MAX_EPISODE_STEPS,
+        )
