@@ -6,11 +6,6 @@
 //! outer objective can be differentiated through the adaptation (second-order gradients).
 //! The inner loss is plain policy gradient, with advantages from a linear feature baseline
 //! fitted on the same episodes, as garage's MAML-TRPO does.
-//!
-//! Parameters and batches come in two shapes: one task's (θ as stored; steps [N, ·]), or T
-//! tasks' stacked ([`stacked`]: weights [T, out, in], biases and log std [T, 1, ·]; steps
-//! [T, N, ·]), so that training adapts and differentiates every task of a meta-batch in one
-//! graph of batched products. The same functions take both.
 
 use crate::checkpoint::{self, BaselineManifest, CheckpointError, CheckpointInfo};
 use crate::config::Config;
@@ -95,38 +90,20 @@ pub fn detach_leaves(params: &[Tensor]) -> Vec<Tensor> {
     params.iter().map(|p| p.detach().set_requires_grad(true)).collect()
 }
 
-/// θ as `tasks` copies, one per task of stacked batches: weights [T, out, in], biases and log
-/// std [T, 1, ·]. Expanded views, so gradients flow back to θ summed over the tasks.
-pub fn stacked(params: &[Tensor], tasks: i64) -> Vec<Tensor> {
-    params
-        .iter()
-        .map(|p| {
-            let shape: Vec<i64> = if p.dim() == 1 { vec![1, p.size()[0]] } else { p.size() };
-            let expanded: Vec<i64> = std::iter::once(tasks).chain(shape.iter().copied()).collect();
-            p.reshape(shape.as_slice()).unsqueeze(0).expand(expanded.as_slice(), false)
-        })
-        .collect()
-}
-
-/// Task `t`'s parameters out of stacked ones, shaped as `theta`.
-pub fn task_params(stacked: &[Tensor], t: i64, theta: &[Tensor]) -> Vec<Tensor> {
-    stacked.iter().zip(theta).map(|(p, like)| p.get(t).reshape(like.size().as_slice())).collect()
-}
-
 /// The action distribution of a batch of observations: a diagonal Gaussian.
 pub struct Gaussian {
-    /// [N, A], or [T, N, A] for stacked parameters
+    /// [N, A]
     pub mean: Tensor,
-    /// [A], or [T, 1, A]
+    /// [A]
     pub log_std: Tensor,
 }
 
-/// π_params(· | obs) for obs [N, S] (or [T, N, S] with stacked parameters).
+/// π_params(· | obs) for obs [N, S].
 pub fn distribution(params: &[Tensor], obs: &Tensor) -> Gaussian {
     let layers = (params.len() - 1) / 2;
     let mut x = obs.shallow_clone();
     for layer in 0..layers {
-        x = x.matmul(&params[2 * layer].transpose(-2, -1)) + &params[2 * layer + 1];
+        x = x.matmul(&params[2 * layer].tr()) + &params[2 * layer + 1];
         if layer + 1 < layers {
             x = x.tanh();
         }
@@ -135,13 +112,13 @@ pub fn distribution(params: &[Tensor], obs: &Tensor) -> Gaussian {
 }
 
 impl Gaussian {
-    /// log π(a | s) per row, [N] (or [T, N]).
+    /// log π(a | s) per row, [N].
     pub fn log_prob(&self, actions: &Tensor) -> Tensor {
         let z = (actions - &self.mean) * (-&self.log_std).exp();
         (z.square() * -0.5 - &self.log_std - HALF_LOG_2PI).sum_dim_intlist(-1, false, None::<Kind>)
     }
 
-    /// KL(old || self) per row, [N] (or [T, N]).
+    /// KL(old || self) per row, [N].
     pub fn kl_from(&self, old: &Gaussian) -> Tensor {
         let var_ratio = (&old.log_std * 2.0 - &self.log_std * 2.0).exp();
         let mean_term = (&old.mean - &self.mean).square() * (&self.log_std * -2.0).exp();
@@ -165,6 +142,13 @@ pub struct Episodes {
     pub obs: Tensor,
     pub actions: Tensor,
     pub rewards: Tensor,
+}
+
+impl Episodes {
+    fn flat(&self) -> (Tensor, Tensor) {
+        let (s, a) = (self.obs.size()[2], self.actions.size()[2]);
+        (self.obs.reshape([-1, s]), self.actions.reshape([-1, a]))
+    }
 }
 
 /// Reverse discounted sums along the time axis of [E, T]: out_t = x_t + factor * out_{t+1}.
@@ -229,39 +213,23 @@ pub fn advantages(episodes: &Episodes, config: &Config) -> Tensor {
     })
 }
 
-/// L_inner(params) = −mean over a task's steps of log π_params(a | s) · A: plain policy
-/// gradient. For stacked tasks, the sum of their losses (so that its gradient with respect to
-/// stacked parameters is each task's own).
-pub fn inner_loss(params: &[Tensor], batch: &InnerBatch) -> Tensor {
-    let log_prob = distribution(params, &batch.obs).log_prob(&batch.actions);
-    -(log_prob * &batch.advantages).mean_dim(-1, false, None::<Kind>).sum(None::<Kind>)
+/// L_inner(params) = −mean over steps of log π_params(a | s) · A: plain policy gradient.
+pub fn inner_loss(params: &[Tensor], episodes: &Episodes, advantages: &Tensor) -> Tensor {
+    let (obs, actions) = episodes.flat();
+    let log_prob = distribution(params, &obs).log_prob(&actions);
+    -(log_prob * advantages.reshape([-1])).mean(None::<Kind>)
 }
 
-/// One batch of the inner loop: the steps of a task's episodes and their advantages, obs
-/// [N, S], actions [N, A], advantages [N] (N = E·T); stacked over tasks, [T, N, ·].
+/// One batch of the inner loop: episodes and their advantages.
 pub struct InnerBatch {
-    pub obs: Tensor,
-    pub actions: Tensor,
+    pub episodes: Episodes,
     pub advantages: Tensor,
 }
 
 impl InnerBatch {
     pub fn new(episodes: Episodes, config: &Config) -> Self {
-        let advantages = advantages(&episodes, config).reshape([-1]);
-        let (s, a) = (episodes.obs.size()[2], episodes.actions.size()[2]);
-        Self { obs: episodes.obs.reshape([-1, s]), actions: episodes.actions.reshape([-1, a]), advantages }
-    }
-
-    /// Tasks' batches of equal sizes as one stacked batch.
-    pub fn stack(batches: &[&InnerBatch]) -> Self {
-        let stack =
-            |part: fn(&InnerBatch) -> &Tensor| Tensor::stack(&batches.iter().map(|b| part(b)).collect::<Vec<_>>(), 0);
-        Self { obs: stack(|b| &b.obs), actions: stack(|b| &b.actions), advantages: stack(|b| &b.advantages) }
-    }
-
-    /// The number of stacked tasks (None for one task's batch).
-    pub fn tasks(&self) -> Option<i64> {
-        (self.obs.dim() == 3).then(|| self.obs.size()[0])
+        let advantages = advantages(&episodes, config);
+        Self { episodes, advantages }
     }
 }
 
@@ -271,7 +239,7 @@ impl InnerBatch {
 pub fn adapt(params: &[Tensor], batches: &[&InnerBatch], inner_lr: f64, differentiable: bool) -> Vec<Tensor> {
     let mut current: Vec<Tensor> = params.iter().map(Tensor::shallow_clone).collect();
     for batch in batches {
-        let loss = inner_loss(&current, batch);
+        let loss = inner_loss(&current, &batch.episodes, &batch.advantages);
         let grads = Tensor::run_backward(&[loss], &current, differentiable, differentiable);
         current = current.iter().zip(&grads).map(|(p, g)| p - g * inner_lr).collect();
         if !differentiable {
@@ -315,7 +283,7 @@ mod tests {
     /// J(θ) = L_inner(adapt(θ; pre); post): the meta-objective of one task.
     fn meta_objective(params: &[Tensor], pre: &InnerBatch, post: &InnerBatch, differentiable: bool) -> Tensor {
         let adapted = adapt(params, &[pre], 0.3, differentiable);
-        inner_loss(&adapted, post)
+        inner_loss(&adapted, &post.episodes, &post.advantages)
     }
 
     #[test]
@@ -330,7 +298,8 @@ mod tests {
         let second_order = Tensor::run_backward(&[meta_objective(&params, &pre, &post, true)], &params, false, false);
         // First-order MAML: the post-adaptation gradient taken at θ', as if θ' = θ + const.
         let adapted = adapt(&params, &[&pre], 0.3, false);
-        let first_order = Tensor::run_backward(&[inner_loss(&adapted, &post)], &adapted, false, false);
+        let first_order =
+            Tensor::run_backward(&[inner_loss(&adapted, &post.episodes, &post.advantages)], &adapted, false, false);
 
         let eps = 1e-6;
         let (mut worst, mut first_order_gap, mut scale) = (0.0f64, 0.0f64, 0.0f64);
@@ -358,40 +327,6 @@ mod tests {
         assert!(worst < 1e-7 * scale.max(1.0), "second-order gradient off by {worst} (scale {scale})");
         // The check has teeth: the first-order gradient is measurably wrong here.
         assert!(first_order_gap > 1e3 * worst.max(1e-12), "first-order gap {first_order_gap} vs {worst}");
-    }
-
-    #[test]
-    fn stacked_tasks_adapt_and_differentiate_as_each_task_alone() {
-        let config = small_config();
-        let dims = Dims { obs_dim: 3, action_dim: 2 };
-        let mut policy = MamlPolicy::new(&config, dims, Device::Cpu, 5);
-        policy.vs.double();
-        let params = policy.params();
-        let pre: Vec<InnerBatch> = (0..3).map(|t| InnerBatch::new(episodes(10 + t, 4, 6, dims), &config)).collect();
-        let post: Vec<InnerBatch> = (0..3).map(|t| InnerBatch::new(episodes(20 + t, 4, 6, dims), &config)).collect();
-        let (pre_refs, post_refs): (Vec<&InnerBatch>, Vec<&InnerBatch>) = (pre.iter().collect(), post.iter().collect());
-        let (pre_stack, post_stack) = (InnerBatch::stack(&pre_refs), InnerBatch::stack(&post_refs));
-        assert_eq!((pre_stack.tasks(), pre[0].tasks()), (Some(3), None));
-        // Adapted parameters, task by task.
-        let together = adapt(&stacked(&params, 3), &[&pre_stack, &pre_stack], 0.3, true);
-        for (t, batch) in pre.iter().enumerate() {
-            let alone = adapt(&params, &[batch, batch], 0.3, true);
-            for (a, b) in task_params(&together, t as i64, &params).iter().zip(&alone) {
-                assert_eq!(a.size(), b.size());
-                assert!(f64::try_from((a - b).abs().max()).unwrap() < 1e-12);
-            }
-        }
-        // The meta-gradient of the summed objective is the sum of the tasks' meta-gradients.
-        let loss = inner_loss(&adapt(&stacked(&params, 3), &[&pre_stack], 0.3, true), &post_stack);
-        let together = Tensor::run_backward(&[loss], &params, false, false);
-        let mut alone: Vec<Tensor> = params.iter().map(Tensor::zeros_like).collect();
-        for (pre, post) in pre.iter().zip(&post) {
-            let grads = Tensor::run_backward(&[meta_objective(&params, pre, post, true)], &params, false, false);
-            alone = alone.iter().zip(&grads).map(|(a, g)| a + g).collect();
-        }
-        for (a, b) in together.iter().zip(&alone) {
-            assert!(f64::try_from((a - b).abs().max()).unwrap() < 1e-10);
-        }
     }
 
     #[test]

@@ -15,11 +15,11 @@ pub mod trpo;
 use crate::env::{EnvPool, TaskInstance};
 use crate::eval::mean;
 use crate::sampler::{collect, BaselineState, Collected};
-use sdvt_core::maml::{adapt, detach_leaves, distribution, env_action, stacked, task_params, InnerBatch, MamlPolicy};
+use sdvt_core::maml::{adapt, detach_leaves, distribution, env_action, InnerBatch, MamlPolicy};
 use sdvt_core::noise::NoiseStream;
 use sdvt_core::Config;
 use tch::Tensor;
-use trpo::{trpo_step, MetaBatch, TrpoStats};
+use trpo::{trpo_step, TaskBatches, TrpoStats};
 
 /// The figures of one iteration.
 #[derive(Debug, Clone, Default)]
@@ -94,13 +94,6 @@ pub(crate) fn collect_episodes(
     collect(envs, instances, streams, config.max_episode_steps, deterministic, &mut act, |a| env_action(a, scale))
 }
 
-/// Each task's `episodes` consecutive episodes of `collected` as one inner batch, stacked.
-fn stack_tasks(collected: &Collected, tasks: usize, episodes: usize, config: &Config) -> InnerBatch {
-    let batches: Vec<InnerBatch> =
-        (0..tasks).map(|t| InnerBatch::new(collected.episodes(t * episodes..(t + 1) * episodes), config)).collect();
-    InnerBatch::stack(&batches.iter().collect::<Vec<_>>())
-}
-
 impl MamlTrainer {
     pub fn new(policy: MamlPolicy, envs: Box<dyn EnvPool>) -> Self {
         let rng = NoiseStream::new(policy.config.seed ^ 0x3a31_0000_0000_0001);
@@ -134,12 +127,8 @@ impl MamlTrainer {
         // 2-3. Collect with each task's current parameters; adapt between the phases.
         let (mut collect_s, mut adapt_s) = (0.0, 0.0);
         let theta = self.policy.params();
-        let theta_per_task = stacked(&theta, tasks as i64);
-        // Each task's acting parameters, stacked ([T, ...]) and one by one.
-        let mut acting_stacked = detach_leaves(&theta_per_task);
         let mut acting: Vec<Vec<Tensor>> = (0..tasks).map(|_| detach_leaves(&theta)).collect();
-        // One stacked batch per inner step.
-        let mut pre: Vec<InnerBatch> = Vec::new();
+        let mut pre: Vec<Vec<InnerBatch>> = (0..tasks).map(|_| Vec::new()).collect();
         let mut first: Option<Collected> = None;
         let mut collected;
         let mut phase = 0;
@@ -152,11 +141,12 @@ impl MamlTrainer {
                 break;
             }
             let clock = std::time::Instant::now();
-            pre.push(stack_tasks(&collected, tasks, episodes, &c));
-            // The acting parameters of the next phase: θ adapted on every batch so far.
-            let steps: Vec<&InnerBatch> = pre.iter().collect();
-            acting_stacked = adapt(&detach_leaves(&theta_per_task), &steps, c.maml_inner_lr, false);
-            acting = (0..tasks).map(|t| task_params(&acting_stacked, t as i64, &theta)).collect();
+            for (task, batches) in pre.iter_mut().enumerate() {
+                batches.push(InnerBatch::new(collected.episodes(task * episodes..(task + 1) * episodes), &c));
+                // The acting parameters of the next phase: θ adapted on every batch so far.
+                let steps: Vec<&InnerBatch> = batches.iter().collect();
+                acting[task] = adapt(&detach_leaves(&theta), &steps, c.maml_inner_lr, false);
+            }
             adapt_s += clock.elapsed().as_secs_f64();
             first.get_or_insert(collected);
             phase += 1;
@@ -175,8 +165,15 @@ impl MamlTrainer {
 
         // 4. The outer step through the adaptation.
         let clock = std::time::Instant::now();
-        let meta_batch = MetaBatch::new(pre, stack_tasks(&collected, tasks, episodes, &c), &acting_stacked);
-        stats.trpo = trpo_step(&theta, &meta_batch, &c);
+        let task_batches: Vec<TaskBatches> = pre
+            .into_iter()
+            .enumerate()
+            .map(|(task, pre)| {
+                let post = InnerBatch::new(collected.episodes(task * episodes..(task + 1) * episodes), &c);
+                TaskBatches::new(pre, post, &acting[task])
+            })
+            .collect();
+        stats.trpo = trpo_step(&theta, &task_batches, &c);
         stats.update_s = clock.elapsed().as_secs_f64();
 
         self.state.frames += self.frames_per_iteration();

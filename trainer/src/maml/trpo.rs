@@ -8,40 +8,35 @@
 //!   (Hessian-vector products by differentiating ∇KL · v once more);
 //! * the step sqrt(2 δ / xᵀHx) x is shrunk by the backtrack ratio until L decreases and
 //!   KL ≤ δ; if no try does, θ stays as it was.
-//!
-//! Every task of the meta-batch is adapted and differentiated at once, on stacked parameters
-//! and batches (`sdvt_core::maml::stacked`): one graph of batched products instead of one per
-//! task.
 
-use sdvt_core::maml::{adapt, distribution, inner_loss, stacked, Gaussian, InnerBatch};
+use sdvt_core::maml::{adapt, distribution, inner_loss, Gaussian, InnerBatch};
 use sdvt_core::Config;
 use tch::{Kind, Tensor};
 
-/// The meta-batch's batches, stacked over its tasks ([T, N, ·]).
-pub struct MetaBatch {
+/// One task's share of the meta-objective.
+pub struct TaskBatches {
     /// One batch per inner step, each collected by the parameters of the step before.
     pub pre: Vec<InnerBatch>,
     /// Collected by the fully adapted parameters.
     pub post: InnerBatch,
     /// π_old'(· | s) on the post-adaptation observations (no graph).
     pub old: Gaussian,
-    tasks: i64,
 }
 
-impl MetaBatch {
-    /// `acted` are the stacked adapted parameters that collected `post`.
+impl TaskBatches {
+    /// `acted` are the adapted parameters that collected `post`.
     pub fn new(pre: Vec<InnerBatch>, post: InnerBatch, acted: &[Tensor]) -> Self {
-        let tasks = post.tasks().expect("stacked batches");
+        let obs = post.episodes.obs.reshape([-1, post.episodes.obs.size()[2]]);
         let old = tch::no_grad(|| {
-            let d = distribution(acted, &post.obs);
+            let d = distribution(acted, &obs);
             Gaussian { mean: d.mean.detach(), log_std: d.log_std.detach() }
         });
-        Self { pre, post, old, tasks }
+        Self { pre, post, old }
     }
 
     fn adapted(&self, params: &[Tensor], config: &Config, differentiable: bool) -> Vec<Tensor> {
         let pre: Vec<&InnerBatch> = self.pre.iter().collect();
-        adapt(&stacked(params, self.tasks), &pre, config.maml_inner_lr, differentiable)
+        adapt(params, &pre, config.maml_inner_lr, differentiable)
     }
 }
 
@@ -56,12 +51,18 @@ pub struct TrpoStats {
     pub accepted: bool,
 }
 
-/// L and KL at `params` (means over the tasks), adapting every task once for both.
-fn objectives(params: &[Tensor], batch: &MetaBatch, config: &Config, differentiable: bool) -> (Tensor, Tensor) {
-    let adapted = batch.adapted(params, config, differentiable);
-    // Every task has as many steps, so the mean over all rows is the mean of the tasks' means.
-    let kl = distribution(&adapted, &batch.post.obs).kl_from(&batch.old).mean(None::<Kind>);
-    (inner_loss(&adapted, &batch.post) / batch.tasks as f64, kl)
+/// L and KL at `params`, adapting each task once for both.
+fn objectives(params: &[Tensor], tasks: &[TaskBatches], config: &Config, differentiable: bool) -> (Tensor, Tensor) {
+    let (losses, kls): (Vec<Tensor>, Vec<Tensor>) = tasks
+        .iter()
+        .map(|task| {
+            let adapted = task.adapted(params, config, differentiable);
+            let obs = task.post.episodes.obs.reshape([-1, task.post.episodes.obs.size()[2]]);
+            let kl = distribution(&adapted, &obs).kl_from(&task.old).mean(None::<Kind>);
+            (inner_loss(&adapted, &task.post.episodes, &task.post.advantages), kl)
+        })
+        .unzip();
+    (Tensor::stack(&losses, 0).mean(None::<Kind>), Tensor::stack(&kls, 0).mean(None::<Kind>))
 }
 
 fn flat(tensors: &[Tensor]) -> Tensor {
@@ -105,8 +106,8 @@ fn assign(params: &[Tensor], values: &Tensor) {
 }
 
 /// One TRPO step of `params` (θ, updated in place) on the tasks' meta-objective.
-pub fn trpo_step(params: &[Tensor], batch: &MetaBatch, config: &Config) -> TrpoStats {
-    let (loss, kl) = objectives(params, batch, config, true);
+pub fn trpo_step(params: &[Tensor], tasks: &[TaskBatches], config: &Config) -> TrpoStats {
+    let (loss, kl) = objectives(params, tasks, config, true);
     let loss_before = f64::try_from(&loss).expect("a scalar");
     let gradient = flat(&Tensor::run_backward(&[loss], params, true, false));
     // ∇KL stays in the graph, so H v is the gradient of ∇KL · v.
@@ -126,7 +127,7 @@ pub fn trpo_step(params: &[Tensor], batch: &MetaBatch, config: &Config) -> TrpoS
     for k in 0..config.maml_max_backtracks {
         assign(params, &(&before - &step * config.maml_backtrack_ratio.powi(k as i32)));
         stats.backtracks = k + 1;
-        let (loss, kl) = objectives(params, batch, config, false);
+        let (loss, kl) = objectives(params, tasks, config, false);
         stats.loss_after = f64::try_from(loss).expect("a scalar");
         stats.kl_after = f64::try_from(kl).expect("a scalar");
         if stats.loss_after < loss_before && stats.kl_after <= config.maml_max_kl {
