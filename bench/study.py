@@ -1,13 +1,18 @@
-"""The native-benchmark study on world v1 (issue: do subtask decomposition and virtual training
-generalise to unseen compositions?). It reproduces the archived v1 results; world v2 is the
-default of `sdvt-train` and has its own calibration (docs/native-benchmark.md).
+"""The native-benchmark study: do subtask decomposition and virtual training generalise to
+unseen compositions? `--world v1` (the default for now) reproduces the archived v1 results;
+`--world v2` is the study on world v2, to be run once v2's calibration gates pass and its world
+is frozen (docs/native-benchmark.md).
 
-Trains every method preset, and an oracle (SDVT-LW told the goal and the task) as an upper
-bound, on the native benchmark's default split with equal frames per run, several seeds each,
-two runs at a time (one libtorch thread each); resumable: finished runs are skipped and
-unfinished ones resumed with `sdvt-train resume`. Then writes a results
-table like the paper's Table 1 (final-rollout success on train and test, mean and 95% CI over
-seeds; returns), learning curves, and a composition heatmap per method.
+Trains every method preset, the oracles (SDVT-LW told the goal and the task, or the goal and the
+subtask due now) as calibration rows and, on v2, SDVT-LW's ablations (ABLATIONS below), on the
+native benchmark's default split with equal frames per run, several seeds each, two runs at a
+time (one libtorch thread each); resumable: finished runs are skipped and unfinished ones
+resumed with `sdvt-train resume`. Then writes a results table like the paper's Table 1
+(final-rollout success on train and test, mean and 95% CI over seeds; returns), the paper's
+comparisons on test SF as Welch differences with 95% intervals and p-values, the ablation table
+with the same statistics against SDVT-LW, SF per task, train and test learning curves, a
+composition heatmap per method and, per test task, its composition beside the train tasks that
+share its subtasks.
 
 Usage (after `. tools/env.sh`):
     python bench/study.py [--quick] [--out runs/study] [--jobs 2] [--seeds 0 1 2]
@@ -34,10 +39,32 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-METHODS = ["sdvt", "sdvt-lw", "sd", "sd-lw", "ldm", "varibad", "rl2", "maml", "pearl", "oracle"]
-# The trainer arguments of each method: its preset, except the oracle, an upper bound rather than
-# a method: SDVT-LW told the hidden goal and the task's subtasks in its observation.
-METHOD_ARGS = {"oracle": ["--preset", "sdvt-lw", "--oracle"]}
+METHODS = ["sdvt", "sdvt-lw", "sd", "sd-lw", "ldm", "varibad", "rl2", "maml", "pearl"]
+# Upper bounds and calibration rows rather than methods: SDVT-LW told the hidden goal and the
+# task's subtasks (`oracle`), or the goal and only the subtask due now (`oracle-current`).
+ORACLES = ["oracle", "oracle-current"]
+# SDVT-LW's ablations in the manner of the paper's Table 10, each one change to SDVT-LW's
+# preset (core/presets/methods/sdvt-lw.toml). SDVT-LW has no occupancy regularisation
+# (alpha_o = 0), so its "without occupancy" row would be SDVT-LW itself: the row here turns it
+# on instead (alpha_o = 1, SDVT's value).
+ABLATIONS = {
+    "sdvt-lw-no-dropout": ["dropout_rate=0.0"],  # p_drop = 0 on the decoders' inputs
+    "sdvt-lw-with-occupancy": ["occ_loss_coeff=1.0"],  # alpha_o = 1
+    "sdvt-lw-no-dispersion": ["ext_loss_coeff=0.0"],  # alpha_d = 0: no dispersion loss
+    "sdvt-lw-k-ntrain": ["vae_mixture_num=num_train_tasks"],  # K = N_train instead of 5
+    "sdvt-lw-fixed-virtual": ["virtual_ratio=0.1", "virtual_ratio_increment=0.0"],  # p_v = 0.1 throughout
+}
+ROWS = [*METHODS, *ORACLES, *ABLATIONS]
+# The trainer arguments of each row: its preset, or SDVT-LW's with the row's change.
+METHOD_ARGS = {
+    "oracle": ["--preset", "sdvt-lw", "--oracle", "full"],
+    "oracle-current": ["--preset", "sdvt-lw", "--oracle", "current"],
+    **{name: ["--preset", "sdvt-lw", *[w for kv in sets for w in ("--set", kv)]] for name, sets in ABLATIONS.items()},
+}
+# The comparisons the paper makes, on test SF (method, against).
+COMPARISONS = [
+    (ours, theirs) for ours, own in [("sdvt-lw", "sd-lw"), ("sdvt", "sd")] for theirs in ["varibad", "ldm", own]
+]
 
 
 def trainer_binary() -> Path:
@@ -68,10 +95,13 @@ def archive_run(run_dir: Path, archive: Path) -> None:
         shutil.copy(run_dir / inside, archive / name)
 
 
-# The world and the cpu profile's values the archived study ran with (world v1, before v2 became
-# the default; the profile has since moved to 64 slots and 2 PPO epochs), so that resuming or
-# extending it stays comparable. The study on world v2 is its own issue (docs/native-benchmark.md).
-STUDY_PROFILE = ["--native-world", "v1", "--set", "num_processes=32", "--set", "ppo_num_epochs=4"]
+# Per world, what the study passes beyond the cpu profile. v1: the values the archived v1 study
+# ran with (before v2 became the default; the profile has since moved to 64 slots and 2 PPO
+# epochs), so that resuming or extending it stays comparable. v2: the profile as it is.
+STUDY_PROFILE = {
+    "v1": ["--native-world", "v1", "--set", "num_processes=32", "--set", "ppo_num_epochs=4"],
+    "v2": ["--native-world", "v2"],
+}
 
 
 def dying_with_parent(args: list[str]) -> list[str]:
@@ -92,6 +122,7 @@ def run_one(
     extra: list[str],
     threads: int = 1,
     device: str = "cpu",
+    world: str = "v1",
 ) -> tuple[str, float]:
     """Train (or resume) one run; returns its status and wall seconds. `extra` goes after the
     study's own trainer arguments (e.g. `--set key=value` for a smoke run)."""
@@ -105,7 +136,7 @@ def run_one(
     else:
         method_args = METHOD_ARGS.get(method, ["--preset", method])
         args = [str(trainer), *method_args, "--benchmark", "native", "--profile", "cpu", "--out", str(run_dir)]
-        args += ["--set", f"seed={seed}", "--set", f"num_frames={frames}", *STUDY_PROFILE, *extra, *common]
+        args += ["--set", f"seed={seed}", "--set", f"num_frames={frames}", *STUDY_PROFILE[world], *extra, *common]
         args += ["--device", device]
     start = time.time()
     log = run_dir.parent / f"{run_dir.name}.log"
@@ -146,6 +177,99 @@ def learning_curve(run_dir: Path) -> list[tuple[int, float, float]]:
     return sorted(set(rows))
 
 
+def welch(ours: list[float], theirs: list[float]) -> tuple[float, float, float, float]:
+    """Mean difference ours - theirs, its 95% Welch interval and the two-sided p-value (NaN
+    where either side has under two values or neither varies)."""
+    from scipy import stats
+
+    diff = sum(ours) / len(ours) - sum(theirs) / len(theirs)
+    if min(len(ours), len(theirs)) < 2:
+        return diff, float("nan"), float("nan"), float("nan")
+    result = stats.ttest_ind(ours, theirs, equal_var=False)
+    interval = result.confidence_interval(0.95)
+    return diff, float(interval.low), float(interval.high), float(result.pvalue)
+
+
+def _cell(mean: float, ci: float, digits: int) -> str:
+    return f"{mean:.{digits}f} ± {ci:.{digits}f}" if not math.isnan(ci) else f"{mean:.{digits}f}"
+
+
+def _sf(report: dict, split: str) -> float:
+    return split_mean(report, split, "final_success")
+
+
+def summary_table(rows: list[str], finished: dict[str, list[dict]]) -> list[str]:
+    """Table 1's layout: train and test SF and mean return R, mean ± 95% CI over seeds."""
+    lines = ["| row | train SF | test SF | train R | test R | seeds |", "|---|---|---|---|---|---|"]
+    for row in rows:
+        reports = finished.get(row)
+        if not reports:
+            continue
+        cells = []
+        for split, key, digits in [
+            ("train", "final_success", 2),
+            ("test", "final_success", 2),
+            ("train", "mean_return", 1),
+            ("test", "mean_return", 1),
+        ]:
+            cells.append(_cell(*mean_ci([split_mean(r, split, key) for r in reports]), digits))
+        lines.append(f"| {row} | " + " | ".join(cells) + f" | {len(reports)} |")
+    return lines
+
+
+def comparison_table(pairs: list[tuple[str, str]], finished: dict[str, list[dict]]) -> list[str]:
+    """Test SF differences with their Welch 95% intervals and p-values."""
+    lines = [
+        "| comparison (test SF) | difference | 95% CI (Welch) | p | seeds |",
+        "|---|---|---|---|---|",
+    ]
+    for ours, theirs in pairs:
+        if not finished.get(ours) or not finished.get(theirs):
+            continue
+        a, b = ([_sf(r, "test") for r in finished[name]] for name in (ours, theirs))
+        diff, low, high, p = welch(a, b)
+        lines.append(
+            f"| {ours} − {theirs} | {diff:+.3f} | [{low:+.3f}, {high:+.3f}] | {p:.3f} | {len(a)} vs {len(b)} |"
+        )
+    return lines
+
+
+def per_task_table(rows: list[str], finished: dict[str, list[dict]]) -> list[str]:
+    """SF per task (mean ± 95% CI over seeds), train tasks first."""
+    present = [r for r in rows if finished.get(r)]
+    if not present:
+        return []
+    tasks = [(t["task"], t["split"]) for t in finished[present[0]][0]["tasks"]]
+    lines = ["| task | split | " + " | ".join(present) + " |", "|---|---|" + "---|" * len(present)]
+    for i, (task, split) in enumerate(tasks):
+        cells = [
+            _cell(*mean_ci([r["tasks"][i]["scores"]["final_success"] for r in finished[row]]), 2) for row in present
+        ]
+        lines.append(f"| {task} | {split} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _curves(plt, rows: list[str], curves: dict[str, list], path: Path, dashed: set[str]) -> None:
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for row in rows:
+        runs = [c for c in curves.get(row, []) if c]
+        if not runs:
+            continue
+        common = min(len(c) for c in runs)
+        xs = [runs[0][i][0] for i in range(common)]
+        for ax, column in zip(axes, [1, 2]):
+            ax.plot(xs, [sum(c[i][column] for c in runs) / len(runs) for i in range(common)], label=row,
+                    linestyle="--" if row in dashed else "-")  # fmt: skip
+    for ax, title in zip(axes, ["train tasks", "test tasks (unseen compositions)"]):
+        ax.set_title(title)
+        ax.set_xlabel("frames")
+        ax.set_ylabel("final-rollout success (interim eval)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, command: str, wall: dict) -> Path:
     import matplotlib
 
@@ -154,50 +278,43 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
 
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
-    lines = [
-        "| method | train SF | test SF | train R | test R | seeds |",
-        "|---|---|---|---|---|---|",
+    finished: dict[str, list[dict]] = {}
+    curves: dict[str, list] = {}
+    for (row, _seed), run_dir in sorted(runs.items()):
+        final = run_dir / "eval" / "final.json"
+        if final.exists():
+            finished.setdefault(row, []).append(json.loads(final.read_text()))
+            curves.setdefault(row, []).append(learning_curve(run_dir))
+    methods = [r for r in [*METHODS, *ORACLES] if r in finished]
+    ablations = [r for r in ["sdvt-lw", *ABLATIONS] if r in finished] if set(ABLATIONS) & set(finished) else []
+    _curves(plt, methods, curves, figures / "learning-curves.png", set(ORACLES))
+    if ablations:
+        _curves(plt, ablations, curves, figures / "learning-curves-ablations.png", set())
+    for row, reports in finished.items():
+        _heatmap(plt, reports, figures / f"composition-{row}.png", row)
+        _composition_neighbours(plt, reports, figures / f"composition-neighbours-{row}.png", row)
+    sections = [
+        (
+            "Final-rollout success (SF) and mean return per rollout (R) of the final evaluation "
+            "(all 50 variants per task, stochastic actions), mean ± 95% CI over seeds (Student t)."
+        ),
+        "\n".join(summary_table(methods, finished)),
+        (
+            "Test SF, the paper's comparisons: difference of means, its 95% interval and the p-value "
+            "of Welch's t-test over seeds."
+        ),
+        "\n".join(comparison_table(COMPARISONS, finished)),
     ]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    methods = sorted({m for m, _ in runs}, key=METHODS.index)
-    for method in methods:
-        reports = []
-        curves = []
-        for (m, seed), run_dir in sorted(runs.items()):
-            final = run_dir / "eval" / "final.json"
-            if m == method and final.exists():
-                reports.append(json.loads(final.read_text()))
-                curves.append(learning_curve(run_dir))
-        if not reports:
-            continue
-        cells = []
-        for split, key in [
-            ("train", "final_success"),
-            ("test", "final_success"),
-            ("train", "mean_return"),
-            ("test", "mean_return"),
-        ]:
-            mean, ci = mean_ci([split_mean(r, split, key) for r in reports])
-            cells.append(f"{mean:.2f} ± {ci:.2f}" if key == "final_success" else f"{mean:.1f} ± {ci:.1f}")
-        lines.append(f"| {method} | " + " | ".join(cells) + f" | {len(reports)} |")
-        for ax, column in zip(axes, [1, 2]):
-            common = min(len(c) for c in curves)
-            if common == 0:
-                continue
-            xs = [curves[0][i][0] for i in range(common)]
-            ys = [sum(c[i][column] for c in curves) / len(curves) for i in range(common)]
-            ax.plot(xs, ys, label=method, linestyle="--" if method in METHOD_ARGS else "-")
-        _heatmap(plt, reports, figures / f"composition-{method}.png", method)
-    for ax, title in zip(axes, ["train tasks", "test tasks (unseen compositions)"]):
-        ax.set_title(title)
-        ax.set_xlabel("frames")
-        ax.set_ylabel("final-rollout success (interim eval, 10 variants)")
-        ax.legend()
-    fig.tight_layout()
-    fig.savefig(figures / "learning-curves.png", dpi=120)
-    table = "\n".join(lines)
+    if ablations:
+        sections += [
+            "Ablations of SDVT-LW (one change each; see bench/study.py's ABLATIONS):",
+            "\n".join(summary_table(ablations, finished)),
+            "\n".join(comparison_table([(a, "sdvt-lw") for a in ablations if a != "sdvt-lw"], finished)),
+        ]
+    sections += ["SF per task:", "\n".join(per_task_table([*methods, *ablations[1:]], finished))]
     per_run = ["| run | frames | wall s | final virtual ratio | train SF | test SF |", "|---|---|---|---|---|---|"]
-    for (method, seed), run_dir in sorted(runs.items(), key=lambda kv: (METHODS.index(kv[0][0]), kv[0][1])):
+    rank = {row: i for i, row in enumerate(ROWS)}
+    for (method, seed), run_dir in sorted(runs.items(), key=lambda kv: (rank.get(kv[0][0], len(rank)), kv[0][1])):
         final = run_dir / "eval" / "final.json"
         if not final.exists():
             continue
@@ -208,19 +325,47 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
         end = last[-1] if last else {}
         per_run.append(
             f"| {method} seed {seed} | {end.get('frames', 0):,} | {end.get('wall_time_s', 0.0):.0f} | "
-            f"{end.get('train/virtual_ratio', 0.0):.3f} | {split_mean(report, 'train', 'final_success'):.3f} | "
-            f"{split_mean(report, 'test', 'final_success'):.3f} |"
+            f"{end.get('train/virtual_ratio', 0.0):.3f} | {_sf(report, 'train'):.3f} | {_sf(report, 'test'):.3f} |"
         )
     first = json.loads((next(iter(runs.values())) / "run.json").read_text())
     versions = ", ".join(f"{k} {v}" for k, v in sorted(first["benchmark"]["versions"].items()))
     (out / "results.md").write_text(
         f"# Native study results\n\nCommand: `{command}`\n\nFrames per run: {frames}; "
         f"wall time of this invocation: {wall['total']:.0f} s. Benchmark: {versions}.\n\n"
-        "Final-rollout success (SF) and mean return per rollout (R) of the final evaluation "
-        "(all 50 variants per task, stochastic actions), mean ± 95% CI over seeds.\n\n"
-        f"{table}\n\nPer run (from each run's metrics.jsonl and eval/final.json):\n\n" + "\n".join(per_run) + "\n"
+        + "\n\n".join(sections)
+        + "\n\nPer run (from each run's metrics.jsonl and eval/final.json):\n\n"
+        + "\n".join(per_run)
+        + "\n"
     )
     return out / "results.md"
+
+
+def _composition_neighbours(plt, reports: list[dict], path: Path, method: str) -> None:
+    """For each test task, its terminal omega beside those of the train tasks that share a
+    subtask with it (the paper's Figure 4 reading: is an unseen composition inferred as a
+    mixture of the trained ones it is made of?)."""
+    rows = reports[0]["tasks"]
+    k = len(rows[0]["composition"])
+    tests = [i for i, t in enumerate(rows) if t["split"] == "test"]
+    if k == 0 or not tests:
+        return
+
+    def omega(i: int) -> list[float]:
+        return [sum(r["tasks"][i]["composition"][j] for r in reports) / len(reports) for j in range(k)]
+
+    fig, axes = plt.subplots(1, len(tests), figsize=(3.4 * len(tests), 3.2), squeeze=False, layout="constrained")
+    image = None
+    for ax, i in zip(axes[0], tests):
+        parts = set(rows[i]["task"].split("-"))
+        shared = [j for j, t in enumerate(rows) if t["split"] == "train" and parts & set(t["task"].split("-"))]
+        block = [i, *shared]
+        image = ax.imshow([omega(j) for j in block], cmap="viridis", vmin=0, vmax=1, aspect="auto")
+        ax.set_yticks(range(len(block)), [rows[j]["task"] + (" (test)" if j == i else "") for j in block], fontsize=7)
+        ax.set_xticks(range(k), [f"y{j + 1}" for j in range(k)], fontsize=7)
+    fig.suptitle(f"{method}: each test task's terminal omega beside the train tasks sharing its subtasks")
+    fig.colorbar(image, ax=axes[0].tolist())
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
 
 
 def _heatmap(plt, reports: list[dict], path: Path, method: str) -> None:
@@ -263,7 +408,14 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="runs at a time (one core each)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--frames", type=int, default=5_000_000, help="frames per run (the cpu profile's budget)")
-    parser.add_argument("--methods", nargs="+", default=METHODS, choices=METHODS)
+    parser.add_argument(
+        "--world", choices=sorted(STUDY_PROFILE), default="v1",
+        help="native world: v1 (the archived study) or v2 (its own study, once v2's calibration gates pass)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--methods", nargs="+", choices=ROWS, default=None,
+        help="rows to run [default: v1 the methods and the full oracle; v2 the methods, both oracles and the ablations]",
+    )  # fmt: skip
     parser.add_argument(
         "--archive",
         type=Path,
@@ -287,9 +439,11 @@ def main() -> None:
     args = parser.parse_args()
     seeds = args.seeds[:1] if args.quick else args.seeds
     frames = args.frames // 4 if args.quick else args.frames
-    out = args.out / ("quick" if args.quick else "full")
+    kind = "quick" if args.quick else "full"
+    out = args.out / (kind if args.world == "v1" else f"{args.world}-{kind}")
+    rows = args.methods or ([*METHODS, "oracle"] if args.world == "v1" else ROWS)
     # Seed-major order: a study cut short still has every method at the first seeds.
-    runs = {(m, s): out / "runs" / f"{m}-seed{s}" for s in seeds for m in args.methods}
+    runs = {(m, s): out / "runs" / f"{m}-seed{s}" for s in seeds for m in rows}
     start = time.time()
     if args.report_only:
         for path in runs.values():
@@ -302,7 +456,10 @@ def main() -> None:
         def arguments(key: tuple[str, int], path: Path) -> tuple:
             archive = args.archive and args.archive / path.name
             threads = args.cpus_per_run if args.ray_address else 1
-            return (path.resolve(), key[0], key[1], frames, archive, trainer_binary(), extra, threads, args.device)
+            return (
+                path.resolve(), key[0], key[1], frames, archive, trainer_binary(), extra, threads, args.device,
+                args.world,
+            )  # fmt: skip
 
         if args.ray_address:
             finished = run_on_ray(args, {key: arguments(key, path) for key, path in runs.items()})

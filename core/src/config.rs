@@ -302,6 +302,10 @@ pub struct ConfigSource {
     pub overrides: Vec<String>,
 }
 
+/// The value a benchmark file or `--set` gives an integer key for the benchmark's number of
+/// training tasks N_train (SDVT's K = N_train).
+const NUM_TRAIN_TASKS: &str = "num_train_tasks";
+
 impl Config {
     /// A stored configuration (a checkpoint manifest, run.json): a key written before it existed
     /// takes its `common.toml` default; an unknown key is still refused. For
@@ -345,7 +349,7 @@ impl Config {
             bench_layer.extend(per_preset.clone());
         }
         for (_, value) in bench_layer.iter_mut() {
-            if value.as_str() == Some("num_train_tasks") {
+            if value.as_str() == Some(NUM_TRAIN_TASKS) {
                 *value = Value::Integer(benchmark.num_train_tasks as i64);
             }
         }
@@ -360,7 +364,10 @@ impl Config {
             let existing = table
                 .get(key)
                 .ok_or_else(|| ConfigError::UnknownKey { key: key.into(), source_name: "--set".into() })?;
-            let value = parse_override_value(raw.trim(), existing);
+            let value = match raw.trim() {
+                NUM_TRAIN_TASKS => Value::Integer(benchmark.num_train_tasks as i64),
+                raw => parse_override_value(raw, existing),
+            };
             let mut layer = Table::new();
             layer.insert(key.to_owned(), value);
             overlay(&mut table, &layer, "--set")?;

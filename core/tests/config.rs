@@ -60,6 +60,10 @@ fn precedence_is_preset_then_profile_then_benchmark_then_set() {
     let (n, source) = Config::resolve("sdvt", None, &bench("native", 7), &[]).unwrap();
     assert_eq!((n.vae_mixture_num, n.max_episode_steps, n.max_rollouts_per_task), (7, 100, 4));
     assert_eq!(source.profile, "cpu");
+    // `--set key=num_train_tasks` means N_train there too.
+    let lw =
+        Config::resolve("sdvt-lw", None, &bench("native", 7), &["vae_mixture_num=num_train_tasks".into()]).unwrap();
+    assert_eq!(lw.0.vae_mixture_num, 7);
     // The profile overrides the preset's defaults; --set overrides everything.
     let c = resolve(
         "sdvt",

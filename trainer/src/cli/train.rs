@@ -129,7 +129,11 @@ fn native_setup(args: &TrainArgs) -> anyhow::Result<Setup> {
         Some(path) => Split::from_file(path)?,
         None => Split::default_for(version)?,
     };
-    let oracle = args.oracle.as_deref().map(Oracle::from_cli).transpose()?;
+    let oracle = args
+        .oracle
+        .as_deref()
+        .map(|v| Oracle::from_cli(v).map_err(|_| anyhow::anyhow!("unknown --oracle `{v}` (full or current)")))
+        .transpose()?;
     let spec = BenchmarkSpec { name: BenchmarkName::Native.to_string(), num_train_tasks: split.train.len() };
     let (config, source) = resolve(args, &spec)?;
     let pool = NativePool::with_observation(World::builtin(version)?, split, config.seed, 1, oracle)?;
