@@ -180,8 +180,9 @@ class NativeTask(EnvAdapter):
         native = import_native()
         self.task, self.variant = task, variant
         self.env, same_world = native.for_record(
-            task, variant, model.benchmark_seed, model.train_tasks, model.test_tasks, model.versions
-        )
+            task, variant, model.benchmark_seed, model.train_tasks, model.test_tasks, model.versions,
+            render_mode="rgb_array",
+        )  # fmt: skip
         if not same_world:
             warnings.warn(
                 f"model `{model.id}`: the native world file differs from the one it was trained on", stacklevel=2

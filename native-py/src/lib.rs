@@ -137,6 +137,12 @@ impl Env {
         self.observation.dim()
     }
 
+    /// Floats of the observation that are the world's own (before an oracle's).
+    #[getter]
+    fn world_obs_dim(&self) -> usize {
+        self.world.obs_dim()
+    }
+
     #[getter]
     fn action_dim(&self) -> usize {
         ACTION_DIM

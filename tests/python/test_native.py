@@ -17,6 +17,7 @@ import sdvt_client as sc
 import sdvt_native
 from conftest import TRAIN_BIN
 from gymnasium.utils.env_checker import check_env
+from mcap.reader import make_reader
 
 # Small networks; everything else (H = 100, n_roll = 4, the v2 world and its default split) as
 # the native benchmark's preset has it.
@@ -84,10 +85,13 @@ def test_client_evaluation_and_rollouts_on_native_tasks(native_checkpoint, start
     # A test composition and one in neither split, logged to MCAP, with their compositions.
     for task in ["press-push", "press-grasp-place"]:
         path = tmp_path / f"{task}.mcap"
-        result = sc.rollout(f"native:{task}", 1, server=server.grpc, n_roll=2, mcap_path=path)
+        result = sc.rollout(f"native:{task}", 1, server=server.grpc, n_roll=2, mcap_path=path, render_every=50)
         assert result.task == task and len(result.rollout_returns) == 2
         rec = sc.read_mcap(path)
         assert rec.complete and len(rec) == 2 * 100 + 1
+        with path.open("rb") as f:
+            frames = [m for _, _, m in make_reader(f).iter_messages(topics=["/camera"])]
+        assert len(frames) == 5  # steps 0, 50, ..., 200
         composition = sc.composition(path, server=server.grpc)
         assert composition.omega.shape[0] == len(rec) and np.isclose(composition.composition.sum(), 1.0, atol=1e-4)
     # Refusals: a model of another benchmark, a misspelt subtask, a variant out of range.
@@ -109,6 +113,14 @@ def test_native_envs_are_gymnasium_envs():
             break
     assert info["success"] and info["stage"] == 2 and not terminated
     np.testing.assert_array_equal(env.reset()[0], first)
+    # Pictures for people: the arena from above, changing as the gripper moves.
+    drawn = sdvt_native.NativeTaskEnv("grasp-place", 4, render_mode="rgb_array")
+    drawn.reset()
+    picture = drawn.render()
+    assert picture.shape == (160, 160, 3) and picture.dtype == np.uint8
+    drawn.step(np.array([1.0, 1.0, 0.0]))
+    assert not np.array_equal(drawn.render(), picture)
+    assert sdvt_native.NativeTaskEnv("push").render() is None  # no render_mode
     # Variants, seeds and worlds differ; the oracle observation appends the goal and the code.
     other = sdvt_native.NativeTaskEnv("grasp-place", 5)
     assert not np.array_equal(other.reset()[0], first)

@@ -10,13 +10,14 @@ import http.client
 import json
 import shutil
 import socket
+import subprocess
 from urllib.parse import urlsplit
 
 import jsonschema
 import pytest
 import requests
 import yaml
-from conftest import OBS_DIM, REPO, make_checkpoint
+from conftest import OBS_DIM, REPO, TRAIN_BIN, make_checkpoint
 
 SPEC = yaml.safe_load((REPO / "openapi.yaml").read_text())
 TOKEN = "test-token"
@@ -134,10 +135,15 @@ def servers(start_server, checkpoint, tmp_path):
     )
     other_weights = make_checkpoint(tmp_path / "m-other", seed=1)
     helper = start_server("--model", f"m={other_weights}", "--model", f"other={checkpoint}", *SNAPSHOT_KEY)
-    # Bounds as wide as f32 allows, so that inputs can overflow the networks (the 500s).
+    # Bounds as wide as f32 allows, so that inputs can overflow the networks (the 500s); and a
+    # MAML model, which has no subtasks to compose (the 409 of compositions).
+    maml = tmp_path / "maml"
+    cmd = [str(TRAIN_BIN), "init", "--preset", "maml", "--obs-dim", str(OBS_DIM), "--action-dim", "2"]
+    subprocess.run([*cmd, "--profile", "cpu", "--set", "maml_hidden_sizes=[16]", "--out", str(maml)], check=True)
     wide = start_server(
-        "--model", f"m={checkpoint}", "--token", TOKEN, "--max-abs-obs", "3e38", "--max-abs-reward", "3e38"
-    )
+        "--model", f"m={checkpoint}", "--model", f"maml={maml}", "--token", TOKEN,
+        "--max-abs-obs", "3e38", "--max-abs-reward", "3e38",
+    )  # fmt: skip
     return main, helper, own / "m", wide
 
 
@@ -258,12 +264,16 @@ def test_every_operation_matches_openapi(servers):
 
     # 500: a result that is not finite (the session keeps its state).
     overflowing = Api(wide.base)
-    sid = overflowing.call("POST", "/v1/sessions", json={"seed": 1}, expect=200).json()["session_id"]
+    sid = overflowing.call("POST", "/v1/sessions", json={"model": "m", "seed": 1}, expect=200).json()["session_id"]
     steps = f"/v1/sessions/{sid}/steps"
     overflowing.call("POST", tmpl, steps, json=_step_body(0, obs=obs, episode_start=True), expect=200)
     err = overflowing.call("POST", tmpl, steps, json=_step_body(1, obs=[3e38] * OBS_DIM, reward=3e38), expect=500)
     assert err.json()["error"]["code"] == "INTERNAL"
     overflowing.call("POST", tmpl, steps, json=_step_body(1, obs=obs, reward=0.0), expect=200)
+    # 409: a MAML model has no subtasks to compose a trajectory from.
+    body = {"model": "maml", "trajectory": _trajectory(2)}
+    err = overflowing.call("POST", "/v1/compositions", json=body, expect=409).json()
+    assert err["error"]["code"] == "FAILED_PRECONDITION" and err["error"]["field"] == "model"
     api.seen |= overflowing.seen
 
     # 408: a body that stops arriving, on every operation that reads one.
