@@ -2,10 +2,11 @@
 
 use sha2::{Digest, Sha256};
 
-use super::world::{
-    GraspRule, Params, PushApproach, PushDone, PushRule, WorldVersion, BUTTON, GOAL, GRIPPER, HOME, PUCK,
-};
-use super::{Subtask, Task, World, ACTION_DIM, NUM_VARIANTS, V1_OBS_DIM};
+use crate::task::{Subtask, Task};
+use crate::version::WorldVersion;
+use crate::world::World;
+use crate::world::{GraspRule, Params, PushApproach, PushDone, PushRule, BUTTON, GOAL, GRIPPER, HOME, PUCK};
+use crate::{ACTION_DIM, NUM_VARIANTS, V1_OBS_DIM};
 
 /// Everything that changes within a rollout, plus the hidden goal. `Copy`, so `reset` is a
 /// plain assignment of the variant's initial state.

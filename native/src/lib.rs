@@ -70,6 +70,7 @@ mod oracle;
 pub mod record;
 mod scripted;
 mod task;
+mod version;
 mod world;
 
 #[cfg(test)]
@@ -79,7 +80,8 @@ pub use env::NativeEnv;
 pub use oracle::{Observation, Oracle};
 pub use scripted::scripted_action;
 pub use task::{Split, Subtask, Task};
-pub use world::{World, WorldVersion};
+pub use version::WorldVersion;
+pub use world::World;
 
 /// Floats per observation in world version 1: gripper xy, gripper closed, puck xy, button xy,
 /// button pressed, home xy. Version 2 appends the held flag and the progress lamps

@@ -2,7 +2,10 @@
 //! (docs/native-benchmark.md, "Calibration oracles"). Oracles are not methods: they calibrate
 //! the world.
 
-use super::{NativeEnv, NativeError, Subtask, Task, World};
+use crate::env::NativeEnv;
+use crate::task::{Subtask, Task};
+use crate::world::World;
+use crate::NativeError;
 
 /// Which oracle observation a benchmark gives.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

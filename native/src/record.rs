@@ -4,7 +4,11 @@
 
 use std::collections::BTreeMap;
 
-use super::{NativeError, Oracle, Split, World, WorldVersion};
+use crate::oracle::Oracle;
+use crate::task::Split;
+use crate::version::WorldVersion;
+use crate::world::World;
+use crate::NativeError;
 
 /// The world version; a record without it predates version 2 and ran on v1.
 pub const WORLD_KEY: &str = "native_world";

@@ -2,9 +2,10 @@
 //! drives the gripper through the subtasks in order. It exists to show every task is solvable
 //! within the horizon (the difficulty calibration in the module docs), never to train on.
 
-use super::env::{dist, State};
-use super::world::{GraspRule, Params};
-use super::{NativeEnv, Subtask};
+use crate::env::NativeEnv;
+use crate::env::{dist, State};
+use crate::task::Subtask;
+use crate::world::{GraspRule, Params};
 
 const OPEN: f32 = -1.0;
 const CLOSE: f32 = 1.0;

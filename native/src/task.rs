@@ -6,7 +6,8 @@ use std::fmt;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::{NativeError, WorldVersion, MAX_SUBTASKS};
+use crate::version::WorldVersion;
+use crate::{NativeError, MAX_SUBTASKS};
 
 /// The default split of each world version, compiled in.
 const DEFAULT_SPLIT_V1: &str = include_str!("../data/v1/splits/default.toml");

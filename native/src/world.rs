@@ -7,7 +7,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
-use super::NativeError;
+use crate::task::Task;
+use crate::version::WorldVersion;
+use crate::NativeError;
 
 /// The world files compiled into the binary, one per version.
 const WORLD_V1: &str = include_str!("../data/v1/world.toml");
@@ -24,55 +26,6 @@ pub(crate) const BUTTON: usize = 2;
 pub(crate) const HOME: usize = 3;
 pub(crate) const GOAL: usize = 4;
 const OBJECT_KEYS: [&str; 5] = ["gripper", "puck", "button", "home", "goal"];
-
-/// A version of the world (docs/native-benchmark.md, "Versions"). Each has its own world file
-/// and default split, compiled in; every run records which it used.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum WorldVersion {
-    /// The first world: the stage reached within a rollout is not observed, so tasks are not
-    /// Markov given the task. Kept so archived results can be reproduced.
-    V1,
-    /// The stage is shown by a progress bar, the held puck by a flag, and tolerances are
-    /// wider: Markov given the task, calibrated for learnability and recombination.
-    V2,
-}
-
-impl WorldVersion {
-    /// Every version, oldest first.
-    pub const ALL: [WorldVersion; 2] = [WorldVersion::V1, WorldVersion::V2];
-    /// The version used when none is named.
-    pub const DEFAULT: WorldVersion = WorldVersion::V2;
-
-    /// The name used on the command line and in run records: `v1`, `v2`.
-    pub fn name(self) -> &'static str {
-        match self {
-            WorldVersion::V1 => "v1",
-            WorldVersion::V2 => "v2",
-        }
-    }
-
-    /// The version with this name.
-    pub fn from_name(name: &str) -> Result<WorldVersion, NativeError> {
-        WorldVersion::ALL
-            .into_iter()
-            .find(|v| v.name() == name)
-            .ok_or_else(|| NativeError::UnknownWorld { name: name.to_string() })
-    }
-
-    /// The number a world file gives in its `version` key (absent means 1).
-    fn number(self) -> u32 {
-        match self {
-            WorldVersion::V1 => 1,
-            WorldVersion::V2 => 2,
-        }
-    }
-}
-
-impl std::fmt::Display for WorldVersion {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
 
 /// A parsed and validated world file. Cheap to clone; environments copy its parameters.
 #[derive(Clone, Debug)]
@@ -267,8 +220,8 @@ impl World {
     /// version 2 adds the held flag and the progress lamps.
     pub fn obs_dim(&self) -> usize {
         match self.params.version {
-            WorldVersion::V1 => super::V1_OBS_DIM,
-            WorldVersion::V2 => super::V1_OBS_DIM + 1 + self.params.progress_lamps,
+            WorldVersion::V1 => crate::V1_OBS_DIM,
+            WorldVersion::V2 => crate::V1_OBS_DIM + 1 + self.params.progress_lamps,
         }
     }
 
@@ -276,13 +229,13 @@ impl World {
     /// to show every stage.
     pub fn max_subtasks(&self) -> usize {
         match self.params.version {
-            WorldVersion::V1 => super::MAX_SUBTASKS,
+            WorldVersion::V1 => crate::MAX_SUBTASKS,
             WorldVersion::V2 => self.params.progress_lamps,
         }
     }
 
     /// Refuses a task this world cannot run (more subtasks than its progress bar shows).
-    pub fn check_task(&self, task: &super::Task) -> Result<(), NativeError> {
+    pub fn check_task(&self, task: &Task) -> Result<(), NativeError> {
         let n = task.subtasks().len();
         if n > self.max_subtasks() {
             return Err(NativeError::BadTask {
@@ -359,11 +312,11 @@ impl Params {
                     format!("missing: version {} needs [progress] lamps", version.number()),
                 ))
             }
-            (_, Some(p)) if !(1..=super::MAX_SUBTASKS as u32).contains(&p.lamps) => {
+            (_, Some(p)) if !(1..=crate::MAX_SUBTASKS as u32).contains(&p.lamps) => {
                 return Err(bad(
                     label,
                     "progress.lamps",
-                    format!("must be in 1..={}, got {}", super::MAX_SUBTASKS, p.lamps),
+                    format!("must be in 1..={}, got {}", crate::MAX_SUBTASKS, p.lamps),
                 ))
             }
             (_, Some(p)) => p.lamps as usize,

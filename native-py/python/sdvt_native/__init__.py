@@ -121,8 +121,8 @@ def for_record(
 
 
 RENDER_SIZE = 160
-# The arena's half extent and the radii drawn (docs/native-benchmark.md, "The world"; the
-# drawing is for people, the world file's radii decide what counts as done).
+# The arena's half extent (docs/native-benchmark.md, "The world (common to every version)") and
+# the radii drawn: the drawing is for people, the world file's radii decide what counts as done.
 HALF_EXTENT = 0.6
 DRAWN_RADIUS = 0.05
 

@@ -31,3 +31,13 @@ fn the_server_modules_import_each_other_without_a_cycle() {
     assert!(graph.contains_key("metrics") && graph["rest"].contains("service"), "the graph reads the crate: {graph:?}");
     assert_eq!(cycles(&graph), BTreeSet::new(), "modules that import each other round a cycle; graph: {graph:?}");
 }
+
+#[test]
+fn the_native_modules_import_each_other_without_a_cycle() {
+    let graph = graph_of("native");
+    assert!(
+        graph["env"].contains("world") && graph["record"].contains("oracle"),
+        "the graph reads the crate: {graph:?}"
+    );
+    assert_eq!(cycles(&graph), BTreeSet::new(), "modules that import each other round a cycle; graph: {graph:?}");
+}
