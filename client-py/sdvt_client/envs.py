@@ -150,6 +150,8 @@ class MetaWorldTask(EnvAdapter):
             raise RuntimeError(f"{self.task}: the goal is visible in the observation")
 
 
+# A model's benchmark name for the native benchmark, and the prefix of its task names here.
+NATIVE = "native"
 NATIVE_PREFIX = "native:"
 
 
@@ -171,13 +173,11 @@ class NativeTask(EnvAdapter):
     observation. Any composition of the six subtasks runs, seen in training or not."""
 
     def __init__(self, model: ModelInfo, task: str, variant: int = 0):
-        if model.benchmark != "native":
+        if model.benchmark != NATIVE:
             raise ValueError(
                 f"native tasks need a model trained on the native benchmark; `{model.id}` was trained on {model.benchmark}"
             )
-        if not 0 <= variant < NUM_VARIANTS:
-            raise ValueError(f"variant must be in 0..{NUM_VARIANTS - 1}, got {variant}")
-        native = import_native()
+        native = import_native()  # it checks the task name and the variant
         self.task, self.variant = task, variant
         self.env, same_world = native.for_record(
             task, variant, model.benchmark_seed, model.train_tasks, model.test_tasks, model.versions,

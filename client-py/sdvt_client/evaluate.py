@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from .client import Client, ModelInfo
-from .envs import MetaWorldTask, NativeTask, benchmark, benchmark_name, make_env
+from .envs import NATIVE, MetaWorldTask, NativeTask, benchmark, benchmark_name, make_env
 from .rollout import play
 from .seeds import session_seed
 
@@ -41,8 +41,6 @@ PAPER = "paper"
 # `evaluate("gymnasium", tasks=[env ids])`: Gymnasium envs, each variant a seed.
 GYMNASIUM = "gymnasium"
 METAWORLD_V3 = "metaworld-v3"
-# `evaluate("native")`: the native benchmark's split as the model records it (its own tasks).
-NATIVE = "native"
 PROTOCOL_TEXT = {
     PAPER: "paper (section 5.1 of the SDVT paper: all variants, n_roll x H steps, no early termination, final-rollout success)",
     METAWORLD_V3: "metaworld-v3 (metalearning_evaluation: held-out goals, adaptation episodes, then evaluation "

@@ -91,10 +91,6 @@ impl Observation {
             }
     }
 
-    pub fn oracle(&self) -> Option<Oracle> {
-        self.oracle
-    }
-
     /// Writes what the oracle appends (the goal, then the task code of task `task` or the
     /// current subtask) after the world's floats of `obs`, which `env` has just written.
     pub fn write_extras(&self, env: &NativeEnv, task: usize, obs: &mut [f32]) {

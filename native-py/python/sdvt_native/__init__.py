@@ -54,6 +54,7 @@ class NativeTaskEnv(gym.Env):
         self.native = env
         self.benchmark_seed = seed
         self.render_mode = render_mode
+        self._subtasks = env.subtasks
         self._obs = np.zeros(env.obs_dim, dtype=np.float32)
         # Bounds as the world file's arena and flags allow; the oracle's one-hots lie in [0, 1].
         self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(env.obs_dim,), dtype=np.float32)
@@ -101,7 +102,7 @@ class NativeTaskEnv(gym.Env):
         return np.asarray(self.native.scripted_action(), dtype=np.float32)
 
     def _info(self, success: bool) -> dict[str, Any]:
-        return {"success": bool(success), "stage": self.native.stage, "subtasks": self.native.subtasks}
+        return {"success": bool(success), "stage": self.native.stage, "subtasks": self._subtasks}
 
 
 def for_record(
