@@ -29,12 +29,15 @@ sees at the same path (the resume state lives there), and every node needs the s
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import math
 import os
+import queue
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -76,16 +79,27 @@ def trainer_binary() -> Path:
 
 # What a finished run keeps in the archive (small, committed): enough for the table, the curves
 # and the heatmaps, so that a study can span working sessions whose run folders are gone.
-ARCHIVED = {"run.json": "run.json", "metrics.jsonl": "metrics.jsonl", "eval/final.json": "final.json"}
+# `study.json` is the driver's own record of each run: every trainer invocation (segment) with
+# the trainer's commit, the frames it took the run from and to, its wall time and its core.
+ARCHIVED = {
+    "run.json": "run.json",
+    "metrics.jsonl": "metrics.jsonl",
+    "eval/final.json": "final.json",
+    "study.json": "study.json",
+}
+# Kept when the run wrote them: the final evaluation's table, and its composition heatmap (the
+# SD family only).
+ARCHIVED_IF_PRESENT = {"eval/final.md": "final.md", "eval/final-composition.png": "final-composition.png"}
 
 
 def restore_from_archive(run_dir: Path, archive: Path) -> bool:
     """Put an archived finished run back in place; True if there was one."""
     if (run_dir / "eval" / "final.json").exists() or not (archive / "final.json").exists():
         return False
-    for inside, name in ARCHIVED.items():
-        (run_dir / inside).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(archive / name, run_dir / inside)
+    for inside, name in {**ARCHIVED, **ARCHIVED_IF_PRESENT}.items():
+        if (archive / name).exists():
+            (run_dir / inside).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(archive / name, run_dir / inside)
     return True
 
 
@@ -93,6 +107,56 @@ def archive_run(run_dir: Path, archive: Path) -> None:
     archive.mkdir(parents=True, exist_ok=True)
     for inside, name in ARCHIVED.items():
         shutil.copy(run_dir / inside, archive / name)
+    for inside, name in ARCHIVED_IF_PRESENT.items():
+        if (run_dir / inside).exists():
+            shutil.copy(run_dir / inside, archive / name)
+
+
+# One git commit at a time: the two run threads may finish together.
+_GIT_LOCK = threading.Lock()
+
+
+def commit_archive(archive: Path, message: str) -> None:
+    """Commit one archived run, and only its files (`git commit -- PATH`), so that work in
+    progress elsewhere in the checkout stays out of it. Retried while another git command holds
+    the index lock."""
+    repo = Path(__file__).resolve().parents[1]
+
+    def git(*words: str) -> bool:
+        return subprocess.run(["git", "-C", str(repo), *words], check=False, capture_output=True).returncode == 0
+
+    with _GIT_LOCK:
+        for attempt in range(30):
+            if git("add", "--", str(archive)) and git("commit", "-q", "-m", message, "--", str(archive)):
+                return
+            time.sleep(2 + attempt)
+        print(f"could not commit {archive}; commit it by hand", file=sys.stderr, flush=True)
+
+
+def newest_checkpoint(run_dir: Path) -> dict | None:
+    """The manifest of the run's newest checkpoint (its frames and the trainer commit that wrote it)."""
+    manifests = sorted((run_dir / "checkpoints").glob("iter-*/manifest.json"))
+    return json.loads(manifests[-1].read_text()) if manifests else None
+
+
+def _find(record: dict, key: str):
+    """`key` in a manifest, at the top or one level down (its info block)."""
+    if key in record:
+        return record[key]
+    return next((v[key] for v in record.values() if isinstance(v, dict) and key in v), None)
+
+
+def run_progress(run_dir: Path) -> tuple[int, float]:
+    """Frames trained and cumulative trainer wall seconds, from the run's metrics."""
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return 0, 0.0
+    frames, wall = 0, 0.0
+    for line in path.read_text().splitlines():
+        if '"wall_time_s"' in line:
+            record = json.loads(line)
+            frames, wall = record.get("frames", frames), record.get("wall_time_s", wall)
+    return frames, wall
 
 
 # Per world, what the study passes beyond the cpu profile. v1: the values the archived v1 study
@@ -102,6 +166,9 @@ STUDY_PROFILE = {
     "v1": ["--native-world", "v1", "--set", "num_processes=32", "--set", "ppo_num_epochs=4"],
     "v2": ["--native-world", "v2"],
 }
+# Each world's study budget B, in frames per run: v2's is read where the full-oracle row has
+# learned the train tasks (docs/native-benchmark.md, "Status").
+STUDY_BUDGET = {"v1": 5_000_000, "v2": 20_000_000}
 
 
 def dying_with_parent(args: list[str]) -> list[str]:
@@ -123,12 +190,33 @@ def run_one(
     threads: int = 1,
     device: str = "cpu",
     world: str = "v1",
+    core: int | None = None,
+    commit: bool = False,
 ) -> tuple[str, float]:
     """Train (or resume) one run; returns its status and wall seconds. `extra` goes after the
-    study's own trainer arguments (e.g. `--set key=value` for a smoke run)."""
+    study's own trainer arguments (e.g. `--set key=value` for a smoke run). With `core`, the
+    trainer is pinned to that CPU (`taskset`); with `commit`, the archived run is committed."""
     if archive is not None and restore_from_archive(run_dir, archive):
         return "done (archived)", 0.0
     if (run_dir / "eval" / "final.json").exists():
+        return "done", 0.0
+    # One writer per run directory: a second driver on the same study (another core, another
+    # sitting) skips the runs the first one holds.
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    with open(run_dir.parent / f"{run_dir.name}.lock", "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return SKIPPED, 0.0
+        return _train(run_dir, method, seed, frames, archive, trainer, extra, threads, device, world, core, commit)
+
+
+# The status of a run that another driver holds.
+SKIPPED = "skipped (another driver holds it)"
+
+
+def _train(run_dir, method, seed, frames, archive, trainer, extra, threads, device, world, core, commit):
+    if (run_dir / "eval" / "final.json").exists():  # finished by the driver that held it before
         return "done", 0.0
     common = ["--no-progress", "--threads", str(threads)]
     if (run_dir / "run.json").exists():
@@ -138,15 +226,76 @@ def run_one(
         args = [str(trainer), *method_args, "--benchmark", "native", "--profile", "cpu", "--out", str(run_dir)]
         args += ["--set", f"seed={seed}", "--set", f"num_frames={frames}", *STUDY_PROFILE[world], *extra, *common]
         args += ["--device", device]
+    if core is not None:
+        args = ["taskset", "-c", str(core), *args]
     start = time.time()
+    from_frames, _ = run_progress(run_dir)
     log = run_dir.parent / f"{run_dir.name}.log"
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as out:
         result = subprocess.run(dying_with_parent(args), check=False, stdout=out, stderr=subprocess.STDOUT)
+    seconds = time.time() - start
+    record_segment(run_dir, trainer, from_frames, seconds, core, result.returncode)
     status = "trained" if result.returncode == 0 else f"failed (see {log})"
     if result.returncode == 0 and archive is not None:
         archive_run(run_dir, archive)
-    return status, time.time() - start
+        if commit:
+            to_frames, wall = run_progress(run_dir)
+            report = json.loads((run_dir / "eval" / "final.json").read_text())
+            commit_archive(
+                archive,
+                f"study {world}: {method} seed {seed} archived ({to_frames:,} frames, {wall / 60:.0f} min of "
+                f"trainer time, {to_frames / max(wall, 1e-9):,.0f} frames/s; final SF train "
+                f"{_sf(report, 'train'):.3f}, test {_sf(report, 'test'):.3f})",
+            )
+    return status, seconds
+
+
+def record_segment(run_dir: Path, trainer: Path, from_frames: int, seconds: float, core, returncode: int) -> None:
+    """Append this trainer invocation to the run's study.json (see ARCHIVED)."""
+    if not (run_dir / "run.json").exists():
+        return
+    path = run_dir / "study.json"
+    record = json.loads(path.read_text()) if path.exists() else {"segments": []}
+    to_frames, wall = run_progress(run_dir)
+    manifest = newest_checkpoint(run_dir) or {}
+    record["segments"].append(
+        {
+            "trainer": str(trainer),
+            "trainer_commit": _find(manifest, "git_commit"),
+            "from_frames": from_frames,
+            "to_frames": to_frames,
+            "wall_s": round(seconds, 1),
+            "core": core,
+            "exit_code": returncode,
+            "ended": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+    )
+    record["frames"], record["trainer_wall_s"] = to_frames, round(wall, 1)
+    record["frames_per_s"] = round(to_frames / wall, 1) if wall > 0 else None
+    path.write_text(json.dumps(record, indent=2) + "\n")
+
+
+def print_status(runs: dict[tuple[str, int], Path], archive: Path | None, frames: int) -> None:
+    """What is done, what is under way (frames of its newest checkpoint) and what is left."""
+    counts = {"done": 0, "partial": 0, "left": 0}
+    for (method, seed), path in runs.items():
+        archived = archive is not None and (archive / path.name / "final.json").exists()
+        if archived or (path / "eval" / "final.json").exists():
+            counts["done"] += 1
+            source = archive / path.name if archived else path
+            study = json.loads((source / "study.json").read_text()) if (source / "study.json").exists() else {}
+            state = f"done ({study.get('frames', '?'):,} frames, {study.get('frames_per_s') or '?'} frames/s)"
+        elif (path / "run.json").exists():
+            counts["partial"] += 1
+            manifest = newest_checkpoint(path)
+            done = _find(manifest, "frames") if manifest else 0
+            state = f"partial: newest checkpoint at {done or 0:,} of {frames:,} frames"
+        else:
+            counts["left"] += 1
+            state = "not started"
+        print(f"{method:24} seed {seed}: {state}")
+    print(", ".join(f"{n} {k}" for k, n in counts.items()))
 
 
 def mean_ci(values: list[float]) -> tuple[float, float]:
@@ -407,7 +556,10 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/study"))
     parser.add_argument("--jobs", type=int, default=2, help="runs at a time (one core each)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--frames", type=int, default=5_000_000, help="frames per run (the cpu profile's budget)")
+    parser.add_argument(
+        "--frames", type=int, default=None,
+        help="frames per run [default: the study's budget B of its world: v1 5M, v2 20M]",
+    )  # fmt: skip
     parser.add_argument(
         "--world", choices=sorted(STUDY_PROFILE), default="v1",
         help="native world: v1 (the archived study) or v2 (its own study, once v2's calibration gates pass)",
@@ -424,6 +576,14 @@ def main() -> None:
         "finished runs from it, so the study can continue in a fresh checkout",
     )
     parser.add_argument("--report-only", action="store_true", help="train nothing: tabulate the finished runs")
+    parser.add_argument("--status", action="store_true", help="train nothing: show what is done and what is left")
+    parser.add_argument(
+        "--cores", type=int, nargs="+", default=None,
+        help="pin runs to these CPUs, one run per CPU at a time (taskset); sets --jobs to their number",
+    )  # fmt: skip
+    parser.add_argument(
+        "--commit", action="store_true", help="git-commit each run's archive as soon as it is written (with --archive)"
+    )
     parser.add_argument(
         "--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
         help="one more preset value for every new run (after the study's own), e.g. for a smoke run",
@@ -434,17 +594,28 @@ def main() -> None:
     parser.add_argument(
         "--cpus-per-run", type=int, default=1, help="Ray: CPUs each run asks for (its libtorch threads)"
     )
+    parser.add_argument(
+        "--trainer",
+        type=Path,
+        default=None,
+        help="the sdvt-train binary [default: $CARGO_TARGET_DIR/release/sdvt-train]; give a copy so that "
+        "rebuilding the workspace does not change the trainer under a running study",
+    )
     parser.add_argument("--device", default="cpu", help="cpu, or cuda (on Ray, each run then asks for one GPU)")
     parser.add_argument("--max-retries", type=int, default=3, help="Ray: retries of a run lost with its node or worker")
     args = parser.parse_args()
     seeds = args.seeds[:1] if args.quick else args.seeds
-    frames = args.frames // 4 if args.quick else args.frames
+    budget = args.frames or STUDY_BUDGET[args.world]
+    frames = budget // 4 if args.quick else budget
     kind = "quick" if args.quick else "full"
     out = args.out / (kind if args.world == "v1" else f"{args.world}-{kind}")
     rows = args.methods or ([*METHODS, "oracle"] if args.world == "v1" else ROWS)
     # Seed-major order: a study cut short still has every method at the first seeds.
     runs = {(m, s): out / "runs" / f"{m}-seed{s}" for s in seeds for m in rows}
     start = time.time()
+    if args.status:
+        print_status(runs, args.archive, frames)
+        return
     if args.report_only:
         for path in runs.values():
             if args.archive is not None:
@@ -453,20 +624,42 @@ def main() -> None:
     else:
         extra = [word for kv in args.sets for word in ("--set", kv)]
 
+        trainer = args.trainer or trainer_binary()
+
         def arguments(key: tuple[str, int], path: Path) -> tuple:
             archive = args.archive and args.archive / path.name
             threads = args.cpus_per_run if args.ray_address else 1
             return (
-                path.resolve(), key[0], key[1], frames, archive, trainer_binary(), extra, threads, args.device,
+                path.resolve(), key[0], key[1], frames, archive, trainer, extra, threads, args.device,
                 args.world,
             )  # fmt: skip
 
         if args.ray_address:
             finished = run_on_ray(args, {key: arguments(key, path) for key, path in runs.items()})
         else:
-            with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-                jobs = {key: pool.submit(run_one, *arguments(key, path)) for key, path in runs.items()}
-                finished = ((key, job.result()) for key, job in jobs.items())
+            cores: queue.Queue = queue.Queue()
+            for core in args.cores or [None] * args.jobs:
+                cores.put(core)
+
+            def pinned(*job):
+                core = cores.get()
+                try:
+                    return run_one(*job, core=core, commit=args.commit and args.archive is not None)
+                finally:
+                    cores.put(core)
+
+            finished, pending = {}, dict(runs)
+            # Passes until nothing is left that another driver held while this one trained.
+            while pending:
+                with ThreadPoolExecutor(max_workers=cores.qsize()) as pool:
+                    jobs = {key: pool.submit(pinned, *arguments(key, path)) for key, path in pending.items()}
+                    passed = {key: job.result() for key, job in jobs.items()}
+                finished.update(passed)
+                trained = any(status != SKIPPED and not status.startswith("done") for status, _ in passed.values())
+                pending = {key: runs[key] for key, (status, _) in passed.items() if status == SKIPPED}
+                if not trained:
+                    break
+            finished = finished.items()
         for (method, seed), (status, seconds) in finished:
             print(f"{method} seed {seed}: {status} ({seconds:.0f} s)", flush=True)
     command = "python bench/study.py " + " ".join(sys.argv[1:])
