@@ -122,7 +122,7 @@ impl Encoder {
     }
 
     /// GRU input [a_emb, s'_emb, r_emb] of transitions with shapes [.., A], [.., S], [.., 1].
-    fn embed(&self, action: &Tensor, next_state: &Tensor, reward: &Tensor) -> Tensor {
+    pub(crate) fn embed(&self, action: &Tensor, next_state: &Tensor, reward: &Tensor) -> Tensor {
         Tensor::cat(
             &[
                 self.action_embedding.forward(action),

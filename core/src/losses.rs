@@ -6,6 +6,7 @@
 
 use crate::config::Config;
 use crate::decoder::Dropout;
+use crate::dense::{gru_forward, GruTape};
 use crate::model::SdvtModel;
 use crate::noise::NoiseStream;
 use tch::{Device, Kind, Tensor};
@@ -147,9 +148,19 @@ pub struct VaeLossTerms {
     pub dispersion: Option<Tensor>,
     pub kl_previous: Option<Tensor>,
     pub total: Tensor,
+    /// The hand-written GRU pass's tape (GruPass::Dense), whose backward follows the loss's.
+    gru: Option<GruTape>,
 }
 
 impl VaeLossTerms {
+    /// Gradients of `total` into every parameter it depends on (accumulated in their grads).
+    pub fn backward(&mut self) {
+        self.total.backward();
+        if let Some(tape) = self.gru.take() {
+            tape.backward();
+        }
+    }
+
     /// (name, value) of every term present, for logs.
     pub fn scalars(&self) -> Vec<(&'static str, f64)> {
         let mut out = vec![("vae/reward", self.reward.double_value(&[])), ("vae/state", self.state.double_value(&[]))];
@@ -180,20 +191,57 @@ fn gather_time(x: &Tensor, index: &Tensor) -> Tensor {
     gathered.reshape(out_shape.as_slice())
 }
 
-/// The VAE loss of one batch (docs/method.md, "ELBO and VAE loss"). Needs the decoders (not RL2).
+/// How the VAE loss runs the encoder's GRU over the batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GruPass {
+    /// libtorch's GRU, recorded by autograd (the CUDA path).
+    Libtorch,
+    /// The hand-written CPU pass (`dense::gru`): the same sums, a fraction of the ops; its
+    /// backward runs in [`VaeLossTerms::backward`].
+    Dense,
+}
+
+impl GruPass {
+    /// Dense on the CPU, libtorch elsewhere.
+    pub fn for_device(device: Device) -> Self {
+        if device == Device::Cpu {
+            Self::Dense
+        } else {
+            Self::Libtorch
+        }
+    }
+}
+
+/// The VAE loss of one batch (docs/method.md, "ELBO and VAE loss"), with the GRU pass of the
+/// batch's device. Needs the decoders (not RL2). Differentiate it with
+/// [`VaeLossTerms::backward`].
 ///
 /// The GRU runs over the whole meta-episodes; the latent heads are evaluated only at the
 /// subsampled ELBO indices (and, for VariBAD's KL, the index before each), with the noise of
 /// those indices. The terms equal the reference's, which evaluates every index and then
 /// subsamples, at a fraction of the cost.
 pub fn vae_loss(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise) -> VaeLossTerms {
+    vae_loss_with(model, batch, noise, GruPass::for_device(batch.actions.device()))
+}
+
+/// [`vae_loss`] with the given GRU pass (the tests compare the two).
+pub fn vae_loss_with(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, pass: GruPass) -> VaeLossTerms {
     let config = &model.config;
     let reward_decoder = model.reward_decoder.as_ref().expect("vae_loss needs the decoders (not RL2)");
     let state_decoder = model.state_decoder.as_ref().expect("vae_loss needs the decoders (not RL2)");
     let encoder = &model.encoder;
     let b = batch.actions.size()[1];
     let h0 = Tensor::zeros([b, encoder.hidden_size as i64], (batch.actions.kind(), batch.actions.device()));
-    let hs = encoder.gru_sequence(&batch.actions, &batch.next_states, &batch.rewards, &h0, Some(config.tbptt_stepsize));
+    let tbptt = Some(config.tbptt_stepsize);
+    let (hs, gru) = match pass {
+        GruPass::Libtorch => {
+            (encoder.gru_sequence(&batch.actions, &batch.next_states, &batch.rewards, &h0, tbptt), None)
+        }
+        GruPass::Dense => {
+            let tape = gru_forward(encoder, &encoder.embed(&batch.actions, &batch.next_states, &batch.rewards), tbptt);
+            (tape.hidden.shallow_clone(), Some(tape))
+        }
+    };
     let hidden = Tensor::cat(&[h0.unsqueeze(0), hs], 0); // [T+1, B, Hd], index 0 = prior
     let at_elbo = |x: &Tensor| gather_time(x, &noise.elbo_index);
     let post = encoder.heads(&at_elbo(&hidden), &at_elbo(&noise.gumbel), &at_elbo(&noise.latent));
@@ -263,5 +311,6 @@ pub fn vae_loss(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise) -> VaeLos
         dispersion,
         kl_previous,
         total,
+        gru,
     }
 }

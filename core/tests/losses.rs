@@ -219,13 +219,73 @@ fn vae_loss_has_each_presets_terms_and_weights() {
         assert!(total.is_finite());
         assert!((total - expected).abs() < 1e-3 * expected.abs().max(1.0), "{preset}: {total} vs {expected}");
         // The VAE loss trains the encoder and both decoders, never the policy.
-        terms.total.backward();
+        let mut terms = terms;
+        terms.backward();
         for group in [ParamGroup::Encoder, ParamGroup::RewardDecoder, ParamGroup::StateDecoder] {
             let grad: f64 = m.variables(group).iter().map(|(_, v)| grad_norm(v)).sum();
             assert!(grad > 0.0, "{preset}: no VAE gradient in {group:?}");
         }
         let policy_grad: f64 = m.variables(ParamGroup::Policy).iter().map(|(_, v)| grad_norm(v)).sum();
         assert_eq!(policy_grad, 0.0, "{preset}");
+    }
+}
+
+/// Every parameter's gradient of one VAE loss with the given GRU pass (grads zeroed first).
+fn vae_gradients(
+    m: &sdvt_core::SdvtModel,
+    batch: &VaeBatch,
+    noise: &VaeNoise,
+    pass: GruPass,
+) -> (f64, Vec<(String, Tensor)>) {
+    let variables: Vec<(String, Tensor)> = [ParamGroup::Encoder, ParamGroup::RewardDecoder, ParamGroup::StateDecoder]
+        .into_iter()
+        .flat_map(|g| m.variables(g))
+        .collect();
+    for (_, v) in &variables {
+        let mut g = v.grad();
+        if g.defined() {
+            let _ = g.zero_();
+        }
+    }
+    let mut terms = vae_loss_with(m, batch, noise, pass);
+    terms.backward();
+    let grads = variables
+        .iter()
+        .map(|(name, v)| {
+            let g = v.grad();
+            (name.clone(), if g.defined() { g.copy() } else { v.zeros_like() })
+        })
+        .collect();
+    (scalar(&terms.total), grads)
+}
+
+#[test]
+fn dense_gru_pass_equals_libtorchs_gru_in_loss_and_every_gradient() {
+    // Truncation inside the sequence (T = 23, chunks of 5) and shapes of both profiles.
+    let small = ["vae_subsample_elbos=7", "vae_subsample_decodes=5", "tbptt_stepsize=5"];
+    for (preset, profile) in [
+        ("sdvt-lw", "cpu"),
+        ("varibad", "cpu"),
+        ("sdvt", "cpu"),
+        ("ldm", "cpu"),
+        ("sdvt-lw", "paper"),
+        ("varibad", "paper"),
+    ] {
+        let m = model(preset, profile, &small);
+        let batch = tiny_batch(23, 4);
+        let noise = VaeNoise::draw(&m.config, 23, 4, Device::Cpu, &mut NoiseStream::new(11));
+        let (libtorch_loss, libtorch) = vae_gradients(&m, &batch, &noise, GruPass::Libtorch);
+        let (dense_loss, dense) = vae_gradients(&m, &batch, &noise, GruPass::Dense);
+        assert!(
+            (dense_loss - libtorch_loss).abs() <= 1e-5 * libtorch_loss.abs().max(1.0),
+            "{preset}/{profile}: loss {dense_loss} vs {libtorch_loss}"
+        );
+        for ((name, a), (_, b)) in dense.iter().zip(&libtorch) {
+            let scale = scalar(&b.norm()).max(1e-12);
+            let error = scalar(&(a - b).norm()) / scale;
+            assert!(error <= 1e-5, "{preset}/{profile}: gradient of {name} differs by {error:e} (relative)");
+            assert!(scalar(&b.norm()) > 0.0 || name.contains("bias"), "{preset}/{profile}: no gradient in {name}");
+        }
     }
 }
 

@@ -323,9 +323,9 @@ impl Trainer {
             let (steps, count) = (batch.actions.size()[0], batch.actions.size()[1]);
             // Gumbel and z noise, subsampling indices and dropout masks, from the trainer's stream.
             let noise = VaeNoise::draw(&c, steps, count, self.model.device(), &mut self.rng);
-            let terms = vae_loss(&self.model, &batch, &noise);
+            let mut terms = vae_loss(&self.model, &batch, &noise);
             optimiser.zero_grad();
-            terms.total.backward();
+            terms.backward();
             for group in [ParamGroup::Encoder, ParamGroup::RewardDecoder, ParamGroup::StateDecoder] {
                 optimiser.clip_grad_norm(&format!("{}.", group.prefix()), 1.0);
             }

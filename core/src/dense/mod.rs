@@ -11,7 +11,9 @@
 //! * `kernels`: the panels of a matrix product (AVX-512, AVX2 or plain) and the activations;
 //! * `helper`: the helper thread that shares the panels of large products, and the hand-off
 //!   protocol with its safety argument and model check;
-//! * `encoder`, `policy`: the dense copies of the two networks.
+//! * `encoder`, `policy`: the dense copies of the two networks;
+//! * `gru`: the encoder's GRU over training sequences with its truncated backward by hand, for
+//!   the VAE update (docs/design.md, "GRU training pass").
 //!
 //! The copies are built from the libtorch networks, so this module depends on `nets`,
 //! `encoder` and `policy`, never the reverse. Every output adds its inputs in the same order
@@ -19,12 +21,14 @@
 //! result is the same bits in any batch, with or without the helper.
 
 mod encoder;
+mod gru;
 mod helper;
 mod kernels;
 mod linear;
 mod policy;
 
 pub(crate) use encoder::DenseEncoder;
+pub(crate) use gru::{gru_forward, GruTape};
 pub(crate) use helper::engage;
 pub(crate) use linear::concat_rows;
 pub(crate) use policy::DensePolicy;
