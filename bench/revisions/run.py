@@ -38,6 +38,10 @@ NATIVE_FIGURES = {
     "maml_inner_steps_s": re.compile(r"inner steps\s+([0-9.]+) s"),
     "maml_trpo_step_s": re.compile(r"TRPO step\s+([0-9.]+) s"),
     "pearl_frames_per_s": re.compile(r"PEARL end to end .*?: ([0-9.]+) frames/s"),
+    # The SDVT trainer's parts, seconds per iteration.
+    "trainer_collect_s": re.compile(r"per iteration: collection ([0-9.]+) s"),
+    "trainer_ppo_s": re.compile(r"per iteration: .*?PPO ([0-9.]+) s"),
+    "trainer_vae_s": re.compile(r"per iteration: .*?VAE updates ([0-9.]+) s"),
 }
 
 
@@ -89,11 +93,12 @@ def serving(before: Path, after: Path, work: Path, before_args: list[str], loadg
         server.wait(timeout=30)
 
 
-def native(before: Path, after: Path, rounds: int, seconds: float, iterations: int) -> dict:
+def native(before: Path, after: Path, rounds: int, seconds: float, iterations: int, cpu: int | None) -> dict:
     samples: dict[str, dict[str, list[float]]] = {"before": {}, "after": {}}
+    pin = ["taskset", "-c", str(cpu)] if cpu is not None else []
     for _ in range(rounds):
         for label, binaries in (("before", before), ("after", after)):
-            cmd = [str(binaries / "native-bench"), "--seconds", str(seconds), "--iterations", str(iterations)]
+            cmd = [*pin, str(binaries / "native-bench"), "--seconds", str(seconds), "--iterations", str(iterations)]
             text = run(cmd, capture_output=True, text=True).stdout
             for name, pattern in NATIVE_FIGURES.items():
                 found = pattern.search(text)
@@ -127,23 +132,31 @@ def main() -> None:
         help="an argument for the BEFORE revision's sdvt-server (repeatable), e.g. to give it a default the "
         "AFTER revision changed: --before-arg=--dense-max-batch=1000000",
     )
+    parser.add_argument(
+        "--native-cpu", type=int, default=None, help="pin native-bench to this CPU (taskset), e.g. a quiet core"
+    )
+    parser.add_argument(
+        "--build-only", action="store_true", help="build both revisions and stop (measure later, on quiet cores)"
+    )
     parser.add_argument("--skip-serving", action="store_true")
     parser.add_argument("--skip-native", action="store_true")
     parser.add_argument("--json", type=Path, help="write every figure here")
     parser.add_argument("loadgen_args", nargs="*", help="after --: more sdvt-loadgen arguments")
     options = parser.parse_args()
     (before_sha, before), (after_sha, after) = build(options.before), build(options.after)
+    if options.build_only:
+        return
     figures: dict = {"before": before_sha, "after": after_sha, "loadgen_args": options.loadgen_args}
     figures["before_args"] = options.before_arg
     if not options.skip_native:
         figures["native_bench"] = native(
-            before, after, options.native_rounds, options.native_seconds, options.native_iterations
+            before, after, options.native_rounds, options.native_seconds, options.native_iterations, options.native_cpu
         )
     if not options.skip_serving:
         with tempfile.TemporaryDirectory(prefix="sdvt-revisions-") as work:
             figures["serving"] = serving(before, after, Path(work), options.before_arg, options.loadgen_args)
     for name, f in figures.get("native_bench", {}).items():
-        print(f"native-bench {name}: before {f['median_before']:.0f}, after {f['median_after']:.0f}, "
+        print(f"native-bench {name}: before {f['median_before']:.4g}, after {f['median_after']:.4g}, "
               f"after/before {f['median_ratio']:.3f}")  # fmt: skip
     if options.json:
         options.json.write_text(json.dumps(figures, indent=2))
