@@ -4,6 +4,26 @@
 
 use tch::Device;
 
+/// Which implementation computes the trainer's hot passes: libtorch's ops, or (CPU only) the
+/// hand-written dense passes (docs/design.md, "Training passes"), which compute the same sums
+/// to float rounding with a fraction of libtorch's per-op cost. CUDA keeps libtorch's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pass {
+    Libtorch,
+    Dense,
+}
+
+impl Pass {
+    /// Dense on the CPU, libtorch elsewhere.
+    pub fn for_device(device: Device) -> Self {
+        if device == Device::Cpu {
+            Self::Dense
+        } else {
+            Self::Libtorch
+        }
+    }
+}
+
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum DeviceError {
     #[error("unknown device `{0}` (cpu, cuda or cuda:N)")]

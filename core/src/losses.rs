@@ -7,6 +7,7 @@
 use crate::config::Config;
 use crate::decoder::Dropout;
 use crate::dense::{gru_forward, GruTape};
+use crate::device::Pass;
 use crate::model::SdvtModel;
 use crate::noise::NoiseStream;
 use tch::{Device, Kind, Tensor};
@@ -148,7 +149,7 @@ pub struct VaeLossTerms {
     pub dispersion: Option<Tensor>,
     pub kl_previous: Option<Tensor>,
     pub total: Tensor,
-    /// The hand-written GRU pass's tape (GruPass::Dense), whose backward follows the loss's.
+    /// The hand-written GRU pass's tape (Pass::Dense), whose backward follows the loss's.
     gru: Option<GruTape>,
 }
 
@@ -191,27 +192,6 @@ fn gather_time(x: &Tensor, index: &Tensor) -> Tensor {
     gathered.reshape(out_shape.as_slice())
 }
 
-/// How the VAE loss runs the encoder's GRU over the batch.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum GruPass {
-    /// libtorch's GRU, recorded by autograd (the CUDA path).
-    Libtorch,
-    /// The hand-written CPU pass (`dense::gru`): the same sums, a fraction of the ops; its
-    /// backward runs in [`VaeLossTerms::backward`].
-    Dense,
-}
-
-impl GruPass {
-    /// Dense on the CPU, libtorch elsewhere.
-    pub fn for_device(device: Device) -> Self {
-        if device == Device::Cpu {
-            Self::Dense
-        } else {
-            Self::Libtorch
-        }
-    }
-}
-
 /// The VAE loss of one batch (docs/method.md, "ELBO and VAE loss"), with the GRU pass of the
 /// batch's device. Needs the decoders (not RL2). Differentiate it with
 /// [`VaeLossTerms::backward`].
@@ -221,11 +201,11 @@ impl GruPass {
 /// those indices. The terms equal the reference's, which evaluates every index and then
 /// subsamples, at a fraction of the cost.
 pub fn vae_loss(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise) -> VaeLossTerms {
-    vae_loss_with(model, batch, noise, GruPass::for_device(batch.actions.device()))
+    vae_loss_with(model, batch, noise, Pass::for_device(batch.actions.device()))
 }
 
-/// [`vae_loss`] with the given GRU pass (the tests compare the two).
-pub fn vae_loss_with(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, pass: GruPass) -> VaeLossTerms {
+/// [`vae_loss`] with the given pass for the GRU (the tests compare the two).
+pub fn vae_loss_with(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, pass: Pass) -> VaeLossTerms {
     let config = &model.config;
     let reward_decoder = model.reward_decoder.as_ref().expect("vae_loss needs the decoders (not RL2)");
     let state_decoder = model.state_decoder.as_ref().expect("vae_loss needs the decoders (not RL2)");
@@ -234,10 +214,8 @@ pub fn vae_loss_with(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, pass
     let h0 = Tensor::zeros([b, encoder.hidden_size as i64], (batch.actions.kind(), batch.actions.device()));
     let tbptt = Some(config.tbptt_stepsize);
     let (hs, gru) = match pass {
-        GruPass::Libtorch => {
-            (encoder.gru_sequence(&batch.actions, &batch.next_states, &batch.rewards, &h0, tbptt), None)
-        }
-        GruPass::Dense => {
+        Pass::Libtorch => (encoder.gru_sequence(&batch.actions, &batch.next_states, &batch.rewards, &h0, tbptt), None),
+        Pass::Dense => {
             let tape = gru_forward(encoder, &encoder.embed(&batch.actions, &batch.next_states, &batch.rewards), tbptt);
             (tape.hidden.shallow_clone(), Some(tape))
         }

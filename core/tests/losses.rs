@@ -1,6 +1,7 @@
 //! Every loss term against an independent computation on small fixed tensors.
 mod common;
 use common::{model, METAWORLD_DIMS};
+use sdvt_core::device::Pass;
 use sdvt_core::encoder::gumbel_softmax;
 use sdvt_core::losses::*;
 use sdvt_core::noise::NoiseStream;
@@ -235,7 +236,7 @@ fn vae_gradients(
     m: &sdvt_core::SdvtModel,
     batch: &VaeBatch,
     noise: &VaeNoise,
-    pass: GruPass,
+    pass: Pass,
 ) -> (f64, Vec<(String, Tensor)>) {
     let variables: Vec<(String, Tensor)> = [ParamGroup::Encoder, ParamGroup::RewardDecoder, ParamGroup::StateDecoder]
         .into_iter()
@@ -274,8 +275,8 @@ fn dense_gru_pass_equals_libtorchs_gru_in_loss_and_every_gradient() {
         let m = model(preset, profile, &small);
         let batch = tiny_batch(23, 4);
         let noise = VaeNoise::draw(&m.config, 23, 4, Device::Cpu, &mut NoiseStream::new(11));
-        let (libtorch_loss, libtorch) = vae_gradients(&m, &batch, &noise, GruPass::Libtorch);
-        let (dense_loss, dense) = vae_gradients(&m, &batch, &noise, GruPass::Dense);
+        let (libtorch_loss, libtorch) = vae_gradients(&m, &batch, &noise, Pass::Libtorch);
+        let (dense_loss, dense) = vae_gradients(&m, &batch, &noise, Pass::Dense);
         assert!(
             (dense_loss - libtorch_loss).abs() <= 1e-5 * libtorch_loss.abs().max(1.0),
             "{preset}/{profile}: loss {dense_loss} vs {libtorch_loss}"

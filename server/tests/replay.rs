@@ -71,7 +71,7 @@ const ROLLOUTS: usize = 3;
 fn record(model: &SdvtModel, pool: &mut NativePool, seed: u64, deterministic: bool) -> Vec<Recorded> {
     let mut agents = vec![AgentState::new(model, seed, deterministic)];
     let mut recorder = Recorder { obs_dim: pool.benchmark().obs_dim, steps: Vec::new(), pending: None };
-    run_meta_episodes(model, pool, &mut agents, HORIZON, ROLLOUTS, false, &mut recorder).expect("rollout");
+    run_meta_episodes(model, model, pool, &mut agents, HORIZON, ROLLOUTS, false, &mut recorder).expect("rollout");
     assert!(agents[0].finished);
     recorder.steps
 }

@@ -3,7 +3,7 @@
 //! batched forward per environment step. Training and evaluation observe the same loop.
 
 use crate::env::EnvPool;
-use sdvt_core::protocol::{step, AgentState, StepOutcome, StepRequest};
+use sdvt_core::protocol::{step, AgentState, StepModel, StepOutcome, StepRequest};
 use sdvt_core::SdvtModel;
 
 /// What an observer sees of one environment step of every slot (flat, slot-major rows).
@@ -54,8 +54,12 @@ fn flat_actions(outcomes: &[StepOutcome], clipped: bool) -> Vec<f32> {
 }
 
 /// Run one meta-episode in every slot (the slots' tasks must be set). `agents` are fresh.
+/// `acting` computes the protocol's steps: `model` itself, or a copy of its acting networks
+/// (the dense CPU copy in training); observers see `model`.
+#[allow(clippy::too_many_arguments)]
 pub fn run_meta_episodes(
     model: &SdvtModel,
+    acting: &dyn StepModel,
     envs: &mut dyn EnvPool,
     agents: &mut [AgentState],
     horizon: usize,
@@ -70,7 +74,7 @@ pub fn run_meta_episodes(
     envs.reset_all(&mut obs)?;
     let protocol = |agents: &mut [AgentState], requests: &[StepRequest]| {
         let mut refs: Vec<&mut AgentState> = agents.iter_mut().collect();
-        step(model, &mut refs, requests, with_value).map_err(|(i, e)| anyhow::anyhow!("slot {i}: {e}"))
+        step(acting, &mut refs, requests, with_value).map_err(|(i, e)| anyhow::anyhow!("slot {i}: {e}"))
     };
     let requests: Vec<StepRequest> = obs.chunks(obs_dim).map(|o| StepRequest::First { obs: o }).collect();
     let mut outcomes = protocol(agents, &requests)?;

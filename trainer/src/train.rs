@@ -17,10 +17,11 @@ use crate::storage::{gae_returns, RolloutStorage};
 use crate::vae_buffer::VaeBuffer;
 use crate::virtual_training::VirtualTasks;
 use sdvt_core::config::VirtualDist;
-use sdvt_core::losses::{vae_loss, VaeNoise};
+use sdvt_core::device::Pass;
+use sdvt_core::losses::{vae_loss_with, VaeNoise};
 use sdvt_core::noise::NoiseStream;
 use sdvt_core::normaliser::RunningMeanStd;
-use sdvt_core::protocol::{AgentState, StepOutcome};
+use sdvt_core::protocol::{AgentState, DenseModel, StepModel, StepOutcome};
 use sdvt_core::{ParamGroup, SdvtModel};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -112,6 +113,9 @@ pub struct Trainer {
     pub policy_optimiser: Adam,
     pub vae_optimiser: Option<Adam>,
     pub vae_buffer: VaeBuffer,
+    /// libtorch's ops or the hand-written CPU passes (collection and the VAE's GRU); the
+    /// device's default, set apart only by the tests that compare the two.
+    pub pass: Pass,
 }
 
 fn flat_variables(model: &SdvtModel, groups: &[ParamGroup]) -> Vec<(String, Tensor)> {
@@ -139,7 +143,8 @@ impl Trainer {
             ldm_latents: None,
             wall_time_s: 0.0,
         };
-        Self { model, envs, state, rng, policy_optimiser, vae_optimiser, vae_buffer }
+        let pass = Pass::for_device(model.device());
+        Self { model, envs, state, rng, policy_optimiser, vae_optimiser, vae_buffer, pass }
     }
 
     pub fn frames_per_iteration(&self) -> u64 {
@@ -209,8 +214,16 @@ impl Trainer {
             env_rewards: Vec::new(),
         };
         let (h, n_roll) = (c.max_episode_steps, c.max_rollouts_per_task);
+        // On the CPU the protocol's forwards run on a dense copy of the acting networks
+        // (docs/design.md, "Dense step"): no gradient is needed while collecting, and at P rows
+        // libtorch's per-op cost dominates.
+        let dense = (self.pass == Pass::Dense).then(|| DenseModel::new(&self.model));
+        let acting: &dyn StepModel = match &dense {
+            Some(dense) => dense,
+            None => &self.model,
+        };
         let collected =
-            run_meta_episodes(&self.model, self.envs.as_mut(), &mut agents, h, n_roll, true, &mut collector);
+            run_meta_episodes(&self.model, acting, self.envs.as_mut(), &mut agents, h, n_roll, true, &mut collector);
         let Collector {
             storage,
             vae_rows,
@@ -323,7 +336,7 @@ impl Trainer {
             let (steps, count) = (batch.actions.size()[0], batch.actions.size()[1]);
             // Gumbel and z noise, subsampling indices and dropout masks, from the trainer's stream.
             let noise = VaeNoise::draw(&c, steps, count, self.model.device(), &mut self.rng);
-            let mut terms = vae_loss(&self.model, &batch, &noise);
+            let mut terms = vae_loss_with(&self.model, &batch, &noise, self.pass);
             optimiser.zero_grad();
             terms.backward();
             for group in [ParamGroup::Encoder, ParamGroup::RewardDecoder, ParamGroup::StateDecoder] {

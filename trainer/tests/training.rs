@@ -126,3 +126,33 @@ fn resume_continues_exactly() {
         }
     }
 }
+
+#[test]
+fn dense_passes_train_as_libtorchs_do() {
+    // Collection on the dense acting copy and the VAE's hand-written GRU against libtorch's
+    // ops everywhere: the same rewards collected and, after the first update, the same weights
+    // to float rounding (docs/design.md, "Training passes"). Adam's first steps divide by
+    // sqrt(v) + 1e-8, so a weight whose gradient is about 1e-8 moves by a different fraction of
+    // the learning rate under rounding alone: one such weight in a thousand may stray.
+    for preset in ["sdvt-lw", "varibad", "rl2"] {
+        let info = info(preset, &["virtual_ratio=0.0"]);
+        let (mut dense, mut libtorch) = (trainer(&info), trainer(&info));
+        assert_eq!(dense.pass, sdvt_core::device::Pass::Dense);
+        libtorch.pass = sdvt_core::device::Pass::Libtorch;
+        for iteration in 0..2 {
+            let (a, b) = (dense.iteration().unwrap(), libtorch.iteration().unwrap());
+            for (x, y) in a.env_rewards.iter().zip(&b.env_rewards) {
+                assert!((x - y).abs() <= 1e-4 * y.abs().max(1.0), "{preset}, iteration {iteration}: reward {x} vs {y}");
+            }
+        }
+        for ((name, a), (_, b)) in all_weights(&dense).iter().zip(&all_weights(&libtorch)) {
+            let difference = (a - b).abs();
+            let tolerance = 1e-5 * b.abs().max().double_value(&[]).max(1e-3);
+            let strays = difference.gt(tolerance).sum(tch::Kind::Int64).int64_value(&[]);
+            let allowed = (b.numel() as i64 / 1000).max(1);
+            assert!(strays <= allowed, "{preset}: {strays} weights of {name} differ by more than {tolerance:e}");
+            let error = (a - b).norm().double_value(&[]) / b.norm().double_value(&[]).max(1e-12);
+            assert!(error <= 1e-4, "{preset}: {name} differs by {error:e} (relative) after the first update");
+        }
+    }
+}

@@ -322,6 +322,7 @@ pub fn evaluate(
             };
             run_meta_episodes(
                 model,
+                model,
                 pool.as_mut(),
                 &mut agents,
                 c.max_episode_steps,
