@@ -420,6 +420,7 @@ def _curves(plt, rows: list[str], curves: dict[str, list], path: Path, dashed: s
 
 
 def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, command: str, wall: dict) -> Path:
+    """results.md and figures/ in `out` from the finished runs among `runs`."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -461,7 +462,10 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
             "\n".join(comparison_table([(a, "sdvt-lw") for a in ablations if a != "sdvt-lw"], finished)),
         ]
     sections += ["SF per task:", "\n".join(per_task_table([*methods, *ablations[1:]], finished))]
-    per_run = ["| run | frames | wall s | final virtual ratio | train SF | test SF |", "|---|---|---|---|---|---|"]
+    per_run = [
+        "| run | frames | wall s | frames/s | trainer | final virtual ratio | train SF | test SF |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     rank = {row: i for i, row in enumerate(ROWS)}
     for (method, seed), run_dir in sorted(runs.items(), key=lambda kv: (rank.get(kv[0][0], len(rank)), kv[0][1])):
         final = run_dir / "eval" / "final.json"
@@ -472,8 +476,10 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
             json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if '"wall_time_s"' in line
         ]
         end = last[-1] if last else {}
+        wall_s = end.get("wall_time_s", 0.0)
         per_run.append(
-            f"| {method} seed {seed} | {end.get('frames', 0):,} | {end.get('wall_time_s', 0.0):.0f} | "
+            f"| {method} seed {seed} | {end.get('frames', 0):,} | {wall_s:.0f} | "
+            f"{end.get('frames', 0) / max(wall_s, 1e-9):,.0f} | {trainer_revisions(run_dir)} | "
             f"{end.get('train/virtual_ratio', 0.0):.3f} | {_sf(report, 'train'):.3f} | {_sf(report, 'test'):.3f} |"
         )
     first = json.loads((next(iter(runs.values())) / "run.json").read_text())
@@ -487,6 +493,16 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
         + "\n"
     )
     return out / "results.md"
+
+
+def trainer_revisions(run_dir: Path) -> str:
+    """The trainer commits that trained the run (its study.json's segments), short."""
+    path = run_dir / "study.json"
+    if not path.exists():
+        return "?"
+    record = json.loads(path.read_text())
+    commits = dict.fromkeys((seg.get("trainer_commit") or "?")[:7] for seg in record.get("segments", []))
+    return ", ".join(commits) or record.get("origin", "?").split(" ")[0].split("/")[-1]
 
 
 def _composition_neighbours(plt, reports: list[dict], path: Path, method: str) -> None:
@@ -576,6 +592,10 @@ def main() -> None:
         "finished runs from it, so the study can continue in a fresh checkout",
     )
     parser.add_argument("--report-only", action="store_true", help="train nothing: tabulate the finished runs")
+    parser.add_argument(
+        "--report-dir", type=Path, default=None,
+        help="write results.md and figures/ here [default: the study's folder under --out], e.g. beside the archive",
+    )  # fmt: skip
     parser.add_argument("--status", action="store_true", help="train nothing: show what is done and what is left")
     parser.add_argument(
         "--cores", type=int, nargs="+", default=None,
@@ -663,9 +683,10 @@ def main() -> None:
         for (method, seed), (status, seconds) in finished:
             print(f"{method} seed {seed}: {status} ({seconds:.0f} s)", flush=True)
     command = "python bench/study.py " + " ".join(sys.argv[1:])
-    results = write_results(out, runs, frames, command, {"total": time.time() - start})
+    report = args.report_dir or out
+    results = write_results(report, runs, frames, command, {"total": time.time() - start})
     print(results.read_text())
-    print(f"wrote {results} and {out / 'figures'}")
+    print(f"wrote {results} and {report / 'figures'}")
 
 
 if __name__ == "__main__":
