@@ -117,17 +117,16 @@ _GIT_LOCK = threading.Lock()
 
 
 def commit_archive(archive: Path, message: str) -> None:
-    """Commit one archived run, and only its files (`git commit -- PATH`), so that work in
-    progress elsewhere in the checkout stays out of it. Retried while another git command holds
-    the index lock."""
-    repo = Path(__file__).resolve().parents[1]
+    """Commit one archived run, and only its files (`git commit -- PATH`), in the repository
+    that holds the archive, so that work in progress elsewhere in the checkout stays out of it.
+    Retried while another git command holds the index lock."""
 
     def git(*words: str) -> bool:
-        return subprocess.run(["git", "-C", str(repo), *words], check=False, capture_output=True).returncode == 0
+        return subprocess.run(["git", "-C", str(archive), *words], check=False, capture_output=True).returncode == 0
 
     with _GIT_LOCK:
         for attempt in range(30):
-            if git("add", "--", str(archive)) and git("commit", "-q", "-m", message, "--", str(archive)):
+            if git("add", "--", ".") and git("commit", "-q", "-m", message, "--", "."):
                 return
             time.sleep(2 + attempt)
         print(f"could not commit {archive}; commit it by hand", file=sys.stderr, flush=True)
@@ -229,13 +228,13 @@ def _train(run_dir, method, seed, frames, archive, trainer, extra, threads, devi
     if core is not None:
         args = ["taskset", "-c", str(core), *args]
     start = time.time()
-    from_frames, _ = run_progress(run_dir)
     log = run_dir.parent / f"{run_dir.name}.log"
-    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    begin_segment(run_dir, trainer, core)
     with open(log, "a") as out:
         result = subprocess.run(dying_with_parent(args), check=False, stdout=out, stderr=subprocess.STDOUT)
     seconds = time.time() - start
-    record_segment(run_dir, trainer, from_frames, seconds, core, result.returncode)
+    end_segment(run_dir, seconds, result.returncode)
     status = "trained" if result.returncode == 0 else f"failed (see {log})"
     if result.returncode == 0 and archive is not None:
         archive_run(run_dir, archive)
@@ -251,25 +250,41 @@ def _train(run_dir, method, seed, frames, archive, trainer, extra, threads, devi
     return status, seconds
 
 
-def record_segment(run_dir: Path, trainer: Path, from_frames: int, seconds: float, core, returncode: int) -> None:
-    """Append this trainer invocation to the run's study.json (see ARCHIVED)."""
-    if not (run_dir / "run.json").exists():
-        return
+def begin_segment(run_dir: Path, trainer: Path, core) -> None:
+    """Open this trainer invocation's segment in the run's study.json (see ARCHIVED) before it
+    starts, so that a driver killed mid-run still leaves the segment's trainer and start."""
     path = run_dir / "study.json"
     record = json.loads(path.read_text()) if path.exists() else {"segments": []}
-    to_frames, wall = run_progress(run_dir)
-    manifest = newest_checkpoint(run_dir) or {}
+    manifest = newest_checkpoint(run_dir)
     record["segments"].append(
         {
             "trainer": str(trainer),
-            "trainer_commit": _find(manifest, "git_commit"),
-            "from_frames": from_frames,
-            "to_frames": to_frames,
-            "wall_s": round(seconds, 1),
+            "trainer_commit": None,
+            "from_frames": (_find(manifest, "frames") or 0) if manifest else 0,
+            "to_frames": None,
+            "wall_s": None,
             "core": core,
-            "exit_code": returncode,
-            "ended": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "exit_code": None,
+            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "ended": None,
         }
+    )
+    path.write_text(json.dumps(record, indent=2) + "\n")
+
+
+def end_segment(run_dir: Path, seconds: float, returncode: int) -> None:
+    """Close the open segment: the frames reached, the commit that wrote the newest checkpoint,
+    the wall time and the exit code; and the run's totals."""
+    path = run_dir / "study.json"
+    record = json.loads(path.read_text())
+    to_frames, wall = run_progress(run_dir)
+    manifest = newest_checkpoint(run_dir) or {}
+    record["segments"][-1].update(
+        trainer_commit=_find(manifest, "git_commit"),
+        to_frames=to_frames,
+        wall_s=round(seconds, 1),
+        exit_code=returncode,
+        ended=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     )
     record["frames"], record["trainer_wall_s"] = to_frames, round(wall, 1)
     record["frames_per_s"] = round(to_frames / wall, 1) if wall > 0 else None

@@ -1,9 +1,11 @@
-"""bench/study.py's statistics and report: Welch's comparison against its formula, and the
-report of the archived v1 study (every table built from the committed run files)."""
+"""bench/study.py: its statistics and report (Welch's comparison against its formula, the report
+of the archived v1 study built from the committed run files), and its driver with the real
+trainer (two drivers on one study share its runs, each finished run archived and committed)."""
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
 import re
 import subprocess
@@ -53,3 +55,53 @@ def test_the_archived_v1_study_reports_the_papers_comparisons(tmp_path):
         return re.sub(r"wall time of this invocation: \d+ s", "", report.split("Frames per run")[1])
 
     assert body(committed) == body(text)
+
+
+# Native runs of a few seconds: small networks, 4 slots, about six iterations.
+TINY = [
+    "encoder_gru_hidden_size=16",
+    "encoder_mixture_layers=[16]",
+    "dispersion_layers=[16]",
+    "policy_layers=[16]",
+    "num_processes=4",
+    "save_interval=2",
+    "eval_interval=1000",
+]
+
+
+def test_two_drivers_share_a_study_and_commit_each_run_as_it_finishes(tmp_path):
+    repo = tmp_path / "repo"
+    archive = repo / "runs"
+    archive.mkdir(parents=True)
+    for words in (["init", "-q"], ["config", "user.email", "t@example.org"], ["config", "user.name", "t"]):
+        subprocess.run(["git", "-C", str(repo), *words], check=True)
+    cmd = [sys.executable, str(REPO / "bench" / "study.py"), "--world", "v2", "--methods", "varibad", "rl2"]
+    cmd += ["--seeds", "0", "--frames", "10000", "--out", str(tmp_path / "out"), "--archive", str(archive)]
+    cmd += [w for kv in TINY for w in ("--set", kv)]
+    drivers = [
+        subprocess.Popen(
+            [*cmd, "--cores", "0", "--commit"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        for _ in range(2)
+    ]
+    outputs = [d.communicate(timeout=600)[0] for d in drivers]
+    assert all(d.returncode == 0 for d in drivers), outputs
+    # Each run trained by exactly one driver, in one segment that records its trainer.
+    for run in ("varibad-seed0", "rl2-seed0"):
+        assert sum(f"{run.split('-seed')[0]} seed 0: trained" in out for out in outputs) == 1, outputs
+        for name in ("run.json", "metrics.jsonl", "final.json", "final.md", "study.json"):
+            assert (archive / run / name).exists(), f"{run}/{name} not archived"
+        record = json.loads((archive / run / "study.json").read_text())
+        (segment,) = record["segments"]
+        assert segment["exit_code"] == 0 and segment["core"] == 0 and segment["from_frames"] == 0
+        assert segment["to_frames"] == record["frames"] > 0 and record["frames_per_s"] > 0
+    log = subprocess.run(["git", "-C", str(repo), "log", "--format=%s"], check=True, capture_output=True, text=True)
+    subjects = log.stdout.splitlines()
+    assert len(subjects) == 2 and all("archived" in s and "final SF train" in s for s in subjects), subjects
+    # A fresh checkout of the archive: --status sees both done, and a rerun trains nothing.
+    status = subprocess.run([*cmd[: -len(TINY) * 2], "--status"], check=True, capture_output=True, text=True)
+    assert "2 done, 0 partial, 0 left" in status.stdout, status.stdout
+    again = subprocess.run(
+        [*cmd, "--out", str(tmp_path / "fresh")], check=True, capture_output=True, text=True, timeout=300
+    )
+    assert again.stdout.count("done (archived)") == 2, again.stdout
