@@ -27,6 +27,7 @@ pub mod normaliser;
 pub mod pearl;
 pub mod policy;
 pub mod protocol;
+pub mod sequence;
 pub mod test_hooks;
 
 pub use config::{BenchmarkSpec, Config, ConfigError, ConfigSource};

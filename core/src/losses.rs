@@ -6,10 +6,10 @@
 
 use crate::config::Config;
 use crate::decoder::Dropout;
-use crate::dense::{gru_forward, GruTape};
 use crate::device::Pass;
 use crate::model::SdvtModel;
 use crate::noise::NoiseStream;
+use crate::sequence::{gru_states, GruTape};
 use tch::{Device, Kind, Tensor};
 
 const LOG_2PI: f64 = 1.837_877_066_409_345_3;
@@ -213,13 +213,7 @@ pub fn vae_loss_with(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, pass
     let b = batch.actions.size()[1];
     let h0 = Tensor::zeros([b, encoder.hidden_size as i64], (batch.actions.kind(), batch.actions.device()));
     let tbptt = Some(config.tbptt_stepsize);
-    let (hs, gru) = match pass {
-        Pass::Libtorch => (encoder.gru_sequence(&batch.actions, &batch.next_states, &batch.rewards, &h0, tbptt), None),
-        Pass::Dense => {
-            let tape = gru_forward(encoder, &encoder.embed(&batch.actions, &batch.next_states, &batch.rewards), tbptt);
-            (tape.hidden.shallow_clone(), Some(tape))
-        }
-    };
+    let (hs, gru) = gru_states(encoder, &batch.actions, &batch.next_states, &batch.rewards, tbptt, pass);
     let hidden = Tensor::cat(&[h0.unsqueeze(0), hs], 0); // [T+1, B, Hd], index 0 = prior
     let at_elbo = |x: &Tensor| gather_time(x, &noise.elbo_index);
     let post = encoder.heads(&at_elbo(&hidden), &at_elbo(&noise.gumbel), &at_elbo(&noise.latent));

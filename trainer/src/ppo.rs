@@ -6,8 +6,10 @@
 //! beliefs are recomputed through the encoder (truncated BPTT) inside the loss.
 
 use crate::adam::Adam;
+use sdvt_core::device::Pass;
 use sdvt_core::noise::NoiseStream;
 use sdvt_core::policy::PolicyInput;
+use sdvt_core::sequence::{encode_sequence, GruTape};
 use sdvt_core::{Config, SdvtModel};
 use tch::{Kind, Reduction, Tensor};
 
@@ -45,10 +47,18 @@ fn normalised_advantages(batch: &PpoBatch) -> Tensor {
 }
 
 /// Latents for rows `rows`: stored ones, or (RL2) recomputed through the encoder for the
-/// meta-episodes of `slots`.
-fn latents_for(model: &SdvtModel, batch: &PpoBatch, rows: &Tensor, slots: &[i64], config: &Config) -> Tensor {
+/// meta-episodes of `slots`, with the dense GRU pass's tape when `pass` is dense (its backward
+/// follows the loss's).
+fn latents_for(
+    model: &SdvtModel,
+    batch: &PpoBatch,
+    rows: &Tensor,
+    slots: &[i64],
+    config: &Config,
+    pass: Pass,
+) -> (Tensor, Option<GruTape>) {
     match &batch.sequences {
-        None => batch.latents.index_select(0, rows),
+        None => (batch.latents.index_select(0, rows), None),
         Some(seq) => {
             let slot_index = Tensor::from_slice(slots);
             let pick = |x: &Tensor| x.index_select(1, &slot_index);
@@ -57,15 +67,18 @@ fn latents_for(model: &SdvtModel, batch: &PpoBatch, rows: &Tensor, slots: &[i64]
             // RL2's belief (mu, logvar) does not depend on the noise; zeros keep it exact.
             let gumbel = Tensor::zeros([steps + 1, b, k], (Kind::Float, seq.actions.device()));
             let noise = Tensor::zeros([steps + 1, b, l], (Kind::Float, seq.actions.device()));
-            let post = model.encoder.encode_sequence(
+            let (post, tape) = encode_sequence(
+                &model.encoder,
                 &pick(&seq.actions),
                 &pick(&seq.next_states),
                 &pick(&seq.rewards),
                 &gumbel,
                 &noise,
                 Some(config.tbptt_stepsize),
+                pass,
             );
-            Tensor::cat(&[post.mu.narrow(0, 0, steps), post.logvar.narrow(0, 0, steps)], -1).reshape([steps * b, 2 * l])
+            let latents = Tensor::cat(&[post.mu.narrow(0, 0, steps), post.logvar.narrow(0, 0, steps)], -1);
+            (latents.reshape([steps * b, 2 * l]), tape)
         }
     }
 }
@@ -101,7 +114,15 @@ fn minibatches(batch: &PpoBatch, count: usize, rng: &mut NoiseStream) -> Vec<(Te
     }
 }
 
-pub fn ppo_update(model: &mut SdvtModel, optimiser: &mut Adam, batch: &PpoBatch, rng: &mut NoiseStream) -> PpoStats {
+/// PPO's epochs over the batch. `pass` is how RL2's encoder re-encodes its meta-episodes
+/// (docs/design.md, "Training passes").
+pub fn ppo_update(
+    model: &mut SdvtModel,
+    optimiser: &mut Adam,
+    batch: &PpoBatch,
+    rng: &mut NoiseStream,
+    pass: Pass,
+) -> PpoStats {
     let config = model.config.clone();
     let advantages = normalised_advantages(batch);
     model.policy.update_normalisers(&PolicyInput {
@@ -120,7 +141,7 @@ pub fn ppo_update(model: &mut SdvtModel, optimiser: &mut Adam, batch: &PpoBatch,
     for _epoch in 0..config.ppo_num_epochs {
         for (rows, slots) in minibatches(batch, config.ppo_num_minibatch, rng) {
             let pick = |x: &Tensor| x.index_select(0, &rows);
-            let latents = latents_for(model, batch, &rows, &slots, &config);
+            let (latents, gru) = latents_for(model, batch, &rows, &slots, &config, pass);
             let (states, omegas) = (pick(&batch.states), pick(&batch.omegas));
             let input = PolicyInput { state: &states, latent: &latents, omega: &omegas };
             let (mean, value) = model.policy.forward(&input);
@@ -138,6 +159,9 @@ pub fn ppo_update(model: &mut SdvtModel, optimiser: &mut Adam, batch: &PpoBatch,
                 &value_loss * config.policy_value_loss_coef + &action_loss - &entropy * config.policy_entropy_coef;
             optimiser.zero_grad();
             loss.backward();
+            if let Some(tape) = gru {
+                tape.backward();
+            }
             optimiser.clip_grad_norm("", config.policy_max_grad_norm);
             optimiser.step();
             stats.value_loss += value_loss.double_value(&[]);

@@ -290,7 +290,7 @@ impl Trainer {
                 sequences,
             };
             let clock = std::time::Instant::now();
-            stats.ppo = ppo_update(&mut self.model, &mut self.policy_optimiser, &batch, &mut self.rng);
+            stats.ppo = ppo_update(&mut self.model, &mut self.policy_optimiser, &batch, &mut self.rng, self.pass);
             stats.ppo_s = clock.elapsed().as_secs_f64();
             let clock = std::time::Instant::now();
             stats.vae = self.vae_updates();

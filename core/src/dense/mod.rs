@@ -28,7 +28,8 @@ mod linear;
 mod policy;
 
 pub(crate) use encoder::DenseEncoder;
-pub(crate) use gru::{gru_forward, GruTape};
+pub(crate) use gru::gru_forward;
+pub use gru::GruTape;
 pub(crate) use helper::engage;
 pub(crate) use linear::concat_rows;
 pub(crate) use policy::DensePolicy;
