@@ -422,12 +422,18 @@ def _curves(plt, rows: list[str], curves: dict[str, list], path: Path, dashed: s
         common = min(len(c) for c in runs)
         xs = [runs[0][i][0] for i in range(common)]
         for ax, column in zip(axes, [1, 2]):
-            ax.plot(xs, [sum(c[i][column] for c in runs) / len(runs) for i in range(common)], label=row,
-                    linestyle="--" if row in dashed else "-")  # fmt: skip
+            # Mean over seeds and, from two seeds on, its 95% t interval as a band.
+            points = [mean_ci([c[i][column] for c in runs]) for i in range(common)]
+            means = [m for m, _ in points]
+            (line,) = ax.plot(xs, means, label=f"{row} ({len(runs)} seeds)", linestyle="--" if row in dashed else "-")
+            if len(runs) > 1:
+                low, high = [max(m - h, 0.0) for m, h in points], [min(m + h, 1.0) for m, h in points]
+                ax.fill_between(xs, low, high, color=line.get_color(), alpha=0.15, linewidth=0)
     for ax, title in zip(axes, ["train tasks", "test tasks (unseen compositions)"]):
         ax.set_title(title)
+        ax.set_ylim(0.0, 1.0)
         ax.set_xlabel("frames")
-        ax.set_ylabel("final-rollout success (interim eval)")
+        ax.set_ylabel("final-rollout success (interim eval, mean and 95% CI)")
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -478,8 +484,8 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
         ]
     sections += ["SF per task:", "\n".join(per_task_table([*methods, *ablations[1:]], finished))]
     per_run = [
-        "| run | frames | wall s | frames/s | trainer | final virtual ratio | train SF | test SF |",
-        "|---|---|---|---|---|---|---|---|",
+        "| run | frames | wall s | frames/s | trainer | final virtual ratio | virtual iterations | train SF | test SF |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     rank = {row: i for i, row in enumerate(ROWS)}
     for (method, seed), run_dir in sorted(runs.items(), key=lambda kv: (rank.get(kv[0][0], len(rank)), kv[0][1])):
@@ -495,7 +501,8 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
         per_run.append(
             f"| {method} seed {seed} | {end.get('frames', 0):,} | {wall_s:.0f} | "
             f"{end.get('frames', 0) / max(wall_s, 1e-9):,.0f} | {trainer_revisions(run_dir)} | "
-            f"{end.get('train/virtual_ratio', 0.0):.3f} | {_sf(report, 'train'):.3f} | {_sf(report, 'test'):.3f} |"
+            f"{end.get('train/virtual_ratio', 0.0):.3f} | {sum(r.get('train/virtual', 0.0) > 0 for r in last)} of "
+            f"{len(last)} | {_sf(report, 'train'):.3f} | {_sf(report, 'test'):.3f} |"
         )
     first = json.loads((next(iter(runs.values())) / "run.json").read_text())
     versions = ", ".join(f"{k} {v}" for k, v in sorted(first["benchmark"]["versions"].items()))
