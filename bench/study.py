@@ -166,7 +166,7 @@ STUDY_PROFILE = {
     "v2": ["--native-world", "v2"],
 }
 # Each world's study budget B, in frames per run: v2's is read where the full-oracle row has
-# learned the train tasks (docs/native-benchmark.md, "Status").
+# learned the train tasks (docs/native-benchmark.md, "Calibration of v2").
 STUDY_BUDGET = {"v1": 5_000_000, "v2": 20_000_000}
 
 

@@ -1,5 +1,5 @@
 //! The encoder's GRU over whole training sequences on the CPU, with its truncated backward
-//! written by hand (docs/design.md, "GRU training pass").
+//! written by hand (docs/design.md, "Training passes").
 //!
 //! Why: libtorch's CPU GRU records about a dozen autograd ops per step, and at the VAE update's
 //! shapes (16 sequences of 400 steps, 64 units) that per-op cost, not the arithmetic, is the

@@ -13,7 +13,7 @@
 //!   protocol with its safety argument and model check;
 //! * `encoder`, `policy`: the dense copies of the two networks;
 //! * `gru`: the encoder's GRU over training sequences with its truncated backward by hand, for
-//!   the VAE update (docs/design.md, "GRU training pass").
+//!   the VAE update (docs/design.md, "Training passes").
 //!
 //! The copies are built from the libtorch networks, so this module depends on `nets`,
 //! `encoder` and `policy`, never the reverse. Every output adds its inputs in the same order
