@@ -236,6 +236,11 @@ def _train(run_dir, method, seed, frames, archive, trainer, extra, threads, devi
     seconds = time.time() - start
     end_segment(run_dir, seconds, result.returncode)
     status = "trained" if result.returncode == 0 else f"failed (see {log})"
+    if result.returncode == 0:
+        # A finished run never resumes: its resume states (the VAE buffer and optimiser
+        # moments every save_interval iterations, about 1.8 GB per 20M-frame run) go; its
+        # checkpoints stay.
+        shutil.rmtree(run_dir / "resume", ignore_errors=True)
     if result.returncode == 0 and archive is not None:
         archive_run(run_dir, archive)
         if commit:

@@ -95,6 +95,9 @@ def test_two_drivers_share_a_study_and_commit_each_run_as_it_finishes(tmp_path):
         (segment,) = record["segments"]
         assert segment["exit_code"] == 0 and segment["core"] == 0 and segment["from_frames"] == 0
         assert segment["to_frames"] == record["frames"] > 0 and record["frames_per_s"] > 0
+        # Finished: its checkpoints stay, its resume states are gone.
+        run_dir = tmp_path / "out" / "v2-full" / "runs" / run
+        assert list((run_dir / "checkpoints").iterdir()) and not (run_dir / "resume").exists()
     log = subprocess.run(["git", "-C", str(repo), "log", "--format=%s"], check=True, capture_output=True, text=True)
     subjects = log.stdout.splitlines()
     assert len(subjects) == 2 and all("archived" in s and "final SF train" in s for s in subjects), subjects
