@@ -127,6 +127,18 @@ def stubs(tmp_path_factory):
     return type("Stubs", (), modules)
 
 
+# Native runs of a few seconds for bench/study.py's tests: small networks, 4 slots, a checkpoint
+# after every iteration.
+TINY_NATIVE = [
+    "encoder_gru_hidden_size=16",
+    "encoder_mixture_layers=[16]",
+    "dispersion_layers=[16]",
+    "policy_layers=[16]",
+    "num_processes=4",
+    "save_interval=1",
+    "eval_interval=1000",
+]
+
 # A tiny SDVT-LW agent really trained on Meta-World ML10 for one iteration (H = 10, n_roll = 2):
 # its manifest records ML10, the benchmark seed and versions, as a full run's does.
 TINY_METAWORLD = [

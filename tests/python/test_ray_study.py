@@ -12,25 +12,15 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import REPO
+from conftest import REPO, TINY_NATIVE
 
-# A short native run: about ten iterations of a few seconds each, a checkpoint after each.
-TINY = [
-    "encoder_gru_hidden_size=16",
-    "encoder_mixture_layers=[16]",
-    "dispersion_layers=[16]",
-    "policy_layers=[16]",
-    "num_processes=4",
-    "save_interval=1",
-    "eval_interval=1000",
-]
 FRAMES = 16_000
 RUN = "sdvt-lw-seed0"
 
 
 def study(out: Path, *extra: str) -> list[str]:
     cmd = [sys.executable, str(REPO / "bench" / "study.py"), "--out", str(out), "--methods", "sdvt-lw"]
-    cmd += ["--seeds", "0", "--frames", str(FRAMES), *[w for kv in TINY for w in ("--set", kv)], *extra]
+    cmd += ["--seeds", "0", "--frames", str(FRAMES), *[w for kv in TINY_NATIVE for w in ("--set", kv)], *extra]
     return cmd
 
 

@@ -12,7 +12,7 @@ import subprocess
 import sys
 
 import pytest
-from conftest import REPO
+from conftest import REPO, TINY_NATIVE
 from scipy import stats
 
 spec = importlib.util.spec_from_file_location("study", REPO / "bench" / "study.py")
@@ -57,18 +57,6 @@ def test_the_archived_v1_study_reports_the_papers_comparisons(tmp_path):
     assert body(committed) == body(text)
 
 
-# Native runs of a few seconds: small networks, 4 slots, about six iterations.
-TINY = [
-    "encoder_gru_hidden_size=16",
-    "encoder_mixture_layers=[16]",
-    "dispersion_layers=[16]",
-    "policy_layers=[16]",
-    "num_processes=4",
-    "save_interval=2",
-    "eval_interval=1000",
-]
-
-
 def test_two_drivers_share_a_study_and_commit_each_run_as_it_finishes(tmp_path):
     repo = tmp_path / "repo"
     archive = repo / "runs"
@@ -77,7 +65,7 @@ def test_two_drivers_share_a_study_and_commit_each_run_as_it_finishes(tmp_path):
         subprocess.run(["git", "-C", str(repo), *words], check=True)
     cmd = [sys.executable, str(REPO / "bench" / "study.py"), "--world", "v2", "--methods", "varibad", "rl2"]
     cmd += ["--seeds", "0", "--frames", "10000", "--out", str(tmp_path / "out"), "--archive", str(archive)]
-    cmd += [w for kv in TINY for w in ("--set", kv)]
+    cmd += [w for kv in TINY_NATIVE for w in ("--set", kv)]
     drivers = [
         subprocess.Popen(
             [*cmd, "--cores", "0", "--commit"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
@@ -102,7 +90,7 @@ def test_two_drivers_share_a_study_and_commit_each_run_as_it_finishes(tmp_path):
     subjects = log.stdout.splitlines()
     assert len(subjects) == 2 and all("archived" in s and "final SF train" in s for s in subjects), subjects
     # A fresh checkout of the archive: --status sees both done, and a rerun trains nothing.
-    status = subprocess.run([*cmd[: -len(TINY) * 2], "--status"], check=True, capture_output=True, text=True)
+    status = subprocess.run([*cmd[: -len(TINY_NATIVE) * 2], "--status"], check=True, capture_output=True, text=True)
     assert "2 done, 0 partial, 0 left" in status.stdout, status.stdout
     again = subprocess.run(
         [*cmd, "--out", str(tmp_path / "fresh")], check=True, capture_output=True, text=True, timeout=300
