@@ -66,7 +66,7 @@ METHOD_ARGS = {
 }
 # The comparisons the paper makes, on test SF (method, against).
 COMPARISONS = [
-    (ours, theirs) for ours, own in [("sdvt-lw", "sd-lw"), ("sdvt", "sd")] for theirs in ["varibad", "ldm", own]
+    (ours, theirs) for ours, own in [("sdvt-lw", "sd-lw"), ("sdvt", "sd")] for theirs in ["varibad", "ldm", "rl2", own]
 ]
 
 
