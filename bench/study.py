@@ -112,19 +112,16 @@ def archive_run(run_dir: Path, archive: Path) -> None:
             shutil.copy(run_dir / inside, archive / name)
 
 
-# One git commit at a time: the two run threads may finish together.
-_GIT_LOCK = threading.Lock()
-
-
-def commit_archive(archive: Path, message: str) -> None:
+def commit_archive(archive: Path, message: str, lock: threading.Lock) -> None:
     """Commit one archived run, and only its files (`git commit -- PATH`), in the repository
     that holds the archive, so that work in progress elsewhere in the checkout stays out of it.
-    Retried while another git command holds the index lock."""
+    `lock` keeps one commit at a time (a driver's run threads may finish together); retried
+    while another git command holds the index lock."""
 
     def git(*words: str) -> bool:
         return subprocess.run(["git", "-C", str(archive), *words], check=False, capture_output=True).returncode == 0
 
-    with _GIT_LOCK:
+    with lock:
         for attempt in range(30):
             if git("add", "--", ".") and git("commit", "-q", "-m", message, "--", "."):
                 return
@@ -190,11 +187,13 @@ def run_one(
     device: str = "cpu",
     world: str = "v1",
     core: int | None = None,
-    commit: bool = False,
+    commit_lock: threading.Lock | None = None,
 ) -> tuple[str, float]:
     """Train (or resume) one run; returns its status and wall seconds. `extra` goes after the
     study's own trainer arguments (e.g. `--set key=value` for a smoke run). With `core`, the
-    trainer is pinned to that CPU (`taskset`); with `commit`, the archived run is committed."""
+    trainer is pinned to that CPU (`taskset`); with `commit_lock` (local drivers only: Ray
+    ships this function to its workers, and a lock does not travel), the archived run is
+    committed under it."""
     if archive is not None and restore_from_archive(run_dir, archive):
         return "done (archived)", 0.0
     if (run_dir / "eval" / "final.json").exists():
@@ -207,14 +206,14 @@ def run_one(
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             return SKIPPED, 0.0
-        return _train(run_dir, method, seed, frames, archive, trainer, extra, threads, device, world, core, commit)
+        return _train(run_dir, method, seed, frames, archive, trainer, extra, threads, device, world, core, commit_lock)
 
 
 # The status of a run that another driver holds.
 SKIPPED = "skipped (another driver holds it)"
 
 
-def _train(run_dir, method, seed, frames, archive, trainer, extra, threads, device, world, core, commit):
+def _train(run_dir, method, seed, frames, archive, trainer, extra, threads, device, world, core, commit_lock):
     if (run_dir / "eval" / "final.json").exists():  # finished by the driver that held it before
         return "done", 0.0
     common = ["--no-progress", "--threads", str(threads)]
@@ -243,7 +242,7 @@ def _train(run_dir, method, seed, frames, archive, trainer, extra, threads, devi
         shutil.rmtree(run_dir / "resume", ignore_errors=True)
     if result.returncode == 0 and archive is not None:
         archive_run(run_dir, archive)
-        if commit:
+        if commit_lock is not None:
             to_frames, wall = run_progress(run_dir)
             report = json.loads((run_dir / "eval" / "final.json").read_text())
             commit_archive(
@@ -251,6 +250,7 @@ def _train(run_dir, method, seed, frames, archive, trainer, extra, threads, devi
                 f"study {world}: {method} seed {seed} archived ({to_frames:,} frames, {wall / 60:.0f} min of "
                 f"trainer time, {to_frames / max(wall, 1e-9):,.0f} frames/s; final SF train "
                 f"{_sf(report, 'train'):.3f}, test {_sf(report, 'test'):.3f})",
+                commit_lock,
             )
     return status, seconds
 
@@ -687,11 +687,12 @@ def main() -> None:
             cores: queue.Queue = queue.Queue()
             for core in args.cores or [None] * args.jobs:
                 cores.put(core)
+            commit_lock = threading.Lock() if args.commit and args.archive is not None else None
 
             def pinned(*job):
                 core = cores.get()
                 try:
-                    return run_one(*job, core=core, commit=args.commit and args.archive is not None)
+                    return run_one(*job, core=core, commit_lock=commit_lock)
                 finally:
                     cores.put(core)
 
