@@ -236,7 +236,13 @@ impl Encoder {
         let batch = actions.size()[1];
         let h0 = Tensor::zeros([batch, self.hidden_size as i64], (actions.kind(), actions.device()));
         let hs = self.gru_sequence(actions, next_states, rewards, &h0, tbptt);
-        let hidden = Tensor::cat(&[h0.unsqueeze(0), hs], 0);
-        self.heads(&hidden, gumbel, latent_noise)
+        self.heads_from_prior(&hs, gumbel, latent_noise)
+    }
+
+    /// The latent heads on the prior (h = 0, index 0) followed by the hidden states `hs`
+    /// [T, B, Hd] of a sequence run from it: outputs have T+1 indices.
+    pub fn heads_from_prior(&self, hs: &Tensor, gumbel: &Tensor, latent_noise: &Tensor) -> Posterior {
+        let h0 = hs.get(0).zeros_like().unsqueeze(0);
+        self.heads(&Tensor::cat(&[h0, hs.shallow_clone()], 0), gumbel, latent_noise)
     }
 }

@@ -44,10 +44,6 @@ pub fn encode_sequence(
     tbptt: Option<usize>,
     pass: Pass,
 ) -> (Posterior, Option<GruTape>) {
-    if pass == Pass::Libtorch {
-        return (encoder.encode_sequence(actions, next_states, rewards, gumbel, latent_noise, tbptt), None);
-    }
     let (hs, tape) = gru_states(encoder, actions, next_states, rewards, tbptt, pass);
-    let h0 = hs.get(0).zeros_like().unsqueeze(0);
-    (encoder.heads(&Tensor::cat(&[h0, hs], 0), gumbel, latent_noise), tape)
+    (encoder.heads_from_prior(&hs, gumbel, latent_noise), tape)
 }
