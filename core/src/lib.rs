@@ -3,6 +3,8 @@
 //! * [`config`]: presets, size profiles, benchmark defaults and `--set` overrides;
 //! * [`encoder`], [`decoder`], [`policy`] and [`model`]: the networks;
 //! * [`losses`]: every ELBO term and the combined VAE loss;
+//! * [`sequence`] and [`policy_pass`]: the encoder over training sequences and the policy over
+//!   PPO minibatches, by libtorch's graph or by the hand-written CPU passes;
 //! * [`protocol`]: the step protocol (batched single-step API) used for acting, on the libtorch
 //!   model or on its dense CPU copy (`dense`: packed weights, kernels, the helper thread);
 //! * [`maml`]: MAML's Gaussian MLP policy and inner-loop adaptation (the baseline preset `maml`);
@@ -26,6 +28,7 @@ pub mod noise;
 pub mod normaliser;
 pub mod pearl;
 pub mod policy;
+pub mod policy_pass;
 pub mod protocol;
 pub mod sequence;
 pub mod test_hooks;

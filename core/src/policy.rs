@@ -113,6 +113,20 @@ impl Policy {
         &self.normalisers
     }
 
+    /// The embeddings of the state, the latent and (if seen) omega, in the features' order;
+    /// `cached` holds their normalisers in the same order.
+    pub(crate) fn embeddings(&self) -> Vec<&Embedding> {
+        [Some(&self.state_features), Some(&self.latent_features), self.prob_features.as_ref()]
+            .into_iter()
+            .flatten()
+            .collect()
+    }
+
+    /// Whether the policy loss trains the encoder through the belief (RL2 only).
+    pub(crate) fn trains_encoder(&self) -> bool {
+        self.through_encoder
+    }
+
     /// Replace the running statistics (checkpoint load, resume). Dimensions must match.
     pub fn set_normalisers(&mut self, normalisers: PolicyNormalisers) {
         let groups = [Some(&normalisers.state), Some(&normalisers.latent), normalisers.prob.as_ref()];
@@ -147,13 +161,13 @@ impl Policy {
             (input.latent.detach(), input.omega.detach())
         };
         let norm = |x: &Tensor, n: &Normalised| (x - &n.mean) * &n.inv_std;
-        let mut parts = vec![
-            self.state_features.forward(&norm(input.state, &self.cached[0])),
-            self.latent_features.forward(&norm(&latent, &self.cached[1])),
-        ];
-        if let Some(prob_features) = &self.prob_features {
-            parts.push(prob_features.forward(&norm(&omega, &self.cached[2])));
-        }
+        let parts: Vec<Tensor> = self
+            .embeddings()
+            .into_iter()
+            .zip(&self.cached)
+            .zip([input.state, &latent, &omega])
+            .map(|((embedding, n), x)| embedding.forward(&norm(x, n)))
+            .collect();
         Tensor::cat(&parts, -1)
     }
 

@@ -6,6 +6,7 @@ use sdvt_core::encoder::gumbel_softmax;
 use sdvt_core::losses::*;
 use sdvt_core::noise::NoiseStream;
 use sdvt_core::policy::PolicyInput;
+use sdvt_core::policy_pass::PolicyPass;
 use sdvt_core::ParamGroup;
 use tch::{Device, Kind, Tensor};
 
@@ -299,33 +300,102 @@ fn grad_norm(v: &Tensor) -> f64 {
     }
 }
 
+/// The policy's inputs for a tiny batch: states, and the belief [mu, logvar] and omega that
+/// the encoder (libtorch's graph) computes from it.
+fn policy_inputs(m: &sdvt_core::SdvtModel, steps: i64, batch: i64) -> (Tensor, Tensor, Tensor) {
+    let data = tiny_batch(steps, batch);
+    let noise = VaeNoise::draw(&m.config, steps, batch, Device::Cpu, &mut NoiseStream::new(6));
+    let post =
+        m.encoder.encode_sequence(&data.actions, &data.next_states, &data.rewards, &noise.gumbel, &noise.latent, None);
+    let flat = |x: Tensor| x.flatten(0, 1);
+    let states = Tensor::cat(&[data.prev_states.narrow(0, 0, 1), data.next_states], 0);
+    (flat(states), flat(Tensor::cat(&[&post.mu, &post.logvar], -1)), flat(post.omega))
+}
+
+/// A PPO-shaped loss on both outputs of the policy (log-probs weighted by fixed advantages, a
+/// value loss, the entropy bonus) through `policy_pass`, and every gradient it leaves in the
+/// policy's and the encoder's parameters (grads zeroed first).
+fn policy_gradients(
+    m: &sdvt_core::SdvtModel,
+    policy_pass: &mut PolicyPass,
+    (steps, batch): (i64, i64),
+) -> (f64, Vec<(String, Tensor)>) {
+    let variables: Vec<(String, Tensor)> =
+        [ParamGroup::Policy, ParamGroup::Encoder].into_iter().flat_map(|g| m.variables(g)).collect();
+    for (_, v) in &variables {
+        let mut g = v.grad();
+        if g.defined() {
+            let _ = g.zero_();
+        }
+    }
+    let (states, latent, omega) = policy_inputs(m, steps, batch);
+    let (mean, value) = policy_pass.forward(&m.policy, &PolicyInput { state: &states, latent: &latent, omega: &omega });
+    let rows = mean.size()[0];
+    tch::manual_seed(4);
+    let actions = Tensor::randn_like(&mean);
+    let advantages = Tensor::randn([rows, 1], (Kind::Float, Device::Cpu));
+    let returns = Tensor::randn([rows, 1], (Kind::Float, Device::Cpu)) * 3.0;
+    let loss = -(m.policy.log_prob(&mean, &actions) * advantages).mean(Kind::Float)
+        + value.smooth_l1_loss(&returns, tch::Reduction::Mean, 1.0) * 0.25
+        - m.policy.entropy() * 0.01;
+    loss.backward();
+    policy_pass.backward(&m.policy);
+    let grads = variables
+        .iter()
+        .map(|(name, v)| {
+            let g = v.grad();
+            (name.clone(), if g.defined() { g.copy() } else { v.zeros_like() })
+        })
+        .collect();
+    (scalar(&loss), grads)
+}
+
+#[test]
+fn dense_policy_pass_equals_libtorchs_in_loss_and_every_gradient() {
+    // With omega (SDVT-LW) and without (VariBAD), through the encoder (RL2), both profiles; one
+    // dense pass reused for two minibatch sizes, as PPO reuses it.
+    for (preset, profile) in
+        [("sdvt-lw", "cpu"), ("varibad", "cpu"), ("rl2", "cpu"), ("sdvt-lw", "paper"), ("rl2", "paper")]
+    {
+        let mut m = model(preset, profile, &[]);
+        let (states, latent, omega) = policy_inputs(&m, 30, 5);
+        m.policy.update_normalisers(&PolicyInput { state: &states, latent: &latent, omega: &omega });
+        let mut dense_pass = PolicyPass::new(Pass::Dense);
+        for shape in [(30, 5), (9, 3)] {
+            let (libtorch_loss, libtorch) = policy_gradients(&m, &mut PolicyPass::new(Pass::Libtorch), shape);
+            let (dense_loss, dense) = policy_gradients(&m, &mut dense_pass, shape);
+            let tag = format!("{preset}/{profile} {shape:?}");
+            assert!((dense_loss - libtorch_loss).abs() <= 1e-5 * libtorch_loss.abs().max(1.0), "{tag}: loss");
+            for ((name, a), (_, b)) in dense.iter().zip(&libtorch) {
+                let scale = scalar(&b.norm());
+                let error = scalar(&(a - b).norm()) / scale.max(1e-12);
+                assert!(error <= 1e-5, "{tag}: gradient of {name} differs by {error:e} (relative)");
+                let reached = name.starts_with("policy") || preset == "rl2";
+                assert_eq!(scale > 0.0, reached, "{tag}: gradient of {name} is {scale}");
+            }
+        }
+    }
+}
+
 #[test]
 fn policy_loss_never_reaches_the_encoder_except_for_rl2() {
-    for preset in ["sdvt", "sdvt-lw", "sd", "sd-lw", "varibad", "ldm", "rl2"] {
-        let m = model(preset, "cpu", &[]);
-        let batch = tiny_batch(6, 2);
-        let noise = VaeNoise::draw(&m.config, 6, 2, Device::Cpu, &mut NoiseStream::new(6));
-        let post = m.encoder.encode_sequence(
-            &batch.actions,
-            &batch.next_states,
-            &batch.rewards,
-            &noise.gumbel,
-            &noise.latent,
-            None,
-        );
-        let states = Tensor::cat(&[batch.prev_states.narrow(0, 0, 1), batch.next_states], 0);
-        let latent = Tensor::cat(&[&post.mu, &post.logvar], -1);
-        let input = PolicyInput { state: &states, latent: &latent, omega: &post.omega };
-        let (mean, value) = m.policy.forward(&input);
-        let loss = m.policy.log_prob(&mean, &Tensor::zeros_like(&mean)).mean(Kind::Float) + value.mean(Kind::Float);
-        loss.backward();
-        let encoder_grad: f64 = m.variables(ParamGroup::Encoder).iter().map(|(_, v)| grad_norm(v)).sum();
-        let policy_grad: f64 = m.variables(ParamGroup::Policy).iter().map(|(_, v)| grad_norm(v)).sum();
-        assert!(policy_grad > 0.0, "{preset}");
-        if preset == "rl2" {
-            assert!(encoder_grad > 0.0, "RL2 trains its encoder with the policy loss");
-        } else {
-            assert_eq!(encoder_grad, 0.0, "{preset}: the policy loss reached the encoder");
+    for pass in [Pass::Libtorch, Pass::Dense] {
+        for preset in ["sdvt", "sdvt-lw", "sd", "sd-lw", "varibad", "ldm", "rl2"] {
+            let m = model(preset, "cpu", &[]);
+            let (_, grads) = policy_gradients(&m, &mut PolicyPass::new(pass), (6, 2));
+            let norm = |prefix: &str| -> f64 {
+                grads
+                    .iter()
+                    .filter(|(n, _)| n.starts_with(prefix))
+                    .map(|(_, g)| scalar(&g.abs().sum(Kind::Float)))
+                    .sum()
+            };
+            assert!(norm("policy") > 0.0, "{preset} {pass:?}");
+            if preset == "rl2" {
+                assert!(norm("encoder") > 0.0, "{pass:?}: RL2 trains its encoder with the policy loss");
+            } else {
+                assert_eq!(norm("encoder"), 0.0, "{preset} {pass:?}: the policy loss reached the encoder");
+            }
         }
     }
 }

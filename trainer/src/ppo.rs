@@ -9,6 +9,7 @@ use crate::adam::Adam;
 use sdvt_core::device::Pass;
 use sdvt_core::noise::NoiseStream;
 use sdvt_core::policy::PolicyInput;
+use sdvt_core::policy_pass::PolicyPass;
 use sdvt_core::sequence::{encode_sequence, GruTape};
 use sdvt_core::{Config, SdvtModel};
 use tch::{Kind, Reduction, Tensor};
@@ -114,8 +115,8 @@ fn minibatches(batch: &PpoBatch, count: usize, rng: &mut NoiseStream) -> Vec<(Te
     }
 }
 
-/// PPO's epochs over the batch. `pass` is how RL2's encoder re-encodes its meta-episodes
-/// (docs/design.md, "Training passes").
+/// PPO's epochs over the batch. `pass` computes the policy and critic on each minibatch and
+/// RL2's re-encoding of its meta-episodes (docs/design.md, "Training passes").
 pub fn ppo_update(
     model: &mut SdvtModel,
     optimiser: &mut Adam,
@@ -138,13 +139,14 @@ pub fn ppo_update(
     let clip = config.ppo_clip_param;
     let mut stats = PpoStats::default();
     let mut updates = 0.0;
+    let mut policy_pass = PolicyPass::new(pass);
     for _epoch in 0..config.ppo_num_epochs {
         for (rows, slots) in minibatches(batch, config.ppo_num_minibatch, rng) {
             let pick = |x: &Tensor| x.index_select(0, &rows);
             let (latents, gru) = latents_for(model, batch, &rows, &slots, &config, pass);
             let (states, omegas) = (pick(&batch.states), pick(&batch.omegas));
             let input = PolicyInput { state: &states, latent: &latents, omega: &omegas };
-            let (mean, value) = model.policy.forward(&input);
+            let (mean, value) = policy_pass.forward(&model.policy, &input);
             let log_prob = model.policy.log_prob(&mean, &pick(&batch.actions));
             let ratio = (log_prob - pick(&old_log_probs)).exp();
             let adv = pick(&advantages);
@@ -159,6 +161,7 @@ pub fn ppo_update(
                 &value_loss * config.policy_value_loss_coef + &action_loss - &entropy * config.policy_entropy_coef;
             optimiser.zero_grad();
             loss.backward();
+            policy_pass.backward(&model.policy);
             if let Some(tape) = gru {
                 tape.backward();
             }

@@ -129,8 +129,8 @@ fn resume_continues_exactly() {
 
 #[test]
 fn dense_passes_train_as_libtorchs_do() {
-    // Collection on the dense acting copy and the VAE's hand-written GRU against libtorch's
-    // ops everywhere: the same rewards collected and, after the first update, the same weights
+    // Collection on the dense acting copy, the VAE's hand-written GRU and PPO's hand-written
+    // policy pass against libtorch's ops everywhere: the same rewards collected and, after the first update, the same weights
     // to float rounding (docs/design.md, "Training passes"). Adam's first steps divide by
     // sqrt(v) + 1e-8, so a weight whose gradient is about 1e-8 moves by a different fraction of
     // the learning rate under rounding alone: one such weight in a thousand may stray.

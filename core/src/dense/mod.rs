@@ -13,7 +13,8 @@
 //!   protocol with its safety argument and model check;
 //! * `encoder`, `policy`: the dense copies of the two networks;
 //! * `gru`: the encoder's GRU over training sequences with its truncated backward by hand, for
-//!   the VAE update (docs/design.md, "Training passes").
+//!   the VAE update, and `policy_tape`: the policy and critic over a PPO minibatch with their
+//!   backward by hand (docs/design.md, "Training passes").
 //!
 //! The copies are built from the libtorch networks, so this module depends on `nets`,
 //! `encoder` and `policy`, never the reverse. Every output adds its inputs in the same order
@@ -26,6 +27,7 @@ mod helper;
 mod kernels;
 mod linear;
 mod policy;
+mod policy_tape;
 
 pub(crate) use encoder::DenseEncoder;
 pub(crate) use gru::gru_forward;
@@ -33,3 +35,4 @@ pub use gru::GruTape;
 pub(crate) use helper::engage;
 pub(crate) use linear::concat_rows;
 pub(crate) use policy::DensePolicy;
+pub use policy_tape::PolicyTape;

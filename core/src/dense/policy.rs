@@ -19,10 +19,9 @@ pub(crate) struct DensePolicy {
 
 impl DensePolicy {
     pub(crate) fn new(policy: &Policy) -> Self {
-        let embeddings = [Some(&policy.state_features), Some(&policy.latent_features), policy.prob_features.as_ref()];
-        let features = embeddings
+        let features = policy
+            .embeddings()
             .into_iter()
-            .flatten()
             .zip(&policy.cached)
             .map(|(e, n)| (DenseEmbedding::new(e), to_vec(&n.mean), to_vec(&n.inv_std)))
             .collect();
