@@ -31,6 +31,14 @@ impl PolicyPass {
         }
     }
 
+    /// [`Policy::action_mean`] without a gradient.
+    pub fn action_mean(&mut self, policy: &Policy, input: &PolicyInput) -> Tensor {
+        match self {
+            Self::Libtorch => tch::no_grad(|| policy.action_mean(input)),
+            Self::Dense(tape) => tape.action_mean(policy, input),
+        }
+    }
+
     /// After the loss's backward: the dense pass hands the gradients of the policy's weights
     /// (and of RL2's belief) to autograd; libtorch's graph has already carried them.
     pub fn backward(&mut self, policy: &Policy) {

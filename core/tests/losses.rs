@@ -353,7 +353,8 @@ fn policy_gradients(
 #[test]
 fn dense_policy_pass_equals_libtorchs_in_loss_and_every_gradient() {
     // With omega (SDVT-LW) and without (VariBAD), through the encoder (RL2), both profiles; one
-    // dense pass reused for two minibatch sizes, as PPO reuses it.
+    // dense pass reused for the old log-probs' action means and two minibatch sizes, as PPO
+    // reuses it.
     for (preset, profile) in
         [("sdvt-lw", "cpu"), ("varibad", "cpu"), ("rl2", "cpu"), ("sdvt-lw", "paper"), ("rl2", "paper")]
     {
@@ -361,6 +362,11 @@ fn dense_policy_pass_equals_libtorchs_in_loss_and_every_gradient() {
         let (states, latent, omega) = policy_inputs(&m, 30, 5);
         m.policy.update_normalisers(&PolicyInput { state: &states, latent: &latent, omega: &omega });
         let mut dense_pass = PolicyPass::new(Pass::Dense);
+        let input = PolicyInput { state: &states, latent: &latent, omega: &omega };
+        let (dense_mean, libtorch_mean) =
+            (dense_pass.action_mean(&m.policy, &input), PolicyPass::Libtorch.action_mean(&m.policy, &input));
+        let error = scalar(&(&dense_mean - &libtorch_mean).norm()) / scalar(&libtorch_mean.norm());
+        assert!(error <= 1e-6, "{preset}/{profile}: action means differ by {error:e} (relative)");
         for shape in [(30, 5), (9, 3)] {
             let (libtorch_loss, libtorch) = policy_gradients(&m, &mut PolicyPass::new(Pass::Libtorch), shape);
             let (dense_loss, dense) = policy_gradients(&m, &mut dense_pass, shape);

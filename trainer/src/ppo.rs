@@ -131,15 +131,14 @@ pub fn ppo_update(
         latent: &batch.latents,
         omega: &batch.omegas,
     });
+    let mut policy_pass = PolicyPass::new(pass);
     // Old log-probs with the current weights and the new normaliser statistics (ratio 1 at first).
-    let old_log_probs = tch::no_grad(|| {
-        let input = PolicyInput { state: &batch.states, latent: &batch.latents, omega: &batch.omegas };
-        model.policy.log_prob(&model.policy.action_mean(&input), &batch.actions)
-    });
+    let input = PolicyInput { state: &batch.states, latent: &batch.latents, omega: &batch.omegas };
+    let old_log_probs =
+        tch::no_grad(|| model.policy.log_prob(&policy_pass.action_mean(&model.policy, &input), &batch.actions));
     let clip = config.ppo_clip_param;
     let mut stats = PpoStats::default();
     let mut updates = 0.0;
-    let mut policy_pass = PolicyPass::new(pass);
     for _epoch in 0..config.ppo_num_epochs {
         for (rows, slots) in minibatches(batch, config.ppo_num_minibatch, rng) {
             let pick = |x: &Tensor| x.index_select(0, &rows);

@@ -99,21 +99,29 @@ fn add_bias_tanh(h: &mut Matrix, bias: &[f32]) {
 
 /// out[r] = grad[r][columns] * (1 - h[r][columns]^2), the gradient before a tanh layer, for
 /// `columns` of `grad` and `h` (whole rows in the trunks, one block of the features in the
-/// embeddings). Returns out's column sums, the bias's gradient (accumulated in f64).
+/// embeddings). Returns out's column sums, the bias's gradient: sums of blocks of
+/// [`SUM_BLOCK`] rows in f32 (vectorised), added up in f64.
 fn through_tanh(out: &mut Matrix, grad: &Matrix, h: &Matrix, columns: std::ops::Range<usize>) -> Vec<f32> {
     let width = columns.len();
     out.reshape(grad.rows, width);
-    let mut sums = vec![0.0f64; width];
+    let (mut sums, mut block) = (vec![0.0f64; width], vec![0.0f32; width]);
     for r in 0..grad.rows {
         let (g, y) = (&grad.row(r)[columns.clone()], &h.row(r)[columns.clone()]);
         let o = &mut out.data[r * width..(r + 1) * width];
         for j in 0..width {
             o[j] = g[j] * (1.0 - y[j] * y[j]);
-            sums[j] += o[j] as f64;
+            block[j] += o[j];
+        }
+        if (r + 1) % SUM_BLOCK == 0 || r + 1 == grad.rows {
+            sums.iter_mut().zip(&mut block).for_each(|(s, b)| *s += std::mem::take(b) as f64);
         }
     }
     sums.into_iter().map(|s| s as f32).collect()
 }
+
+/// Rows whose values a bias gradient adds in f32 before carrying the sum in f64: short enough
+/// that the f32 sums stay exact to a few units of rounding.
+const SUM_BLOCK: usize = 64;
 
 fn bias_of(layer: &nn::Linear) -> &Tensor {
     layer.bs.as_ref().expect("policy layers have a bias")
@@ -153,42 +161,56 @@ impl PolicyTape {
     /// (action mean [N, A], value [N, 1]) as [`Policy::forward`] computes them, as leaves that
     /// require grad; [`PolicyTape::backward`] carries their gradients on after the loss's backward.
     pub fn forward(&mut self, policy: &Policy, input: &PolicyInput) -> (Tensor, Tensor) {
-        assert_eq!(input.state.device(), Device::Cpu, "the dense policy pass runs on the CPU");
         tch::no_grad(|| {
-            let rows = input.state.size()[0] as usize;
-            let embeddings = policy.embeddings();
-            let width: usize = embeddings.iter().map(|e| e.linear.ws.size()[0] as usize).sum();
-            self.features.reshape(rows, width);
-            self.groups.resize_with(embeddings.len(), Group::default);
-            let inputs = [input.state, input.latent, input.omega];
-            let mut offset = 0;
-            for (g, ((embedding, normaliser), x)) in embeddings.iter().zip(&policy.cached).zip(inputs).enumerate() {
-                let group = &mut self.groups[g];
-                let (mean, inv_std) = (to_vec(&normaliser.mean), to_vec(&normaliser.inv_std));
-                let dim = mean.len();
-                group.normalised.reshape(rows, dim);
-                for (i, (n, v)) in group.normalised.data.iter_mut().zip(to_vec(x)).enumerate() {
-                    *n = (v - mean[i % dim]) * inv_std[i % dim];
-                }
-                // The state never needs a gradient; the belief does only where the loss trains
-                // the encoder (Policy::features).
-                group.trains_input = (g > 0 && policy.trains_encoder() && x.requires_grad()).then(|| x.shallow_clone());
-                group.inv_std = inv_std;
-                // The embedding's output goes through grad_out, then into its block of features.
-                self.grad_out.product(&group.normalised.view(), &embedding.linear.ws.tr());
-                add_bias_tanh(&mut self.grad_out, &to_vec(bias_of(&embedding.linear)));
-                let block = self.grad_out.cols;
-                for r in 0..rows {
-                    self.features.data[r * width + offset..][..block].copy_from_slice(self.grad_out.row(r));
-                }
-                offset += block;
-            }
+            self.features(policy, input);
             let mean = trunk_forward(&policy.actor, &policy.mean_head, &self.features, &mut self.actor);
             let value = trunk_forward(&policy.critic, &policy.critic_head, &self.features, &mut self.critic);
             self.mean = mean.set_requires_grad(true);
             self.value = value.set_requires_grad(true);
         });
         (self.mean.shallow_clone(), self.value.shallow_clone())
+    }
+
+    /// [`Policy::action_mean`] without a gradient (PPO's old log-probs): the actor alone.
+    pub fn action_mean(&mut self, policy: &Policy, input: &PolicyInput) -> Tensor {
+        tch::no_grad(|| {
+            self.features(policy, input);
+            trunk_forward(&policy.actor, &policy.mean_head, &self.features, &mut self.actor)
+        })
+    }
+
+    /// The embeddings' outputs side by side into `features` (Policy::features), keeping each
+    /// group's normalised input.
+    fn features(&mut self, policy: &Policy, input: &PolicyInput) {
+        assert_eq!(input.state.device(), Device::Cpu, "the dense policy pass runs on the CPU");
+        let rows = input.state.size()[0] as usize;
+        let embeddings = policy.embeddings();
+        let width: usize = embeddings.iter().map(|e| e.linear.ws.size()[0] as usize).sum();
+        self.features.reshape(rows, width);
+        self.groups.resize_with(embeddings.len(), Group::default);
+        let inputs = [input.state, input.latent, input.omega];
+        let mut offset = 0;
+        for (g, ((embedding, normaliser), x)) in embeddings.iter().zip(&policy.cached).zip(inputs).enumerate() {
+            let group = &mut self.groups[g];
+            let (mean, inv_std) = (to_vec(&normaliser.mean), to_vec(&normaliser.inv_std));
+            let dim = mean.len();
+            group.normalised.reshape(rows, dim);
+            for (i, (n, v)) in group.normalised.data.iter_mut().zip(to_vec(x)).enumerate() {
+                *n = (v - mean[i % dim]) * inv_std[i % dim];
+            }
+            // The state never needs a gradient; the belief does only where the loss trains
+            // the encoder (Policy::features).
+            group.trains_input = (g > 0 && policy.trains_encoder() && x.requires_grad()).then(|| x.shallow_clone());
+            group.inv_std = inv_std;
+            // The embedding's output goes through grad_out, then into its block of features.
+            self.grad_out.product(&group.normalised.view(), &embedding.linear.ws.tr());
+            add_bias_tanh(&mut self.grad_out, &to_vec(bias_of(&embedding.linear)));
+            let block = self.grad_out.cols;
+            for r in 0..rows {
+                self.features.data[r * width + offset..][..block].copy_from_slice(self.grad_out.row(r));
+            }
+            offset += block;
+        }
     }
 
     /// After the loss's backward: the gradients of every weight of the embeddings, trunks and
