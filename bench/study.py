@@ -80,7 +80,9 @@ def trainer_binary() -> Path:
 # What a finished run keeps in the archive (small, committed): enough for the table, the curves
 # and the heatmaps, so that a study can span working sessions whose run folders are gone.
 # `study.json` is the driver's own record of each run: every trainer invocation (segment) with
-# the trainer's commit, the frames it took the run from and to, its wall time and its core.
+# the trainer's commit, the frames it took the run from and to, its wall time and its core; a
+# segment whose driver was killed is closed when the run resumes (`interrupted`, ending at the
+# checkpoint the run resumes from).
 ARCHIVED = {
     "run.json": "run.json",
     "metrics.jsonl": "metrics.jsonl",
@@ -92,9 +94,10 @@ ARCHIVED = {
 ARCHIVED_IF_PRESENT = {"eval/final.md": "final.md", "eval/final-composition.png": "final-composition.png"}
 
 
-def restore_from_archive(run_dir: Path, archive: Path) -> bool:
-    """Put an archived finished run back in place; True if there was one."""
-    if (run_dir / "eval" / "final.json").exists() or not (archive / "final.json").exists():
+def restore_from_archive(run_dir: Path, archive: Path, refresh: bool = False) -> bool:
+    """Put an archived finished run back in place (over a finished one too with `refresh`: a
+    report reads the archive as it is now); True if there was one."""
+    if not (archive / "final.json").exists() or ((run_dir / "eval" / "final.json").exists() and not refresh):
         return False
     for inside, name in {**ARCHIVED, **ARCHIVED_IF_PRESENT}.items():
         if (archive / name).exists():
@@ -261,6 +264,8 @@ def begin_segment(run_dir: Path, trainer: Path, core) -> None:
     path = run_dir / "study.json"
     record = json.loads(path.read_text()) if path.exists() else {"segments": []}
     manifest = newest_checkpoint(run_dir)
+    if record["segments"] and record["segments"][-1]["ended"] is None:
+        close_interrupted(record["segments"][-1], manifest)
     record["segments"].append(
         {
             "trainer": str(trainer),
@@ -275,6 +280,18 @@ def begin_segment(run_dir: Path, trainer: Path, core) -> None:
         }
     )
     path.write_text(json.dumps(record, indent=2) + "\n")
+
+
+def close_interrupted(segment: dict, manifest: dict | None) -> None:
+    """A segment whose driver was killed never closed: it ends where the run resumes from,
+    the newest checkpoint, which that segment's trainer wrote (and says which commit it was)."""
+    frames = (_find(manifest, "frames") or 0) if manifest else 0
+    wrote = manifest is not None and frames > segment["from_frames"]
+    segment.update(
+        trainer_commit=_find(manifest, "git_commit") if wrote else None,
+        to_frames=frames if wrote else segment["from_frames"],
+        interrupted=True,
+    )
 
 
 def end_segment(run_dir: Path, seconds: float, returncode: int) -> None:
@@ -666,7 +683,7 @@ def main() -> None:
     if args.report_only:
         for path in runs.values():
             if args.archive is not None:
-                restore_from_archive(path, args.archive / path.name)
+                restore_from_archive(path, args.archive / path.name, refresh=True)
         runs = {key: path for key, path in runs.items() if (path / "eval" / "final.json").exists()}
     else:
         extra = [word for kv in args.sets for word in ("--set", kv)]

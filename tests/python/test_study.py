@@ -96,3 +96,31 @@ def test_two_drivers_share_a_study_and_commit_each_run_as_it_finishes(tmp_path):
         [*cmd, "--out", str(tmp_path / "fresh")], check=True, capture_output=True, text=True, timeout=300
     )
     assert again.stdout.count("done (archived)") == 2, again.stdout
+
+
+def test_a_killed_drivers_segment_is_closed_at_the_checkpoint_the_run_resumes_from(tmp_path):
+    # Two segments killed before they ended, then a third: each killed one ends at the newest
+    # checkpoint when the next begins, with the commit that checkpoint records.
+    run_dir = tmp_path / "run"
+    trainer = tmp_path / "sdvt-train-abc"
+
+    def checkpoint(iteration: int, frames: int, commit: str) -> None:
+        folder = run_dir / "checkpoints" / f"iter-{iteration:06d}"
+        folder.mkdir(parents=True)
+        (folder / "manifest.json").write_text(json.dumps({"frames": frames, "git_commit": commit}))
+
+    run_dir.mkdir()
+    study.begin_segment(run_dir, trainer, 0)
+    checkpoint(10, 256_000, "a" * 40)
+    study.begin_segment(run_dir, trainer, 1)
+    study.begin_segment(run_dir, trainer, 0)  # killed again before its first checkpoint
+    checkpoint(20, 512_000, "b" * 40)
+    study.begin_segment(run_dir, trainer, 1)
+    segments = json.loads((run_dir / "study.json").read_text())["segments"]
+    closed = [(s["from_frames"], s["to_frames"], s["trainer_commit"], s.get("interrupted")) for s in segments]
+    assert closed == [
+        (0, 256_000, "a" * 40, True),
+        (256_000, 256_000, None, True),
+        (256_000, 512_000, "b" * 40, True),
+        (512_000, None, None, None),
+    ]
