@@ -341,6 +341,33 @@ def test_the_shipped_checkpoint_is_served_as_its_provenance_says(start_server):
     assert (info.obs_dim, info.action_dim, info.max_episode_steps) == (39, 4, 500)
 
 
+def test_the_shipped_native_agent_replays_its_own_evaluation_through_the_server(start_server, tmp_path):
+    """The shipped native v2 checkpoint, served: a train task and an unseen test composition
+    played through sdvt_client give the episodes its archived final evaluation recorded for
+    variant 0 (same session seeds), and their MCAP logs carry camera frames."""
+    shipped = REPO / "models" / "native-v2-sdvt-lw"
+    provenance = json.loads((shipped / "provenance.json").read_text())
+    report = json.loads((shipped / "eval" / "paper.json").read_text())
+    server = start_server("--model", f"native-v2={shipped / 'checkpoint'}")
+    with sc.Client(server.grpc) as client:
+        info = client.model()
+    assert info.checkpoint_sha256 == provenance["checkpoint_sha256"] and info.frames == provenance["frames"]
+    assert info.versions == provenance["versions"] and info.benchmark == "native"
+    for task in ["grasp-press", "push-press"]:
+        (recorded,) = [t["episodes"][0] for t in report["tasks"] if t["task"] == task]
+        path = tmp_path / f"{task}.mcap"
+        result = sc.rollout(
+            f"native:{task}", 0, server=server.grpc, n_roll=info.max_rollouts_per_task, mcap_path=path, render_every=50
+        )
+        assert result.split == ("train" if task in info.train_tasks else "test")
+        assert result.rollout_success == recorded["rollout_success"], task
+        np.testing.assert_allclose(result.rollout_returns, recorded["rollout_returns"], rtol=1e-5)
+        np.testing.assert_allclose(result.final_omega, recorded["final_omega"], atol=1e-5)
+        with open(path, "rb") as f:
+            topics = [channel.topic for _, channel, _ in make_reader(f).iter_messages()]
+        assert topics.count("/camera") == 4 * 100 // 50 + 1, task
+
+
 def test_a_session_snapshot_continues_on_another_server(pendulum_checkpoint, start_server):
     """Half a trial on one server, snapshot, the rest on a second one with the same snapshot
     key: the same actions and beliefs as the uninterrupted session with the same seed."""
