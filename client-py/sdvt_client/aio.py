@@ -8,6 +8,8 @@
         ...
         await session.close()
 
+`await rollout(task, ...)` plays one meta-episode as `sdvt_client.rollout` does.
+
 Steps go over one StepStream per session by default (`streaming=False`: unary calls); every
 call, each streamed step included, is bounded by `timeout` (DEADLINE_EXCEEDED naming the step),
 and read-only calls are retried on UNAVAILABLE as in the sync client (client-py/README.md,
@@ -17,14 +19,19 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Self
 
 import grpc
 
 from ._proto import policy_pb2 as pb
 from .client import Connection, ModelInfo, SessionBase, StepResult, timeout_error
+from .envs import EnvLike
 from .errors import SdvtError, from_rpc_error
 from .failover import SESSION_KEY_HEADER, new_session_key
+from .rollout import RolloutResult, check_camera, open_recorder, prepare, rollout_result
+from .trial import run_trial_async
 
 
 class AsyncSession(SessionBase):
@@ -151,3 +158,52 @@ class AsyncClient(Connection):
 
     async def __aexit__(self, *exc: object) -> None:
         await self.close()
+
+
+async def rollout(
+    task: str | EnvLike | Callable[[], EnvLike],
+    variant: int | None = None,
+    *,
+    server: str | None = None,
+    model: str | None = None,
+    n_roll: int = 10,
+    seed: int | None = None,
+    deterministic: bool = False,
+    mcap_path: str | Path | None = None,
+    horizon: int | None = None,
+    client: AsyncClient | None = None,
+    rescale_actions: bool = True,
+    render_every: int | None = None,
+) -> RolloutResult:
+    """`sdvt_client.rollout` from asyncio: the same meta-episode (same defaults, seeds, MCAP log
+    and result) on an `AsyncSession`, so that many rollouts can share one event loop and one
+    channel. The env is built in a worker thread (Meta-World takes seconds); its steps run in
+    the loop's thread between the awaited server steps."""
+    if n_roll < 1:
+        raise ValueError(f"n_roll must be at least 1, got {n_roll}")
+    own = client is None
+    client = client or AsyncClient(server)
+    try:
+        info = await client.model(model)
+        ready = await asyncio.to_thread(prepare, info, task, variant, seed, horizon, rescale_actions)
+        check_camera(ready.env, ready.name, mcap_path, render_every)
+        session = await client.create_session(info.id, seed=ready.seed, deterministic=deterministic)
+        recorder = None
+        try:
+            recorder = open_recorder(
+                info, ready.env, task=ready.name, variant=ready.variant, seed=ready.seed,
+                deterministic=deterministic, mcap_path=mcap_path, episodes=n_roll, render_every=render_every,
+            )  # fmt: skip
+            trial = await run_trial_async(session, ready.env, ready.horizon, [False] * n_roll, recorder=recorder)
+        except BaseException:
+            await session.close(best_effort=True)
+            raise
+        finally:
+            if recorder is not None:
+                recorder.close()
+        await session.close()
+        path = None if mcap_path is None else Path(mcap_path)
+        return rollout_result(trial, info, ready.name, ready.variant, ready.seed, deterministic, path)
+    finally:
+        if own:
+            await client.close()

@@ -1,6 +1,7 @@
 """`composition(trajectory | mcap_path)`: the per-step and final subtask composition the model
 infers from a recorded trajectory: the gRPC `ComputeComposition` on the client's own server by
-default, `POST /v1/compositions` (openapi.yaml) only when a REST URL is given."""
+default, `POST /v1/compositions` (openapi.yaml) only when a REST base URL is given (`rest=` or
+`SDVT_REST_URL`)."""
 
 from __future__ import annotations
 
@@ -102,7 +103,7 @@ def composition(
     the recorded ones, and the answer must come from the checkpoint that played it: a server
     whose checkpoint sha256 differs from the file's raises `SdvtError` FAILED_PRECONDITION.
     The call goes over gRPC to `client`, else to `server` (or `SDVT_SERVER`); over REST only
-    when `rest` is a base URL (e.g. `LocalServer.base`)."""
+    when `rest` (or else `SDVT_REST_URL`) is a base URL (e.g. `LocalServer.base`)."""
     expected_sha256 = None
     if isinstance(trajectory, (str, Path)):
         recording = read_mcap(trajectory)
@@ -116,6 +117,7 @@ def composition(
         steps = list(trajectory)
         records = None
     token = token or os.environ.get("SDVT_TOKEN")
+    rest = rest or os.environ.get("SDVT_REST_URL") or None
     if rest is not None:
         # The records go as given, so that the server names any field it refuses.
         result = _over_rest(rest, steps, model or "", seed, top, token, timeout)

@@ -146,6 +146,27 @@ def check_camera(env: Any, task: str, mcap_path: str | Path | None, render_every
         )
 
 
+def open_recorder(
+    info: ModelInfo,
+    env: EnvLike,
+    *,
+    task: str,
+    variant: int | None,
+    seed: int,
+    deterministic: bool,
+    mcap_path: str | Path | None,
+    episodes: int,
+    render_every: int | None,
+) -> McapRecorder | None:
+    """The trial's MCAP log (with a camera frame every `render_every` steps; `check_camera`
+    first), or None."""
+    if mcap_path is None:
+        return None
+    metadata = mcap_metadata(info, task, variant, seed, deterministic, env=env, episodes=episodes)
+    camera = env.env.render if render_every else None
+    return McapRecorder(mcap_path, metadata, step_ns=step_ns_of(env), camera=camera, render_every=render_every)
+
+
 def play(
     client: Client,
     info: ModelInfo,
@@ -168,12 +189,10 @@ def play(
     session = client.create_session(info.id, seed=seed, deterministic=deterministic)
     recorder = None
     try:
-        if mcap_path is not None:
-            metadata = mcap_metadata(info, task, variant, seed, deterministic, env=env, episodes=len(end_on_success))
-            camera = env.env.render if render_every else None
-            recorder = McapRecorder(
-                mcap_path, metadata, step_ns=step_ns_of(env), camera=camera, render_every=render_every
-            )
+        recorder = open_recorder(
+            info, env, task=task, variant=variant, seed=seed, deterministic=deterministic, mcap_path=mcap_path,
+            episodes=len(end_on_success), render_every=render_every,
+        )  # fmt: skip
         trial = run_trial(session, env, horizon, end_on_success, recorder=recorder, on_step=on_step)
     except BaseException:
         session.close(best_effort=True)
@@ -183,6 +202,39 @@ def play(
             recorder.close()
     session.close()
     return trial
+
+
+@dataclass
+class Prepared:
+    """What a rollout settles before its first step: the env and its display name, the variant,
+    the session seed and the steps per rollout."""
+
+    env: EnvLike
+    name: str
+    variant: int | None
+    seed: int
+    horizon: int
+
+
+def prepare(
+    info: ModelInfo,
+    task: str | EnvLike | Callable[[], EnvLike],
+    variant: int | None,
+    seed: int | None,
+    horizon: int | None,
+    rescale_actions: bool,
+) -> Prepared:
+    """The env of `task` for `info`'s model and the rollout's defaults (see `rollout`)."""
+    env, name = make_env(task, info, variant, rescale_actions=rescale_actions)
+    if variant is None and not isinstance(env, GymnasiumEnv):
+        variant = 0
+    session_seed_value = seed if seed is not None else session_seed(info.benchmark_seed, name, variant or 0, 0)
+    if isinstance(env, GymnasiumEnv):
+        env.seed_first_reset(session_seed_value)
+    steps_per_rollout = horizon or info.max_episode_steps
+    if steps_per_rollout < 1:
+        raise ValueError("the model records no max_episode_steps: pass horizon=")
+    return Prepared(env, name, variant, session_seed_value, steps_per_rollout)
 
 
 def rollout(
@@ -227,31 +279,23 @@ def rollout(
             from tqdm import tqdm
 
             bar = tqdm(total=None, desc=f"building {task if isinstance(task, str) else 'the env'}", unit="step")
-        env, name = make_env(task, info, variant, rescale_actions=rescale_actions)
-        if variant is None and not isinstance(env, GymnasiumEnv):
-            variant = 0
-        session_seed_value = seed if seed is not None else session_seed(info.benchmark_seed, name, variant or 0, 0)
-        if isinstance(env, GymnasiumEnv):
-            env.seed_first_reset(session_seed_value)
-        steps_per_rollout = horizon or info.max_episode_steps
-        if steps_per_rollout < 1:
-            raise ValueError("the model records no max_episode_steps: pass horizon=")
+        ready = prepare(info, task, variant, seed, horizon, rescale_actions)
         on_step = None
         if bar is not None:
-            bar.reset(total=steps_per_rollout * n_roll)
-            bar.set_description(f"{name}: {n_roll} rollouts of {steps_per_rollout} steps")
+            bar.reset(total=ready.horizon * n_roll)
+            bar.set_description(f"{ready.name}: {n_roll} rollouts of {ready.horizon} steps")
             on_step = lambda _steps: bar.update(1)
         trial = play(
-            client, info, env, steps_per_rollout, [False] * n_roll,
-            task=name, variant=variant, seed=session_seed_value, deterministic=deterministic, mcap_path=mcap_path,
+            client, info, ready.env, ready.horizon, [False] * n_roll,
+            task=ready.name, variant=ready.variant, seed=ready.seed, deterministic=deterministic, mcap_path=mcap_path,
             on_step=on_step, render_every=render_every,
         )  # fmt: skip
         return rollout_result(
             trial,
             info,
-            name,
-            variant,
-            session_seed_value,
+            ready.name,
+            ready.variant,
+            ready.seed,
             deterministic,
             None if mcap_path is None else Path(mcap_path),
         )

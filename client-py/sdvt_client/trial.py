@@ -34,16 +34,23 @@ class TrialResult:
     latencies_s: list[float] = field(default_factory=list, repr=False)
 
 
+# A step the player asks for: the Session method (first, step, rollout_end or final) and its
+# arguments. The player never calls the session itself, so the same protocol logic drives a
+# sync session (`send`) or an asyncio one (`send_async`).
+Send = tuple[str, tuple[Any, ...]]
+
+
 class TrialPlayer:
     """One trial's side of the step protocol, fed one env step at a time, so that one loop can
-    drive a single env (`run_trial`) or every sub-env of a vector env (`rollout_vector`):
-    `begin(s_0)`, then `observe(...)` per env step; when that says the rollout ended and another
-    follows, the env is reset and `next_rollout(s'_0)` sends the boundary. `action` is what the
-    env gets next; `done` once the final step is sent."""
+    drive a single env (`run_trial`, `aio.rollout`) or every sub-env of a vector env
+    (`rollout_vector`): `begin(s_0)`, then `observe(...)` per env step; each returns the step to
+    send (`send` or `send_async` sends it and records the reply); when `observe` returns None the
+    rollout ended and another follows: reset the env and send `next_rollout(s'_0)`. `action` is
+    what the env gets next; `done` once the final step is sent."""
 
     def __init__(
         self,
-        session: Session,
+        session: Any,
         horizon: int,
         end_on_success: Sequence[bool],
         *,
@@ -59,25 +66,43 @@ class TrialPlayer:
         self.done = False
         self._reward, self._terminal = 0.0, np.zeros(0, np.float32)
 
-    def _send(self, method: Callable[..., StepResult], *args: Any) -> StepResult:
+    def send(self, step: Send) -> None:
+        """Send `step` on a sync session and record its reply."""
         sent = time.perf_counter()
-        result = method(*args)
-        self.out.server_s += time.perf_counter() - sent
+        result = getattr(self.session, step[0])(*step[1])
+        self._received(step, result, time.perf_counter() - sent)
+
+    async def send_async(self, step: Send) -> None:
+        """Send `step` on an asyncio session and record its reply."""
+        sent = time.perf_counter()
+        result = await getattr(self.session, step[0])(*step[1])
+        self._received(step, result, time.perf_counter() - sent)
+
+    def _received(self, step: Send, result: StepResult, seconds: float) -> None:
+        self.out.server_s += seconds
         self.out.latencies_s.append(result.latency_s)
         if self.recorder is not None:
             request = self.session.last_request
             self.recorder.record(request, result, rollout=self.rollout, t=self.t, success=self.success_now)
         self.out.omega.append(result.belief.omega)
         self.action = result.action
-        return result
+        if step[0] == "final":
+            self.out.final_omega = result.belief.omega
+            self.out.wall_s = time.perf_counter() - self.started
+            self.done = True
+        elif step[0] == "rollout_end":
+            self.success_now = False
+            if self.recorder is not None:
+                self.recorder.flush()
 
-    def begin(self, obs: Any) -> None:
+    def begin(self, obs: Any) -> Send:
         """s_0 of the meta-episode."""
-        self._send(self.session.first, np.asarray(obs, dtype=np.float32))
+        return "first", (np.asarray(obs, dtype=np.float32),)
 
-    def observe(self, next_obs: Any, reward: float, terminated: bool, truncated: bool, info: dict) -> bool:
-        """What the env returned for `action`; True when the rollout ended and another follows
-        (reset the env, then `next_rollout`). The meta-episode's last transition goes as `final`."""
+    def observe(self, next_obs: Any, reward: float, terminated: bool, truncated: bool, info: dict) -> Send | None:
+        """What the env returned for `action`: the step to send, or None when the rollout ended
+        and another follows (reset the env, then `next_rollout`). The meta-episode's last
+        transition goes as `final`."""
         self.t += 1
         self.out.steps += 1
         reward = float(np.float32(reward))
@@ -89,28 +114,39 @@ class TrialPlayer:
         ended = self.t >= self.horizon or terminated or truncated
         ended |= self.end_on_success[self.rollout] and self.success_now
         if not ended:
-            self._send(self.session.step, np.asarray(next_obs, dtype=np.float32), reward)
-            return False
+            return "step", (np.asarray(next_obs, dtype=np.float32), reward)
         self.out.rollout_returns.append(self.ret)
         self.out.rollout_success.append(self.succeeded)
         self.out.rollout_lengths.append(self.t)
         terminal = np.asarray(next_obs, dtype=np.float32)
         if self.rollout + 1 < len(self.end_on_success):
             self._reward, self._terminal = reward, terminal
-            return True
-        result = self._send(self.session.final, reward, terminal)
-        self.out.final_omega = result.belief.omega
-        self.out.wall_s = time.perf_counter() - self.started
-        self.done = True
-        return False
+            return None
+        return "final", (reward, terminal)
 
-    def next_rollout(self, reset_obs: Any) -> None:
+    def next_rollout(self, reset_obs: Any) -> Send:
         """The rollout boundary after the env's reset: s'_0 with the ended rollout's r_H, s_H."""
         self.rollout, self.t, self.ret, self.succeeded = self.rollout + 1, 0, 0.0, False
-        self._send(self.session.rollout_end, np.asarray(reset_obs, dtype=np.float32), self._reward, self._terminal)
-        self.success_now = False
-        if self.recorder is not None:
-            self.recorder.flush()
+        return "rollout_end", (np.asarray(reset_obs, dtype=np.float32), self._reward, self._terminal)
+
+
+class TimedEnv:
+    """An env whose reset and step times add up in a trial's `env_s`."""
+
+    def __init__(self, env: Any, out: TrialResult):
+        self.env, self.out = env, out
+
+    def reset(self) -> Any:
+        return self._timed(self.env.reset)[0]
+
+    def step(self, action: np.ndarray) -> tuple:
+        return self._timed(self.env.step, action)
+
+    def _timed(self, fn: Callable[..., Any], *args: Any) -> Any:
+        begun = time.perf_counter()
+        value = fn(*args)
+        self.out.env_s += time.perf_counter() - begun
+        return value
 
 
 def run_trial(
@@ -125,15 +161,28 @@ def run_trial(
     """Play one episode per entry of `end_on_success` (False: exactly `horizon` steps unless the
     env ends it; True: also stop at the first success)."""
     player = TrialPlayer(session, horizon, end_on_success, recorder=recorder, on_step=on_step)
-
-    def env_call(fn: Callable[..., Any], *args: Any) -> Any:
-        begun = time.perf_counter()
-        value = fn(*args)
-        player.out.env_s += time.perf_counter() - begun
-        return value
-
-    player.begin(env_call(env.reset)[0])
+    env = TimedEnv(env, player.out)
+    player.send(player.begin(env.reset()))
     while not player.done:
-        if player.observe(*env_call(env.step, player.action)):
-            player.next_rollout(env_call(env.reset)[0])
+        step = player.observe(*env.step(player.action))
+        player.send(step if step is not None else player.next_rollout(env.reset()))
+    return player.out
+
+
+async def run_trial_async(
+    session: Any,
+    env: Any,
+    horizon: int,
+    end_on_success: Sequence[bool],
+    *,
+    recorder: McapRecorder | None = None,
+) -> TrialResult:
+    """`run_trial` on an asyncio session (`AsyncSession`); the env steps in the event loop's
+    thread, between the awaited server steps."""
+    player = TrialPlayer(session, horizon, end_on_success, recorder=recorder)
+    env = TimedEnv(env, player.out)
+    await player.send_async(player.begin(env.reset()))
+    while not player.done:
+        step = player.observe(*env.step(player.action))
+        await player.send_async(step if step is not None else player.next_rollout(env.reset()))
     return player.out

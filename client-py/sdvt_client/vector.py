@@ -136,13 +136,13 @@ def _play(
         return value
 
     obs, _ = timed(vec_env.reset, seed=[reset_seed(s) for s in seeds])
-    list(pool.map(TrialPlayer.begin, players, obs))
+    list(pool.map(lambda player, first: player.send(player.begin(first)), players, obs))
     while not all(p.done for p in players):
         live = [i for i in everyone if not players[i].done]
         actions = np.stack([idle if p.done else to_env(p.action) for p in players])
         obs, rewards, terminated, truncated, infos = timed(vec_env.step, actions)
         more = pool.map(
-            TrialPlayer.observe,
+            _observe,
             [players[i] for i in live],
             obs[live],
             rewards[live],
@@ -160,5 +160,16 @@ def _play(
         if not mask.any():
             continue
         obs, _ = timed(vec_env.reset, options={"reset_mask": mask})
-        list(pool.map(TrialPlayer.next_rollout, [players[i] for i in next_rollout], obs[next_rollout]))
+        reset = [players[i] for i in next_rollout]
+        list(pool.map(lambda player, first: player.send(player.next_rollout(first)), reset, obs[next_rollout]))
     return env_s
+
+
+def _observe(player: TrialPlayer, *observed: Any) -> bool:
+    """Feed one sub-env's step to its player and send what it asks for; True when its rollout
+    ended and another follows (the sub-env must be reset first)."""
+    step = player.observe(*observed)
+    if step is None:
+        return True
+    player.send(step)
+    return False

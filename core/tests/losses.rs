@@ -232,6 +232,27 @@ fn vae_loss_has_each_presets_terms_and_weights() {
     }
 }
 
+/// Zero every variable's accumulated gradient (where one exists).
+fn zero_grads(variables: &[(String, Tensor)]) {
+    for (_, v) in variables {
+        let mut g = v.grad();
+        if g.defined() {
+            let _ = g.zero_();
+        }
+    }
+}
+
+/// Each variable's gradient (zeros where none was accumulated), copied.
+fn grads_of(variables: &[(String, Tensor)]) -> Vec<(String, Tensor)> {
+    variables
+        .iter()
+        .map(|(name, v)| {
+            let g = v.grad();
+            (name.clone(), if g.defined() { g.copy() } else { v.zeros_like() })
+        })
+        .collect()
+}
+
 /// Every parameter's gradient of one VAE loss with the given GRU pass (grads zeroed first).
 fn vae_gradients(
     m: &sdvt_core::SdvtModel,
@@ -243,21 +264,10 @@ fn vae_gradients(
         .into_iter()
         .flat_map(|g| m.variables(g))
         .collect();
-    for (_, v) in &variables {
-        let mut g = v.grad();
-        if g.defined() {
-            let _ = g.zero_();
-        }
-    }
+    zero_grads(&variables);
     let mut terms = vae_loss_with(m, batch, noise, pass);
     terms.backward();
-    let grads = variables
-        .iter()
-        .map(|(name, v)| {
-            let g = v.grad();
-            (name.clone(), if g.defined() { g.copy() } else { v.zeros_like() })
-        })
-        .collect();
+    let grads = grads_of(&variables);
     (scalar(&terms.total), grads)
 }
 
@@ -322,12 +332,7 @@ fn policy_gradients(
 ) -> (f64, Vec<(String, Tensor)>) {
     let variables: Vec<(String, Tensor)> =
         [ParamGroup::Policy, ParamGroup::Encoder].into_iter().flat_map(|g| m.variables(g)).collect();
-    for (_, v) in &variables {
-        let mut g = v.grad();
-        if g.defined() {
-            let _ = g.zero_();
-        }
-    }
+    zero_grads(&variables);
     let (states, latent, omega) = policy_inputs(m, steps, batch);
     let (mean, value) = policy_pass.forward(&m.policy, &PolicyInput { state: &states, latent: &latent, omega: &omega });
     let rows = mean.size()[0];
@@ -340,13 +345,7 @@ fn policy_gradients(
         - m.policy.entropy() * 0.01;
     loss.backward();
     policy_pass.backward(&m.policy);
-    let grads = variables
-        .iter()
-        .map(|(name, v)| {
-            let g = v.grad();
-            (name.clone(), if g.defined() { g.copy() } else { v.zeros_like() })
-        })
-        .collect();
+    let grads = grads_of(&variables);
     (scalar(&loss), grads)
 }
 

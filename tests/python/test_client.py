@@ -23,6 +23,7 @@ from conftest import REPO, SMALL, TRAIN_BIN, freeze
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
+from sdvt_client import aio
 from sdvt_client._proto import policy_pb2 as pb
 from sdvt_client.aio import AsyncClient
 
@@ -133,7 +134,7 @@ def test_rollout_result_and_mcap_read_back_with_the_official_reader(metaworld_se
     assert np.isnan(rec.obs[-1]).all() and np.isnan(rec.reward[0])
 
 
-def test_composition_of_a_recorded_file_equals_the_recorded_beliefs(metaworld_server, tmp_path):
+def test_composition_of_a_recorded_file_equals_the_recorded_beliefs(metaworld_server, tmp_path, monkeypatch):
     path = tmp_path / "door.mcap"
     result = sc.rollout("door-close-v3", 2, server=metaworld_server.grpc, n_roll=N_ROLL, mcap_path=path)
     assert result.split == "test"
@@ -148,6 +149,10 @@ def test_composition_of_a_recorded_file_equals_the_recorded_beliefs(metaworld_se
     again = sc.composition(records, seed=result.seed, rest=metaworld_server.base, top=2)
     np.testing.assert_array_equal(again.omega, from_file.omega)
     assert len(again.top_subtasks) == 2 and again.checkpoint_sha256 == result.checkpoint_sha256
+    # SDVT_REST_URL stands for rest=: the gRPC address given is never dialled.
+    monkeypatch.setenv("SDVT_REST_URL", metaworld_server.base)
+    via_env = sc.composition(path, server="127.0.0.1:1")
+    np.testing.assert_array_equal(via_env.omega, from_file.omega)
 
 
 def test_composition_of_a_file_from_another_checkpoint_is_refused(metaworld_server, start_server, tmp_path):
@@ -366,6 +371,37 @@ def test_the_shipped_native_agent_replays_its_own_evaluation_through_the_server(
         with open(path, "rb") as f:
             topics = [channel.topic for _, channel, _ in make_reader(f).iter_messages()]
         assert topics.count("/camera") == 4 * 100 // 50 + 1, task
+
+
+def test_async_rollouts_sharing_one_loop_equal_the_sync_rollout(start_server, tmp_path):
+    """Two `aio.rollout`s at once on one AsyncClient (a native train task and an unseen
+    composition, with MCAP logs): each equals `sdvt_client.rollout` with the same defaults, step
+    for step (every action and belief in the logs), and a bad argument fails as in the sync one."""
+    shipped = REPO / "models" / "native-v2-sdvt-lw"
+    server = start_server("--model", f"native-v2={shipped / 'checkpoint'}")
+    tasks = ["native:grasp-press", "native:push-press"]
+
+    async def both():
+        async with AsyncClient(server.grpc) as client:
+            return await asyncio.gather(
+                *(
+                    aio.rollout(t, 3, client=client, n_roll=4, mcap_path=tmp_path / f"async-{i}.mcap")
+                    for i, t in enumerate(tasks)
+                )
+            )
+
+    concurrent = asyncio.run(both())
+    for i, (task, got) in enumerate(zip(tasks, concurrent, strict=True)):
+        want = sc.rollout(task, 3, server=server.grpc, n_roll=4, mcap_path=tmp_path / f"sync-{i}.mcap")
+        assert (got.task, got.variant, got.seed, got.split) == (want.task, want.variant, want.seed, want.split)
+        assert got.rollout_returns == want.rollout_returns and got.rollout_success == want.rollout_success
+        np.testing.assert_array_equal(got.omega, want.omega)
+        a, b = sc.read_mcap(tmp_path / f"async-{i}.mcap"), sc.read_mcap(tmp_path / f"sync-{i}.mcap")
+        assert a.complete and b.complete and len(a) == len(b) == 4 * 100 + 1
+        for name in ["obs", "reward", "action_raw", "omega", "mu", "logvar"]:
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    with pytest.raises(ValueError, match="n_roll"):
+        asyncio.run(aio.rollout(tasks[0], server=server.grpc, n_roll=0))
 
 
 def test_a_session_snapshot_continues_on_another_server(pendulum_checkpoint, start_server):
