@@ -89,9 +89,14 @@ ARCHIVED = {
     "eval/final.json": "final.json",
     "study.json": "study.json",
 }
-# Kept when the run wrote them: the final evaluation's table, and its composition heatmap (the
-# SD family only).
-ARCHIVED_IF_PRESENT = {"eval/final.md": "final.md", "eval/final-composition.png": "final-composition.png"}
+# Kept when the run wrote them: the final evaluation's table, its composition heatmap (the SD
+# family only), and the final checkpoint's manifest (its normalisers hold the composition mean
+# y_bar that virtual training draws imagined compositions from; no weights).
+ARCHIVED_IF_PRESENT = {
+    "eval/final.md": "final.md",
+    "eval/final-composition.png": "final-composition.png",
+    "final-manifest.json": "final-manifest.json",
+}
 
 
 def restore_from_archive(run_dir: Path, archive: Path, refresh: bool = False) -> bool:
@@ -108,6 +113,9 @@ def restore_from_archive(run_dir: Path, archive: Path, refresh: bool = False) ->
 
 def archive_run(run_dir: Path, archive: Path) -> None:
     archive.mkdir(parents=True, exist_ok=True)
+    manifests = sorted((run_dir / "checkpoints").glob("iter-*/manifest.json"))
+    if manifests:
+        shutil.copy(manifests[-1], run_dir / "final-manifest.json")
     for inside, name in ARCHIVED.items():
         shutil.copy(run_dir / inside, archive / name)
     for inside, name in ARCHIVED_IF_PRESENT.items():
@@ -505,6 +513,18 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
             "\n".join(comparison_table([(a, "sdvt-lw") for a in ablations if a != "sdvt-lw"], finished)),
         ]
     sections += ["SF per task:", "\n".join(per_task_table([*methods, *ablations[1:]], finished))]
+    imagined = imagined_table(runs)
+    if imagined:
+        sections += [
+            (
+                f"Imagined compositions of virtual training: {IMAGINED_DRAWS:,} draws of y~ ~ Dirichlet(y_bar) per "
+                "run, y_bar the composition mean at the run's end (final-manifest.json); a draw is near a task when "
+                f"its total-variation distance to the task's terminal composition (final evaluation) is at most "
+                f"{NEAR_TV}. Columns: the share of draws near each task, averaged over a split's tasks, then per "
+                "test task."
+            ),
+            "\n".join(imagined),
+        ]
     per_run = [
         "| run | frames | wall s | frames/s | trainer | final virtual ratio | virtual iterations | train SF | test SF |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -537,6 +557,50 @@ def write_results(out: Path, runs: dict[tuple[str, int], Path], frames: int, com
         + "\n"
     )
     return out / "results.md"
+
+
+# Imagined compositions (docs/method.md, "Virtual training"): y~ ~ Dirichlet(y_bar), y_bar the
+# policy's running mean of omega at the end of the run. Draws per run, and the distance under
+# which a draw counts as near a task's terminal composition (total variation, half the L1).
+IMAGINED_DRAWS = 20_000
+NEAR_TV = 0.25
+
+
+def imagined_table(runs: dict[tuple[str, int], Path]) -> list[str]:
+    """Per SDVT-family run with virtual training: y_bar at the end, the mean largest weight of an
+    imagined composition, and the share of imagined compositions near each split's tasks'
+    terminal compositions (mean over the split's tasks), the test tasks one by one."""
+    import numpy as np
+
+    lines = []
+    for (method, seed), run_dir in sorted(runs.items()):
+        manifest_path, final = run_dir / "final-manifest.json", run_dir / "eval" / "final.json"
+        if method not in ("sdvt", "sdvt-lw") or not manifest_path.exists() or not final.exists():
+            continue
+        y_bar = np.asarray(json.loads(manifest_path.read_text())["normalisers"]["prob"]["mean"])
+        draws = np.random.default_rng(seed).dirichlet(np.maximum(y_bar, 1e-12), IMAGINED_DRAWS)
+        tasks = json.loads(final.read_text())["tasks"]
+        near = {
+            t["task"]: float(np.mean(0.5 * np.abs(draws - np.asarray(t["composition"])).sum(1) <= NEAR_TV))
+            for t in tasks
+        }
+        split = {t["task"]: t["split"] for t in tasks}
+        if not lines:
+            tests = [t["task"] for t in tasks if t["split"] == "test"]
+            lines = [
+                "| run | y_bar | mean largest weight of y~ | near a train task | near a test task | "
+                + " | ".join(tests)
+                + " |",
+                "|---|---|---|---|---|" + "---|" * len(tests),
+            ]
+        mean_near = {sp: np.mean([v for t, v in near.items() if split[t] == sp]) for sp in ("train", "test")}
+        lines.append(
+            f"| {method} seed {seed} | [{' '.join(f'{v:.2f}' for v in y_bar)}] | {draws.max(1).mean():.2f} | "
+            f"{mean_near['train']:.3f} | {mean_near['test']:.3f} | "
+            + " | ".join(f"{near[t]:.3f}" for t in tests)
+            + " |"
+        )
+    return lines
 
 
 def trainer_revisions(run_dir: Path) -> str:

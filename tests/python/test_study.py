@@ -124,3 +124,21 @@ def test_a_killed_drivers_segment_is_closed_at_the_checkpoint_the_run_resumes_fr
         (256_000, 512_000, "b" * 40, True),
         (512_000, None, None, None),
     ]
+
+
+def test_imagined_compositions_are_counted_near_the_tasks_they_resemble(tmp_path):
+    # y_bar = (100, 100): imagined compositions close to (0.5, 0.5), so every draw is near the
+    # task whose terminal composition is (0.5, 0.5) and none near (1, 0).
+    run_dir = tmp_path / "sdvt-lw-seed0"
+    (run_dir / "eval").mkdir(parents=True)
+    (run_dir / "final-manifest.json").write_text(json.dumps({"normalisers": {"prob": {"mean": [100.0, 100.0]}}}))
+    tasks = [
+        {"task": "mixed", "split": "train", "composition": [0.5, 0.5]},
+        {"task": "pure", "split": "test", "composition": [1.0, 0.0]},
+    ]
+    (run_dir / "eval" / "final.json").write_text(json.dumps({"tasks": tasks}))
+    header, rule, row = study.imagined_table({("sdvt-lw", 0): run_dir})
+    assert header.split("|")[-2].strip() == "pure" and rule.count("---") == 6
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert cells[0] == "sdvt-lw seed 0" and cells[1] == "[100.00 100.00]"
+    assert float(cells[2]) < 0.6 and cells[3:] == ["1.000", "0.000", "0.000"]
