@@ -21,20 +21,30 @@ fn python() -> String {
 /// Record the checkout's HEAD commit, rebuilding when HEAD or the branch it names moves.
 fn emit_git_commit() {
     let dir = std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| ".".into());
-    let out = Command::new("git").args(["-C", &dir, "rev-parse", "--absolute-git-dir", "HEAD"]).output();
+    let args = ["-C", &dir, "rev-parse", "--path-format=absolute", "--git-dir", "--git-common-dir", "HEAD"];
+    let out = Command::new("git").args(args).output();
     let Some(out) = out.ok().filter(|o| o.status.success()) else {
         return;
     };
     let text = String::from_utf8_lossy(&out.stdout).to_string();
     let mut lines = text.lines();
-    let (Some(git_dir), Some(commit)) = (lines.next(), lines.next()) else {
+    let (Some(git_dir), Some(common), Some(commit)) = (lines.next(), lines.next(), lines.next()) else {
         return;
     };
-    let head = format!("{git_dir}/HEAD");
-    println!("cargo:rerun-if-changed={head}");
-    println!("cargo:rerun-if-changed={git_dir}/packed-refs");
+    // A worktree's HEAD is in its own git dir, the refs it names in the repository's.
+    let (git_dir, common) = (std::path::Path::new(git_dir), std::path::Path::new(common));
+    let head = git_dir.join("HEAD");
+    let mut watched = vec![head.clone(), common.join("packed-refs")];
     if let Some(branch) = std::fs::read_to_string(&head).ok().and_then(|h| h.strip_prefix("ref: ").map(str::to_owned)) {
-        println!("cargo:rerun-if-changed={git_dir}/{}", branch.trim());
+        // The branch's loose ref, or while it has none (it is a line of packed-refs) the nearest
+        // folder above it, where a commit writes it (cargo watches every file in a folder).
+        let loose = common.join(branch.trim());
+        watched.extend(loose.ancestors().find(|p| p.exists()).map(std::path::Path::to_path_buf));
+    }
+    // Cargo reruns a build script at every build while a path it watches does not exist
+    // (`packed-refs` in a checkout whose refs were never packed), so only existing ones are named.
+    for path in watched.iter().filter(|p| p.exists()) {
+        println!("cargo:rerun-if-changed={}", path.display());
     }
     // Checkouts that share a target directory share this script's output, and cargo checks
     // only the files the last run named (another checkout's HEAD): a build started from
