@@ -12,10 +12,10 @@
 //!    figure the median of its rounds and the ratio the median of the rounds' ratios, and the
 //!    step rate per actor.
 //!
-//! Usage: `metaworld-bench [--workers P] [--seconds S] [--iterations N] [--threads T]
-//! [--benchmark metaworld:ML45] [--ray-address ADDR --rounds R --envs-per-worker M]`. `--threads` is libtorch's intra-op threads, 1 by default as in
-//! `sdvt-train`: with 2, OpenMP's spinning threads take CPU from the workers while they step.
+//! Usage: `metaworld-bench --help`. `--threads` is libtorch's intra-op threads, 1 by default as
+//! in `sdvt-train`: with 2, OpenMP's spinning threads take CPU from the workers while they step.
 
+use clap::Parser;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sdvt_core::config::{BenchmarkName, Config, MetaWorldSet};
@@ -30,9 +30,35 @@ use std::cell::Cell;
 use std::rc::Rc;
 use std::time::Instant;
 
-fn arg(name: &str) -> Option<String> {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1).cloned())
+/// Meta-World v3 speed with P worker processes: raw stepping, then the trainer end to end (or,
+/// with `--ray-address`, local worker processes against Ray actors).
+#[derive(Parser)]
+#[command(name = "metaworld-bench")]
+struct Args {
+    /// Worker processes (P), one slot each.
+    #[arg(long, default_value_t = metaworld::DEFAULT_WORKERS)]
+    workers: usize,
+    /// Seconds of raw stepping (per round with `--ray-address`).
+    #[arg(long, default_value_t = 20.0)]
+    seconds: f64,
+    /// Meta-training iterations of the end-to-end figure.
+    #[arg(long, default_value_t = 1)]
+    iterations: u64,
+    /// libtorch's intra-op threads.
+    #[arg(long, default_value_t = 1)]
+    threads: i32,
+    /// The Meta-World benchmark.
+    #[arg(long, default_value = "metaworld:ML10")]
+    benchmark: String,
+    /// Compare local workers with Ray actors on this cluster (`local` for a local one).
+    #[arg(long = "ray-address", value_name = "ADDR")]
+    ray_address: Option<String>,
+    /// Alternating rounds of the Ray comparison.
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
+    /// Env slots per worker in the Ray comparison.
+    #[arg(long = "envs-per-worker", default_value_t = 1)]
+    envs_per_worker: usize,
 }
 
 fn rss_mib(pid: u32) -> f64 {
@@ -138,9 +164,8 @@ fn median(values: &[f64]) -> f64 {
 
 /// Local worker processes against Ray actors, the same number of each and `--envs-per-worker`
 /// slots in each, in alternating rounds.
-fn compare_with_ray(set: &MetaWorldSet, workers: usize, seconds: f64, address: &str) -> anyhow::Result<()> {
-    let rounds: usize = arg("--rounds").map_or(Ok(3), |v| v.parse())?;
-    let envs_per_worker: usize = arg("--envs-per-worker").map_or(Ok(1), |v| v.parse())?;
+fn compare_with_ray(set: &MetaWorldSet, args: &Args, address: &str) -> anyhow::Result<()> {
+    let Args { workers, seconds, rounds, envs_per_worker, .. } = *args;
     let slots = workers * envs_per_worker;
     let local = PoolOptions { workers: Some(workers), ..Default::default() };
     let placement =
@@ -170,15 +195,13 @@ fn compare_with_ray(set: &MetaWorldSet, workers: usize, seconds: f64, address: &
 }
 
 fn main() -> anyhow::Result<()> {
-    let workers: usize = arg("--workers").map_or(Ok(metaworld::DEFAULT_WORKERS), |v| v.parse())?;
-    let seconds: f64 = arg("--seconds").map_or(Ok(20.0), |v| v.parse())?;
-    let iterations: u64 = arg("--iterations").map_or(Ok(1), |v| v.parse())?;
-    let threads: i32 = arg("--threads").map_or(Ok(1), |v| v.parse())?;
+    let args = Args::parse();
+    let (workers, seconds, iterations, threads) = (args.workers, args.seconds, args.iterations, args.threads);
     tch::set_num_threads(threads);
-    let name: BenchmarkName = arg("--benchmark").as_deref().unwrap_or("metaworld:ML10").parse()?;
+    let name: BenchmarkName = args.benchmark.parse()?;
     let BenchmarkName::MetaWorld(set) = &name else { anyhow::bail!("--benchmark {name} is not Meta-World") };
-    if let Some(address) = arg("--ray-address") {
-        let outcome = compare_with_ray(set, workers, seconds, &address);
+    if let Some(address) = &args.ray_address {
+        let outcome = compare_with_ray(set, &args, address);
         metaworld::ray::shutdown();
         return outcome;
     }

@@ -9,14 +9,14 @@
 //! meta-training iterations (collection, PPO, VAE updates), in frames per second with the
 //! share of each part.
 //!
-//! Usage: `cargo run --release -p sdvt-trainer --bin native-bench [-- --seconds S] [--iterations N]
-//! [--native-world v1|v2] [--set KEY=VALUE ...]` (`--set` overrides the `cpu` profile as in `sdvt-train`).
+//! Usage: `native-bench --help` (`cargo run --release -p sdvt-trainer --bin native-bench -- --help`).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::hint::black_box;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use clap::Parser;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sdvt_trainer::native::{NativeEnv, Split, Task, World, WorldVersion, ACTION_DIM, MAX_OBS_DIM, NUM_VARIANTS};
@@ -87,33 +87,28 @@ fn pass(world: &World, task: &Task, actions: &[f32], cursor: &mut usize) -> Pass
     Pass { steps, elapsed: start.elapsed(), successes, checksum }
 }
 
-fn main() -> anyhow::Result<()> {
-    let mut seconds = 3.0f64;
-    let mut iterations = 8u64;
-    let mut sets = Vec::new();
-    let mut version = WorldVersion::DEFAULT;
-    let mut args = std::env::args().skip(1);
-    while let Some(arg) = args.next() {
-        match arg.as_str() {
-            "--seconds" => {
-                seconds = args.next().ok_or_else(|| anyhow::anyhow!("--seconds needs a value"))?.parse()?;
-            }
-            "--iterations" => {
-                iterations = args.next().ok_or_else(|| anyhow::anyhow!("--iterations needs a value"))?.parse()?;
-            }
-            "--set" => sets.push(args.next().ok_or_else(|| anyhow::anyhow!("--set needs KEY=VALUE"))?),
-            "--native-world" => {
-                version = WorldVersion::from_name(
-                    &args.next().ok_or_else(|| anyhow::anyhow!("--native-world needs v1 or v2"))?,
-                )?;
-            }
-            other => anyhow::bail!(
-                "unknown argument `{other}` (usage: native-bench [--seconds S] [--iterations N] [--native-world v1|v2] \
-                 [--set KEY=VALUE])"
-            ),
-        }
-    }
+/// Raw native-benchmark steps per second on one core, then the SDVT trainer end to end with
+/// each part of an iteration beside its bare counterpart.
+#[derive(Parser)]
+#[command(name = "native-bench")]
+struct Args {
+    /// Seconds of raw stepping.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+    /// Meta-training iterations of the end-to-end figure.
+    #[arg(long, default_value_t = 8)]
+    iterations: u64,
+    /// The native world: v1 or v2.
+    #[arg(long = "native-world", value_name = "VERSION", default_value = WorldVersion::DEFAULT.name(),
+          value_parser = |name: &str| WorldVersion::from_name(name).map_err(|e| e.to_string()))]
+    native_world: WorldVersion,
+    /// A `cpu`-profile override for the trainer, as in `sdvt-train --set` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+}
 
+fn main() -> anyhow::Result<()> {
+    let Args { seconds, iterations, native_world: version, sets } = Args::parse();
     let world = World::builtin(version)?;
     let split = Split::default_for(version)?;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
