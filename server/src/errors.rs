@@ -174,13 +174,20 @@ impl ApiError {
     }
 
     /// A step-protocol error about a field of a request; `prefix` locates the record
-    /// (`trajectory[3].` on REST compositions), empty for steps.
+    /// (`trajectory[3]` on REST compositions, `steps[3]` on gRPC), empty for steps. A session
+    /// stepped after its final step is in the wrong state (FAILED_PRECONDITION); a composition
+    /// record after the final one is a bad argument, and names that record.
     pub fn protocol(error: &ProtocolError, prefix: &str) -> Self {
         match error {
-            ProtocolError::Finished => Self::new(
+            ProtocolError::Finished if prefix.is_empty() => Self::new(
                 Code::FailedPrecondition,
                 "the meta-episode already ended with a final step; close the session",
             ),
+            ProtocolError::Finished => Self {
+                code: Code::InvalidArgument,
+                message: format!("{prefix}: a record after the final one (the trajectory ended with a final step)"),
+                field: Some(prefix.to_owned()),
+            },
             other => {
                 let message = if prefix.is_empty() { other.to_string() } else { format!("{prefix}: {other}") };
                 let field = other.field().map(|f| format!("{prefix}{}{f}", if prefix.is_empty() { "" } else { "." }));
@@ -263,6 +270,9 @@ mod tests {
         assert!(e.message.starts_with("trajectory[4]: "), "{}", e.message);
         let e = ApiError::protocol(&ProtocolError::Finished, "");
         assert_eq!((e.code, e.field), (Code::FailedPrecondition, None));
+        let e = ApiError::protocol(&ProtocolError::Finished, "steps[7]");
+        assert_eq!((e.code, e.field.as_deref()), (Code::InvalidArgument, Some("steps[7]")));
+        assert!(e.message.starts_with("steps[7]: "), "{}", e.message);
         let status = ApiError::invalid("seq", "bad").to_status();
         assert_eq!(status.metadata().get(FIELD_METADATA_KEY).unwrap(), "seq");
     }

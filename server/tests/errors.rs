@@ -82,6 +82,14 @@ async fn grpc_errors_name_their_code_and_field() {
         Some("steps[1].obs"),
     );
     expect_error(c.compute_composition(compose(vec![no_action])).await, Code::InvalidArgument, Some("steps[0].action"));
+    let last = proto::StepRecord { reward: Some(0.0), terminal_obs: obs(6, 1), r#final: true, ..Default::default() };
+    let more = proto::StepRecord { obs: obs(6, 2), reward: Some(0.0), action: vec![0.0; 2], ..Default::default() };
+    let status = expect_error(
+        c.compute_composition(compose(vec![good.clone(), last, more])).await,
+        Code::InvalidArgument,
+        Some("steps[2]"),
+    );
+    assert!(status.message().contains("after the final"), "{}", status.message());
     let ok = c.compute_composition(compose(vec![good])).await.unwrap().into_inner();
     assert_eq!((ok.beliefs.len(), ok.top_subtasks.len()), (1, 3));
 
@@ -220,6 +228,15 @@ async fn rest_errors_map_to_http_statuses_with_json_bodies() {
         400,
         "INVALID_ARGUMENT",
         Some("trajectory[1].obs"),
+    )
+    .await;
+    let last = json!({"reward": 0.0, "terminal_obs": obs(6, 1), "final": true});
+    let more = json!({"obs": obs(6, 2), "reward": 0.0, "action": [0.0, 0.0]});
+    expect_rest(
+        post("/v1/compositions", json!({"model": "a", "trajectory": [good, last, more]})).await.unwrap(),
+        400,
+        "INVALID_ARGUMENT",
+        Some("trajectory[2]"),
     )
     .await;
 
