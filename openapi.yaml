@@ -197,6 +197,7 @@ paths:
           content:
             application/json:
               schema: { $ref: "#/components/schemas/SessionInfo" }
+        "400": { $ref: "#/components/responses/InvalidArgument" }
         "401": { $ref: "#/components/responses/Unauthenticated" }
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/FailedPrecondition" }
@@ -211,6 +212,7 @@ paths:
           content:
             application/json:
               schema: { $ref: "#/components/schemas/CloseResponse" }
+        "400": { $ref: "#/components/responses/InvalidArgument" }
         "401": { $ref: "#/components/responses/Unauthenticated" }
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/FailedPrecondition" }
@@ -250,6 +252,7 @@ paths:
           content:
             application/json:
               schema: { $ref: "#/components/schemas/SnapshotResponse" }
+        "400": { $ref: "#/components/responses/InvalidArgument" }
         "401": { $ref: "#/components/responses/Unauthenticated" }
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/FailedPrecondition" }

@@ -12,7 +12,8 @@ use crate::proto;
 use crate::service::Service;
 use crate::validation::{integer, Step};
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, FromRequest, Path, Request, State};
+use axum::extract::{DefaultBodyLimit, FromRequest, FromRequestParts, Path, Request, State};
+use axum::http::request::Parts;
 use axum::http::{header, HeaderValue, Method, StatusCode, Uri};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -71,7 +72,8 @@ fn json_error(error: serde_path_to_error::Error<serde_json::Error>) -> ApiError 
         let error = ApiError::new(Code::InvalidArgument, format!("the body is not valid JSON: {message}"));
         return if inner.is_eof() || path == "." { error } else { error.with_field(path) };
     }
-    let named = backticked(&message, "unknown field `").or_else(|| backticked(&message, "missing field `"));
+    let named =
+        ["unknown field `", "missing field `", "duplicate field `"].into_iter().find_map(|m| backticked(&message, m));
     let field = match named {
         Some(name) if path == "." => name.to_owned(),
         Some(name) if path == name || path.ends_with(&format!(".{name}")) => path,
@@ -79,6 +81,23 @@ fn json_error(error: serde_path_to_error::Error<serde_json::Error>) -> ApiError 
         None => path,
     };
     ApiError::invalid(field, message)
+}
+
+/// One path segment (a session or model id), percent-decoded. One that does not decode (to
+/// UTF-8) is a JSON 400 naming `path`, as every other error is (axum's own answer is plain text).
+pub struct Segment(pub String);
+
+impl<S: Send + Sync> FromRequestParts<S> for Segment {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
+        match Path::<String>::from_request_parts(parts, state).await {
+            Ok(Path(segment)) => Ok(Segment(segment)),
+            Err(rejection) => {
+                Err(ApiError::invalid("path", format!("the path does not decode: {}", rejection.body_text())))
+            }
+        }
+    }
 }
 
 /// Whether the body timeout is among the causes of `error`.
@@ -350,11 +369,7 @@ fn model_segment_allows(segment: &str) -> &'static str {
 }
 
 /// `GET /v1/models/{id}`; `{id}:reload` is an action, for POST only.
-async fn get_model(
-    State(state): State<AppState>,
-    Path(id): Path<String>,
-    uri: Uri,
-) -> Result<Json<ModelJson>, Response> {
+async fn get_model(State(state): State<AppState>, Segment(id): Segment, uri: Uri) -> Result<Json<ModelJson>, Response> {
     if model_segment_allows(&id) == "POST" {
         return Err(method_not_allowed(&Method::GET, uri.path(), "POST"));
     }
@@ -364,7 +379,7 @@ async fn get_model(
 /// `POST /v1/models/{id}:reload` (the `:reload` suffix is part of the path segment).
 async fn model_action(
     State(state): State<AppState>,
-    Path(segment): Path<String>,
+    Segment(segment): Segment,
     uri: Uri,
 ) -> Result<Json<ModelJson>, Response> {
     match segment.rsplit_once(':') {
@@ -418,7 +433,7 @@ async fn create_session(
 
 async fn step(
     State(state): State<AppState>,
-    Path(id): Path<String>,
+    Segment(id): Segment,
     JsonBody(step): JsonBody<Step>,
 ) -> ApiResult<StepJson> {
     let r = state.service.step(&id, step).await?;
@@ -434,7 +449,7 @@ async fn step(
     }))
 }
 
-async fn get_session(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<SessionJson> {
+async fn get_session(State(state): State<AppState>, Segment(id): Segment) -> ApiResult<SessionJson> {
     let s = state.service.get_session(&id)?;
     Ok(Json(SessionJson {
         session_id: s.session_id,
@@ -451,7 +466,7 @@ async fn get_session(State(state): State<AppState>, Path(id): Path<String>) -> A
     }))
 }
 
-async fn snapshot(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<SnapshotJson> {
+async fn snapshot(State(state): State<AppState>, Segment(id): Segment) -> ApiResult<SnapshotJson> {
     let s = state.service.snapshot(&id)?;
     Ok(Json(SnapshotJson { snapshot: base64::engine::general_purpose::STANDARD.encode(&s.snapshot), epoch: s.epoch }))
 }
@@ -464,7 +479,7 @@ async fn restore(State(state): State<AppState>, JsonBody(body): JsonBody<Restore
     Ok(Json(RestoreJson { session_id: r.session_id, epoch: r.epoch, next_seq: r.next_seq }))
 }
 
-async fn close_session(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<CloseJson> {
+async fn close_session(State(state): State<AppState>, Segment(id): Segment) -> ApiResult<CloseJson> {
     let r = state.service.close(&id)?;
     Ok(Json(CloseJson { steps: r.steps, rollouts: r.rollouts }))
 }

@@ -192,6 +192,13 @@ async fn rest_errors_map_to_http_statuses_with_json_bodies() {
         .await
         .unwrap();
     expect_rest(inf, 400, "INVALID_ARGUMENT", Some("reward")).await;
+    let raw = |body: String| http.post(server.url(&steps)).header("content-type", "application/json").body(body).send();
+    let twice = raw(format!("{{\"epoch\":1,\"seq\":1,\"seq\":2,\"obs\":{:?},\"reward\":0}}", obs(6, 1)));
+    let body = expect_rest(twice.await.unwrap(), 400, "INVALID_ARGUMENT", Some("seq")).await;
+    assert!(body["error"]["message"].as_str().unwrap().contains("duplicate field"), "{body}");
+    // A path segment that does not decode to UTF-8 gets the JSON error too.
+    let undecodable = http.get(server.url("/v1/sessions/%FF%FE")).send().await.unwrap();
+    expect_rest(undecodable, 400, "INVALID_ARGUMENT", Some("path")).await;
     let typed = post(&steps, json!({"epoch": 1, "seq": 1, "obs": [0, 0, "x", 0, 0, 0], "reward": 0})).await.unwrap();
     expect_rest(typed, 400, "INVALID_ARGUMENT", Some("obs[2]")).await;
     let malformed = http.post(server.url(&steps)).body("{\"epoch\": 1,").send().await.unwrap();

@@ -225,12 +225,16 @@ def test_every_operation_matches_openapi(servers):
     info = api.call("GET", "/v1/sessions/{id}", f"/v1/sessions/{sid}", expect=200).json()
     assert (info["next_seq"], info["steps"]) == (2, 1)
     api.call("GET", "/v1/sessions/{id}", "/v1/sessions/0000", expect=404)
+    # A path segment that does not decode to UTF-8: the JSON error naming `path`.
+    err = api.call("GET", "/v1/sessions/{id}", "/v1/sessions/%FF%FE", expect=400).json()
+    assert err["error"]["field"] == "path"
     api.call("GET", "/v1/sessions/{id}", f"/v1/sessions/{sid}", expect=401, auth=False)
 
     snap_tmpl = "/v1/sessions/{id}/snapshot"
     snap = api.call("POST", snap_tmpl, f"/v1/sessions/{sid}/snapshot", expect=200).json()
     assert base64.b64decode(snap["snapshot"]).startswith(b"SDVTSNAP")
     api.call("POST", snap_tmpl, "/v1/sessions/0000/snapshot", expect=404)
+    api.call("POST", snap_tmpl, "/v1/sessions/%FF/snapshot", expect=400)
     api.call("POST", snap_tmpl, f"/v1/sessions/{sid}/snapshot", expect=401, auth=False)
     spare_snap = api.call("POST", snap_tmpl, f"/v1/sessions/{spare}/snapshot", expect=200).json()["snapshot"]
 
@@ -249,6 +253,7 @@ def test_every_operation_matches_openapi(servers):
     assert closed == {"steps": 0, "rollouts": 0}
     api.call("DELETE", close, f"/v1/sessions/{spare}", expect=409)
     api.call("DELETE", close, "/v1/sessions/0000", expect=404)
+    api.call("DELETE", close, "/v1/sessions/%FF", expect=400)
     api.call("DELETE", close, f"/v1/sessions/{sid}", expect=401, auth=False)
     api.call("GET", "/v1/sessions/{id}", f"/v1/sessions/{spare}", expect=409)
     api.call("POST", snap_tmpl, f"/v1/sessions/{spare}/snapshot", expect=409)
