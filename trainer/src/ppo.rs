@@ -126,16 +126,12 @@ pub fn ppo_update(
 ) -> PpoStats {
     let config = model.config.clone();
     let advantages = normalised_advantages(batch);
-    model.policy.update_normalisers(&PolicyInput {
-        state: &batch.states,
-        latent: &batch.latents,
-        omega: &batch.omegas,
-    });
+    let whole = PolicyInput { state: &batch.states, latent: &batch.latents, omega: &batch.omegas };
+    model.policy.update_normalisers(&whole);
     let mut policy_pass = PolicyPass::new(pass);
     // Old log-probs with the current weights and the new normaliser statistics (ratio 1 at first).
-    let input = PolicyInput { state: &batch.states, latent: &batch.latents, omega: &batch.omegas };
     let old_log_probs =
-        tch::no_grad(|| model.policy.log_prob(&policy_pass.action_mean(&model.policy, &input), &batch.actions));
+        tch::no_grad(|| model.policy.log_prob(&policy_pass.action_mean(&model.policy, &whole), &batch.actions));
     let clip = config.ppo_clip_param;
     let mut stats = PpoStats::default();
     let mut updates = 0.0;
