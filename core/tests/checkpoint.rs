@@ -4,11 +4,12 @@ use common::{ml10, model};
 use sdvt_core::checkpoint::{
     self, BenchmarkRecord, CheckpointError, CheckpointInfo, MANIFEST_FILE, MANIFEST_HASH_FILE, WEIGHTS_FILE,
 };
+use sdvt_core::noise::NoiseStream;
 use sdvt_core::policy::PolicyInput;
 use sdvt_core::{ConfigSource, ParamGroup};
 use std::fs;
 use std::path::Path;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Kind};
 
 fn info() -> CheckpointInfo {
     CheckpointInfo {
@@ -34,10 +35,11 @@ fn info() -> CheckpointInfo {
 fn trained_looking_model() -> sdvt_core::SdvtModel {
     let mut m = model("sdvt-lw", "paper", &[]);
     // Non-trivial normaliser statistics (they live in the manifest).
-    tch::manual_seed(1);
-    let state = Tensor::randn([50, 40], (Kind::Float, Device::Cpu));
-    let latent = Tensor::randn([50, 10], (Kind::Float, Device::Cpu)) * 3.0;
-    let omega = Tensor::rand([50, 5], (Kind::Float, Device::Cpu)).softmax(-1, Kind::Float);
+    // Our own seeded stream: libtorch's global generator is shared by tests running in parallel.
+    let mut stream = NoiseStream::new(1);
+    let state = stream.normal_tensor(&[50, 40]);
+    let latent = stream.normal_tensor(&[50, 10]) * 3.0;
+    let omega = stream.normal_tensor(&[50, 5]).softmax(-1, Kind::Float);
     m.policy.update_normalisers(&PolicyInput { state: &state, latent: &latent, omega: &omega });
     m
 }

@@ -184,12 +184,16 @@ fn gumbel_softmax_rows_sum_to_one_and_argmax_follows_softmax() {
 fn tiny_batch(steps: i64, batch: i64) -> VaeBatch {
     let s = METAWORLD_DIMS.state_dim() as i64;
     let a = METAWORLD_DIMS.action_dim as i64;
-    tch::manual_seed(3);
+    // A seeded stream of our own, not libtorch's global generator: tests run in parallel
+    // threads and would race on it. Seed 4 leaves no decoder ReLU input within float noise of
+    // zero; at seeds 3 and 5 libtorch's own gradients move by 1e-3 when the actions move by
+    // 1e-6, so no two float orderings can agree there to the tolerances below.
+    let mut stream = NoiseStream::new(4);
     VaeBatch {
-        prev_states: Tensor::randn([steps, batch, s], (Kind::Float, Device::Cpu)),
-        actions: Tensor::randn([steps, batch, a], (Kind::Float, Device::Cpu)),
-        next_states: Tensor::randn([steps, batch, s], (Kind::Float, Device::Cpu)),
-        rewards: Tensor::rand([steps, batch, 1], (Kind::Float, Device::Cpu)) * 10.0,
+        prev_states: stream.normal_tensor(&[steps, batch, s]),
+        actions: stream.normal_tensor(&[steps, batch, a]),
+        next_states: stream.normal_tensor(&[steps, batch, s]),
+        rewards: stream.normal_tensor(&[steps, batch, 1]).abs() * 10.0,
     }
 }
 
@@ -336,10 +340,12 @@ fn policy_gradients(
     let (states, latent, omega) = policy_inputs(m, steps, batch);
     let (mean, value) = policy_pass.forward(&m.policy, &PolicyInput { state: &states, latent: &latent, omega: &omega });
     let rows = mean.size()[0];
-    tch::manual_seed(4);
-    let actions = Tensor::randn_like(&mean);
-    let advantages = Tensor::randn([rows, 1], (Kind::Float, Device::Cpu));
-    let returns = Tensor::randn([rows, 1], (Kind::Float, Device::Cpu)) * 3.0;
+    // The critic bias's gradient is a mean of value errors of both signs; at some seeds (6) it
+    // cancels to where float ordering alone moves it by 5e-5 relative. Seed 5 does not.
+    let mut stream = NoiseStream::new(5);
+    let actions = stream.normal_tensor(&mean.size());
+    let advantages = stream.normal_tensor(&[rows, 1]);
+    let returns = stream.normal_tensor(&[rows, 1]) * 3.0;
     let loss = -(m.policy.log_prob(&mean, &actions) * advantages).mean(Kind::Float)
         + value.smooth_l1_loss(&returns, tch::Reduction::Mean, 1.0) * 0.25
         - m.policy.entropy() * 0.01;
