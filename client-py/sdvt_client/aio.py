@@ -110,6 +110,7 @@ class AsyncClient(Connection):
     replicated endpoint, but do not fail over (docs/replicas.md)."""
 
     channel_factory = staticmethod(grpc.aio.insecure_channel)
+    secure_channel_factory = staticmethod(grpc.aio.secure_channel)
 
     async def _call(self, method: str, request: Any, *, metadata: list[tuple[str, str]] | None = None) -> Any:
         metadata = self._metadata if metadata is None else metadata

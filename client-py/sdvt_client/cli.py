@@ -8,6 +8,7 @@ composition heatmap.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -48,7 +49,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--evaluation-episodes", type=int, default=3, help="metaworld-v3: per goal, end on success")
     parser.add_argument("--mcap-dir", type=Path, default=None, help="log every trial to an MCAP file here")
     parser.add_argument("--out", type=Path, default=Path("runs/eval"), help="output folder (default runs/eval)")
+    parser.add_argument("--tls-ca", type=Path, help="TLS, trusting this CA file (default: $SDVT_TLS_CA)")
+    parser.add_argument("--tls-client-cert", type=Path, help="mutual TLS: this certificate chain (PEM)")
+    parser.add_argument("--tls-client-key", type=Path, help="mutual TLS: the key of --tls-client-cert (PEM)")
     args = parser.parse_args(argv)
+    # Through the environment, as the token: every worker's client reads it (tls_credentials).
+    for variable, value in [
+        ("SDVT_TLS_CA", args.tls_ca),
+        ("SDVT_TLS_CLIENT_CERT", args.tls_client_cert),
+        ("SDVT_TLS_CLIENT_KEY", args.tls_client_key),
+    ]:
+        if value is not None:
+            os.environ[variable] = str(value)
     try:
         table = evaluate(
             args.benchmark,

@@ -25,6 +25,7 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Self
 
 import grpc
@@ -70,6 +71,35 @@ CHANNEL_OPTIONS = [
 def server_address(server: str | None = None) -> str:
     """The gRPC address: the argument, else `SDVT_SERVER`, else 127.0.0.1:50051."""
     return server or os.environ.get("SDVT_SERVER") or DEFAULT_SERVER
+
+
+PemSource = str | os.PathLike[str] | bytes
+
+
+def _pem(source: PemSource) -> bytes:
+    """PEM bytes as given, or read from the file a path names."""
+    return source if isinstance(source, bytes) else Path(source).read_bytes()
+
+
+def tls_credentials(
+    tls: bool | PemSource | None = None, client_cert: tuple[PemSource, PemSource] | None = None
+) -> grpc.ChannelCredentials | None:
+    """The channel's TLS credentials (docs/serving.md, "Running it off loopback"), None for
+    plain text. `tls`: True trusts the system's roots, a path or PEM bytes trusts that CA,
+    False is plain text; None reads `SDVT_TLS_CA` (a CA file; `SDVT_TLS=1` for the system's
+    roots). `client_cert` is (certificate chain, private key) for mutual TLS; None reads
+    `SDVT_TLS_CLIENT_CERT` and `SDVT_TLS_CLIENT_KEY`."""
+    if tls is None:
+        tls = os.environ.get("SDVT_TLS_CA") or os.environ.get("SDVT_TLS") in ("1", "true")
+    if client_cert is None and os.environ.get("SDVT_TLS_CLIENT_CERT"):
+        client_cert = (os.environ["SDVT_TLS_CLIENT_CERT"], os.environ.get("SDVT_TLS_CLIENT_KEY", ""))
+    if tls is False:
+        if client_cert is not None:
+            raise ValueError("a client certificate needs TLS: give tls=True or a CA")
+        return None
+    roots = None if tls is True else _pem(tls)
+    chain, key = (None, None) if client_cert is None else (_pem(client_cert[0]), _pem(client_cert[1]))
+    return grpc.ssl_channel_credentials(root_certificates=roots, private_key=key, certificate_chain=chain)
 
 
 @dataclass(frozen=True)
@@ -459,9 +489,11 @@ class Session(SessionBase):
 class Connection:
     """What the sync `Client` and the asyncio `AsyncClient` share: the address, the deadline of
     every call, the default step transport, the token's metadata, and a channel made by the
-    subclass's `channel_factory`."""
+    subclass's `channel_factory` (plain text) or `secure_channel_factory` (TLS: `tls` and
+    `client_cert` as `tls_credentials` reads them)."""
 
     channel_factory: Any = None
+    secure_channel_factory: Any = None
 
     def __init__(
         self,
@@ -470,20 +502,29 @@ class Connection:
         token: str | None = None,
         timeout: float = 30.0,
         streaming: bool = True,
+        tls: bool | PemSource | None = None,
+        client_cert: tuple[PemSource, PemSource] | None = None,
     ):
         self.address = server_address(server)
         self.timeout = timeout
         self.streaming = streaming
         token = token or os.environ.get("SDVT_TOKEN")
         self._metadata = [("authorization", f"Bearer {token}")] if token else []
-        self._channel = type(self).channel_factory(self.address, options=CHANNEL_OPTIONS)
+        credentials = tls_credentials(tls, client_cert)
+        self.tls = credentials is not None
+        if credentials is None:
+            self._channel = type(self).channel_factory(self.address, options=CHANNEL_OPTIONS)
+        else:
+            self._channel = type(self).secure_channel_factory(self.address, credentials, options=CHANNEL_OPTIONS)
         self._stub = pb_grpc.PolicyServiceStub(self._channel)
 
 
 class Client(Connection):
     """A connection to sdvt-server's gRPC port (context manager).
 
-    `server` defaults to `SDVT_SERVER` (else 127.0.0.1:50051), `token` to `SDVT_TOKEN`.
+    `server` defaults to `SDVT_SERVER` (else 127.0.0.1:50051), `token` to `SDVT_TOKEN`; `tls`
+    and `client_cert` (TLS, mutual TLS) to `SDVT_TLS_CA` and `SDVT_TLS_CLIENT_CERT`/`_KEY`, as
+    `tls_credentials` says.
     `timeout` (seconds) bounds every call, each step on a stream included: a server that does
     not answer in time gives `SdvtError` DEADLINE_EXCEEDED naming the step. Read-only calls are
     retried on UNAVAILABLE with backoff (`READ_ONLY_METHODS`); steps never are.
@@ -493,6 +534,7 @@ class Client(Connection):
     those settings, `False` off. Sessions under failover survive the loss of their replica."""
 
     channel_factory = staticmethod(grpc.insecure_channel)
+    secure_channel_factory = staticmethod(grpc.secure_channel)
 
     def __init__(self, server: str | None = None, *, failover: bool | Failover | None = None, **kwargs: Any):
         super().__init__(server, **kwargs)

@@ -58,6 +58,17 @@ def _over_grpc(client: Client, steps: list[pb.StepRecord], model: str, seed: int
     )
 
 
+def _rest_tls() -> dict[str, Any]:
+    """requests' TLS arguments for an https:// REST URL, from the variables the gRPC client
+    reads (client.tls_credentials): the CA to trust and a client certificate."""
+    tls: dict[str, Any] = {}
+    if os.environ.get("SDVT_TLS_CA"):
+        tls["verify"] = os.environ["SDVT_TLS_CA"]
+    if os.environ.get("SDVT_TLS_CLIENT_CERT"):
+        tls["cert"] = (os.environ["SDVT_TLS_CLIENT_CERT"], os.environ.get("SDVT_TLS_CLIENT_KEY", ""))
+    return tls
+
+
 def _over_rest(url: str, steps: list[dict[str, Any]], model: str, seed: int | None, top: int, token, timeout):
     body: dict[str, Any] = {"trajectory": steps, "top": top}
     if model:
@@ -67,7 +78,7 @@ def _over_rest(url: str, steps: list[dict[str, Any]], model: str, seed: int | No
     headers = {"authorization": f"Bearer {token}"} if token else {}
     endpoint = f"{url.rstrip('/')}/v1/compositions"
     try:
-        response = requests.post(endpoint, json=body, headers=headers, timeout=timeout)
+        response = requests.post(endpoint, json=body, headers=headers, timeout=timeout, **_rest_tls())
     except requests.RequestException as error:
         raise SdvtError("UNAVAILABLE", f"POST {endpoint} failed: {error}") from None
     if response.status_code != 200:

@@ -12,7 +12,7 @@ use crate::models::Registry;
 use crate::service::{reaper, Service};
 use crate::sessions::SessionStore;
 use crate::snapshot::SnapshotKey;
-use crate::{grpc, rest};
+use crate::{grpc, rest, tls};
 use anyhow::Context;
 use std::io::Write;
 use std::sync::Arc;
@@ -34,14 +34,19 @@ async fn terminated() {
 }
 
 pub async fn run(settings: Settings) -> anyhow::Result<()> {
+    for warning in settings.warnings() {
+        tracing::warn!("{warning}");
+    }
+    // Each port holds up to its connections and its handshakes.
     let max_connections = match connections::raise_descriptor_limit() {
-        Ok(room) if (room as usize) < settings.max_connections => {
+        Ok(room) if (room as usize) / 2 < settings.max_connections + settings.max_handshakes => {
+            let lowered = ((room as usize) / 2).saturating_sub(settings.max_handshakes).max(1);
             tracing::warn!(
-                max_connections = room,
+                max_connections = lowered,
                 configured = settings.max_connections,
                 "--max-connections lowered to what the descriptor limit leaves room for"
             );
-            (room as usize).max(1)
+            lowered
         }
         Ok(_) => settings.max_connections,
         Err(e) => {
@@ -101,7 +106,14 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         .with_context(|| format!("--http-addr {}", settings.http_addr))?;
     let http_addr = http_listener.local_addr()?;
     let header_timeout = Duration::from_millis(settings.header_timeout_ms);
-    let gate = Gate::new(max_connections, header_timeout);
+    let tls = match (&settings.tls_cert, &settings.tls_key) {
+        (Some(cert), Some(key)) => {
+            let files = tls::TlsFiles { cert, key, client_ca: settings.tls_client_ca.as_deref() };
+            Some(tls::acceptors(&files)?)
+        }
+        _ => None,
+    };
+    let gate = Gate::new(max_connections, settings.max_handshakes, header_timeout, tls);
 
     let (stop, stopped) = tokio::sync::watch::channel(false);
     let until_stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
@@ -111,6 +123,7 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
     let options = grpc::GrpcOptions {
         max_message_bytes: settings.max_message_bytes,
         keepalive: settings.keepalive(),
+        max_concurrent_streams: settings.max_concurrent_streams,
         auth: auth.clone(),
     };
     let grpc_incoming = connections::admit(grpc_listener, gate.clone(), Port::Grpc);
@@ -122,14 +135,20 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         max_body_bytes: settings.max_message_bytes,
         body_timeout: Duration::from_millis(settings.body_timeout_ms),
     };
-    let http = rest::HttpOptions { header_timeout, keepalive: settings.keepalive() };
+    let http = rest::HttpOptions {
+        header_timeout,
+        keepalive: settings.keepalive(),
+        max_concurrent_streams: settings.max_concurrent_streams,
+    };
     let http_incoming = connections::admit(http_listener, gate, Port::Http);
     let mut rest_task = tokio::spawn(rest::serve(state, http_incoming, http, until_stopped(stopped.clone())));
     let reaper_task = tokio::spawn(reaper(service.clone()));
 
     println!("sdvt-server listening grpc={grpc_addr} http={http_addr}");
     std::io::stdout().flush()?;
-    tracing::info!(%grpc_addr, %http_addr, token = settings.token.is_some(), "serving");
+    let tls = settings.tls_cert.is_some();
+    let mutual = settings.tls_client_ca.is_some();
+    tracing::info!(%grpc_addr, %http_addr, token = settings.token.is_some(), tls, mutual_tls = mutual, "serving");
 
     let early = tokio::select! {
         _ = terminated() => None,

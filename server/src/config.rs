@@ -81,21 +81,44 @@ pub struct Cli {
     /// Largest request message (gRPC) or body (REST), in bytes
     #[arg(long, env = "SDVT_MAX_MESSAGE_BYTES")]
     pub max_message_bytes: Option<usize>,
-    /// Require `authorization: Bearer TOKEN` on everything except the health endpoints.
+    /// Require `authorization: Bearer TOKEN` on everything except the health endpoints
+    /// (prefer SDVT_TOKEN to the flag: a command line is visible to every user of the host).
     #[arg(long, env = "SDVT_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// Serve TLS on both ports with this PEM certificate chain (with --tls-key)
+    /// [default: plain text]
+    #[arg(long, env = "SDVT_TLS_CERT", value_name = "FILE")]
+    pub tls_cert: Option<PathBuf>,
+    /// The PEM private key of --tls-cert
+    #[arg(long, env = "SDVT_TLS_KEY", value_name = "FILE")]
+    pub tls_key: Option<PathBuf>,
+    /// Require a client certificate signed by one of these PEM CAs (mutual TLS; needs
+    /// --tls-cert) [default: no client certificate asked for]
+    #[arg(long, env = "SDVT_TLS_CLIENT_CA", value_name = "FILE")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// Serve a non-loopback address although neither --token nor --tls-client-ca
+    /// authenticates clients (logged as a warning at start)
+    #[arg(long, env = "SDVT_ALLOW_UNAUTHENTICATED", value_name = "BOOL", num_args = 0..=1, default_missing_value = "true")]
+    pub allow_unauthenticated: Option<bool>,
     /// Log filter (tracing EnvFilter syntax), JSON lines on stderr
     #[arg(long, env = "SDVT_LOG")]
     pub log: Option<String>,
     /// HTTP/2 keepalive ping interval in seconds (both ports; 0 disables)
     #[arg(long, env = "SDVT_KEEPALIVE_S")]
     pub keepalive_s: Option<u64>,
-    /// Most open connections, both ports together; more are closed at once (capped by the
-    /// descriptor limit)
+    /// Most open connections per port that completed their handshake; more are closed at once
+    /// (capped by the descriptor limit)
     #[arg(long, env = "SDVT_MAX_CONNECTIONS")]
     pub max_connections: Option<usize>,
-    /// A new connection must send its first bytes, and a REST request its head (also the next
-    /// one on a kept-alive connection), within this many milliseconds
+    /// Most connections per port still in their handshake (TLS, the HTTP/2 preface and
+    /// SETTINGS, or the first request head); a new one beyond it closes the oldest
+    #[arg(long, env = "SDVT_MAX_HANDSHAKES")]
+    pub max_handshakes: Option<usize>,
+    /// Most concurrent HTTP/2 streams (calls in progress) on one connection, both ports
+    #[arg(long, env = "SDVT_MAX_CONCURRENT_STREAMS")]
+    pub max_concurrent_streams: Option<u32>,
+    /// A new connection must finish its handshake, and a REST request send its head (also the
+    /// next one on a kept-alive connection), within this many milliseconds
     #[arg(long, env = "SDVT_HEADER_TIMEOUT_MS")]
     pub header_timeout_ms: Option<u64>,
     /// A REST request body may pause at most this many milliseconds between two pieces;
@@ -232,9 +255,15 @@ pub struct Settings {
     pub max_sessions: usize,
     pub max_message_bytes: usize,
     pub token: Option<String>,
+    pub tls_cert: Option<PathBuf>,
+    pub tls_key: Option<PathBuf>,
+    pub tls_client_ca: Option<PathBuf>,
+    pub allow_unauthenticated: bool,
     pub log: String,
     pub keepalive_s: u64,
     pub max_connections: usize,
+    pub max_handshakes: usize,
+    pub max_concurrent_streams: u32,
     pub header_timeout_ms: u64,
     pub body_timeout_ms: u64,
     pub max_abs_obs: f32,
@@ -268,9 +297,19 @@ impl Default for Settings {
             max_sessions: 100_000,
             max_message_bytes: 4 * 1024 * 1024,
             token: None,
+            tls_cert: None,
+            tls_key: None,
+            tls_client_ca: None,
+            allow_unauthenticated: false,
             log: "info".into(),
             keepalive_s: 30,
             max_connections: 10_000,
+            // docs/serving.md, "Running it off loopback": enough for a burst of honest clients
+            // connecting at once; a flood of slow handshakes evicts its own oldest.
+            max_handshakes: 1_000,
+            // A client steps its sessions over a few streams; 200 leaves room for a thousand
+            // unary calls in flight per connection while bounding what one connection holds.
+            max_concurrent_streams: 200,
             header_timeout_ms: 10_000,
             body_timeout_ms: 30_000,
             max_abs_obs: InputLimits::DEFAULT_MAX_ABS,
@@ -318,6 +357,9 @@ impl Settings {
             spec.path = base.join(&spec.path);
         }
         file.models_dir = file.models_dir.map(|dir| base.join(dir));
+        for path in [&mut file.tls_cert, &mut file.tls_key, &mut file.tls_client_ca].into_iter().flatten() {
+            *path = base.join(&*path);
+        }
         Ok(file)
     }
 
@@ -379,8 +421,8 @@ impl Settings {
         if self.max_sessions == 0 {
             bail!("--max-sessions must be at least 1");
         }
-        if self.max_connections == 0 {
-            bail!("--max-connections must be at least 1");
+        if self.max_connections == 0 || self.max_handshakes == 0 || self.max_concurrent_streams == 0 {
+            bail!("--max-connections, --max-handshakes and --max-concurrent-streams must be at least 1");
         }
         if self.header_timeout_ms == 0 || self.body_timeout_ms == 0 {
             bail!("--header-timeout-ms and --body-timeout-ms must be at least 1");
@@ -407,7 +449,51 @@ impl Settings {
                 bail!("--token must be printable ASCII without spaces");
             }
         }
+        match (&self.tls_cert, &self.tls_key) {
+            (Some(_), None) | (None, Some(_)) => bail!("--tls-cert and --tls-key go together"),
+            _ => {}
+        }
+        if self.tls_client_ca.is_some() && self.tls_cert.is_none() {
+            bail!("--tls-client-ca asks for client certificates over TLS: give --tls-cert and --tls-key too");
+        }
+        if let Some(addr) = self.exposed_addr() {
+            if !self.authenticates() && !self.allow_unauthenticated {
+                bail!(
+                    "{addr} is not a loopback address, and nothing authenticates clients: give --token \
+                     (best by SDVT_TOKEN) with --tls-cert and --tls-key, or --tls-client-ca for mutual \
+                     TLS; or --allow-unauthenticated to serve it to anyone who can reach it"
+                );
+            }
+        }
         Ok(())
+    }
+
+    /// The first listen address other hosts may reach (not loopback), if any.
+    pub fn exposed_addr(&self) -> Option<SocketAddr> {
+        [self.grpc_addr, self.http_addr].into_iter().find(|addr| !addr.ip().is_loopback())
+    }
+
+    /// Whether clients must prove who they are (a bearer token or a client certificate).
+    fn authenticates(&self) -> bool {
+        self.token.is_some() || self.tls_client_ca.is_some()
+    }
+
+    /// What start-up logs as warnings about these settings (docs/serving.md, "Running it off
+    /// loopback"): serving other hosts without authentication, or a token in clear text.
+    pub fn warnings(&self) -> Vec<String> {
+        let Some(addr) = self.exposed_addr() else { return Vec::new() };
+        let mut warnings = Vec::new();
+        if !self.authenticates() {
+            warnings.push(format!(
+                "{addr} is served to any host that can reach it without authentication (--allow-unauthenticated)"
+            ));
+        }
+        if self.token.is_some() && self.tls_cert.is_none() {
+            warnings.push(format!(
+                "{addr} is not loopback and there is no --tls-cert: the bearer token crosses the network in clear text"
+            ));
+        }
+        warnings
     }
 }
 
@@ -472,9 +558,33 @@ mod tests {
         let s = Settings::resolve(cli(&["--model", "a=x", "--max-abs-reward", "20"])).unwrap();
         assert_eq!(s.limits(), InputLimits { max_abs_reward: 20.0, ..InputLimits::default() });
         assert!(Settings::resolve(cli(&["--model", "a=x", "--max-trajectory-steps", "0"])).is_err());
+        assert!(Settings::resolve(cli(&["--model", "a=x", "--tls-cert", "c.pem"])).is_err(), "a key too");
+        let err = Settings::resolve(cli(&["--model", "a=x", "--tls-client-ca", "ca.pem"])).unwrap_err();
+        assert!(format!("{err:#}").contains("--tls-cert"), "{err:#}");
         let pinned = ["--model", "a=x", "--inference-cpu", "0", "--torch-threads", "2"];
         let err = Settings::resolve(cli(&pinned)).unwrap_err();
         assert!(format!("{err:#}").contains("--torch-threads 1"), "{err:#}");
+    }
+
+    #[test]
+    fn a_non_loopback_address_needs_authentication_or_the_explicit_override() {
+        let open = ["--model", "a=x", "--grpc-addr", "0.0.0.0:0"];
+        let err = Settings::resolve(cli(&open)).unwrap_err();
+        let message = format!("{err:#}");
+        for flag in ["0.0.0.0:0", "--token", "SDVT_TOKEN", "--tls-client-ca", "--allow-unauthenticated"] {
+            assert!(message.contains(flag), "the refusal names {flag}: {message}");
+        }
+        let loopback = Settings::resolve(cli(&["--model", "a=x", "--http-addr", "[::1]:0"])).unwrap();
+        assert!(loopback.warnings().is_empty(), "loopback needs nothing");
+        let overridden = Settings::resolve(cli(&[&open[..], &["--allow-unauthenticated"]].concat())).unwrap();
+        assert!(overridden.allow_unauthenticated);
+        assert!(overridden.warnings()[0].contains("without authentication"), "{:?}", overridden.warnings());
+        let token = Settings::resolve(cli(&[&open[..], &["--token", "secret-token"]].concat())).unwrap();
+        let warnings = token.warnings().join("\n");
+        assert!(warnings.contains("clear text") && !warnings.contains("secret-token"), "{warnings}");
+        let tls = ["--tls-cert", "c.pem", "--tls-key", "k.pem", "--tls-client-ca", "ca.pem"];
+        let mutual = Settings::resolve(cli(&[&open[..], &tls[..]].concat())).unwrap();
+        assert!(mutual.warnings().is_empty(), "{:?}", mutual.warnings());
     }
 
     /// Every setting has its flag and every flag (but `--config` and the hidden test hook) its

@@ -309,6 +309,8 @@ where
 pub struct GrpcOptions {
     pub max_message_bytes: usize,
     pub keepalive: Option<Duration>,
+    /// SETTINGS_MAX_CONCURRENT_STREAMS of every connection.
+    pub max_concurrent_streams: u32,
     pub auth: Auth,
 }
 
@@ -336,6 +338,7 @@ pub async fn serve(
     let mut builder = tonic::transport::Server::builder()
         .http2_keepalive_interval(options.keepalive)
         .http2_keepalive_timeout(options.keepalive.map(|k| k.min(Duration::from_secs(20))))
+        .max_concurrent_streams(Some(options.max_concurrent_streams))
         .layer(logging::request_layers("grpc"))
         .layer(OversizeLayer { limit: options.max_message_bytes });
     let health_for_shutdown = health.clone();

@@ -28,6 +28,7 @@ pub mod rest;
 pub mod service;
 pub mod sessions;
 pub mod snapshot;
+pub mod tls;
 pub mod validation;
 
 /// The code generated from `proto/sdvt/v1/policy.proto`.

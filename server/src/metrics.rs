@@ -103,12 +103,16 @@ pub struct Metrics {
     pub sessions_closed_total: AtomicU64,
     pub sessions_expired_total: AtomicU64,
     pub model_reloads_total: AtomicU64,
-    /// Connections open on both ports (connections.rs).
+    /// Connections open on both ports that finished their handshake (connections.rs).
     pub connections_open: AtomicU64,
     /// Connections closed at once because the limit was reached, by port ([`Port::index`]).
     pub connections_refused_total: [AtomicU64; 2],
-    /// Connections closed for sending too slowly (first bytes, a request head), by port.
+    /// Connections closed for sending too slowly (a handshake, a request head), by port.
     pub connections_timed_out_total: [AtomicU64; 2],
+    /// Unfinished handshakes closed for newer connections (--max-handshakes), by port.
+    pub handshakes_evicted_total: [AtomicU64; 2],
+    /// Failed TLS handshakes, by port.
+    pub tls_failures_total: [AtomicU64; 2],
     /// Failed accepts (e.g. out of descriptors), by port.
     pub accept_errors_total: [AtomicU64; 2],
     /// Steps per forward pass.
@@ -138,6 +142,8 @@ impl Metrics {
             connections_open: AtomicU64::new(0),
             connections_refused_total: Default::default(),
             connections_timed_out_total: Default::default(),
+            handshakes_evicted_total: Default::default(),
+            tls_failures_total: Default::default(),
             accept_errors_total: Default::default(),
             batch_size: Histogram::new(BATCH_BOUNDS),
             queue_wait: Histogram::new(SECONDS_BOUNDS),
@@ -196,18 +202,25 @@ impl Metrics {
             family(&mut out, name, help, "counter", single(load(value)));
         }
         let open = load(&self.connections_open);
-        family(&mut out, "sdvt_connections_open", "Connections open on both ports.", "gauge", single(open));
+        let help = "Connections open on both ports that finished their handshake.";
+        family(&mut out, "sdvt_connections_open", help, "gauge", single(open));
         let per_port = [
             (
                 "sdvt_connections_refused_total",
-                "Connections closed at once because the server held --max-connections.",
+                "Connections closed at once because their port held --max-connections.",
                 &self.connections_refused_total,
             ),
             (
                 "sdvt_connections_timed_out_total",
-                "Connections closed for sending too slowly (first bytes or a request head).",
+                "Connections closed for sending too slowly (a handshake or a request head).",
                 &self.connections_timed_out_total,
             ),
+            (
+                "sdvt_handshakes_evicted_total",
+                "Unfinished handshakes closed for newer connections (--max-handshakes).",
+                &self.handshakes_evicted_total,
+            ),
+            ("sdvt_tls_failures_total", "Failed TLS handshakes.", &self.tls_failures_total),
             ("sdvt_accept_errors_total", "Failed accepts (e.g. out of descriptors).", &self.accept_errors_total),
         ];
         for (name, help, values) in per_port {

@@ -526,6 +526,8 @@ pub struct HttpOptions {
     pub header_timeout: Duration,
     /// HTTP/2 keepalive ping interval.
     pub keepalive: Option<Duration>,
+    /// SETTINGS_MAX_CONCURRENT_STREAMS of an HTTP/2 connection.
+    pub max_concurrent_streams: u32,
 }
 
 /// Serve REST on the admitted connections of `incoming` until `shutdown` completes, then let
@@ -538,7 +540,11 @@ pub async fn serve(
 ) -> std::io::Result<()> {
     let mut builder = auto::Builder::new(TokioExecutor::new());
     builder.http1().timer(TokioTimer::new()).header_read_timeout(options.header_timeout);
-    builder.http2().timer(TokioTimer::new()).keep_alive_interval(options.keepalive);
+    builder
+        .http2()
+        .timer(TokioTimer::new())
+        .keep_alive_interval(options.keepalive)
+        .max_concurrent_streams(options.max_concurrent_streams);
     let service = TowerToHyperService::new(router(state));
     let graceful = GracefulShutdown::new();
     let mut incoming = std::pin::pin!(incoming);

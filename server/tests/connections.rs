@@ -1,6 +1,8 @@
-//! Connection hygiene on both ports (docs/serving.md, "Connections"), tried with raw sockets
-//! as a slow or hostile client would: silent connections, half a request head, an idle
-//! kept-alive connection, a body that stops arriving, and more connections than the limit.
+//! Connection hygiene on both ports (docs/serving.md, "Connections" and "Running it off
+//! loopback"), tried with raw sockets and raw HTTP/2 frames as a slow or hostile client would:
+//! silent connections, half a request head, part of the HTTP/2 preface, an idle kept-alive
+//! connection, a body that stops arriving, more connections than the limit, as many slow
+//! sockets as slots, and a thousand unfinished streams on one connection.
 mod common;
 
 use common::*;
@@ -65,7 +67,7 @@ fn silent_connections_and_half_request_heads_are_closed_on_both_ports() {
     let text = metrics(&server);
     assert_eq!(counter(&text, "sdvt_connections_timed_out_total", "grpc"), 1.0, "{text}");
     assert_eq!(counter(&text, "sdvt_connections_timed_out_total", "http"), 2.0, "{text}");
-    assert!(server.stderr().contains("nothing received in time"), "a log line says why");
+    assert!(server.stderr().contains("handshake did not finish in time"), "a log line says why");
 }
 
 #[test]
@@ -104,26 +106,34 @@ fn a_body_that_stops_arriving_gets_408_in_the_error_format() {
     assert!(reqwest::blocking::get(server.url("/healthz")).unwrap().status().is_success());
 }
 
-#[test]
-fn connections_beyond_the_limit_are_closed_counted_and_logged_and_room_comes_back() {
-    let (_tmp, server) = serve(&["--max-connections", "3"]);
-    // Three kept-alive connections, one of them gRPC: the limit covers both ports.
-    let mut held: Vec<TcpStream> = Vec::new();
-    for addr in [server.http, server.http] {
-        let mut tcp = connect(addr);
-        tcp.write_all(b"GET /healthz HTTP/1.1\r\nHost: sdvt\r\n\r\n").unwrap();
-        let mut buf = [0u8; 1024];
-        let n = tcp.read(&mut buf).unwrap();
-        assert!(String::from_utf8_lossy(&buf[..n]).starts_with("HTTP/1.1 200"));
-        held.push(tcp);
-    }
-    let mut grpc = connect(server.grpc);
-    grpc.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n").unwrap();
-    // The server's SETTINGS frame shows the connection was admitted.
-    let mut buf = [0u8; 64];
-    assert!(grpc.read(&mut buf).unwrap() > 0);
-    held.push(grpc);
+/// An HTTP/1.1 request on a kept-alive connection, answered with 200.
+fn kept_alive(addr: SocketAddr) -> TcpStream {
+    let mut tcp = connect(addr);
+    tcp.write_all(b"GET /healthz HTTP/1.1\r\nHost: sdvt\r\n\r\n").unwrap();
+    let mut buf = [0u8; 1024];
+    let n = tcp.read(&mut buf).unwrap();
+    assert!(String::from_utf8_lossy(&buf[..n]).starts_with("HTTP/1.1 200"));
+    tcp
+}
 
+/// The client's HTTP/2 opening: the preface and an empty SETTINGS frame.
+const H2_OPENING: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\0\0\0\x04\0\0\0\0\0";
+
+/// A gRPC connection that finished its opening (the server's SETTINGS frame came back).
+fn h2_connection(addr: SocketAddr) -> TcpStream {
+    let mut tcp = connect(addr);
+    tcp.write_all(H2_OPENING).unwrap();
+    let mut buf = [0u8; 64];
+    assert!(tcp.read(&mut buf).unwrap() > 0, "the server's SETTINGS");
+    tcp
+}
+
+#[test]
+fn connections_beyond_a_ports_limit_are_closed_counted_and_logged_and_room_comes_back() {
+    let (_tmp, server) = serve(&["--max-connections", "2"]);
+    // Each port has its own slots: two REST connections leave the gRPC port's free.
+    let mut held = vec![kept_alive(server.http), kept_alive(server.http), h2_connection(server.grpc)];
+    held.push(h2_connection(server.grpc));
     for addr in [server.http, server.grpc] {
         let mut extra = connect(addr);
         let _ = extra.write_all(b"GET /healthz HTTP/1.1\r\nHost: sdvt\r\n\r\n");
@@ -131,14 +141,13 @@ fn connections_beyond_the_limit_are_closed_counted_and_logged_and_room_comes_bac
         assert!(received.is_empty(), "refused without an answer: {}", String::from_utf8_lossy(&received));
         assert!(waited < Duration::from_secs(2), "closed at once, not after {waited:?}");
     }
-    drop(held.pop());
-    drop(held.pop());
+    held.swap_remove(0);
     // Room again (the metrics request itself needs a connection).
     let deadline = Instant::now() + READ_LIMIT;
     let text = loop {
         match reqwest::blocking::get(server.url("/metrics")) {
             Ok(response) => break response.text().unwrap(),
-            Err(e) => assert!(Instant::now() < deadline, "no room after closing two: {e}"),
+            Err(e) => assert!(Instant::now() < deadline, "no room after closing one: {e}"),
         }
         std::thread::sleep(Duration::from_millis(50));
     };
@@ -148,5 +157,168 @@ fn connections_beyond_the_limit_are_closed_counted_and_logged_and_room_comes_bac
     while !server.stderr().contains("--max-connections") {
         assert!(Instant::now() < deadline, "a log line says why: {}", server.stderr());
         std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn part_of_the_http2_preface_or_a_preface_without_settings_is_closed_in_time() {
+    let (_tmp, server) = serve(&["--header-timeout-ms", "400"]);
+    let mut half_preface = connect(server.grpc);
+    half_preface.write_all(&H2_OPENING[..10]).unwrap();
+    let mut no_settings = connect(server.grpc);
+    no_settings.write_all(&H2_OPENING[..24]).unwrap();
+    let mut half_settings = connect(server.http);
+    half_settings.write_all(&H2_OPENING[..30]).unwrap();
+    let started = Instant::now();
+    for (what, tcp) in [
+        ("a partial preface", &mut half_preface),
+        ("no SETTINGS", &mut no_settings),
+        ("half a frame", &mut half_settings),
+    ] {
+        let (received, _) = read_until_closed(tcp);
+        let waited = started.elapsed();
+        assert!(received.is_empty(), "{what}: nothing answered before the opening was whole");
+        assert!(waited >= Duration::from_millis(350) && waited < Duration::from_secs(3), "{what}: {waited:?}");
+    }
+    let text = metrics(&server);
+    assert_eq!(counter(&text, "sdvt_connections_timed_out_total", "grpc"), 2.0, "{text}");
+    assert_eq!(counter(&text, "sdvt_connections_timed_out_total", "http"), 1.0, "{text}");
+}
+
+/// A gRPC ListModels call on a fresh connection, within READ_LIMIT.
+fn list_models(server: &Server) -> usize {
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    runtime.block_on(async {
+        tokio::time::timeout(READ_LIMIT, async {
+            let mut client = server.client().await;
+            client.list_models(sdvt_server::proto::ListModelsRequest {}).await.expect("ListModels").into_inner()
+        })
+        .await
+        .expect("answered in time")
+        .models
+        .len()
+    })
+}
+
+#[test]
+fn as_many_slow_sockets_as_slots_keep_no_honest_client_out() {
+    let (_tmp, server) = serve(&["--max-connections", "8", "--max-handshakes", "16"]);
+    // Every slot's worth of sockets on each port that send a byte and stall (no deadline fires
+    // during the test: the default is 10 s), then twice the handshake budget on gRPC.
+    let mut slow: Vec<TcpStream> = Vec::new();
+    for addr in [server.grpc, server.http] {
+        for _ in 0..8 {
+            let mut tcp = connect(addr);
+            tcp.write_all(b"P").unwrap();
+            slow.push(tcp);
+        }
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    let started = Instant::now();
+    assert_eq!(list_models(&server), 1, "gRPC");
+    for path in ["/healthz", "/metrics", "/v1/models"] {
+        let response = reqwest::blocking::get(server.url(path)).expect(path);
+        assert!(response.status().is_success(), "{path}: {}", response.status());
+    }
+    assert!(started.elapsed() < Duration::from_secs(5), "served at once, not after {:?}", started.elapsed());
+    for _ in 0..32 {
+        let mut tcp = connect(server.grpc);
+        tcp.write_all(b"P").unwrap();
+        slow.push(tcp);
+    }
+    // The oldest eight gRPC sockets were evicted for newer ones: closed, without an answer.
+    let (received, waited) = read_until_closed(&mut slow[0]);
+    assert!(received.is_empty() && waited < Duration::from_secs(2), "evicted at once: {waited:?}");
+    assert_eq!(list_models(&server), 1, "gRPC with a full handshake queue");
+    let text = metrics(&server);
+    assert!(counter(&text, "sdvt_handshakes_evicted_total", "grpc") >= 24.0, "{text}");
+    assert_eq!(counter(&text, "sdvt_connections_refused_total", "grpc"), 0.0, "{text}");
+}
+
+/// Reads HTTP/2 frames from `tcp` until `done` says so (or READ_LIMIT): (type, flags, stream,
+/// payload) each.
+fn read_frames(
+    tcp: &mut TcpStream,
+    mut done: impl FnMut(&[(u8, u8, u32, Vec<u8>)]) -> bool,
+) -> Vec<(u8, u8, u32, Vec<u8>)> {
+    let mut frames = Vec::new();
+    let mut pending = Vec::new();
+    let mut buf = [0u8; 65536];
+    while !done(&frames) {
+        let n = tcp.read(&mut buf).expect("frames before READ_LIMIT");
+        assert!(n > 0, "closed after {} frames", frames.len());
+        pending.extend_from_slice(&buf[..n]);
+        while pending.len() >= 9 {
+            let length = u32::from_be_bytes([0, pending[0], pending[1], pending[2]]) as usize;
+            if pending.len() < 9 + length {
+                break;
+            }
+            let stream = u32::from_be_bytes([pending[5], pending[6], pending[7], pending[8]]) & 0x7fff_ffff;
+            frames.push((pending[3], pending[4], stream, pending[9..9 + length].to_vec()));
+            pending.drain(..9 + length);
+        }
+    }
+    frames
+}
+
+#[test]
+fn a_thousand_unfinished_streams_on_one_connection_are_refused_beyond_its_limit() {
+    const HEADERS: u8 = 0x1;
+    const RST_STREAM: u8 = 0x3;
+    const SETTINGS: u8 = 0x4;
+    const REFUSED_STREAM: u32 = 0x7;
+    let (_tmp, server) = serve(&["--max-concurrent-streams", "100"]);
+    let mut tcp = connect(server.grpc);
+    tcp.write_all(H2_OPENING).unwrap();
+    let frames = read_frames(&mut tcp, |f| f.iter().any(|(kind, flags, ..)| *kind == SETTINGS && flags & 1 == 0));
+    let (.., settings) = frames.iter().find(|(kind, flags, ..)| *kind == SETTINGS && flags & 1 == 0).unwrap();
+    let advertised: Vec<(u16, u32)> = settings
+        .chunks(6)
+        .map(|c| (u16::from_be_bytes([c[0], c[1]]), u32::from_be_bytes([c[2], c[3], c[4], c[5]])))
+        .collect();
+    assert!(advertised.contains(&(0x3, 100)), "SETTINGS_MAX_CONCURRENT_STREAMS = 100: {advertised:?}");
+    // The HPACK block of a ListModels call that never sends its body: :method POST (static 3),
+    // :scheme http (6), then :path, :authority and content-type as literals with indexed names.
+    let literal = |index: u8, value: &str| [&[index, value.len() as u8][..], value.as_bytes()].concat();
+    let block = [
+        &[0x83, 0x86][..],
+        &literal(0x04, "/sdvt.v1.PolicyService/ListModels"),
+        &literal(0x01, "sdvt"),
+        &[&[0x0f, 0x10][..], &[16], b"application/grpc"].concat(),
+    ]
+    .concat();
+    // The server's SETTINGS acknowledged, then 1,000 streams opened and left unfinished.
+    let mut out = b"\0\0\0\x04\x01\0\0\0\0".to_vec();
+    for stream in (1u32..2000).step_by(2) {
+        out.extend_from_slice(&(block.len() as u32).to_be_bytes()[1..]);
+        out.extend_from_slice(&[HEADERS, 0x4]);
+        out.extend_from_slice(&stream.to_be_bytes());
+        out.extend_from_slice(&block);
+    }
+    tcp.write_all(&out).unwrap();
+    let refused = |frames: &[(u8, u8, u32, Vec<u8>)]| {
+        frames
+            .iter()
+            .filter(|(kind, _, _, payload)| *kind == RST_STREAM && payload[..] == REFUSED_STREAM.to_be_bytes())
+            .count()
+    };
+    let frames = read_frames(&mut tcp, |f| refused(f) >= 900);
+    assert_eq!(refused(&frames), 900, "every stream beyond the first 100 is refused");
+    // A well-behaved client is served meanwhile.
+    assert_eq!(list_models(&server), 1);
+}
+
+#[test]
+fn a_non_loopback_address_without_authentication_is_refused_at_start() {
+    let (_tmp, ckpt) = small_checkpoint();
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_sdvt-server"))
+        .args(["--model", &format!("m={}", ckpt.display()), "--grpc-addr", "0.0.0.0:0"])
+        .env_remove("SDVT_TOKEN")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(2), "{stderr}");
+    for flag in ["--token", "--tls-client-ca", "--allow-unauthenticated"] {
+        assert!(stderr.contains(flag), "names {flag}: {stderr}");
     }
 }
