@@ -9,6 +9,7 @@ use crate::config::Settings;
 use crate::connections::{self, Gate};
 use crate::metrics::Port;
 use crate::models::Registry;
+use crate::pacing::BodyPace;
 use crate::service::{reaper, Service};
 use crate::sessions::SessionStore;
 use crate::snapshot::SnapshotKey;
@@ -134,6 +135,10 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         auth,
         max_body_bytes: settings.max_message_bytes,
         body_timeout: Duration::from_millis(settings.body_timeout_ms),
+        body_pace: BodyPace {
+            deadline: Duration::from_millis(settings.body_deadline_ms),
+            min_rate: settings.min_body_rate,
+        },
     };
     let http = rest::HttpOptions {
         header_timeout,

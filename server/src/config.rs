@@ -125,6 +125,14 @@ pub struct Cli {
     /// beyond it, HTTP 408
     #[arg(long, env = "SDVT_BODY_TIMEOUT_MS")]
     pub body_timeout_ms: Option<u64>,
+    /// A REST request body must be whole within this many milliseconds of the request's
+    /// arrival; beyond it, HTTP 408
+    #[arg(long, env = "SDVT_BODY_DEADLINE_MS")]
+    pub body_deadline_ms: Option<u64>,
+    /// After its first 5 s a REST request body must have arrived at this many bytes per second
+    /// on average; below it, HTTP 408
+    #[arg(long, env = "SDVT_MIN_BODY_RATE", value_name = "BYTES_PER_S")]
+    pub min_body_rate: Option<u64>,
     /// Largest magnitude of an observation value a step or trajectory may carry; beyond it,
     /// INVALID_ARGUMENT naming the field and index
     #[arg(long, env = "SDVT_MAX_ABS_OBS")]
@@ -266,6 +274,8 @@ pub struct Settings {
     pub max_concurrent_streams: u32,
     pub header_timeout_ms: u64,
     pub body_timeout_ms: u64,
+    pub body_deadline_ms: u64,
+    pub min_body_rate: u64,
     pub max_abs_obs: f32,
     pub max_abs_reward: f32,
     pub max_trajectory_steps: usize,
@@ -312,6 +322,10 @@ impl Default for Settings {
             max_concurrent_streams: 200,
             header_timeout_ms: 10_000,
             body_timeout_ms: 30_000,
+            // A 4 MiB body (--max-message-bytes) at 100 kB/s; the rate floor is far below any
+            // working link and far above a byte-at-a-time trickle.
+            body_deadline_ms: 60_000,
+            min_body_rate: 1_024,
             max_abs_obs: InputLimits::DEFAULT_MAX_ABS,
             max_abs_reward: InputLimits::DEFAULT_MAX_ABS,
             max_trajectory_steps: InputLimits::DEFAULT_MAX_TRAJECTORY_STEPS,
@@ -424,8 +438,8 @@ impl Settings {
         if self.max_connections == 0 || self.max_handshakes == 0 || self.max_concurrent_streams == 0 {
             bail!("--max-connections, --max-handshakes and --max-concurrent-streams must be at least 1");
         }
-        if self.header_timeout_ms == 0 || self.body_timeout_ms == 0 {
-            bail!("--header-timeout-ms and --body-timeout-ms must be at least 1");
+        if [self.header_timeout_ms, self.body_timeout_ms, self.body_deadline_ms, self.min_body_rate].contains(&0) {
+            bail!("--header-timeout-ms, --body-timeout-ms, --body-deadline-ms and --min-body-rate must be at least 1");
         }
         if self.max_message_bytes < 1024 {
             bail!("--max-message-bytes must be at least 1024");

@@ -24,6 +24,7 @@ pub mod grpc;
 pub mod logging;
 pub mod metrics;
 pub mod models;
+pub mod pacing;
 pub mod rest;
 pub mod service;
 pub mod sessions;

@@ -8,10 +8,11 @@ use crate::connections::Conn;
 use crate::errors::{quoted, ApiError, Code};
 use crate::logging;
 use crate::metrics::{Port, METRICS};
+use crate::pacing::{BodyPace, BodyTooSlow, PacedBody};
 use crate::proto;
 use crate::service::Service;
 use crate::validation::{integer, Step};
-use axum::body::Bytes;
+use axum::body::{Body, Bytes};
 use axum::extract::{DefaultBodyLimit, FromRequest, FromRequestParts, Path, Request, State};
 use axum::http::request::Parts;
 use axum::http::{header, HeaderValue, Method, StatusCode, Uri};
@@ -42,6 +43,8 @@ pub struct AppState {
     pub max_body_bytes: usize,
     /// The longest pause between two pieces of a request body (HTTP 408 beyond it).
     pub body_timeout: Duration,
+    /// The whole body's deadline and minimum rate (HTTP 408 when it falls behind).
+    pub body_pace: BodyPace,
 }
 
 impl IntoResponse for ApiError {
@@ -100,9 +103,9 @@ impl<S: Send + Sync> FromRequestParts<S> for Segment {
     }
 }
 
-/// Whether the body timeout is among the causes of `error`.
-fn caused_by_timeout(error: &(dyn std::error::Error + 'static)) -> bool {
-    std::iter::successors(Some(error), |e| e.source()).any(|e| e.is::<TimeoutError>())
+/// The first cause of `error` of type `E`.
+fn cause<'a, E: std::error::Error + 'static>(error: &'a (dyn std::error::Error + 'static)) -> Option<&'a E> {
+    std::iter::successors(Some(error), |e| e.source()).find_map(|e| e.downcast_ref::<E>())
 }
 
 impl<T: DeserializeOwned> FromRequest<AppState> for JsonBody<T> {
@@ -112,11 +115,13 @@ impl<T: DeserializeOwned> FromRequest<AppState> for JsonBody<T> {
         let bytes = Bytes::from_request(request, state).await.map_err(|rejection| {
             if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
                 ApiError::too_large(state.max_body_bytes, None)
-            } else if caused_by_timeout(&rejection) {
+            } else if cause::<TimeoutError>(&rejection).is_some() {
                 ApiError::new(
                     Code::RequestTimeout,
                     format!("the body stopped arriving for {} ms (--body-timeout-ms)", state.body_timeout.as_millis()),
                 )
+            } else if let Some(slow) = cause::<BodyTooSlow>(&rejection) {
+                ApiError::new(Code::RequestTimeout, slow.to_string())
             } else {
                 ApiError::new(Code::InvalidArgument, format!("cannot read the body: {}", rejection.body_text()))
             }
@@ -488,6 +493,23 @@ async fn not_found(request: Request) -> ApiError {
     ApiError::new(Code::NotFound, format!("no endpoint {} {}", request.method(), quoted(request.uri().path())))
 }
 
+/// Holds every request body to the pace (crate::pacing); refuses a declared length over the
+/// limit at once, before reading any of it. An answer given before its body was read (413,
+/// 408) closes the HTTP/1 connection and says so, so that a pooled client does not send its
+/// next request on a connection about to close.
+async fn pace_bodies(State(state): State<AppState>, request: Request, next: Next) -> Response {
+    let declared = request.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.parse::<u64>().ok());
+    let mut response = if declared.is_some_and(|length| length > state.max_body_bytes as u64) {
+        ApiError::too_large(state.max_body_bytes, None).into_response()
+    } else {
+        next.run(request.map(|body| Body::new(PacedBody::new(body, state.body_pace)))).await
+    };
+    if matches!(response.status(), StatusCode::PAYLOAD_TOO_LARGE | StatusCode::REQUEST_TIMEOUT) {
+        response.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
+    }
+    response
+}
+
 async fn require_token(State(state): State<AppState>, request: Request, next: Next) -> Response {
     let header = request.headers().get(header::AUTHORIZATION).map(HeaderValue::as_bytes);
     match state.auth.check(header) {
@@ -515,6 +537,7 @@ pub fn router(state: AppState) -> Router {
         .fallback(not_found)
         .method_not_allowed_fallback(other_method)
         .layer(DefaultBodyLimit::max(state.max_body_bytes))
+        .layer(middleware::from_fn_with_state(state.clone(), pace_bodies))
         .layer(RequestBodyTimeoutLayer::new(state.body_timeout))
         .layer(logging::request_layers("rest"))
         .with_state(state)

@@ -106,6 +106,73 @@ fn a_body_that_stops_arriving_gets_408_in_the_error_format() {
     assert!(reqwest::blocking::get(server.url("/healthz")).unwrap().status().is_success());
 }
 
+/// Sends a request head declaring a 100-byte body, then one byte of it every `every`, until
+/// the server answers; returns the answer (read until the server closed) and when it came.
+fn trickle(addr: SocketAddr, every: Duration) -> (String, Duration) {
+    let mut tcp = connect(addr);
+    tcp.write_all(
+        b"POST /v1/sessions HTTP/1.1\r\nHost: sdvt\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n",
+    )
+    .unwrap();
+    let started = Instant::now();
+    tcp.set_nonblocking(true).unwrap();
+    let mut received = Vec::new();
+    let mut buf = [0u8; 4096];
+    loop {
+        match tcp.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => received.extend_from_slice(&buf[..n]),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                assert!(started.elapsed() < READ_LIMIT, "no answer to a trickled body");
+                let _ = tcp.write_all(b" ");
+                std::thread::sleep(every);
+            }
+            Err(_) => break,
+        }
+    }
+    (String::from_utf8_lossy(&received).into_owned(), started.elapsed())
+}
+
+#[test]
+fn a_trickled_body_gets_408_at_its_deadline_or_below_the_minimum_rate_and_the_connection_closes() {
+    let (_tmp, server) = serve(&["--body-deadline-ms", "1500", "--min-body-rate", "1000"]);
+    let http = server.http;
+    let below_rate = std::thread::spawn(move || trickle(http, Duration::from_millis(1500)));
+    let (answer, waited) = trickle(server.http, Duration::from_millis(100));
+    assert!(answer.starts_with("HTTP/1.1 408") && answer.contains("--body-deadline-ms"), "{answer}");
+    assert!(answer.to_ascii_lowercase().contains("connection: close"), "{answer}");
+    assert!(waited >= Duration::from_millis(1400) && waited < Duration::from_secs(4), "{waited:?}");
+    drop(server);
+    let (_tmp, server) = serve(&["--min-body-rate", "1000"]);
+    let (answer, waited) = trickle(server.http, Duration::from_millis(1500));
+    assert!(answer.starts_with("HTTP/1.1 408") && answer.contains("--min-body-rate"), "{answer}");
+    assert!(waited >= Duration::from_secs(5) && waited < Duration::from_secs(8), "a byte every 1.5 s: {waited:?}");
+    let (answer, _) = below_rate.join().unwrap();
+    assert!(answer.starts_with("HTTP/1.1 408"), "the first server's deadline came first: {answer}");
+}
+
+#[test]
+fn a_declared_length_over_the_limit_gets_413_at_once_and_a_pooled_client_goes_on() {
+    let (_tmp, server) = serve(&["--max-message-bytes", "2048"]);
+    let mut tcp = connect(server.http);
+    tcp.write_all(
+        b"POST /v1/sessions HTTP/1.1\r\nHost: sdvt\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n\r\n",
+    )
+    .unwrap();
+    let (received, waited) = read_until_closed(&mut tcp);
+    let answer = String::from_utf8_lossy(&received);
+    assert!(answer.starts_with("HTTP/1.1 413"), "{answer}");
+    assert!(answer.to_ascii_lowercase().contains("connection: close"), "{answer}");
+    assert!(waited < Duration::from_secs(2), "at once, before any body: {waited:?}");
+    let pooled = reqwest::blocking::Client::new();
+    for attempt in 0..20 {
+        let refused = pooled.post(server.url("/v1/sessions")).body(vec![b' '; 4096]).send().expect("answered");
+        assert_eq!(refused.status(), 413, "attempt {attempt}");
+        let next = pooled.get(server.url("/healthz")).send().unwrap_or_else(|e| panic!("attempt {attempt}: {e}"));
+        assert!(next.status().is_success(), "attempt {attempt}");
+    }
+}
+
 /// An HTTP/1.1 request on a kept-alive connection, answered with 200.
 fn kept_alive(addr: SocketAddr) -> TcpStream {
     let mut tcp = connect(addr);
