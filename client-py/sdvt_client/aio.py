@@ -29,7 +29,7 @@ from ._proto import policy_pb2 as pb
 from .client import Connection, ModelInfo, SessionBase, StepResult, timeout_error
 from .envs import EnvLike
 from .errors import SdvtError, from_rpc_error
-from .failover import SESSION_KEY_HEADER, new_session_key
+from .failover import SESSION_KEY_HEADER, new_session_key, restore_key
 from .rollout import RolloutResult, check_camera, open_recorder, prepare, rollout_result
 from .trial import run_trial_async
 
@@ -136,7 +136,7 @@ class AsyncClient(Connection):
 
     async def restore_session(self, snapshot: bytes, *, streaming: bool | None = None) -> AsyncSession:
         """As `Client.restore_session`."""
-        key = new_session_key()
+        key = restore_key(snapshot)
         metadata = [*self._metadata, (SESSION_KEY_HEADER, key)]
         reply = await self._call("RestoreSession", pb.RestoreSessionRequest(snapshot=snapshot), metadata=metadata)
         state = await self._call("GetSession", pb.GetSessionRequest(session_id=reply.session_id), metadata=metadata)

@@ -34,7 +34,15 @@ import numpy as np
 from ._proto import policy_pb2 as pb
 from ._proto import policy_pb2_grpc as pb_grpc
 from .errors import SdvtError, from_rpc_error
-from .failover import FAILOVER_CODES, REPLICATED_HEADER, SESSION_KEY_HEADER, Failover, Journal, new_session_key
+from .failover import (
+    FAILOVER_CODES,
+    REPLICATED_HEADER,
+    SESSION_KEY_HEADER,
+    Failover,
+    Journal,
+    new_session_key,
+    restore_key,
+)
 
 DEFAULT_SERVER = "127.0.0.1:50051"
 
@@ -591,7 +599,7 @@ class Client(Connection):
     def restore_session(self, snapshot: bytes, *, streaming: bool | None = None) -> Session:
         """Recreate a session from `Session.snapshot()` bytes (on this or another server with the
         same checkpoint); it continues at the snapshot's step, one epoch higher."""
-        key = new_session_key()
+        key = restore_key(snapshot)
         metadata = [*self._metadata, (SESSION_KEY_HEADER, key)]
         request = pb.RestoreSessionRequest(snapshot=snapshot)
         reply, initial = self._call_with_metadata("RestoreSession", request, metadata=metadata)

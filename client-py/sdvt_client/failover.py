@@ -12,6 +12,7 @@ received (the server's outputs do not depend on load or process on CPU: docs/ser
 
 from __future__ import annotations
 
+import json
 import secrets
 from dataclasses import dataclass, field
 
@@ -30,6 +31,23 @@ FAILOVER_CODES = frozenset({"UNAVAILABLE", "CANCELLED", "DEADLINE_EXCEEDED", "NO
 def new_session_key() -> str:
     """The routing key a session carries on every call (a proxy hashes it to a replica)."""
     return secrets.token_hex(16)
+
+
+def restore_key(snapshot: bytes) -> str:
+    """The routing key to restore `snapshot` under: the one it was taken with, which the server
+    writes into the snapshot's JSON payload (docs/serving.md, "Snapshots"), so that behind a
+    proxy the restore reaches the replica of the live session and its epoch fence holds; a new
+    key for a snapshot without one."""
+    magic, header = b"SDVTSNAP", 16
+    if snapshot[: len(magic)] == magic and len(snapshot) >= header:
+        length = int.from_bytes(snapshot[12:header], "little")
+        try:
+            key = json.loads(snapshot[header : header + length]).get("routing_key")
+        except (ValueError, AttributeError):
+            key = None
+        if isinstance(key, str) and key:
+            return key
+    return new_session_key()
 
 
 @dataclass(frozen=True)

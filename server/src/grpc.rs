@@ -9,7 +9,7 @@ use crate::logging;
 use crate::metrics::METRICS;
 use crate::proto::policy_service_server::{PolicyService, PolicyServiceServer};
 use crate::proto::{self, StepResponse};
-use crate::service::{self, Service};
+use crate::service::{self, Service, SESSION_KEY_HEADER};
 use crate::validation::Step;
 use futures_util::stream::{FuturesUnordered, Stream, StreamExt};
 use http::{HeaderValue, Request, Response};
@@ -183,7 +183,9 @@ impl PolicyService for GrpcApi {
         &self,
         request: GrpcRequest<proto::SnapshotSessionRequest>,
     ) -> Result<GrpcResponse<proto::SnapshotSessionResponse>, Status> {
-        Ok(GrpcResponse::new(self.service.snapshot(&request.into_inner().session_id).map_err(fail)?))
+        let key = request.metadata().get(SESSION_KEY_HEADER).and_then(|v| v.to_str().ok()).map(str::to_owned);
+        let snapshot = self.service.snapshot(&request.into_inner().session_id, key.as_deref()).map_err(fail)?;
+        Ok(GrpcResponse::new(snapshot))
     }
 
     async fn restore_session(

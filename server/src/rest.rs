@@ -10,12 +10,12 @@ use crate::logging;
 use crate::metrics::{Port, METRICS};
 use crate::pacing::{BodyPace, BodyTooSlow, PacedBody};
 use crate::proto;
-use crate::service::Service;
+use crate::service::{Service, SESSION_KEY_HEADER};
 use crate::validation::{integer, Step};
 use axum::body::{Body, Bytes};
 use axum::extract::{DefaultBodyLimit, FromRequest, FromRequestParts, Path, Request, State};
 use axum::http::request::Parts;
-use axum::http::{header, HeaderValue, Method, StatusCode, Uri};
+use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode, Uri};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -471,8 +471,9 @@ async fn get_session(State(state): State<AppState>, Segment(id): Segment) -> Api
     }))
 }
 
-async fn snapshot(State(state): State<AppState>, Segment(id): Segment) -> ApiResult<SnapshotJson> {
-    let s = state.service.snapshot(&id)?;
+async fn snapshot(State(state): State<AppState>, headers: HeaderMap, Segment(id): Segment) -> ApiResult<SnapshotJson> {
+    let key = headers.get(SESSION_KEY_HEADER).and_then(|v| v.to_str().ok());
+    let s = state.service.snapshot(&id, key)?;
     Ok(Json(SnapshotJson { snapshot: base64::engine::general_purpose::STANDARD.encode(&s.snapshot), epoch: s.epoch }))
 }
 

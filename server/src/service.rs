@@ -16,6 +16,10 @@ use std::time::Instant;
 use tokio::sync::oneshot;
 
 pub const DEFAULT_TOP: u32 = 3;
+/// The metadata (HTTP header) that carries a session's routing key (docs/replicas.md, "Routing").
+pub const SESSION_KEY_HEADER: &str = "x-sdvt-session-key";
+/// The longest routing key a snapshot carries (a proxy's stick table holds 128 bytes).
+pub const MAX_ROUTING_KEY_BYTES: usize = 128;
 
 pub struct Service {
     pub registry: Registry,
@@ -149,10 +153,20 @@ impl Service {
 
     /// The session's state after its last completed step (a step in flight is not in it, and
     /// the snapshot's next_seq says so).
-    pub fn snapshot(&self, session_id: &str) -> Result<proto::SnapshotSessionResponse, ApiError> {
+    /// The session's snapshot, carrying `routing_key` (the caller's, for its restore).
+    pub fn snapshot(
+        &self,
+        session_id: &str,
+        routing_key: Option<&str>,
+    ) -> Result<proto::SnapshotSessionResponse, ApiError> {
+        if routing_key.is_some_and(|key| key.len() > MAX_ROUTING_KEY_BYTES) {
+            let message = format!("the routing key is longer than {MAX_ROUTING_KEY_BYTES} bytes");
+            return Err(ApiError::invalid(SESSION_KEY_HEADER, message));
+        }
         let cell = self.sessions.get(session_id)?;
         let s = lock(&cell);
-        let snapshot = SnapshotV1::capture(&s.id, &s.model.meta, &s.agent, s.baseline.as_ref(), s.epoch, s.next_seq);
+        let (agent, baseline) = (&s.agent, s.baseline.as_ref());
+        let snapshot = SnapshotV1::capture(&s.id, &s.model.meta, agent, baseline, s.epoch, s.next_seq, routing_key);
         Ok(proto::SnapshotSessionResponse { snapshot: snapshot.encode(&self.snapshot_key), epoch: s.epoch })
     }
 
@@ -185,18 +199,17 @@ impl Service {
             )
         })?;
         let (agent, baseline) = snap.agent(&meta)?;
-        let epoch = snap.epoch.max(self.sessions.open_epoch(&snap.session_id).unwrap_or(0)) + 1;
         let session = Session {
             id: snap.session_id.clone(),
             model: SessionModel::new(entry, meta),
             agent,
             baseline,
-            epoch,
+            epoch: snap.epoch,
             next_seq: snap.next_seq,
             in_flight: false,
             last_active: Instant::now(),
         };
-        self.sessions.restore(session)?;
+        let epoch = self.sessions.restore(session)?;
         METRICS.sessions_restored_total.fetch_add(1, Ordering::Relaxed);
         Ok(proto::RestoreSessionResponse { session_id: snap.session_id, epoch, next_seq: snap.next_seq })
     }

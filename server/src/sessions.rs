@@ -141,26 +141,25 @@ impl SessionStore {
         Ok(cell)
     }
 
-    /// Put a restored session in place of any session or tombstone with its id (the cap
-    /// applies unless it replaces an open session).
-    pub fn restore(&self, session: Session) -> Result<Arc<SessionCell>, ApiError> {
+    /// Put a restored session (its `epoch` the snapshot's) in place of any session or
+    /// tombstone with its id, at an epoch above the snapshot's and the open session's, and
+    /// return that epoch. Reading the open epoch and inserting happen under one shard lock, so
+    /// that two overlapping restores never share an epoch. The cap applies unless it replaces
+    /// an open session.
+    pub fn restore(&self, mut session: Session) -> Result<u64, ApiError> {
         let id = session.id.clone();
         let mut shard = self.shard(&id);
-        let replacing = matches!(shard.get(&id), Some(Slot::Live(_)));
-        if !replacing {
-            self.reserve()?;
-        }
-        let cell = Arc::new(Mutex::new(session));
-        shard.insert(id, Slot::Live(cell.clone()));
-        Ok(cell)
-    }
-
-    /// The epoch of the open session with this id, if any (restores go past it).
-    pub fn open_epoch(&self, id: &str) -> Option<u64> {
-        match self.shard(id).get(id) {
+        let open_epoch = match shard.get(&id) {
             Some(Slot::Live(cell)) => Some(lock(cell).epoch),
             _ => None,
+        };
+        if open_epoch.is_none() {
+            self.reserve()?;
         }
+        session.epoch = session.epoch.max(open_epoch.unwrap_or(0)) + 1;
+        let epoch = session.epoch;
+        shard.insert(id, Slot::Live(Arc::new(Mutex::new(session))));
+        Ok(epoch)
     }
 
     /// A live session. Expired sessions are removed here as well as by [`Self::reap`].

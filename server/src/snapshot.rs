@@ -84,6 +84,11 @@ pub struct SnapshotV1 {
     pub deterministic: bool,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub baseline: Option<BaselineSnapshot>,
+    /// The routing key the snapshot was asked for with (docs/replicas.md, "Routing"): a client
+    /// restores under it, so that behind a proxy the restore reaches the replica that holds the
+    /// live session. The server itself does not read it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub routing_key: Option<String>,
 }
 
 /// A MAML or PEARL session's [`BaselineContext`].
@@ -154,6 +159,7 @@ impl SnapshotV1 {
         baseline: Option<&BaselineContext>,
         epoch: u64,
         next_seq: u64,
+        routing_key: Option<&str>,
     ) -> Self {
         Self {
             session_id: session_id.to_owned(),
@@ -171,6 +177,7 @@ impl SnapshotV1 {
             finished: agent.finished,
             deterministic: agent.deterministic,
             baseline: baseline.map(BaselineSnapshot::capture),
+            routing_key: routing_key.map(str::to_owned),
         }
     }
 
@@ -286,6 +293,7 @@ mod tests {
             finished: false,
             deterministic: true,
             baseline: None,
+            routing_key: Some("k-1".into()),
         }
     }
 

@@ -194,6 +194,27 @@ async fn snapshots_restore_on_a_second_server_and_stale_epochs_are_refused() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn overlapping_restores_of_one_session_each_get_their_own_epoch() {
+    let (_tmp, ckpt) = small_checkpoint();
+    let server = Server::start(&["--model", &format!("m={}", ckpt.display())]);
+    let mut client = server.client().await;
+    let id = create(&mut client, 5, false).await.session_id;
+    let snapshot = client.snapshot_session(proto::SnapshotSessionRequest { session_id: id.clone() }).await.unwrap();
+    let snapshot = snapshot.into_inner().snapshot;
+    let restores = (0..32).map(|_| {
+        let (mut client, snapshot) = (client.clone(), snapshot.clone());
+        tokio::spawn(async move { client.restore_session(proto::RestoreSessionRequest { snapshot }).await })
+    });
+    let mut epochs: Vec<u64> = Vec::new();
+    for restore in restores {
+        epochs.push(restore.await.unwrap().expect("restored").into_inner().epoch);
+    }
+    epochs.sort_unstable();
+    assert_eq!(epochs, (2..34).collect::<Vec<u64>>(), "32 restores, 32 epochs after the first");
+    assert_eq!(session_info(&mut client, &id).await.unwrap().epoch, 33, "the last restore holds the session");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn duplicate_out_of_order_and_concurrent_steps_are_refused() {
     let (_tmp, ckpt) = small_checkpoint();
     // Every batch waits 300 ms, so a second step arrives while the first is in flight. Without

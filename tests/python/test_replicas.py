@@ -118,6 +118,33 @@ def test_without_failover_a_killed_replica_is_an_error(replicas):
     assert err.value.code in {"CANCELLED", "UNAVAILABLE", "NOT_FOUND"}
 
 
+def test_a_restore_reaches_the_live_sessions_replica_and_its_stale_writer_is_refused(replicas):
+    """The split-brain case: a restore of a live session through the proxy lands on the replica
+    that holds it (the snapshot carries the routing key), so the older writer's next step is a
+    stale epoch there instead of a second copy of the session on another replica."""
+    r = replicas(2)
+    # Failover off: a stale writer must fail, not move. Eight sessions: a restore routed at
+    # random would have reached the other replica for about half of them. The stale writer
+    # steps unary: on a stream, HAProxy sometimes resets the stream (CANCELLED) before the
+    # server's status reaches the client.
+    with sc.Client(r.grpc, timeout=10, failover=False) as client:
+        slots = set()
+        for seed in range(8):
+            writer = client.create_session(seed=seed, streaming=False)
+            writer.first(np.zeros(OBS_DIM))
+            restored = client.restore_session(writer.snapshot())
+            assert restored.key == writer.key and restored.epoch == writer.epoch + 1
+            restored.step(np.ones(OBS_DIM), 0.5)
+            with pytest.raises(sc.SdvtError) as stale:
+                writer.step(np.ones(OBS_DIM), 0.5)
+            assert stale.value.code == "FAILED_PRECONDITION" and "stale epoch 1" in stale.value.message
+            assert restored.info().steps == 1, "one transition, the restored one's: the stale step was not taken"
+            slots.add(r.sticky_slot(restored.key))
+            restored.close()
+            writer.close(best_effort=True)
+        assert slots == {1, 2}, "sessions on both replicas"
+
+
 def test_adding_a_replica_keeps_open_sessions_on_their_replica(replicas):
     r = replicas(2)
     # Failover off: a session routed anywhere but its replica would fail (NOT_FOUND).

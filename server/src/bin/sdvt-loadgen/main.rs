@@ -28,6 +28,7 @@ use sdvt_core::protocol::{step, AgentState, DenseModel, StepModel, StepRequest};
 use sdvt_core::{BenchmarkSpec, Config, Dims, SdvtModel};
 use sdvt_server::proto::policy_service_client::PolicyServiceClient;
 use sdvt_server::proto::{self, CreateSessionRequest};
+use sdvt_server::service::SESSION_KEY_HEADER;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -202,9 +203,6 @@ fn request_of(id: &str, t: u64) -> proto::StepRequest {
     }
     r
 }
-
-/// The metadata key a replicated endpoint's proxy routes by (docs/replicas.md, "Routing").
-const SESSION_KEY_HEADER: &str = "x-sdvt-session-key";
 
 /// `message` with the routing key of the session of `seed`: a proxy in front of replicas sends
 /// every call of a session to the same replica by this key (docs/replicas.md, "Routing"). The
