@@ -121,10 +121,17 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         let _ = rx.wait_for(|&s| s).await;
     };
     let auth = Auth::new(settings.token.as_deref());
+    let body_pace = BodyPace::Whole {
+        deadline: Duration::from_millis(settings.body_deadline_ms),
+        min_rate: settings.min_body_rate,
+    };
     let options = grpc::GrpcOptions {
         max_message_bytes: settings.max_message_bytes,
         keepalive: settings.keepalive(),
         max_concurrent_streams: settings.max_concurrent_streams,
+        unary_pace: body_pace,
+        // A stream silent for longer than its session lives has nothing left to step.
+        stream_pace: BodyPace::Idle(Duration::from_millis(settings.session_ttl_ms)),
         auth: auth.clone(),
     };
     let grpc_incoming = connections::admit(grpc_listener, gate.clone(), Port::Grpc);
@@ -135,10 +142,7 @@ pub async fn run(settings: Settings) -> anyhow::Result<()> {
         auth,
         max_body_bytes: settings.max_message_bytes,
         body_timeout: Duration::from_millis(settings.body_timeout_ms),
-        body_pace: BodyPace {
-            deadline: Duration::from_millis(settings.body_deadline_ms),
-            min_rate: settings.min_body_rate,
-        },
+        body_pace,
     };
     let http = rest::HttpOptions {
         header_timeout,

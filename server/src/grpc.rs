@@ -7,12 +7,14 @@ use crate::connections::Conn;
 use crate::errors::{ApiError, Code};
 use crate::logging;
 use crate::metrics::METRICS;
+use crate::pacing::{BodyPace, BodyTooSlow, PacedBody};
 use crate::proto::policy_service_server::{PolicyService, PolicyServiceServer};
 use crate::proto::{self, StepResponse};
 use crate::service::{self, Service, SESSION_KEY_HEADER};
 use crate::validation::Step;
 use futures_util::stream::{FuturesUnordered, Stream, StreamExt};
 use http::{HeaderValue, Request, Response};
+use http_body_util::BodyExt;
 use sdvt_core::protocol::StepRecord;
 use std::collections::{HashMap, VecDeque};
 use std::future::Future;
@@ -22,6 +24,7 @@ use std::task::{Context, Poll};
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
+use tonic::body::Body;
 use tonic::service::interceptor::InterceptedService;
 use tonic::{Request as GrpcRequest, Response as GrpcResponse, Status, Streaming};
 
@@ -239,6 +242,24 @@ impl PolicyService for GrpcApi {
     }
 }
 
+/// The methods whose requests are streams of messages (held to an idle limit, not a deadline).
+const STREAMING_METHODS: [&str; 2] = ["/StepStream", "/ServerReflectionInfo"];
+
+/// Holds every request body to its pace (crate::pacing); one that falls behind ends its call
+/// with DEADLINE_EXCEEDED naming the flag.
+fn paced(unary: BodyPace, stream: BodyPace) -> impl Fn(Request<Body>) -> Request<Body> + Clone {
+    move |request: Request<Body>| {
+        let streaming = STREAMING_METHODS.iter().any(|method| request.uri().path().ends_with(method));
+        let pace = if streaming { stream } else { unary };
+        request.map(|body| {
+            Body::new(PacedBody::new(body, pace).map_err(|error| match error.downcast::<BodyTooSlow>() {
+                Ok(slow) => Status::deadline_exceeded(slow.0),
+                Err(other) => Status::from_error(other),
+            }))
+        })
+    }
+}
+
 /// The interceptor that checks the bearer token.
 fn interceptor(auth: Auth) -> impl FnMut(GrpcRequest<()>) -> Result<GrpcRequest<()>, Status> + Clone {
     move |request: GrpcRequest<()>| {
@@ -313,6 +334,9 @@ pub struct GrpcOptions {
     pub keepalive: Option<Duration>,
     /// SETTINGS_MAX_CONCURRENT_STREAMS of every connection.
     pub max_concurrent_streams: u32,
+    /// The pace of a unary request's body and of a streaming request (crate::pacing).
+    pub unary_pace: BodyPace,
+    pub stream_pace: BodyPace,
     pub auth: Auth,
 }
 
@@ -341,6 +365,7 @@ pub async fn serve(
         .http2_keepalive_interval(options.keepalive)
         .http2_keepalive_timeout(options.keepalive.map(|k| k.min(Duration::from_secs(20))))
         .max_concurrent_streams(Some(options.max_concurrent_streams))
+        .layer(tower::util::MapRequestLayer::new(paced(options.unary_pace, options.stream_pace)))
         .layer(logging::request_layers("grpc"))
         .layer(OversizeLayer { limit: options.max_message_bytes });
     let health_for_shutdown = health.clone();

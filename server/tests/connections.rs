@@ -328,6 +328,46 @@ fn read_frames(
     frames
 }
 
+/// The HPACK block of a call of `method` whose body never comes: :method POST (static 3),
+/// :scheme http (6), then :path, :authority and content-type as literals with indexed names.
+fn call_headers(method: &str) -> Vec<u8> {
+    let literal = |index: u8, value: &str| [&[index, value.len() as u8][..], value.as_bytes()].concat();
+    [
+        &[0x83, 0x86][..],
+        &literal(0x04, &format!("/sdvt.v1.PolicyService/{method}")),
+        &literal(0x01, "sdvt"),
+        &[&[0x0f, 0x10][..], &[16], b"application/grpc"].concat(),
+    ]
+    .concat()
+}
+
+#[test]
+fn a_grpc_request_whose_body_never_comes_ends_at_its_deadline_and_a_silent_stream_at_its_idle_limit() {
+    const HEADERS: u8 = 0x1;
+    const RST_STREAM: u8 = 0x3;
+    let (_tmp, server) = serve(&["--body-deadline-ms", "600", "--session-ttl-ms", "1500"]);
+    for (method, limit) in [("ListModels", Duration::from_millis(600)), ("StepStream", Duration::from_millis(1500))] {
+        let mut tcp = connect(server.grpc);
+        tcp.write_all(H2_OPENING).unwrap();
+        let block = call_headers(method);
+        let mut out = b"\0\0\0\x04\x01\0\0\0\0".to_vec();
+        out.extend_from_slice(&(block.len() as u32).to_be_bytes()[1..]);
+        out.extend_from_slice(&[HEADERS, 0x4, 0, 0, 0, 1]);
+        out.extend_from_slice(&block);
+        tcp.write_all(&out).unwrap();
+        let started = Instant::now();
+        // The call ends: trailers (HEADERS with END_STREAM) or a reset of stream 1.
+        read_frames(&mut tcp, |frames| {
+            frames.iter().any(|(kind, flags, stream, _)| {
+                *stream == 1 && ((*kind == HEADERS && flags & 0x1 != 0) || *kind == RST_STREAM)
+            })
+        });
+        let waited = started.elapsed();
+        assert!(waited >= limit - Duration::from_millis(100) && waited < limit * 3, "{method}: ended after {waited:?}");
+    }
+    assert_eq!(list_models(&server), 1, "others are served");
+}
+
 #[test]
 fn a_thousand_unfinished_streams_on_one_connection_are_refused_beyond_its_limit() {
     const HEADERS: u8 = 0x1;
@@ -344,16 +384,7 @@ fn a_thousand_unfinished_streams_on_one_connection_are_refused_beyond_its_limit(
         .map(|c| (u16::from_be_bytes([c[0], c[1]]), u32::from_be_bytes([c[2], c[3], c[4], c[5]])))
         .collect();
     assert!(advertised.contains(&(0x3, 100)), "SETTINGS_MAX_CONCURRENT_STREAMS = 100: {advertised:?}");
-    // The HPACK block of a ListModels call that never sends its body: :method POST (static 3),
-    // :scheme http (6), then :path, :authority and content-type as literals with indexed names.
-    let literal = |index: u8, value: &str| [&[index, value.len() as u8][..], value.as_bytes()].concat();
-    let block = [
-        &[0x83, 0x86][..],
-        &literal(0x04, "/sdvt.v1.PolicyService/ListModels"),
-        &literal(0x01, "sdvt"),
-        &[&[0x0f, 0x10][..], &[16], b"application/grpc"].concat(),
-    ]
-    .concat();
+    let block = call_headers("ListModels");
     // The server's SETTINGS acknowledged, then 1,000 streams opened and left unfinished.
     let mut out = b"\0\0\0\x04\x01\0\0\0\0".to_vec();
     for stream in (1u32..2000).step_by(2) {
