@@ -218,17 +218,49 @@ fn model_specs<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Vec<ModelSp
     specs.iter().filter(|s| !s.trim().is_empty()).map(|s| s.parse().map_err(D::Error::custom)).collect()
 }
 
-/// Every checkpoint directory (one holding manifest.json) inside `dir`, sorted by name.
+fn is_checkpoint(dir: &Path) -> bool {
+    dir.join(sdvt_core::checkpoint::MANIFEST_FILE).is_file()
+}
+
+/// The checkpoint directory a model path names: the path itself when it is one, else the only
+/// checkpoint directly inside it (a shipped model folder such as `models/ml10-sdvt-lw` keeps
+/// its `checkpoint/` beside its evaluation and provenance). None when it holds none; an error
+/// naming them when it holds several.
+fn checkpoint_in(path: &Path) -> anyhow::Result<Option<PathBuf>> {
+    if is_checkpoint(path) || !path.is_dir() {
+        return Ok(is_checkpoint(path).then(|| path.to_path_buf()));
+    }
+    let mut inside: Vec<PathBuf> = std::fs::read_dir(path)
+        .with_context(|| path.display().to_string())?
+        .filter_map(|entry| Some(entry.ok()?.path()))
+        .filter(|child| is_checkpoint(child))
+        .collect();
+    inside.sort();
+    match inside.len() {
+        0 => Ok(None),
+        1 => Ok(inside.pop()),
+        _ => {
+            let names: Vec<String> = inside.iter().map(|p| p.display().to_string()).collect();
+            bail!("{} holds several checkpoints ({}): name one", path.display(), names.join(", "))
+        }
+    }
+}
+
+/// Every checkpoint directory inside `dir` (one holding manifest.json, or a folder holding one
+/// such directory), named by its directory name and sorted by it.
 fn scan_models_dir(dir: &Path) -> anyhow::Result<Vec<ModelSpec>> {
     let entries = std::fs::read_dir(dir).with_context(|| format!("--models-dir {}", dir.display()))?;
     let mut specs = Vec::new();
     for entry in entries {
         let entry = entry.with_context(|| format!("--models-dir {}", dir.display()))?;
-        let path = entry.path();
         let name = entry.file_name().to_string_lossy().into_owned();
-        if name.starts_with('.') || !path.join(sdvt_core::checkpoint::MANIFEST_FILE).is_file() {
+        if name.starts_with('.') {
             continue;
         }
+        let Some(path) = checkpoint_in(&entry.path()).with_context(|| format!("--models-dir {}", dir.display()))?
+        else {
+            continue;
+        };
         if !valid_model_name(&name) {
             bail!("--models-dir: `{name}` is not a valid model name (letters, digits, `.`, `_`, `-`)");
         }
@@ -345,6 +377,11 @@ impl Settings {
         };
         let mut settings = file.overlaid(&cli)?;
         settings.test_fail_forward_on_obs = cli.test_fail_forward_on_obs;
+        for spec in &mut settings.models {
+            if let Some(checkpoint) = checkpoint_in(&spec.path).with_context(|| format!("model `{}`", spec.name))? {
+                spec.path = checkpoint;
+            }
+        }
         if let Some(dir) = &settings.models_dir {
             let found = scan_models_dir(dir)?;
             settings.models.extend(found);
@@ -599,6 +636,28 @@ mod tests {
         let tls = ["--tls-cert", "c.pem", "--tls-key", "k.pem", "--tls-client-ca", "ca.pem"];
         let mutual = Settings::resolve(cli(&[&open[..], &tls[..]].concat())).unwrap();
         assert!(mutual.warnings().is_empty(), "{:?}", mutual.warnings());
+    }
+
+    #[test]
+    fn a_model_folder_holding_one_checkpoint_names_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let checkpoint = |path: &Path| {
+            std::fs::create_dir_all(path).unwrap();
+            std::fs::write(path.join(sdvt_core::checkpoint::MANIFEST_FILE), "{}").unwrap();
+        };
+        let shipped = dir.path().join("models").join("agent");
+        checkpoint(&shipped.join("checkpoint"));
+        std::fs::create_dir_all(shipped.join("eval")).unwrap();
+        checkpoint(&dir.path().join("models").join("bare"));
+        let given = format!("a={}", shipped.display());
+        let s = Settings::resolve(cli(&["--model", &given])).unwrap();
+        assert_eq!(s.models[0].path, shipped.join("checkpoint"));
+        let s = Settings::resolve(cli(&["--models-dir", dir.path().join("models").to_str().unwrap()])).unwrap();
+        let found: Vec<(&str, PathBuf)> = s.models.iter().map(|m| (m.name.as_str(), m.path.clone())).collect();
+        assert_eq!(found, [("agent", shipped.join("checkpoint")), ("bare", dir.path().join("models").join("bare"))]);
+        checkpoint(&shipped.join("another"));
+        let err = Settings::resolve(cli(&["--model", &given])).unwrap_err();
+        assert!(format!("{err:#}").contains("several checkpoints"), "{err:#}");
     }
 
     /// Every setting has its flag and every flag (but `--config` and the hidden test hook) its
