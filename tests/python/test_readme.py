@@ -15,7 +15,7 @@ import pytest
 from conftest import REPO, SERVER_BIN
 
 BLOCK = re.compile(r"^```python\n(.*?)^```\n", re.DOTALL | re.MULTILINE)
-READMES = ["client-py/README.md", "README.md"]
+READMES = ["README.md", str(Path("client-py") / "README.md")]
 
 
 def python_blocks(readme: Path) -> list[str]:
