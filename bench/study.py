@@ -422,9 +422,8 @@ def comparison_table(pairs: list[tuple[str, str]], finished: dict[str, list[dict
             continue
         a, b = ([_sf(r, "test") for r in finished[name]] for name in (ours, theirs))
         diff, low, high, p = welch(a, b)
-        lines.append(
-            f"| {ours} − {theirs} | {diff:+.3f} | [{low:+.3f}, {high:+.3f}] | {p:.3f} | {len(a)} vs {len(b)} |"
-        )
+        interval, p_cell = ("n/a", "n/a") if math.isnan(p) else (f"[{low:+.3f}, {high:+.3f}]", f"{p:.3f}")
+        lines.append(f"| {ours} − {theirs} | {diff:+.3f} | {interval} | {p_cell} | {len(a)} vs {len(b)} |")
     return lines
 
 

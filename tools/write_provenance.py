@@ -57,7 +57,13 @@ def main() -> None:
     train_name, test_name = (
         ("native train tasks", "the unseen test compositions") if native else ("ML10 train tasks", "test tasks")
     )
-    budget = "the native study's budget B" if native else "the paper trains for 250,000,000"
+    # The native study's budget B (docs/results-native.md, "Protocol"): 781 iterations of 25,600 frames.
+    native_budget = 19_993_600
+    if native:
+        times = frames / native_budget
+        budget = "the native study's budget B" if times < 1.5 else f"{times:.0f} times the native study's budget B"
+    else:
+        budget = "the paper trains for 250,000,000"
     v3_test = {split: rate for split, rate, _return in v3["split_means"]}.get("test", 0.0) if v3 else None
     honest = (
         f"final-rollout success (paper protocol, {variants} variants per task) is {means['train']['final_success']:.2f} "
