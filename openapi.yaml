@@ -14,7 +14,12 @@ info:
     * ordinary: `obs = s_t`, `reward = r_t`;
     * rollout end: `obs = s'_0` (after the reset), `reward = r_H`, `terminal_obs = s_H`,
       `episode_start: true`;
-    * final: `reward = r_H`, `terminal_obs = s_H`, `final: true`, no obs; no action is returned.
+    * final: `reward = r_H`, `terminal_obs = s_H`, `final: true`, no obs; no action is returned;
+    * act only: `obs = s`, `act_only: true`, nothing else: an action on `s` from the current
+      belief, nothing encoded, nothing but the session's random stream moves (not before the
+      first step).
+    A rollout end may carry `terminal_obs_missing: true` instead of `terminal_obs` (an
+    environment whose autoreset dropped s_H): `s'_0` is encoded in its place.
 
     Every step carries the epoch and the sequence number the client expects (0, 1, 2, ...).
     Request bodies are JSON and refuse unknown fields. Errors are
@@ -445,6 +450,8 @@ components:
         terminal_obs: { $ref: "#/components/schemas/Observation" }
         episode_start: { type: boolean }
         final: { type: boolean }
+        act_only: { type: boolean }
+        terminal_obs_missing: { type: boolean }
     StepResponse:
       type: object
       additionalProperties: false
@@ -524,6 +531,8 @@ components:
         terminal_obs: { $ref: "#/components/schemas/Observation" }
         episode_start: { type: boolean }
         final: { type: boolean }
+        act_only: { type: boolean }
+        terminal_obs_missing: { type: boolean }
         action: { $ref: "#/components/schemas/RawAction" }
       if: { required: [final], properties: { final: { const: true } } }
       then: { not: { required: [action] } }

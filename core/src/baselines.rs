@@ -105,11 +105,10 @@ impl BaselineContext {
 /// to `got` must end it exactly when `got == expected`.
 fn rollout_length_rule(expected: usize, got: usize, request: &StepRequest) -> Result<(), ProtocolError> {
     let field = match request {
-        StepRequest::First { .. } => return Ok(()),
+        StepRequest::First { .. } | StepRequest::Act { .. } => return Ok(()),
         StepRequest::Ordinary { .. } if got < expected => return Ok(()),
         StepRequest::RolloutEnd { .. } | StepRequest::Final { .. } if got == expected => return Ok(()),
-        StepRequest::Ordinary { .. } => "episode_start",
-        StepRequest::RolloutEnd { .. } => "episode_start",
+        StepRequest::Ordinary { .. } | StepRequest::RolloutEnd { .. } => "episode_start",
         StepRequest::Final { .. } => "final",
     };
     Err(ProtocolError::RolloutLength { field, expected, got })
@@ -168,7 +167,6 @@ pub fn step(
     request: &StepRequest,
 ) -> Result<StepOutcome, ProtocolError> {
     check(actor, agent, context, request)?;
-    let dims = actor.dims();
     if let Some((_, _, reward)) = request.encoded() {
         let current = &mut context.current;
         current.obs.extend_from_slice(&context.last_obs);
@@ -176,7 +174,7 @@ pub fn step(
         current.rewards.push(reward);
         agent.steps += 1;
     }
-    if matches!(request, StepRequest::RolloutEnd { .. } | StepRequest::Final { .. }) {
+    if request.ends_rollout() {
         agent.rollouts += 1;
         let finished = std::mem::take(&mut context.current);
         context.completed.push(Arc::new(finished));
@@ -187,7 +185,7 @@ pub fn step(
             agent.started = true;
             latent_noise = actor.start_rollout(agent, context);
         }
-        StepRequest::Ordinary { .. } => {}
+        StepRequest::Ordinary { .. } | StepRequest::Act { .. } => {}
         StepRequest::Final { .. } => {
             agent.finished = true;
             if let Some(belief) = actor.final_belief(context) {
@@ -200,16 +198,32 @@ pub fn step(
         let noise = StepNoise { gumbel: Vec::new(), latent: latent_noise, action: Vec::new() };
         return Ok(StepOutcome { action: None, action_clipped: None, belief, value: None, noise });
     };
+    let (raw, clipped, action_noise) = act_on(actor, agent, context, obs);
+    // An act-only step acts with the rollout's policy; only the noise stream moves.
+    if !request.acts_only() {
+        context.last_obs = obs.to_vec();
+        agent.last_action.clone_from(&raw);
+    }
+    let noise = StepNoise { gumbel: Vec::new(), latent: latent_noise, action: action_noise };
+    Ok(StepOutcome { action: Some(raw), action_clipped: Some(clipped), belief, value: None, noise })
+}
+
+/// The raw and the environment's action for `obs`, drawing A normals from the agent's stream
+/// (returned with them).
+fn act_on(
+    actor: &dyn BaselineActor,
+    agent: &mut AgentState,
+    context: &BaselineContext,
+    obs: &[f32],
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let dims = actor.dims();
     let action_noise: Vec<f32> = (0..dims.action_dim).map(|_| agent.noise.normal()).collect();
     // As the trainer's sampler scales it: the stream advances in both modes.
     let noise_row = Tensor::from_slice(&action_noise).reshape([1, dims.action_dim as i64])
         * if agent.deterministic { 0.0 } else { 1.0 };
     let obs_row = Tensor::from_slice(obs).reshape([1, dims.obs_dim as i64]);
     let (raw, clipped) = tch::no_grad(|| actor.act(context, &obs_row, &noise_row));
-    context.last_obs = obs.to_vec();
-    agent.last_action.clone_from(&raw);
-    let noise = StepNoise { gumbel: Vec::new(), latent: latent_noise, action: action_noise };
-    Ok(StepOutcome { action: Some(raw), action_clipped: Some(clipped), belief, value: None, noise })
+    (raw, clipped, action_noise)
 }
 
 impl BaselineActor for MamlPolicy {

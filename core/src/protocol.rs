@@ -7,6 +7,11 @@
 //!    (a_{H-1}, [s_H, 1], r_H), keep the hidden state, act on [s'_0, 0].
 //! 4. Final: `reward = r_H, terminal_obs = s_H, final`: encode the last transition, return the
 //!    final belief and no action.
+//! 5. Act only: `obs = s, act_only`: encode nothing and keep every state but the noise stream;
+//!    act on [s, 0] from the current hidden state (harnesses that give no reward while acting).
+//!
+//! A rollout end may say `terminal_obs_missing` instead of carrying s_H (environments whose
+//! autoreset drops it): s'_0 is encoded in its place, with the rollout-end flag.
 //!
 //! Every step consumes the same amount of noise from the agent's own stream (K Gumbel, L and A
 //! normals), so a row's result never depends on the rest of its batch.
@@ -29,6 +34,8 @@ pub enum ProtocolError {
     NonFinite { field: &'static str },
     #[error("the meta-episode already ended with a final step")]
     Finished,
+    #[error("an act-only step needs a started meta-episode: send the first step (`episode_start`, obs = s_0) before it")]
+    ActBeforeStart,
     #[error("MAML adapts on rollouts of one length: this session's first rollout had {expected} steps, so `{field}` must be set on the step that brings this one to {expected} (it would have {got})")]
     RolloutLength { field: &'static str, expected: usize, got: usize },
 }
@@ -42,6 +49,7 @@ impl ProtocolError {
             | ProtocolError::WrongLength { field, .. }
             | ProtocolError::NonFinite { field }
             | ProtocolError::RolloutLength { field, .. } => Some(field),
+            ProtocolError::ActBeforeStart => Some("act_only"),
             ProtocolError::Finished => None,
         }
     }
@@ -62,37 +70,75 @@ pub struct StepRecord {
     pub episode_start: bool,
     #[serde(default, rename = "final")]
     pub final_step: bool,
+    /// An act-only step (encodes nothing).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub act_only: bool,
+    /// A rollout end without s_H (s'_0 encoded in its place).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub terminal_obs_missing: bool,
     /// The unclipped action taken after this step (absent on the final step).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action: Option<Vec<f32>>,
 }
 
-/// A validated step.
+impl StepRecord {
+    /// The step's fields, as a live step would carry them.
+    pub fn fields(&self) -> StepFields<'_> {
+        StepFields {
+            obs: self.obs.as_deref(),
+            reward: self.reward,
+            terminal_obs: self.terminal_obs.as_deref(),
+            episode_start: self.episode_start,
+            final_step: self.final_step,
+            act_only: self.act_only,
+            terminal_obs_missing: self.terminal_obs_missing,
+        }
+    }
+}
+
+/// The fields of a step as a client sends them (gRPC, REST, a stored record), before
+/// [`StepRequest::from_fields`] classifies and checks them.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepFields<'a> {
+    pub obs: Option<&'a [f32]>,
+    pub reward: Option<f32>,
+    pub terminal_obs: Option<&'a [f32]>,
+    pub episode_start: bool,
+    pub final_step: bool,
+    pub act_only: bool,
+    pub terminal_obs_missing: bool,
+}
+
+/// A validated step. A rollout end whose terminal observation was missing carries s'_0 as
+/// `terminal_obs`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum StepRequest<'a> {
     First { obs: &'a [f32] },
     Ordinary { obs: &'a [f32], reward: f32 },
     RolloutEnd { obs: &'a [f32], reward: f32, terminal_obs: &'a [f32] },
     Final { reward: f32, terminal_obs: &'a [f32] },
+    Act { obs: &'a [f32] },
 }
 
-/// The four kinds of step (docs/design.md, "Step protocol"), before their fields are checked.
+/// The five kinds of step (docs/design.md, "Step protocol").
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum StepKind {
+pub enum StepKind {
     First,
     Ordinary,
     RolloutEnd,
     Final,
+    Act,
 }
 
 impl StepKind {
     /// The kind a step's flags say, for an agent that has (or has not yet) started.
-    fn of(started: bool, final_step: bool, episode_start: bool) -> Self {
-        match (started, final_step, episode_start) {
-            (false, _, _) => StepKind::First,
-            (true, true, _) => StepKind::Final,
-            (true, false, true) => StepKind::RolloutEnd,
-            (true, false, false) => StepKind::Ordinary,
+    fn of(started: bool, fields: &StepFields) -> Self {
+        match (fields.act_only, started, fields.final_step, fields.episode_start) {
+            (true, ..) => StepKind::Act,
+            (false, false, _, _) => StepKind::First,
+            (false, true, true, _) => StepKind::Final,
+            (false, true, false, true) => StepKind::RolloutEnd,
+            (false, true, false, false) => StepKind::Ordinary,
         }
     }
 
@@ -103,27 +149,25 @@ impl StepKind {
             StepKind::Ordinary => "ordinary",
             StepKind::RolloutEnd => "rollout-end",
             StepKind::Final => "final",
+            StepKind::Act => "act-only",
         }
     }
 }
 
 impl<'a> StepRequest<'a> {
     /// Classify and validate the fields of a step for an agent that has (or has not yet) started.
-    pub fn from_fields(
-        obs: Option<&'a [f32]>,
-        reward: Option<f32>,
-        terminal_obs: Option<&'a [f32]>,
-        episode_start: bool,
-        final_step: bool,
-        started: bool,
-        obs_dim: usize,
-    ) -> Result<Self, ProtocolError> {
-        let step_kind = StepKind::of(started, final_step, episode_start);
+    pub fn from_fields(fields: StepFields<'a>, started: bool, obs_dim: usize) -> Result<Self, ProtocolError> {
+        let StepFields { obs, reward, terminal_obs, episode_start, final_step, act_only: _, terminal_obs_missing } =
+            fields;
+        let step_kind = StepKind::of(started, &fields);
         let kind = step_kind.name();
         let require =
             |present: bool, field| if present { Ok(()) } else { Err(ProtocolError::MissingField { field, kind }) };
         let forbid =
             |present: bool, field| if present { Err(ProtocolError::UnexpectedField { field, kind }) } else { Ok(()) };
+        if step_kind != StepKind::RolloutEnd {
+            forbid(terminal_obs_missing, "terminal_obs_missing")?;
+        }
         match step_kind {
             StepKind::First => {
                 require(episode_start, "episode_start")?;
@@ -139,10 +183,20 @@ impl<'a> StepRequest<'a> {
             }
             StepKind::RolloutEnd => {
                 require(reward.is_some(), "reward")?;
-                require(terminal_obs.is_some(), "terminal_obs")?;
+                if terminal_obs_missing {
+                    forbid(terminal_obs.is_some(), "terminal_obs")?;
+                } else {
+                    require(terminal_obs.is_some(), "terminal_obs")?;
+                }
             }
             StepKind::Ordinary => {
                 require(reward.is_some(), "reward")?;
+                forbid(terminal_obs.is_some(), "terminal_obs")?;
+            }
+            StepKind::Act => {
+                forbid(episode_start, "episode_start")?;
+                forbid(final_step, "final")?;
+                forbid(reward.is_some(), "reward")?;
                 forbid(terminal_obs.is_some(), "terminal_obs")?;
             }
         }
@@ -157,31 +211,53 @@ impl<'a> StepRequest<'a> {
         if reward.is_some_and(|r| !r.is_finite()) {
             return Err(ProtocolError::NonFinite { field: "reward" });
         }
-        let (reward, obs_or_empty, terminal) = (reward.unwrap_or(0.0), obs.unwrap_or(&[]), terminal_obs.unwrap_or(&[]));
-        Ok(match step_kind {
-            StepKind::First => StepRequest::First { obs: obs_or_empty },
-            StepKind::Final => StepRequest::Final { reward, terminal_obs: terminal },
-            StepKind::RolloutEnd => StepRequest::RolloutEnd { obs: obs_or_empty, reward, terminal_obs: terminal },
-            StepKind::Ordinary => StepRequest::Ordinary { obs: obs_or_empty, reward },
-        })
+        let (reward, obs_or_empty) = (reward.unwrap_or(0.0), obs.unwrap_or(&[]));
+        // A missing s_H is replaced by s'_0 (docs/design.md, "Step protocol").
+        let terminal = if terminal_obs_missing { obs_or_empty } else { terminal_obs.unwrap_or(&[]) };
+        Ok(Self::of_kind(step_kind, obs_or_empty, reward, terminal))
+    }
+
+    /// The step of `kind` from its parts (those the kind has none of are ignored): the inverse
+    /// of [`Self::parts`], for a caller that keeps a checked step's fields.
+    pub fn of_kind(kind: StepKind, obs: &'a [f32], reward: f32, terminal_obs: &'a [f32]) -> Self {
+        match kind {
+            StepKind::First => StepRequest::First { obs },
+            StepKind::Ordinary => StepRequest::Ordinary { obs, reward },
+            StepKind::RolloutEnd => StepRequest::RolloutEnd { obs, reward, terminal_obs },
+            StepKind::Final => StepRequest::Final { reward, terminal_obs },
+            StepKind::Act => StepRequest::Act { obs },
+        }
+    }
+
+    /// The kind and the parts (empty or 0 where the kind has none): obs, reward, terminal obs.
+    pub fn parts(&self) -> (StepKind, &'a [f32], f32, &'a [f32]) {
+        match *self {
+            StepRequest::First { obs } => (StepKind::First, obs, 0.0, &[]),
+            StepRequest::Ordinary { obs, reward } => (StepKind::Ordinary, obs, reward, &[]),
+            StepRequest::RolloutEnd { obs, reward, terminal_obs } => (StepKind::RolloutEnd, obs, reward, terminal_obs),
+            StepRequest::Final { reward, terminal_obs } => (StepKind::Final, &[], reward, terminal_obs),
+            StepRequest::Act { obs } => (StepKind::Act, obs, 0.0, &[]),
+        }
     }
 
     pub fn from_record(record: &'a StepRecord, started: bool, obs_dim: usize) -> Result<Self, ProtocolError> {
-        Self::from_fields(
-            record.obs.as_deref(),
-            record.reward,
-            record.terminal_obs.as_deref(),
-            record.episode_start,
-            record.final_step,
-            started,
-            obs_dim,
-        )
+        Self::from_fields(record.fields(), started, obs_dim)
+    }
+
+    /// Whether the step only acts (advancing nothing but the noise stream).
+    pub fn acts_only(&self) -> bool {
+        matches!(self, StepRequest::Act { .. })
+    }
+
+    /// Whether the step ends a rollout (rollout-end and final steps).
+    pub fn ends_rollout(&self) -> bool {
+        matches!(self, StepRequest::RolloutEnd { .. } | StepRequest::Final { .. })
     }
 
     /// The transition this step encodes: (observation, rollout-end flag, reward), if any.
     pub(crate) fn encoded(&self) -> Option<(&'a [f32], f32, f32)> {
         match *self {
-            StepRequest::First { .. } => None,
+            StepRequest::First { .. } | StepRequest::Act { .. } => None,
             StepRequest::Ordinary { obs, reward } => Some((obs, 0.0, reward)),
             StepRequest::RolloutEnd { reward, terminal_obs, .. } | StepRequest::Final { reward, terminal_obs } => {
                 Some((terminal_obs, 1.0, reward))
@@ -192,9 +268,10 @@ impl<'a> StepRequest<'a> {
     /// The observation the policy acts on, if it acts.
     pub(crate) fn acted_on(&self) -> Option<&'a [f32]> {
         match *self {
-            StepRequest::First { obs } | StepRequest::Ordinary { obs, .. } | StepRequest::RolloutEnd { obs, .. } => {
-                Some(obs)
-            }
+            StepRequest::First { obs }
+            | StepRequest::Ordinary { obs, .. }
+            | StepRequest::RolloutEnd { obs, .. }
+            | StepRequest::Act { obs } => Some(obs),
             StepRequest::Final { .. } => None,
         }
     }
@@ -283,6 +360,7 @@ impl AgentState {
         }
         let first = matches!(request, StepRequest::First { .. });
         match (self.started, first) {
+            (false, false) if request.acts_only() => Err(ProtocolError::ActBeforeStart),
             (false, false) => Err(ProtocolError::MissingField { field: "episode_start", kind: "first" }),
             (true, true) => Err(ProtocolError::MissingField { field: "terminal_obs", kind: "rollout-end" }),
             _ => Ok(()),
@@ -613,19 +691,22 @@ pub fn step<M: StepModel + ?Sized>(
     for (i, ((agent, request), noise)) in agents.iter_mut().zip(requests).zip(noise).enumerate() {
         let belief = Belief { omega: group(i, 1).to_vec(), mu: group(i, 2).to_vec(), logvar: group(i, 3).to_vec() };
         let acts = request.acted_on().is_some();
-        agent.hidden.copy_from_slice(group(i, 0));
-        agent.belief = Some(belief.clone());
-        agent.started = true;
-        if request.encoded().is_some() {
-            agent.steps += 1;
-        }
-        if matches!(request, StepRequest::RolloutEnd { .. } | StepRequest::Final { .. }) {
-            agent.rollouts += 1;
-        }
-        if acts {
-            agent.last_action.copy_from_slice(group(i, 4));
-        } else {
-            agent.finished = true;
+        // An act-only step has drawn its noise; nothing else of the agent moves.
+        if !request.acts_only() {
+            agent.hidden.copy_from_slice(group(i, 0));
+            agent.belief = Some(belief.clone());
+            agent.started = true;
+            if request.encoded().is_some() {
+                agent.steps += 1;
+            }
+            if request.ends_rollout() {
+                agent.rollouts += 1;
+            }
+            if acts {
+                agent.last_action.copy_from_slice(group(i, 4));
+            } else {
+                agent.finished = true;
+            }
         }
         results.push(StepOutcome {
             action: acts.then(|| group(i, 4).to_vec()),
@@ -672,7 +753,8 @@ pub fn replay_while<M: StepModel + ?Sized>(
             (None, false) => {}
         }
         let outcome = step(model, &mut [&mut agent], &[request], false).map_err(|(_, e)| (i, e))?;
-        if let Some(action) = &record.action {
+        // The recorded action is the one encoded next, unless the step only acted.
+        if let (Some(action), false) = (&record.action, request.acts_only()) {
             agent.last_action.clone_from(action);
         }
         beliefs.extend(outcome.into_iter().map(|o| o.belief));

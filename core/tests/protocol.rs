@@ -3,7 +3,7 @@
 mod common;
 use common::{max_abs_diff, model, METAWORLD_DIMS};
 use sdvt_core::noise::{session_seed, NoiseStream};
-use sdvt_core::protocol::{replay, step, AgentState, ProtocolError, StepRecord, StepRequest};
+use sdvt_core::protocol::{replay, step, AgentState, ProtocolError, StepFields, StepRecord, StepRequest};
 use tch::Tensor;
 
 const OBS: usize = METAWORLD_DIMS.obs_dim;
@@ -183,7 +183,8 @@ fn invalid_steps_are_refused_and_change_nothing() {
         fin: bool,
         started: bool,
     ) -> Result<StepRequest<'a>, ProtocolError> {
-        StepRequest::from_fields(o, r, term, start, fin, started, OBS)
+        let step = StepFields { obs: o, reward: r, terminal_obs: term, episode_start: start, final_step: fin, ..Default::default() };
+        StepRequest::from_fields(step, started, OBS)
     }
     assert_eq!(
         fields(Some(&obs), None, None, false, false, false),
@@ -217,6 +218,44 @@ fn invalid_steps_are_refused_and_change_nothing() {
     assert_eq!(
         fields(None, Some(f32::INFINITY), Some(&obs), false, true, true),
         Err(ProtocolError::NonFinite { field: "reward" })
+    );
+
+    // An act-only step carries an observation and nothing else, on a started agent.
+    fn act(step: StepFields<'_>, started: bool) -> Result<StepRequest<'_>, ProtocolError> {
+        StepRequest::from_fields(StepFields { act_only: true, ..step }, started, OBS)
+    }
+    assert_eq!(act(StepFields { obs: Some(&obs), ..Default::default() }, true), Ok(StepRequest::Act { obs: &obs }));
+    assert_eq!(
+        act(StepFields { obs: Some(&obs), reward: Some(1.0), ..Default::default() }, true),
+        Err(ProtocolError::UnexpectedField { field: "reward", kind: "act-only" })
+    );
+    assert_eq!(
+        act(StepFields { obs: Some(&obs), episode_start: true, ..Default::default() }, true),
+        Err(ProtocolError::UnexpectedField { field: "episode_start", kind: "act-only" })
+    );
+    assert_eq!(act(StepFields::default(), true), Err(ProtocolError::MissingField { field: "obs", kind: "act-only" }));
+    let unstarted = AgentState::new(&m, 3, false);
+    let request = act(StepFields { obs: Some(&obs), ..Default::default() }, false).expect("fields valid");
+    assert_eq!(unstarted.check(&request), Err(ProtocolError::ActBeforeStart));
+    // A rollout end may say its s_H is missing instead of carrying it; no other step may.
+    let lost = StepFields {
+        obs: Some(&obs),
+        reward: Some(1.0),
+        episode_start: true,
+        terminal_obs_missing: true,
+        ..Default::default()
+    };
+    assert_eq!(
+        StepRequest::from_fields(lost, true, OBS),
+        Ok(StepRequest::RolloutEnd { obs: &obs, reward: 1.0, terminal_obs: &obs })
+    );
+    assert_eq!(
+        StepRequest::from_fields(StepFields { terminal_obs: Some(&obs), ..lost }, true, OBS),
+        Err(ProtocolError::UnexpectedField { field: "terminal_obs", kind: "rollout-end" })
+    );
+    assert_eq!(
+        StepRequest::from_fields(StepFields { episode_start: false, ..lost }, true, OBS),
+        Err(ProtocolError::UnexpectedField { field: "terminal_obs_missing", kind: "ordinary" })
     );
 
     // A batch with one bad row is refused as a whole, and no agent changes.
@@ -421,4 +460,80 @@ fn dense_steps_from_many_threads_match_sequential_ones() {
     for (seed, (a, b)) in sequential.iter().zip(&concurrent).enumerate() {
         assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()), "agent {seed} differs");
     }
+}
+
+/// An act-only step acts from the current hidden state as a step that encodes nothing does,
+/// draws one step's noise, and moves nothing else: the steps after it are those of an agent
+/// whose stream was advanced by one step's draw instead.
+#[test]
+fn an_act_only_step_moves_nothing_but_the_noise_stream() {
+    let m = model("sdvt-lw", "paper", &[]);
+    let shape = sdvt_core::protocol::StepModel::shape(&m);
+    let mut env = NoiseStream::new(11);
+    let mut agent = AgentState::new(&m, 5, false);
+    let s0 = random_obs(&mut env);
+    step(&m, &mut [&mut agent], &[StepRequest::First { obs: &s0 }], false).unwrap();
+    for _ in 0..3 {
+        let s = random_obs(&mut env);
+        step(&m, &mut [&mut agent], &[StepRequest::Ordinary { obs: &s, reward: 0.5 }], false).unwrap();
+    }
+    let (acted, next) = (random_obs(&mut env), random_obs(&mut env));
+
+    // The reference: the same agent, its stream advanced by one step's draw, never told of `acted`.
+    let mut skipped = agent.clone();
+    skipped.noise.step_noise(shape.num_subtasks, shape.latent_dim, shape.action_dim);
+
+    // What the act-only step returns: the non-encoding step's action and belief from this hidden state.
+    let mut as_first = agent.clone();
+    as_first.started = false;
+    let expected = step(&m, &mut [&mut as_first], &[StepRequest::First { obs: &acted }], false).unwrap().remove(0);
+    let before = agent.clone();
+    let got = step(&m, &mut [&mut agent], &[StepRequest::Act { obs: &acted }], false).unwrap().remove(0);
+    assert_eq!(got.value_bits(), expected.value_bits());
+    assert_eq!(got.action_clipped, expected.action_clipped);
+    assert_eq!(agent.hidden, before.hidden);
+    assert_eq!(agent.last_action, before.last_action);
+    assert_eq!(agent.belief, before.belief);
+    assert_eq!((agent.steps, agent.rollouts, agent.started), (before.steps, before.rollouts, true));
+    assert_eq!(agent.noise.position(), skipped.noise.position());
+
+    let after = step(&m, &mut [&mut agent], &[StepRequest::Ordinary { obs: &next, reward: 1.0 }], false).unwrap();
+    let reference = step(&m, &mut [&mut skipped], &[StepRequest::Ordinary { obs: &next, reward: 1.0 }], false).unwrap();
+    assert_eq!(after[0].value_bits(), reference[0].value_bits());
+    assert_eq!(agent.hidden, skipped.hidden);
+}
+
+/// The composition replay keeps act-only records in the stream (they draw noise) and does not
+/// encode their actions: the beliefs equal the live session's.
+#[test]
+fn replays_of_trajectories_with_act_only_steps_match_the_live_steps() {
+    let m = model("sdvt-lw", "paper", &[]);
+    let mut env = NoiseStream::new(12);
+    let mut agent = AgentState::new(&m, 9, true);
+    let mut records = Vec::new();
+    let mut beliefs = Vec::new();
+    let mut push = |record: StepRecord, agent: &mut AgentState| {
+        let request = StepRequest::from_record(&record, agent.started, OBS).expect("valid step");
+        let out = step(&m, &mut [agent], &[request], false).unwrap().remove(0);
+        beliefs.push(out.belief.clone());
+        records.push(StepRecord { action: out.action, ..record });
+    };
+    push(StepRecord { obs: Some(random_obs(&mut env)), episode_start: true, ..Default::default() }, &mut agent);
+    for t in 0..12 {
+        let obs = Some(random_obs(&mut env));
+        let record = match t % 4 {
+            1 => StepRecord { obs, act_only: true, ..Default::default() },
+            3 => StepRecord {
+                obs,
+                reward: Some(0.25),
+                episode_start: true,
+                terminal_obs_missing: true,
+                ..Default::default()
+            },
+            _ => StepRecord { obs, reward: Some(t as f32), ..Default::default() },
+        };
+        push(record, &mut agent);
+    }
+    let replayed = replay(&m, &records, 9).expect("replay");
+    assert_eq!(replayed, beliefs);
 }

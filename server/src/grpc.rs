@@ -54,6 +54,8 @@ fn record(r: proto::StepRecord) -> StepRecord {
         terminal_obs: non_empty(r.terminal_obs),
         episode_start: r.episode_start,
         final_step: r.r#final,
+        act_only: r.act_only,
+        terminal_obs_missing: r.terminal_obs_missing,
         action: non_empty(r.action),
     }
 }
@@ -74,6 +76,8 @@ impl GrpcApi {
             terminal_obs: non_empty(request.terminal_obs),
             episode_start: request.episode_start,
             final_step: request.r#final,
+            act_only: request.act_only,
+            terminal_obs_missing: request.terminal_obs_missing,
         };
         self.service.step(&request.session_id, step).await
     }

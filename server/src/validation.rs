@@ -8,7 +8,7 @@
 
 use crate::errors::ApiError;
 use crate::sessions::Session;
-use sdvt_core::protocol::{ProtocolError, StepRecord, StepRequest};
+use sdvt_core::protocol::{ProtocolError, StepFields, StepKind, StepRecord, StepRequest};
 use serde::Deserialize;
 
 /// The largest magnitudes a step may carry. Far above any simulator's observations and
@@ -108,6 +108,25 @@ pub struct Step {
     pub episode_start: bool,
     #[serde(default, rename = "final")]
     pub final_step: bool,
+    #[serde(default)]
+    pub act_only: bool,
+    #[serde(default)]
+    pub terminal_obs_missing: bool,
+}
+
+impl Step {
+    /// The protocol's fields of this step.
+    pub fn fields(&self) -> StepFields<'_> {
+        StepFields {
+            obs: self.obs.as_deref(),
+            reward: self.reward,
+            terminal_obs: self.terminal_obs.as_deref(),
+            episode_start: self.episode_start,
+            final_step: self.final_step,
+            act_only: self.act_only,
+            terminal_obs_missing: self.terminal_obs_missing,
+        }
+    }
 }
 
 /// A non-negative integer field of a JSON body. JSON Schema counts `7.0` as an integer
@@ -127,21 +146,13 @@ pub fn integer<'de, D: serde::Deserializer<'de>, T: TryFrom<u64>>(deserializer: 
         .ok_or_else(|| D::Error::custom(format!("expected a non-negative integer in range, got {number}")))
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Kind {
-    First,
-    Ordinary,
-    RolloutEnd,
-    Final,
-}
-
 /// A step [`check_step`] accepted for its session's agent: classified, its vectors of the
 /// model's width, its values finite and in range. Only `check_step` makes one, and the session
 /// is in flight until the step ends, so the agent it was checked against is the one it steps.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ValidStep {
-    kind: Kind,
-    /// Empty where the kind has none (as in `StepRequest::from_fields`).
+    kind: StepKind,
+    /// Empty where the kind has none (`StepRequest::parts`).
     obs: Vec<f32>,
     reward: f32,
     terminal_obs: Vec<f32>,
@@ -150,13 +161,7 @@ pub struct ValidStep {
 impl ValidStep {
     /// The core's request for this step (owned fields, borrowed for one forward pass).
     pub fn request(&self) -> StepRequest<'_> {
-        let (obs, reward, terminal_obs) = (self.obs.as_slice(), self.reward, self.terminal_obs.as_slice());
-        match self.kind {
-            Kind::First => StepRequest::First { obs },
-            Kind::Ordinary => StepRequest::Ordinary { obs, reward },
-            Kind::RolloutEnd => StepRequest::RolloutEnd { obs, reward, terminal_obs },
-            Kind::Final => StepRequest::Final { reward, terminal_obs },
-        }
+        StepRequest::of_kind(self.kind, &self.obs, self.reward, &self.terminal_obs)
     }
 
     /// The first observation value (the forward-failure test hook keys on it).
@@ -207,33 +212,15 @@ pub fn check_step(session: &Session, step: Step, limits: &InputLimits) -> Result
     if session.agent.finished {
         return Err(ApiError::protocol(&ProtocolError::Finished, ""));
     }
-    let request = StepRequest::from_fields(
-        step.obs.as_deref(),
-        step.reward,
-        step.terminal_obs.as_deref(),
-        step.episode_start,
-        step.final_step,
-        session.agent.started,
-        session.model.meta.dims.obs_dim,
-    )
-    .map_err(|e| ApiError::protocol(&e, ""))?;
+    let request = StepRequest::from_fields(step.fields(), session.agent.started, session.model.meta.dims.obs_dim)
+        .map_err(|e| ApiError::protocol(&e, ""))?;
     session.agent.check(&request).map_err(|e| ApiError::protocol(&e, ""))?;
     if let Some(context) = &session.baseline {
         context.check(&request).map_err(|e| ApiError::protocol(&e, ""))?;
     }
-    let kind = match request {
-        StepRequest::First { .. } => Kind::First,
-        StepRequest::Ordinary { .. } => Kind::Ordinary,
-        StepRequest::RolloutEnd { .. } => Kind::RolloutEnd,
-        StepRequest::Final { .. } => Kind::Final,
-    };
     limits.check(step.obs.as_deref(), step.reward, step.terminal_obs.as_deref(), "")?;
-    Ok(ValidStep {
-        kind,
-        obs: step.obs.unwrap_or_default(),
-        reward: step.reward.unwrap_or(0.0),
-        terminal_obs: step.terminal_obs.unwrap_or_default(),
-    })
+    let (kind, obs, reward, terminal_obs) = request.parts();
+    Ok(ValidStep { kind, obs: obs.to_vec(), reward, terminal_obs: terminal_obs.to_vec() })
 }
 
 #[cfg(test)]
