@@ -1,4 +1,4 @@
-"""gRPC client of sdvt-server: models, sessions and the four kinds of step.
+"""gRPC client of sdvt-server: models, sessions and the five kinds of step.
 
 A session is one meta-episode (one task instance): the server keeps the GRU hidden state and
 the belief, the client sends what the environment returned and owns the rollout boundaries
@@ -9,6 +9,7 @@ the belief, the client sends what the environment returned and owns the rollout 
         out = session.first(obs)                      # s_0
         out = session.step(obs, reward)               # s_t, r_t
         out = session.rollout_end(obs, reward, s_H)   # after the env reset: s'_0, r_H, s_H
+        out = session.act(obs)                        # act only: encodes nothing (no reward known)
         out = session.final(reward, s_H)              # no action; then close()
         session.close()
 
@@ -272,7 +273,7 @@ class _StepTimeout(Exception):
 
 class SessionBase:
     """What the sync `Session` and the asyncio `sdvt_client.aio.AsyncSession` share: the
-    session's identity and counters, and the four kinds of step of the protocol
+    session's identity and counters, and the five kinds of step of the protocol
     (docs/design.md, "Step protocol"), each of which builds the request's fields and hands them
     to the subclass's `_send` (returning its result: a `StepResult`, or an awaitable of one).
     `last_request` is the last step request the server answered (what MCAP logs record);
@@ -327,11 +328,19 @@ class SessionBase:
         """(s_t, r_t) within a rollout."""
         return self._send(obs=_floats(obs), reward=float(reward))
 
-    def rollout_end(self, obs: Any, reward: float, terminal_obs: Any) -> Any:
-        """After the env reset: s'_0, r_H and s_H."""
+    def rollout_end(self, obs: Any, reward: float, terminal_obs: Any | None) -> Any:
+        """After the env reset: s'_0, r_H and s_H. `terminal_obs=None` says the env lost s_H
+        (an autoreset that drops it): the server encodes s'_0 in its place."""
+        if terminal_obs is None:
+            return self._send(obs=_floats(obs), reward=float(reward), episode_start=True, terminal_obs_missing=True)
         return self._send(
             obs=_floats(obs), reward=float(reward), terminal_obs=_floats(terminal_obs), episode_start=True
         )
+
+    def act(self, obs: Any) -> Any:
+        """An action on `obs` from the current belief, encoding nothing (a harness that gives no
+        reward while acting); only the session's random stream moves. Not before `first`."""
+        return self._send(obs=_floats(obs), act_only=True)
 
     def final(self, reward: float, terminal_obs: Any) -> Any:
         """The last transition (r_H, s_H); no action comes back."""

@@ -18,7 +18,16 @@ from .client import Client
 from .errors import SdvtError, from_http_response
 from .mcap_log import read_mcap, step_record_json
 
-STEP_RECORD_FIELDS = ("obs", "reward", "terminal_obs", "episode_start", "final", "action")
+STEP_RECORD_FIELDS = (
+    "obs",
+    "reward",
+    "terminal_obs",
+    "episode_start",
+    "final",
+    "act_only",
+    "terminal_obs_missing",
+    "action",
+)
 
 
 @dataclass

@@ -24,6 +24,16 @@ class SdvtError(Exception):
         super().__init__(f"{code}: {message}{where}")
 
 
+# The trailer in which the server names the offending request field (docs/serving.md, "Error messages").
+FIELD_METADATA_KEY = "sdvt-error-field"
+
+
+def _field_of(error: grpc.RpcError) -> str | None:
+    trailing = getattr(error, "trailing_metadata", None)
+    metadata = (trailing() if callable(trailing) else None) or ()
+    return next((value for key, value in metadata if key == FIELD_METADATA_KEY), None)
+
+
 def from_rpc_error(error: grpc.RpcError, context: str) -> SdvtError:
     """Wrap a grpc error; `context` says what the client was doing."""
     code = error.code() if hasattr(error, "code") else None
@@ -33,7 +43,7 @@ def from_rpc_error(error: grpc.RpcError, context: str) -> SdvtError:
         details = f"the server is unreachable or went away while {context}: {details}"
     elif name == "DEADLINE_EXCEEDED":
         details = f"no answer in time while {context}: {details}"
-    return SdvtError(name, details or context)
+    return SdvtError(name, details or context, field=_field_of(error))
 
 
 def from_http_response(response: Any) -> SdvtError:

@@ -146,6 +146,8 @@ class McapRecorder:
             terminal_obs=request.terminal_obs,
             episode_start=request.episode_start,
             final=request.final,
+            act_only=request.act_only,
+            terminal_obs_missing=request.terminal_obs_missing,
             action=[] if result.action_raw is None else result.action_raw.tolist(),
         )
         if request.HasField("reward"):
@@ -246,6 +248,10 @@ def step_record_json(record: pb.StepRecord) -> dict[str, Any]:
         out["episode_start"] = True
     if record.final:
         out["final"] = True
+    if record.act_only:
+        out["act_only"] = True
+    if record.terminal_obs_missing:
+        out["terminal_obs_missing"] = True
     if record.action:
         out["action"] = list(record.action)
     return out

@@ -859,3 +859,121 @@ def test_maml_and_pearl_are_served_and_evaluate_as_the_trainer_does(baseline_che
     with pytest.raises(sc.SdvtError) as err:
         sc.composition(path, server=server.grpc)
     assert err.value.code == "FAILED_PRECONDITION" and "no subtask composition" in err.value.message
+
+
+def test_act_only_steps_move_nothing_but_the_stream_on_both_transports(
+    pendulum_server, start_server, pendulum_checkpoint
+):
+    """`session.act(obs)` over gRPC (stream and unary) and REST gives the same bits for the same
+    session seed and leaves the counters and the cached belief as they were; it is refused
+    before the first step and with a reward; a snapshot taken after act-only steps continues
+    identically on another server; a rollout end without s_H equals one that sends s'_0 as s_H;
+    and the composition replay of records with both gives the beliefs the live session reported.
+    (The core's tests check that nothing but the stream moves: core/tests/protocol.rs.)"""
+    obs = [_obs(t) for t in range(8)]
+    args = ("--model", f"pendulum={pendulum_checkpoint}", "--snapshot-key", "act-only test key")
+    server, other = start_server(*args), start_server(*args)
+
+    def prefix(session):
+        session.first(obs[0])
+        for t in (1, 2, 3):
+            last = session.step(obs[t], 0.25 * t)
+        return last
+
+    with sc.Client(server.grpc) as client:
+        results = {}
+        for streaming in (True, False):
+            with client.create_session(seed=21, streaming=streaming) as session:
+                last = prefix(session)
+                before = session.info()
+                acted = [session.act(obs[4]), session.act(obs[5])]
+                after = session.info()
+                assert (after.steps, after.rollouts, after.finished) == (before.steps, before.rollouts, False)
+                assert after.next_seq == before.next_seq + 2
+                np.testing.assert_array_equal(after.belief.omega_y, last.belief.omega)
+                results[streaming] = [(a.action_raw, a.belief.omega, a.steps) for a in acted]
+                assert all(a.steps == before.steps for a in acted)
+        for (a, oa, _), (b, ob, _) in zip(results[True], results[False], strict=True):
+            np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(oa, ob)
+
+        # REST gives the same action bits for the same step.
+        import requests
+
+        sid = requests.post(f"{server.base}/v1/sessions", json={"seed": 21}, timeout=30).json()["session_id"]
+        bodies = [{"obs": obs[0].tolist(), "episode_start": True}]
+        bodies += [{"obs": obs[t].tolist(), "reward": 0.25 * t} for t in (1, 2, 3)]
+        bodies += [{"obs": obs[4].tolist(), "act_only": True}]
+        for seq, body in enumerate(bodies):
+            reply = requests.post(
+                f"{server.base}/v1/sessions/{sid}/steps", json={"epoch": 1, "seq": seq, **body}, timeout=30
+            )
+            assert reply.status_code == 200, reply.text
+        np.testing.assert_array_equal(np.asarray(reply.json()["action_raw"], dtype=np.float32), results[True][0][0])
+        bad = requests.post(
+            f"{server.base}/v1/sessions/{sid}/steps",
+            json={"epoch": 1, "seq": len(bodies), "obs": obs[5].tolist(), "reward": 1.0, "act_only": True},
+            timeout=30,
+        )
+        assert bad.status_code == 400 and bad.json()["error"]["field"] == "reward", bad.text
+
+        # Refused before the first step, naming the flag.
+        with client.create_session(seed=3) as fresh:
+            with pytest.raises(sc.SdvtError) as err:
+                fresh.act(obs[0])
+            assert err.value.code == "INVALID_ARGUMENT" and err.value.field == "act_only"
+
+        # A snapshot after act-only steps continues on another server as the session would here.
+        def tail(session):
+            out = [session.step(obs[6], 0.5), session.act(obs[7]), session.rollout_end(obs[0], 1.0, None)]
+            return [(o.action_raw, o.belief.omega) for o in out]
+
+        whole = client.create_session(seed=9)
+        prefix(whole)
+        whole.act(obs[4])
+        snapshot = whole.snapshot()
+        expected = tail(whole)
+        whole.close()
+    with sc.Client(other.grpc) as client, client.restore_session(snapshot) as restored:
+        for (a, oa), (b, ob) in zip(expected, tail(restored), strict=True):
+            np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(oa, ob)
+
+    # The rollout end without s_H encodes s'_0 in its place; the composition replay of records
+    # with act-only steps and such rollout ends gives the beliefs the live session reported.
+    with sc.Client(server.grpc) as client:
+        runs = {}
+        for missing in (True, False):
+            with client.create_session(seed=4) as session:
+                prefix(session)
+                session.act(obs[4])
+                out = session.rollout_end(obs[5], 2.0, None if missing else obs[5])
+                runs[missing] = (out.action_raw, out.belief.omega, session.info().rollouts)
+        np.testing.assert_array_equal(runs[True][0], runs[False][0])
+        np.testing.assert_array_equal(runs[True][1], runs[False][1])
+        assert runs[True][2] == runs[False][2] == 1
+
+        session = client.create_session(seed=6, deterministic=True)
+        records, live = [], []
+        for kind, args in [
+            ("first", (obs[0],)),
+            ("step", (obs[1], 0.5)),
+            ("act", (obs[2],)),
+            ("act", (obs[3],)),
+            ("step", (obs[4], 1.5)),
+            ("rollout_end", (obs[5], 2.0, None)),
+            ("step", (obs[6], 0.1)),
+        ]:
+            out = getattr(session, kind)(*args)
+            live.append(out.belief.omega)
+            request = session.last_request
+            record = {"obs": list(request.obs), "action": out.action_raw.tolist()}
+            if request.HasField("reward"):
+                record["reward"] = request.reward
+            for flag in ("episode_start", "act_only", "terminal_obs_missing"):
+                if getattr(request, flag):
+                    record[flag] = True
+            records.append(record)
+        session.close()
+    replayed = sc.composition(records, seed=6, server=server.grpc)
+    np.testing.assert_array_equal(replayed.omega, np.stack(live))
