@@ -1,0 +1,241 @@
+"""Meta-World's own evaluation harness on served sessions: `MetaWorldAgent` implements the
+`MetaLearningAgent` protocol of `metaworld.evaluation`, so that
+
+    envs = gym.make_vec("Meta-World/ML10-test", seed=info.benchmark_seed, vector_strategy="sync")
+    with MetaWorldAgent(envs, server="127.0.0.1:50051") as agent:
+        success, mean_return, per_task = metaworld.evaluation.metalearning_evaluation(agent, envs)
+
+runs exactly as Meta-World documents it. One session per sub-env, opened at each `init()` on the
+(task, variant) the sub-env holds then and seeded as `evaluate` seeds that instance
+(`session_seed(benchmark seed, task, variant, seed)`).
+
+The protocol (docs/design.md, "Step protocol"):
+- adaptation (`adapt_action`, `step`): every transition is encoded, so the belief after the
+  adaptation episodes is the posterior of all of them; `adapt()` has nothing left to do. The
+  harness hands the agent neither the terminal observation of an episode nor `infos`, and the
+  vector env's autoreset replaces it, so each rollout end is sent without s_H
+  (`terminal_obs_missing`: the server encodes s'_0 in its place);
+- evaluation (`eval_action`, `reset`): the harness gives no rewards, so the agent acts on the
+  belief the adaptation left, with act-only steps that encode nothing (the first evaluation
+  action also encodes the last adaptation transition, whose reward `step` did receive). A sub-env
+  that was never adapted (Meta-World's plain `evaluation(agent, envs)`) acts from the prior, and
+  one whose task changed at a reset (`sample_tasks_on_reset`) gets a new session.
+
+`evaluate(protocol="metaworld-v3")` differs in two ways, both because it drives the envs
+itself: it sends s_H at every rollout end, and it keeps encoding during the evaluation episodes.
+Until the first rollout end the two give the same steps. Meta-World's reward-in-observation
+wrapper (`recurrent_info_in_obs`) is refused: its observation after an autoreset carries neither
+r_H nor the done flag, so it cannot supply what the evaluation episodes would need.
+
+The vector env must be built with the model's benchmark seed (`seed=info.benchmark_seed`), so
+that each sub-env's goal is one of the checkpoint's variants: any other goal is an error naming
+the sub-env.
+"""
+
+from __future__ import annotations
+
+import pickle
+from typing import Any, Self
+
+import numpy as np
+
+from .client import Client, Session
+from .envs import NUM_VARIANTS, resolve_benchmark, task_variants
+from .seeds import session_seed
+
+
+class MetaWorldAgent:
+    """`metaworld.evaluation.MetaLearningAgent` on one served session per sub-env of `envs`
+    (see the module docstring). `client` or `server` (default: SDVT_SERVER) and `model` (may be
+    omitted when the server serves one) pick the agent; `seed` is the session seed index, as in
+    `evaluate`. `instances` names each sub-env's (task, variant) since the last `init()`, and
+    `adaptation_returns[i]` lists sub-env i's adaptation episode returns since then."""
+
+    def __init__(
+        self,
+        envs: Any,
+        *,
+        model: str | None = None,
+        server: str | None = None,
+        client: Client | None = None,
+        seed: int = 0,
+        deterministic: bool = False,
+        streaming: bool = True,
+    ):
+        self.envs = envs
+        self.num_envs = int(envs.num_envs)
+        self._own_client = client is None
+        self.client = client if client is not None else Client(server)
+        self.info = self.client.model(model)
+        if not self.info.benchmark.startswith("metaworld:"):
+            raise ValueError(f"model {self.info.id} was trained on {self.info.benchmark}, not on Meta-World")
+        self.seed, self.deterministic, self.streaming = seed, deterministic, streaming
+        self._variants: dict[str, list[np.ndarray]] = {}
+        self.sessions: list[Session | None] = [None] * self.num_envs
+        self.instances: list[tuple[str, int]] = []
+        self.adaptation_returns: list[list[float]] = [[] for _ in range(self.num_envs)]
+        # Per sub-env: the reward of its last transition, not yet encoded (None: none pending),
+        # and whether that transition ended the episode.
+        self._reward: list[float | None] = [None] * self.num_envs
+        self._ended = [False] * self.num_envs
+        self._return = [0.0] * self.num_envs
+        self._reset_since_act = [False] * self.num_envs
+
+    # --- MetaLearningAgent ------------------------------------------------------------------
+
+    def init(self) -> None:
+        """New sessions on the (task, variant) each sub-env holds now (called by the harness
+        after `sample_tasks`)."""
+        self._close_sessions()
+        self.instances = self._current_instances()
+        for i in range(self.num_envs):
+            self._open(i)
+        self.adaptation_returns = [[] for _ in range(self.num_envs)]
+
+    def adapt_action(self, observations: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The action for each sub-env's observation, encoding the transition `step` reported."""
+        obs = self._check(observations)
+        actions = [self._adapting_step(i, obs[i]) for i in range(self.num_envs)]
+        return np.stack(actions).astype(np.float64), {}
+
+    def step(self, timestep: Any) -> None:
+        """The rewards and episode ends of the actions just taken (a `metaworld.evaluation.Timestep`)."""
+        done = np.logical_or(timestep.terminated, timestep.truncated)
+        for i in range(self.num_envs):
+            reward = float(np.float32(timestep.reward[i]))
+            self._reward[i], self._ended[i] = reward, bool(done[i])
+            self._return[i] += reward
+            if done[i]:
+                self.adaptation_returns[i].append(self._return[i])
+                self._return[i] = 0.0
+
+    def adapt(self) -> None:
+        """Nothing to do: the belief is already the posterior of every adaptation transition."""
+
+    def eval_action(self, observations: np.ndarray) -> np.ndarray:
+        """The action for each sub-env's observation from the belief the adaptation left."""
+        obs = self._check(observations)
+        if any(self._reset_since_act) and self.instances:
+            self._follow_task_changes()
+        actions = [self._acting_step(i, obs[i]) for i in range(self.num_envs)]
+        return np.stack(actions).astype(np.float64)
+
+    def reset(self, env_mask: np.ndarray) -> None:
+        """The sub-envs in `env_mask` were reset (their next observation starts an episode)."""
+        for i in np.flatnonzero(np.asarray(env_mask, dtype=bool)):
+            self._reset_since_act[i] = True
+
+    # --- steps ------------------------------------------------------------------------------
+
+    def _adapting_step(self, i: int, obs: np.ndarray) -> np.ndarray:
+        session = self.sessions[i] or self._open(i)
+        reward = self._reward[i]
+        if session.next_seq == 0:
+            out = session.first(obs)
+        elif reward is None:
+            raise RuntimeError(f"sub-env {i}: adapt_action twice without step() between (the harness calls step)")
+        elif self._ended[i]:
+            out = session.rollout_end(obs, reward, None)
+        else:
+            out = session.step(obs, reward)
+        self._reward[i] = None
+        return out.action
+
+    def _acting_step(self, i: int, obs: np.ndarray) -> np.ndarray:
+        session = self.sessions[i] or self._open(i)
+        reward, self._reward[i] = self._reward[i], None
+        self._reset_since_act[i] = False
+        if session.next_seq == 0:
+            return session.first(obs).action
+        if reward is None:
+            return session.act(obs).action
+        # The last adaptation transition, whose reward arrived after the last adapt_action.
+        if self._ended[i]:
+            return session.rollout_end(obs, reward, None).action
+        return session.step(obs, reward).action
+
+    # --- sessions and instances -------------------------------------------------------------
+
+    def _open(self, i: int) -> Session:
+        if not self.instances:
+            self.instances = self._current_instances()
+        task, variant = self.instances[i]
+        seed = session_seed(self.info.benchmark_seed, task, variant, self.seed)
+        session = self.client.create_session(
+            self.info.id, seed=seed, deterministic=self.deterministic, streaming=self.streaming
+        )
+        self.sessions[i] = session
+        self._reward[i], self._ended[i], self._return[i] = None, False, 0.0
+        return session
+
+    def _follow_task_changes(self) -> None:
+        """A sub-env reset onto another task (plain `evaluation` with task sampling on reset)
+        starts a new session there."""
+        now = self._current_instances()
+        for i, (held, current) in enumerate(zip(self.instances, now, strict=True)):
+            if self._reset_since_act[i] and held != current:
+                self.instances[i] = current
+                old, self.sessions[i] = self.sessions[i], None
+                if old is not None:
+                    old.close(best_effort=True)
+                self._open(i)
+
+    def _current_instances(self) -> list[tuple[str, int]]:
+        """(task, variant) of every sub-env: its class's task name and the checkpoint's variant
+        whose goal vector it holds."""
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        names_by_class = {cls.__name__: name for name, cls in ALL_V3_ENVIRONMENTS.items()}
+        classes = self.envs.get_attr("task_name")
+        goals = self.envs.get_attr("_last_rand_vec")
+        out = []
+        for i, (cls, goal) in enumerate(zip(classes, goals, strict=True)):
+            task = names_by_class[cls]
+            if goal is None:
+                raise ValueError(
+                    f"sub-env {i} ({task}) holds no task yet: call envs.call('sample_tasks') first "
+                    "(metalearning_evaluation does; a vector env that does not sample on reset needs it)"
+                )
+            matches = [v for v, g in enumerate(self._goals(task)) if np.array_equal(g, goal)]
+            if not matches:
+                raise ValueError(
+                    f"sub-env {i} ({task}) holds a goal that is none of the {NUM_VARIANTS} variants of model "
+                    f"{self.info.id}: build the vector env with seed={self.info.benchmark_seed} (the model's "
+                    "benchmark seed), e.g. gym.make_vec('Meta-World/ML10-test', seed=...)"
+                )
+            out.append((task, matches[0]))
+        return out
+
+    def _goals(self, task: str) -> list[np.ndarray]:
+        if task not in self._variants:
+            bench = resolve_benchmark(self.info, task)
+            _, variants = task_variants(bench, self.info.benchmark_seed, task)
+            self._variants[task] = [np.asarray(pickle.loads(v.data)["rand_vec"]) for v in variants]
+        return self._variants[task]
+
+    def _check(self, observations: np.ndarray) -> np.ndarray:
+        obs = np.asarray(observations, dtype=np.float32)
+        if obs.shape != (self.num_envs, self.info.obs_dim):
+            raise ValueError(
+                f"observations of shape {obs.shape}, expected ({self.num_envs}, {self.info.obs_dim}) for model "
+                f"{self.info.id} (Meta-World's reward-in-observation wrapper is not supported: see "
+                "sdvt_client.metaworld)"
+            )
+        return obs
+
+    def _close_sessions(self) -> None:
+        for session in self.sessions:
+            if session is not None:
+                session.close(best_effort=True)
+        self.sessions = [None] * self.num_envs
+
+    def close(self) -> None:
+        self._close_sessions()
+        if self._own_client:
+            self.client.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
