@@ -263,6 +263,11 @@ async fn what_baselines_lack_and_unequal_maml_rollouts_are_refused_clearly() {
     };
     let first_end = session.step(&mut client, end(session.seq)).await;
     assert_eq!((first_end.steps, first_end.rollouts), (length, 1));
+    // An act-only step acts with the adapted policy and counts towards no rollout
+    // (docs/design.md, "Step protocol"): the rule below still counts ordinary steps only.
+    let act_only = proto::StepRequest { obs: obs(5), act_only: true, ..Default::default() };
+    let acted = session.step(&mut client, act_only).await;
+    assert_eq!((acted.steps, acted.rollouts, acted.action.len()), (length, 1, dims.action_dim));
     // The second rollout must have as many transitions: ending it after 2 is refused, and so
     // is one ordinary step too many; the session is left as it was and goes on.
     session.step(&mut client, ordinary(session.seq)).await;

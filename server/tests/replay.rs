@@ -145,6 +145,7 @@ async fn trainer_meta_episodes_replay_identically_through_the_server() {
                 episode_start: request.episode_start,
                 r#final: request.r#final,
                 action: response.action_raw,
+                ..Default::default()
             });
         }
         let info = client
