@@ -34,7 +34,9 @@ pub enum ProtocolError {
     NonFinite { field: &'static str },
     #[error("the meta-episode already ended with a final step")]
     Finished,
-    #[error("an act-only step needs a started meta-episode: send the first step (`episode_start`, obs = s_0) before it")]
+    #[error(
+        "an act-only step needs a started meta-episode: send the first step (`episode_start`, obs = s_0) before it"
+    )]
     ActBeforeStart,
     #[error("MAML adapts on rollouts of one length: this session's first rollout had {expected} steps, so `{field}` must be set on the step that brings this one to {expected} (it would have {got})")]
     RolloutLength { field: &'static str, expected: usize, got: usize },

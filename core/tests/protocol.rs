@@ -183,7 +183,14 @@ fn invalid_steps_are_refused_and_change_nothing() {
         fin: bool,
         started: bool,
     ) -> Result<StepRequest<'a>, ProtocolError> {
-        let step = StepFields { obs: o, reward: r, terminal_obs: term, episode_start: start, final_step: fin, ..Default::default() };
+        let step = StepFields {
+            obs: o,
+            reward: r,
+            terminal_obs: term,
+            episode_start: start,
+            final_step: fin,
+            ..Default::default()
+        };
         StepRequest::from_fields(step, started, OBS)
     }
     assert_eq!(
