@@ -186,7 +186,9 @@ async def rollout(
     client = client or AsyncClient(server)
     try:
         info = await client.model(model)
-        ready = await asyncio.to_thread(prepare, info, task, variant, seed, horizon, rescale_actions)
+        ready = await asyncio.to_thread(
+            prepare, info, task, variant, seed, horizon, rescale_actions, render_every is not None
+        )
         check_camera(ready.env, ready.name, mcap_path, render_every)
         session = await client.create_session(info.id, seed=ready.seed, deterministic=deterministic)
         recorder = None

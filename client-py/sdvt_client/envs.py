@@ -111,7 +111,18 @@ class MetaWorldTask(EnvAdapter):
 
     _envs: ClassVar[dict[tuple[str, str, int], Any]] = {}
 
-    def __init__(self, model: ModelInfo, task: str, variant: int = 0, *, benchmark_name: str | None = None):
+    # The view camera frames come from when rendering (one of Meta-World's fixed cameras).
+    CAMERA = "corner"
+
+    def __init__(
+        self,
+        model: ModelInfo,
+        task: str,
+        variant: int = 0,
+        *,
+        benchmark_name: str | None = None,
+        render_mode: str | None = None,
+    ):
         if not 0 <= variant < NUM_VARIANTS:
             raise ValueError(f"variant must be in 0..{NUM_VARIANTS - 1}, got {variant}")
         self.task = task
@@ -120,10 +131,11 @@ class MetaWorldTask(EnvAdapter):
         self.seed = model.benchmark_seed
         self.reward_version = model.versions.get("metaworld_reward_version", DEFAULT_REWARD_VERSION)
         cls, variants = task_variants(self.benchmark, self.seed, task)
-        key = (task, self.reward_version, self.seed)
+        key = (task, self.reward_version, self.seed, render_mode)
         env = self._envs.get(key)
         if env is None:
-            env = cls(reward_function_version=self.reward_version)
+            camera = {"camera_name": self.CAMERA} if render_mode else {}
+            env = cls(reward_function_version=self.reward_version, render_mode=render_mode, **camera)
             # Goals come frozen from the task; nothing may draw from the global np.random.
             env.seeded_rand_vec = True
             env.seed(self.seed)
@@ -268,17 +280,19 @@ def make_env(
     variant: int | None,
     *,
     rescale_actions: bool = True,
+    render: bool = False,
 ) -> tuple[Any, str]:
     """The env for a rollout and its display name: `native:<task>` (a composition of the native
     benchmark, for a model trained on it; named `<task>`), a Meta-World v3 task name, else a Gymnasium
     env id (through `gymnasium.make`), a Gymnasium env, or a factory of one (wrapped in
     `GymnasiumEnv`); checks its sizes against the model before anything
-    is sent."""
+    is sent. `render` makes a Meta-World task's env render RGB arrays (camera frames); a
+    Gymnasium env renders as it was made."""
     if isinstance(task, str) and task.startswith(NATIVE_PREFIX):
         name = task[len(NATIVE_PREFIX) :]
         env: Any = NativeTask(model, name, variant or 0)
     elif isinstance(task, str) and is_metaworld_task(task):
-        env = MetaWorldTask(model, task, variant or 0)
+        env = MetaWorldTask(model, task, variant or 0, render_mode="rgb_array" if render else None)
         name = task
     else:
         if isinstance(task, str):

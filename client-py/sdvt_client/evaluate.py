@@ -109,7 +109,8 @@ def run_job(job: Job) -> dict[str, Any]:
     elif job.benchmark == NATIVE:
         env = NativeTask(info, job.task, job.variant)
     else:
-        env = MetaWorldTask(info, job.task, job.variant, benchmark_name=job.benchmark)
+        render_mode = "rgb_array" if job.render_every else None
+        env = MetaWorldTask(info, job.task, job.variant, benchmark_name=job.benchmark, render_mode=render_mode)
     _report(job, "built", build_s=time.perf_counter() - begun)
     if job.protocol == PAPER:
         schedule = [False] * job.n_roll

@@ -223,9 +223,10 @@ def prepare(
     seed: int | None,
     horizon: int | None,
     rescale_actions: bool,
+    render: bool = False,
 ) -> Prepared:
     """The env of `task` for `info`'s model and the rollout's defaults (see `rollout`)."""
-    env, name = make_env(task, info, variant, rescale_actions=rescale_actions)
+    env, name = make_env(task, info, variant, rescale_actions=rescale_actions, render=render)
     if variant is None and not isinstance(env, GymnasiumEnv):
         variant = 0
     session_seed_value = seed if seed is not None else session_seed(info.benchmark_seed, name, variant or 0, 0)
@@ -267,7 +268,8 @@ def rollout(
     `progress` shows a tqdm bar: first while the environment is built (Meta-World builds its
     benchmark, seconds for ML10), then over the meta-episode's env steps. `render_every=N` logs
     the env's frame every N steps to the MCAP file as `foxglove.CompressedImage` on `/camera`
-    (an env made with `render_mode="rgb_array"`)."""
+    (a Meta-World or native task renders itself; a Gymnasium env must be made with
+    `render_mode="rgb_array"`)."""
     if n_roll < 1:
         raise ValueError(f"n_roll must be at least 1, got {n_roll}")
     own = client is None
@@ -279,7 +281,7 @@ def rollout(
             from tqdm import tqdm
 
             bar = tqdm(total=None, desc=f"building {task if isinstance(task, str) else 'the env'}", unit="step")
-        ready = prepare(info, task, variant, seed, horizon, rescale_actions)
+        ready = prepare(info, task, variant, seed, horizon, rescale_actions, render=render_every is not None)
         on_step = None
         if bar is not None:
             bar.reset(total=ready.horizon * n_roll)

@@ -808,6 +808,22 @@ def test_camera_frames_need_an_rgb_array_env_and_a_log(inverted_pendulum_server,
         sc.rollout("InvertedPendulum-v5", server=server, horizon=3, render_every=2)
 
 
+def test_a_named_metaworld_task_logs_camera_frames_of_the_same_episode(metaworld_server, tmp_path, monkeypatch):
+    """`render_every` on a Meta-World task name: the env is made to render RGB arrays, its frames
+    land on `/camera` as foxglove.CompressedImage, and the episode is the one played without
+    frames (rendering changes nothing the agent sees)."""
+    monkeypatch.setenv("MUJOCO_GL", "egl")  # MuJoCo renders offscreen
+    plain = sc.rollout("reach-v3", 1, server=metaworld_server.grpc, n_roll=N_ROLL, mcap_path=tmp_path / "plain.mcap")
+    path = tmp_path / "camera.mcap"
+    filmed = sc.rollout("reach-v3", 1, server=metaworld_server.grpc, n_roll=N_ROLL, mcap_path=path, render_every=4)
+    assert filmed.rollout_returns == plain.rollout_returns
+    np.testing.assert_array_equal(filmed.omega, plain.omega)
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        images = [m for _, _, _, m in reader.iter_decoded_messages(topics=["/camera"])]
+    assert len(images) == N_ROLL * H // 4 + 1 and all(i.format == "png" and len(i.data) > 1000 for i in images)
+
+
 # Tiny MAML and PEARL agents really trained on Meta-World ML10 for one iteration (H = 10,
 # n_roll = 2), so that their manifests record ML10 as a full run's do.
 BASELINE_SETTINGS = {

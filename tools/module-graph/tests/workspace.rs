@@ -4,8 +4,12 @@ use sdvt_module_graph::{cycles, module_graph, Graph};
 use std::collections::BTreeSet;
 use std::path::Path;
 
+/// The crate's sources in this checkout. The path is read when the test runs (cargo sets
+/// CARGO_MANIFEST_DIR for it), not baked in at compile time: a test binary another checkout
+/// built into a shared target folder, which cargo may reuse here, still reads these sources.
 fn graph_of(krate: &str) -> Graph {
-    module_graph(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(krate).join("src"))
+    let package = std::env::var_os("CARGO_MANIFEST_DIR").expect("run by cargo test");
+    module_graph(&Path::new(&package).join("../..").join(krate).join("src"))
 }
 
 #[test]
