@@ -30,10 +30,10 @@ from pathlib import Path
 from typing import Any, Self
 
 import numpy as np
-from google.protobuf import descriptor_pb2
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
 
 from . import foxglove
 from ._proto import policy_pb2 as pb
@@ -87,12 +87,6 @@ ENV_SCHEMA = {
 }
 
 
-def _file_descriptor_set() -> bytes:
-    fds = descriptor_pb2.FileDescriptorSet()
-    pb.DESCRIPTOR.CopyToProto(fds.file.add())
-    return fds.SerializeToString()
-
-
 class McapRecorder:
     """Writes one meta-episode; use as a context manager or call `close()` in `finally`. With
     `camera` (a function returning the env's current RGB frame) and `render_every`, every
@@ -112,13 +106,12 @@ class McapRecorder:
         self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
         self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="sdvt_client")
-        descriptors = _file_descriptor_set()
         channels = {}
-        for topic, message in [
-            (STEP_RECORD_TOPIC, "sdvt.v1.StepRecord"),
-            (STEP_RESPONSE_TOPIC, "sdvt.v1.StepResponse"),
-        ]:
-            schema = self._writer.register_schema(name=message, encoding="protobuf", data=descriptors)
+        for topic, message in [(STEP_RECORD_TOPIC, pb.StepRecord), (STEP_RESPONSE_TOPIC, pb.StepResponse)]:
+            # The schema as mcap-protobuf-support builds it (its writer does the same).
+            descriptors = build_file_descriptor_set(message).SerializeToString()
+            name = message.DESCRIPTOR.full_name
+            schema = self._writer.register_schema(name=name, encoding="protobuf", data=descriptors)
             channels[topic] = self._writer.register_channel(topic=topic, message_encoding="protobuf", schema_id=schema)
         schema = self._writer.register_schema(
             name="sdvt.EnvStep", encoding="jsonschema", data=json.dumps(ENV_SCHEMA).encode()
