@@ -128,31 +128,26 @@ class MetaWorldAgent:
     # --- steps ------------------------------------------------------------------------------
 
     def _adapting_step(self, i: int, obs: np.ndarray) -> np.ndarray:
-        session = self.sessions[i] or self._open(i)
-        reward = self._reward[i]
-        if session.next_seq == 0:
-            out = session.first(obs)
-        elif reward is None:
-            raise RuntimeError(f"sub-env {i}: adapt_action twice without step() between (the harness calls step)")
-        elif self._ended[i]:
-            out = session.rollout_end(obs, reward, None)
-        else:
-            out = session.step(obs, reward)
-        self._reward[i] = None
-        return out.action
+        return self._next_step(i, obs, acting=False)
 
     def _acting_step(self, i: int, obs: np.ndarray) -> np.ndarray:
+        self._reset_since_act[i] = False
+        return self._next_step(i, obs, acting=True)
+
+    def _next_step(self, i: int, obs: np.ndarray, *, acting: bool) -> np.ndarray:
+        """Sub-env i's step on `obs`: the first, else the transition `step` reported (in
+        evaluation, the last adaptation transition), else an act-only step while acting."""
         session = self.sessions[i] or self._open(i)
         reward, self._reward[i] = self._reward[i], None
-        self._reset_since_act[i] = False
         if session.next_seq == 0:
-            return session.first(obs).action
-        if reward is None:
-            return session.act(obs).action
-        # The last adaptation transition, whose reward arrived after the last adapt_action.
-        if self._ended[i]:
-            return session.rollout_end(obs, reward, None).action
-        return session.step(obs, reward).action
+            out = session.first(obs)
+        elif reward is not None:
+            out = session.rollout_end(obs, reward, None) if self._ended[i] else session.step(obs, reward)
+        elif acting:
+            out = session.act(obs)
+        else:
+            raise RuntimeError(f"sub-env {i}: adapt_action twice without step() between (the harness calls step)")
+        return out.action
 
     # --- sessions and instances -------------------------------------------------------------
 

@@ -227,8 +227,11 @@ fn is_checkpoint(dir: &Path) -> bool {
 /// its `checkpoint/` beside its evaluation and provenance). None when it holds none; an error
 /// naming them when it holds several.
 fn checkpoint_in(path: &Path) -> anyhow::Result<Option<PathBuf>> {
-    if is_checkpoint(path) || !path.is_dir() {
-        return Ok(is_checkpoint(path).then(|| path.to_path_buf()));
+    if is_checkpoint(path) {
+        return Ok(Some(path.to_path_buf()));
+    }
+    if !path.is_dir() {
+        return Ok(None);
     }
     let mut inside: Vec<PathBuf> = std::fs::read_dir(path)
         .with_context(|| path.display().to_string())?
