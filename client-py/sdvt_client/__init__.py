@@ -2,18 +2,20 @@
 
 - `rollout(task)`: one meta-episode of a Meta-World v3 task (or a Gymnasium env), MCAP-logged
   when `mcap_path` is given; `rollout_vector(vec_env)`: one per sub-env of a Gymnasium
-  VectorEnv, each in its own session;
+  VectorEnv (Meta-World's own included), their sessions stepped as one batch;
 - `evaluate(...)`: a benchmark split under the paper's protocol or Meta-World v3's, over
   processes or a Ray cluster;
 - `composition(trajectory | mcap_path)`: the subtask composition the model infers;
 - `Client` / `Session`: the step protocol itself (`AsyncClient` / `AsyncSession`: the same over
-  asyncio); `read_mcap`: logs back into numpy arrays;
+  asyncio); `SessionBatch` (`AsyncSessionBatch`): N sessions stepped with arrays, one round
+  trip per step of all N; `read_mcap`: logs back into numpy arrays;
   `LocalServer`: an sdvt-server process on free loopback ports.
 """
 
 __version__ = "0.1.0"
 
-from .aio import AsyncClient, AsyncSession
+from .aio import AsyncClient, AsyncSession, AsyncSessionBatch
+from .batch import BatchResult, BatchStepError, SessionBatch
 from .client import Belief, Client, ModelInfo, Session, StepResult
 from .composition import Composition, composition
 from .errors import SdvtError
@@ -27,6 +29,9 @@ from .vector import rollout_vector
 __all__ = [
     "AsyncClient",
     "AsyncSession",
+    "AsyncSessionBatch",
+    "BatchResult",
+    "BatchStepError",
     "Belief",
     "Client",
     "Composition",
@@ -38,6 +43,7 @@ __all__ = [
     "RolloutResult",
     "SdvtError",
     "Session",
+    "SessionBatch",
     "StepResult",
     "composition",
     "evaluate",

@@ -19,19 +19,31 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Self
 
 import grpc
 
 from ._proto import policy_pb2 as pb
-from .client import Connection, ModelInfo, SessionBase, StepResult, timeout_error
+from .batch import BatchResult, RowStep, SessionBatchBase, batch_sessions, check_seeds
+from .client import Connection, ModelInfo, SessionBase, StepResult, _StepTimeout, timeout_error
 from .envs import EnvLike
 from .errors import SdvtError, from_rpc_error
 from .failover import SESSION_KEY_HEADER, new_session_key, restore_key
 from .rollout import RolloutResult, check_camera, open_recorder, prepare, rollout_result
 from .trial import run_trial_async
+
+
+async def end_stream(stream: Any, timeout: float | None) -> None:
+    """Half-close a StepStream and wait for the server's end of it, so the call completes
+    cleanly; cancel it if that fails or takes longer than `timeout`."""
+    try:
+        await asyncio.wait_for(stream.done_writing(), timeout)
+        while await asyncio.wait_for(stream.read(), timeout) is not grpc.aio.EOF:
+            pass
+    except (grpc.RpcError, TimeoutError):
+        stream.cancel()
 
 
 class AsyncSession(SessionBase):
@@ -41,9 +53,7 @@ class AsyncSession(SessionBase):
         return self.client._stub.StepStream(metadata=self.metadata)
 
     async def _send(self, **fields: Any) -> StepResult:
-        if self.closed:
-            raise SdvtError("FAILED_PRECONDITION", f"session {self.id} is closed on this client")
-        request = pb.StepRequest(session_id=self.id, epoch=self.epoch, seq=self.next_seq, **fields)
+        request = self._request(fields)
         timeout, start = self.client.timeout, time.perf_counter()
         try:
             if self._stream is not None:
@@ -60,10 +70,7 @@ class AsyncSession(SessionBase):
         except grpc.RpcError as error:
             self._stream = None  # a failed step ends the stream
             raise from_rpc_error(error, f"sending step {self.next_seq} of session {self.id}") from None
-        result = StepResult.from_proto(reply, time.perf_counter() - start)
-        self.next_seq += 1
-        self.last_request = request
-        return result
+        return self._accepted(request, reply, time.perf_counter() - start)
 
     def _cancel_stream(self) -> None:
         stream, self._stream = self._stream, None
@@ -84,18 +91,102 @@ class AsyncSession(SessionBase):
             return None
         try:
             if stream is not None:
-                try:
-                    await asyncio.wait_for(stream.done_writing(), self.client.timeout)
-                    while await asyncio.wait_for(stream.read(), self.client.timeout) is not grpc.aio.EOF:
-                        pass
-                except (grpc.RpcError, TimeoutError):
-                    stream.cancel()
+                await end_stream(stream, self.client.timeout)
             request = pb.CloseSessionRequest(session_id=self.id)
             return await self.client._call("CloseSession", request, metadata=self.metadata)
         except SdvtError:
             if best_effort:
                 return None
             raise
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, exc_type: object, *exc: object) -> None:
+        await self.close(best_effort=exc_type is not None)
+
+
+class AsyncSessionBatch(SessionBatchBase):
+    """`sdvt_client.batch.SessionBatch` from asyncio: the same array calls, each awaited (one
+    round trip on the batch's StepStream); an async context manager that closes every session."""
+
+    @classmethod
+    async def create(
+        cls, client: AsyncClient, seeds: Sequence[int], model: str | None = None, *, deterministic: bool = False
+    ) -> AsyncSessionBatch:
+        """As `SessionBatch.create`: one session per seed, the creations awaited together."""
+        seeds, key = check_seeds(seeds), new_session_key()
+        metadata = [*client._metadata, (SESSION_KEY_HEADER, key)]
+        replies = await asyncio.gather(
+            *(
+                client._stub.CreateSession(
+                    pb.CreateSessionRequest(model=model or "", seed=seed, deterministic=deterministic),
+                    timeout=client.timeout,
+                    metadata=metadata,
+                )
+                for seed in seeds
+            ),
+            return_exceptions=True,
+        )
+        for reply in replies:
+            if isinstance(reply, BaseException) and not isinstance(reply, grpc.RpcError):
+                raise reply
+        sessions, error = batch_sessions(client, replies, seeds, key, deterministic, AsyncSession)
+        if error is not None:
+            if sessions:
+                await cls(client, sessions, key, sessions[0].model).close(best_effort=True)
+            raise error
+        return cls(client, sessions, key, sessions[0].model)
+
+    async def send_rows(self, rows: Mapping[int, RowStep]) -> BatchResult:
+        """As `SessionBatch.send_rows`, awaited."""
+        requests = self._requests(rows)
+        answered: dict[str, pb.StepResponse] = {}
+        start, error = time.perf_counter(), None
+        if requests:
+            if self._stream is None:
+                self._stream = self.client._stub.StepStream(metadata=self.metadata)
+            stream = self._stream
+            try:
+                ended = await asyncio.wait_for(self._exchange(stream, requests, answered), self.client.timeout)
+                if ended:
+                    error = self._failure(StopIteration(), requests)
+            except TimeoutError:
+                stream.cancel()
+                error = self._failure(_StepTimeout(), requests)
+            except grpc.RpcError as failed:
+                error = self._failure(failed, requests)
+        return self._answers(requests, answered, time.perf_counter() - start, error)
+
+    @staticmethod
+    async def _exchange(stream: Any, requests: list, answered: dict[str, pb.StepResponse]) -> bool:
+        """Write every request, then read the answers into `answered`; True if the stream ended
+        before all came."""
+        for _, request in requests:
+            await stream.write(request)
+        while len(answered) < len(requests):
+            reply = await stream.read()
+            if reply is grpc.aio.EOF:
+                return True
+            answered[reply.session_id] = reply
+        return False
+
+    async def close(self, *, best_effort: bool = False) -> None:
+        """End the stream and close every session (their closes awaited together)."""
+        stream, self._stream = self._stream, None
+        if stream is not None:
+            await end_stream(stream, self.client.timeout)
+        closing = [s for s in self.sessions if s._closing()[0]]
+        outcomes = await asyncio.gather(
+            *(
+                self.client._call("CloseSession", pb.CloseSessionRequest(session_id=s.id), metadata=self.metadata)
+                for s in closing
+            ),
+            return_exceptions=True,
+        )
+        errors = [o for o in outcomes if isinstance(o, BaseException)]
+        if errors and not best_effort:
+            raise errors[0]
 
     async def __aenter__(self) -> Self:
         return self

@@ -24,7 +24,7 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
@@ -215,6 +215,38 @@ def _floats(values: Any) -> list[float]:
     return [] if values is None else np.asarray(values, dtype=np.float32).ravel().tolist()
 
 
+def _rollout_end_fields(obs: Any, reward: float, terminal_obs: Any | None) -> dict[str, Any]:
+    if terminal_obs is None:
+        return {"obs": _floats(obs), "reward": float(reward), "episode_start": True, "terminal_obs_missing": True}
+    return {"obs": _floats(obs), "reward": float(reward), "terminal_obs": _floats(terminal_obs), "episode_start": True}
+
+
+# The request fields of each kind of step (docs/design.md, "Step protocol"), from the arguments
+# of the `SessionBase` method of that name.
+_STEP_FIELDS: dict[str, Callable[..., dict[str, Any]]] = {
+    "first": lambda obs: {"obs": _floats(obs), "episode_start": True},
+    "step": lambda obs, reward: {"obs": _floats(obs), "reward": float(reward)},
+    "rollout_end": _rollout_end_fields,
+    "act": lambda obs: {"obs": _floats(obs), "act_only": True},
+    "final": lambda reward, terminal_obs: {
+        "reward": float(reward),
+        "terminal_obs": _floats(terminal_obs),
+        "final": True,
+    },
+}
+STEP_KINDS = tuple(_STEP_FIELDS)
+
+
+def step_fields(kind: str, *args: Any) -> dict[str, Any]:
+    """The StepRequest fields of a step of `kind` (one of `STEP_KINDS`), given the arguments of
+    the session method of that name (`first(obs)`, `step(obs, reward)`, `rollout_end(obs,
+    reward, terminal_obs)`, `act(obs)`, `final(reward, terminal_obs)`)."""
+    build = _STEP_FIELDS.get(kind)
+    if build is None:
+        raise ValueError(f"unknown step kind {kind!r}: one of {', '.join(STEP_KINDS)}")
+    return build(*args)
+
+
 class _StepStream:
     """One StepStream call: requests go in through a queue; a reader thread takes the responses
     off the call as they come, so that waiting for one can time out (a blocking `next` on the
@@ -243,15 +275,30 @@ class _StepStream:
     def send(self, request: pb.StepRequest, timeout: float | None) -> pb.StepResponse:
         """The response to `request`; `_StepTimeout` when none comes within `timeout` seconds
         (the call is then cancelled: the server may or may not have taken the step)."""
-        self._requests.put(request)
-        try:
-            item = self._responses.get(timeout=timeout)
-        except queue.Empty:
-            self._call.cancel()
-            raise _StepTimeout from None
-        if isinstance(item, BaseException):
-            raise item
-        return item
+        answered: dict[str, pb.StepResponse] = {}
+        self.exchange([request], timeout, answered)
+        return answered[request.session_id]
+
+    def exchange(
+        self, requests: Sequence[pb.StepRequest], timeout: float | None, answered: dict[str, pb.StepResponse]
+    ) -> None:
+        """Send `requests` (one per session) and put each response into `answered` under its
+        session id as it comes (the server answers different sessions in any order). Raises
+        `_StepTimeout` when not all have come within `timeout` seconds in all (the call is then
+        cancelled), or the call's error; `answered` then holds the responses that did come."""
+        for request in requests:
+            self._requests.put(request)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while len(answered) < len(requests):
+            try:
+                left = None if deadline is None else max(0.0, deadline - time.monotonic())
+                item = self._responses.get(timeout=left)
+            except queue.Empty:
+                self._call.cancel()
+                raise _StepTimeout from None
+            if isinstance(item, BaseException):
+                raise item
+            answered[item.session_id] = item
 
     def cancel(self) -> None:
         self._requests.put(self._END)
@@ -320,31 +367,39 @@ class SessionBase:
     def _send(self, **fields: Any) -> Any:
         raise NotImplementedError
 
+    def _request(self, fields: dict[str, Any]) -> pb.StepRequest:
+        """The next step's request (its seq and the current epoch) with `fields`."""
+        if self.closed:
+            raise SdvtError("FAILED_PRECONDITION", f"session {self.id} is closed on this client")
+        return pb.StepRequest(session_id=self.id, epoch=self.epoch, seq=self.next_seq, **fields)
+
+    def _accepted(self, request: pb.StepRequest, reply: pb.StepResponse, seconds: float) -> StepResult:
+        """The server took `request` and answered `reply` after `seconds`: the session moves on."""
+        self.next_seq += 1
+        self.last_request = request
+        return StepResult.from_proto(reply, seconds)
+
     def first(self, obs: Any) -> Any:
         """s_0 of the meta-episode."""
-        return self._send(obs=_floats(obs), episode_start=True)
+        return self._send(**step_fields("first", obs))
 
     def step(self, obs: Any, reward: float) -> Any:
         """(s_t, r_t) within a rollout."""
-        return self._send(obs=_floats(obs), reward=float(reward))
+        return self._send(**step_fields("step", obs, reward))
 
     def rollout_end(self, obs: Any, reward: float, terminal_obs: Any | None) -> Any:
         """After the env reset: s'_0, r_H and s_H. `terminal_obs=None` says the env lost s_H
         (an autoreset that drops it): the server encodes s'_0 in its place."""
-        if terminal_obs is None:
-            return self._send(obs=_floats(obs), reward=float(reward), episode_start=True, terminal_obs_missing=True)
-        return self._send(
-            obs=_floats(obs), reward=float(reward), terminal_obs=_floats(terminal_obs), episode_start=True
-        )
+        return self._send(**step_fields("rollout_end", obs, reward, terminal_obs))
 
     def act(self, obs: Any) -> Any:
         """An action on `obs` from the current belief, encoding nothing (a harness that gives no
         reward while acting); only the session's random stream moves. Not before `first`."""
-        return self._send(obs=_floats(obs), act_only=True)
+        return self._send(**step_fields("act", obs))
 
     def final(self, reward: float, terminal_obs: Any) -> Any:
         """The last transition (r_H, s_H); no action comes back."""
-        return self._send(reward=float(reward), terminal_obs=_floats(terminal_obs), final=True)
+        return self._send(**step_fields("final", reward, terminal_obs))
 
 
 def timeout_error(session: Any, timeout: float | None) -> SdvtError:
@@ -395,14 +450,13 @@ class Session(SessionBase):
             raise SdvtError("UNAVAILABLE", f"the step stream of session {self.id} ended early") from None
 
     def _send(self, **fields: Any) -> StepResult:
-        if self.closed:
-            raise SdvtError("FAILED_PRECONDITION", f"session {self.id} is closed on this client")
-        request = pb.StepRequest(session_id=self.id, epoch=self.epoch, seq=self.next_seq, **fields)
+        request = self._request(fields)
         start = time.perf_counter()
         reply = self._failing_over(lambda: self._exchange(request))
-        result = StepResult.from_proto(reply, time.perf_counter() - start)
-        self.next_seq += 1
-        self.last_request = request
+        return self._accepted(request, reply, time.perf_counter() - start)
+
+    def _accepted(self, request: pb.StepRequest, reply: pb.StepResponse, seconds: float) -> StepResult:
+        result = super()._accepted(request, reply, seconds)
         if self._journal is not None:
             self._journal.steps.append((request, reply.SerializeToString(deterministic=True)))
             rollout_end = request.episode_start and request.seq > 0

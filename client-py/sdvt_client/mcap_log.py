@@ -119,8 +119,9 @@ class McapRecorder:
         channels[ENV_TOPIC] = self._writer.register_channel(topic=ENV_TOPIC, message_encoding="json", schema_id=schema)
         self._camera, self._render_every = (camera, render_every) if camera is not None and render_every else (None, 0)
         if self._camera is not None:
-            data, _ = foxglove.schema()
-            schema = self._writer.register_schema(name=foxglove.COMPRESSED_IMAGE, encoding="protobuf", data=data)
+            schema = self._writer.register_schema(
+                name=foxglove.COMPRESSED_IMAGE, encoding="protobuf", data=foxglove.schema()
+            )
             channels[CAMERA_TOPIC] = self._writer.register_channel(
                 topic=CAMERA_TOPIC, message_encoding="protobuf", schema_id=schema
             )

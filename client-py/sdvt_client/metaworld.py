@@ -39,9 +39,59 @@ from typing import Any, Self
 
 import numpy as np
 
-from .client import Client, Session
+from .client import Client, ModelInfo, Session
 from .envs import NUM_VARIANTS, resolve_benchmark, task_variants
 from .seeds import session_seed
+
+
+class InstanceNames:
+    """Names the Meta-World task instance each sub-env of a vector env holds: its class's task
+    name and the variant of `model` whose goal vector it is (`rollout_vector` and
+    `MetaWorldAgent` name their sessions and seeds after it)."""
+
+    def __init__(self, model: ModelInfo):
+        self.model = model
+        self._goals: dict[str, list[np.ndarray]] = {}
+
+    @staticmethod
+    def holding(envs: Any) -> list[bool]:
+        """Whether each sub-env holds a task yet (Meta-World's hold none before the first
+        `sample_tasks`, or a reset that samples one)."""
+        return [goal is not None for goal in envs.get_attr("_last_rand_vec")]
+
+    def of(self, envs: Any) -> list[tuple[str, int]]:
+        """(task, variant) of every sub-env; an error names a sub-env that holds no task, or a
+        goal that is none of the model's variants."""
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        names_by_class = {cls.__name__: name for name, cls in ALL_V3_ENVIRONMENTS.items()}
+        classes = envs.get_attr("task_name")
+        goals = envs.get_attr("_last_rand_vec")
+        out = []
+        for i, (cls, goal) in enumerate(zip(classes, goals, strict=True)):
+            task = names_by_class[cls]
+            if goal is None:
+                raise ValueError(
+                    f"sub-env {i} ({task}) holds no task yet: call envs.call('sample_tasks') first "
+                    "(metalearning_evaluation does; a vector env that does not sample on reset needs it)"
+                )
+            matches = [v for v, g in enumerate(self.goals(task)) if np.array_equal(g, goal)]
+            if not matches:
+                raise ValueError(
+                    f"sub-env {i} ({task}) holds a goal that is none of the {NUM_VARIANTS} variants of model "
+                    f"{self.model.id}: build the vector env with seed={self.model.benchmark_seed} (the model's "
+                    "benchmark seed), e.g. gym.make_vec('Meta-World/ML10-test', seed=...)"
+                )
+            out.append((task, matches[0]))
+        return out
+
+    def goals(self, task: str) -> list[np.ndarray]:
+        """The goal vectors of the model's variants of `task`, in variant order."""
+        if task not in self._goals:
+            bench = resolve_benchmark(self.model, task)
+            _, variants = task_variants(bench, self.model.benchmark_seed, task)
+            self._goals[task] = [np.asarray(pickle.loads(v.data)["rand_vec"]) for v in variants]
+        return self._goals[task]
 
 
 class MetaWorldAgent:
@@ -70,7 +120,7 @@ class MetaWorldAgent:
         if not self.info.benchmark.startswith("metaworld:"):
             raise ValueError(f"model {self.info.id} was trained on {self.info.benchmark}, not on Meta-World")
         self.seed, self.deterministic, self.streaming = seed, deterministic, streaming
-        self._variants: dict[str, list[np.ndarray]] = {}
+        self._names = InstanceNames(self.info)
         self.sessions: list[Session | None] = [None] * self.num_envs
         self.instances: list[tuple[str, int]] = []
         self.adaptation_returns: list[list[float]] = [[] for _ in range(self.num_envs)]
@@ -176,37 +226,7 @@ class MetaWorldAgent:
                 self._open(i)
 
     def _current_instances(self) -> list[tuple[str, int]]:
-        """(task, variant) of every sub-env: its class's task name and the checkpoint's variant
-        whose goal vector it holds."""
-        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
-
-        names_by_class = {cls.__name__: name for name, cls in ALL_V3_ENVIRONMENTS.items()}
-        classes = self.envs.get_attr("task_name")
-        goals = self.envs.get_attr("_last_rand_vec")
-        out = []
-        for i, (cls, goal) in enumerate(zip(classes, goals, strict=True)):
-            task = names_by_class[cls]
-            if goal is None:
-                raise ValueError(
-                    f"sub-env {i} ({task}) holds no task yet: call envs.call('sample_tasks') first "
-                    "(metalearning_evaluation does; a vector env that does not sample on reset needs it)"
-                )
-            matches = [v for v, g in enumerate(self._goals(task)) if np.array_equal(g, goal)]
-            if not matches:
-                raise ValueError(
-                    f"sub-env {i} ({task}) holds a goal that is none of the {NUM_VARIANTS} variants of model "
-                    f"{self.info.id}: build the vector env with seed={self.info.benchmark_seed} (the model's "
-                    "benchmark seed), e.g. gym.make_vec('Meta-World/ML10-test', seed=...)"
-                )
-            out.append((task, matches[0]))
-        return out
-
-    def _goals(self, task: str) -> list[np.ndarray]:
-        if task not in self._variants:
-            bench = resolve_benchmark(self.info, task)
-            _, variants = task_variants(bench, self.info.benchmark_seed, task)
-            self._variants[task] = [np.asarray(pickle.loads(v.data)["rand_vec"]) for v in variants]
-        return self._variants[task]
+        return self._names.of(self.envs)
 
     def _check(self, observations: np.ndarray) -> np.ndarray:
         obs = np.asarray(observations, dtype=np.float32)

@@ -70,15 +70,16 @@ class TrialPlayer:
         """Send `step` on a sync session and record its reply."""
         sent = time.perf_counter()
         result = getattr(self.session, step[0])(*step[1])
-        self._received(step, result, time.perf_counter() - sent)
+        self.received(step, result, time.perf_counter() - sent)
 
     async def send_async(self, step: Send) -> None:
         """Send `step` on an asyncio session and record its reply."""
         sent = time.perf_counter()
         result = await getattr(self.session, step[0])(*step[1])
-        self._received(step, result, time.perf_counter() - sent)
+        self.received(step, result, time.perf_counter() - sent)
 
-    def _received(self, step: Send, result: StepResult, seconds: float) -> None:
+    def received(self, step: Send, result: StepResult, seconds: float) -> None:
+        """Record the reply `result` to `step`, answered after `seconds`."""
         self.out.server_s += seconds
         self.out.latencies_s.append(result.latency_s)
         if self.recorder is not None:

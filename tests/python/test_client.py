@@ -20,9 +20,11 @@ import numpy as np
 import pytest
 import sdvt_client as sc
 from conftest import REPO, SMALL, TRAIN_BIN, freeze
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
+from mcap_protobuf.schema import build_file_descriptor_set
 from sdvt_client import aio
 from sdvt_client._proto import policy_pb2 as pb
 from sdvt_client.aio import AsyncClient
@@ -627,8 +629,8 @@ def _pendulum_with_time_limit(steps: int):
 
 @pytest.mark.parametrize(
     ("vectorization", "autoreset"),
-    [("sync", "NextStep"), ("sync", "Disabled"), ("async", "NextStep")],
-    ids=["sync-next-step", "sync-disabled", "async-next-step"],
+    [("sync", "NextStep"), ("sync", "Disabled"), ("sync", "SameStep"), ("async", "NextStep"), ("async", "SameStep")],
+    ids=["sync-next-step", "sync-disabled", "sync-same-step", "async-next-step", "async-same-step"],
 )
 def test_a_vector_env_plays_each_sub_env_as_its_own_rollout(pendulum_server, vectorization, autoreset):
     """Sub-envs truncating at 7, 11 and 15 steps (H = 15) end their rollouts at different
@@ -659,7 +661,7 @@ def test_a_vector_env_defaults_to_the_seeds_of_its_variants(pendulum_server):
         assert result.rollout_returns == alone.rollout_returns
 
 
-def test_vector_envs_of_other_spaces_or_same_step_autoreset_are_refused(pendulum_server):
+def test_vector_envs_of_other_spaces_are_refused(pendulum_server):
     with pytest.raises(TypeError, match="only Box observation and action spaces"):
         sc.rollout_vector(gym.make_vec("CartPole-v1", num_envs=2), server=pendulum_server.grpc)
     as_dict = gym.spaces.Dict({"state": gym.make("Pendulum-v1").observation_space})
@@ -669,11 +671,6 @@ def test_vector_envs_of_other_spaces_or_same_step_autoreset_are_refused(pendulum
 
     with pytest.raises(TypeError, match="Dict.* only Box observation"):
         sc.rollout_vector(gym.vector.SyncVectorEnv([dict_pendulum] * 2), server=pendulum_server.grpc)
-    same_step = gym.make_vec(
-        "Pendulum-v1", num_envs=2, vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
-    )
-    with pytest.raises(ValueError, match="SAME_STEP"):
-        sc.rollout_vector(same_step, server=pendulum_server.grpc)
 
 
 def short_pendulum():
@@ -769,6 +766,9 @@ def test_camera_frames_are_logged_as_foxglove_compressed_images(inverted_pendulu
     assert [seq for seq, *_ in frames] == list(range(0, steps + 1, 5)) and len(frames) >= 2
     assert [log for _, log, *_ in frames] == [seq * step_ns for seq, *_ in frames]
     assert {name for *_, name, _ in frames} == {"foxglove.CompressedImage"}
+    with open(path, "rb") as f:
+        (schema,) = [s for s in make_reader(f).get_summary().schemas.values() if s.name == "foxglove.CompressedImage"]
+    assert schema.data == build_file_descriptor_set(CompressedImage).SerializeToString()
     for (seq, log, _, image), rendered in zip(frames, env.frames, strict=True):
         assert image.format == "png" and image.frame_id == "camera"
         assert image.timestamp.seconds * 10**9 + image.timestamp.nanos == log

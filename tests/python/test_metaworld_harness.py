@@ -150,3 +150,68 @@ def test_vector_envs_the_agent_cannot_serve_are_refused_saying_why(metaworld_ser
             with pytest.raises(ValueError, match="reward-in-observation"):
                 agent.adapt_action(obs)
         rewards_in_obs.close()
+
+
+_EVALUATED: dict[tuple, sc.EvalTable] = {}
+
+
+def evaluated(server: str, instances: list[tuple[str, int]]) -> sc.EvalTable:
+    """`evaluate` (paper protocol, 2 rollouts) over the tasks and variants of `instances`, once
+    per set of instances (the same vector env seed gives the same ones; the checkpoint is the
+    session's)."""
+    key = tuple(sorted(instances))
+    if key not in _EVALUATED:
+        _EVALUATED[key] = sc.evaluate(
+            "ML10", "test", sorted({v for _, v in instances}), tasks=sorted({t for t, _ in instances}), n_roll=2,
+            workers=1, server=server, progress=False,
+        )  # fmt: skip
+    return _EVALUATED[key]
+
+
+@pytest.mark.parametrize(
+    ("episode_steps", "vectorization", "autoreset"),
+    [(H, "sync", "SameStep"), (None, "sync", "SameStep"), (H, "async", "NextStep")],
+    ids=["same-step-episodes-of-H", "same-step-longer-episodes", "async-next-step"],
+)
+def test_rollout_vector_on_meta_worlds_own_vector_envs_equals_evaluate(
+    metaworld_server, episode_steps, vectorization, autoreset
+):
+    """`rollout_vector` on ML10-test as Meta-World builds it: each sub-env's result is named
+    after the (task, variant) it holds, seeded as `evaluate` seeds that trial, and equals
+    `evaluate`'s episode bit for bit: with episodes of H steps (s_H from `infos["final_obs"]`),
+    with Meta-World's own 500-step episodes (the rollout ends at H and the sub-env is reset), and
+    with NEXT_STEP autoreset in subprocesses. Task sampling on reset is as it was afterwards."""
+    with sc.Client(metaworld_server.grpc) as client:
+        info = client.model()
+    kwargs = {} if episode_steps is None else {"max_episode_steps": episode_steps}
+    envs = gym.make_vec(
+        "Meta-World/ML10-test", seed=info.benchmark_seed, meta_batch_size=5, vector_strategy=vectorization,
+        autoreset_mode=gym.vector.AutoresetMode(autoreset), **kwargs,
+    )  # fmt: skip
+    try:
+        sampling = envs.get_attr("sample_tasks_on_reset")
+        results = sc.rollout_vector(envs, server=metaworld_server.grpc, n_roll=2)
+        assert envs.get_attr("sample_tasks_on_reset") == sampling
+    finally:
+        envs.close()
+    instances = [(r.task, r.variant) for r in results]
+    assert len({t for t, _ in instances}) == 5 and all(r.split == "test" for r in results)
+    table = evaluated(metaworld_server.grpc, instances)
+    for result in results:
+        (episode,) = [e for e in table.task(result.task).episodes if e["variant"] == result.variant]
+        assert result.seed == sc.session_seed(info.benchmark_seed, result.task, result.variant, 0)
+        assert result.rollout_lengths == [H, H], result.task
+        assert result.rollout_returns == episode["rollout_returns"], result.task
+        assert result.rollout_success == episode["rollout_success"], result.task
+        assert result.final_omega.tolist() == episode["final_omega"], result.task
+
+
+def test_rollout_vector_refuses_sub_envs_of_which_only_some_hold_a_task(metaworld_server):
+    envs = ml10_test(0, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    envs.call("toggle_sample_tasks_on_reset", False)
+    envs.envs[2].get_wrapper_attr("sample_tasks")()
+    try:
+        with pytest.raises(ValueError, match=r"sub-envs \[0, 1, 3, 4\] hold no task .*sample_tasks"):
+            sc.rollout_vector(envs, server=metaworld_server.grpc, n_roll=1)
+    finally:
+        envs.close()
