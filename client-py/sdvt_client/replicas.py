@@ -9,6 +9,11 @@ the replica that first served it, so adding a replica moves no open session. A r
 routed to while its `/readyz` answers 200 (checked every 250 ms, out after two failures); a dead or draining one gets
 no new sessions, and a key stuck to it moves to a live replica on its next call. Every replica
 shares one snapshot key, so a session snapshotted on one restores on any other.
+
+With `tls_cert` and `tls_key` the proxy terminates TLS on both frontends (ALPN h2 on gRPC,
+HTTP/1.1 on REST; with `tls_client_ca` it also asks every client for a certificate of that CA)
+and reaches the replicas on loopback in plain text: it has to read the session key to route
+(docs/serving.md, "Running it off loopback").
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import socket
 import subprocess
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Self
 
@@ -51,11 +57,26 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def haproxy_config(grpc_port: int, http_port: int, admin_socket: Path, slots: int) -> str:
+@dataclass(frozen=True)
+class ProxyTls:
+    """TLS at the proxy's frontends: `pem` holds the certificate chain and its private key (as
+    HAProxy's `crt` takes them); `client_ca`, if given, is the CA every client must present a
+    certificate of."""
+
+    pem: Path
+    client_ca: Path | None = None
+
+    def bind_options(self, alpn: str) -> str:
+        verify = "" if self.client_ca is None else f" ca-file {self.client_ca} verify required"
+        return f" ssl crt {self.pem} alpn {alpn}{verify}"
+
+
+def haproxy_config(grpc_port: int, http_port: int, admin_socket: Path, slots: int, tls: ProxyTls | None = None) -> str:
     """The proxy's configuration: `slots` disabled servers per backend (`r1`..), placeholders
-    until `Replicas` points one at a replica and enables it. Timeouts: a session's step stream
-    lasts a whole meta-episode, so client and server timeouts are an hour; connecting to a
-    replica must succeed in 1 s, else the request is retried and finally redispatched."""
+    until `Replicas` points one at a replica and enables it; with `tls`, both frontends
+    terminate TLS. Timeouts: a session's step stream lasts a whole meta-episode, so client and
+    server timeouts are an hour; connecting to a replica must succeed in 1 s, else the request
+    is retried and finally redispatched."""
 
     def servers(kind: str) -> str:
         if kind == "grpc":  # follows the state of the REST server of the same replica
@@ -78,11 +99,11 @@ def haproxy_config(grpc_port: int, http_port: int, admin_socket: Path, slots: in
         "  retries 2\n"
         "  option redispatch\n"
         "frontend grpc_in\n"
-        f"  bind 127.0.0.1:{grpc_port} proto h2\n"
+        f"  bind 127.0.0.1:{grpc_port} proto h2{tls.bind_options('h2') if tls else ''}\n"
         f"  http-response set-header {REPLICATED_HEADER} 1\n"
         "  default_backend grpc\n"
         "frontend rest_in\n"
-        f"  bind 127.0.0.1:{http_port}\n"
+        f"  bind 127.0.0.1:{http_port}{tls.bind_options('http/1.1') if tls else ''}\n"
         f"  http-response set-header {REPLICATED_HEADER} 1\n"
         "  default_backend rest\n"
         "backend grpc\n"
@@ -104,7 +125,9 @@ class Replicas:
     one HAProxy on free loopback ports. `grpc` and `http` are the proxy's addresses; `replicas`
     the live `LocalServer`s by slot (1-based, as HAProxy names them `r1`, `r2`, ...).
     `add()` starts one more, `kill(slot)` SIGKILLs one, `drain(slot)` SIGTERMs one, `stop()`
-    ends everything (also at the end of a `with`)."""
+    ends everything (also at the end of a `with`). `tls_cert` and `tls_key` (PEM files) put
+    TLS on the proxy's frontends, `tls_client_ca` mutual TLS (see the module docstring); `base`
+    is then an https URL."""
 
     def __init__(
         self,
@@ -116,9 +139,14 @@ class Replicas:
         binary: str | Path | None = None,
         env: dict[str, str] | None = None,
         ready_timeout_s: float = 30.0,
+        tls_cert: str | Path | None = None,
+        tls_key: str | Path | None = None,
+        tls_client_ca: str | Path | None = None,
     ):
         if not 1 <= n <= slots:
             raise ValueError(f"n must be within 1..{slots} (slots), got {n}")
+        if (tls_cert is None) != (tls_key is None) or (tls_client_ca is not None and tls_cert is None):
+            raise ValueError("TLS at the proxy takes tls_cert and tls_key together (and tls_client_ca only with them)")
         self.workdir = Path(workdir or tempfile.mkdtemp(prefix="sdvt-replicas-"))
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.args = list(args)
@@ -135,9 +163,17 @@ class Replicas:
         grpc_port, http_port = free_port(), free_port()
         self.grpc = f"127.0.0.1:{grpc_port}"
         self.http = f"127.0.0.1:{http_port}"
-        self.base = f"http://{self.http}"
+        tls = None
+        if tls_cert is not None and tls_key is not None:
+            # HAProxy takes the chain and the key from one file, readable by this user only.
+            pem = self.workdir / "proxy.pem"
+            pem.touch(mode=0o600)
+            pem.write_bytes(Path(tls_cert).read_bytes().rstrip(b"\n") + b"\n" + Path(tls_key).read_bytes())
+            tls = ProxyTls(pem, None if tls_client_ca is None else Path(tls_client_ca).resolve())
+        self.tls = tls is not None
+        self.base = f"{'https' if self.tls else 'http'}://{self.http}"
         config = self.workdir / "haproxy.cfg"
-        config.write_text(haproxy_config(grpc_port, http_port, self.admin_socket, slots))
+        config.write_text(haproxy_config(grpc_port, http_port, self.admin_socket, slots, tls))
         self._proxy_log = open(self.workdir / "haproxy.log", "w")  # noqa: SIM115 (closed in stop)
         self.proxy = subprocess.Popen(
             [haproxy_binary(), "-db", "-f", str(config)], stdout=self._proxy_log, stderr=subprocess.STDOUT
@@ -256,9 +292,17 @@ def main(argv: list[str] | None = None) -> None:
         "server_args", nargs=argparse.REMAINDER, help="arguments of every sdvt-server, e.g. --model m=PATH"
     )
     parser.add_argument("--workdir", help="where the config, admin socket and logs go (default: a new temp dir)")
+    parser.add_argument("--tls-cert", help="TLS on the proxy's ports: its certificate chain (PEM); with --tls-key")
+    parser.add_argument("--tls-key", help="the private key of --tls-cert (PEM)")
+    parser.add_argument("--tls-client-ca", help="mutual TLS: clients must present a certificate of this CA")
     options = parser.parse_args(argv)
-    with Replicas(options.n, options.server_args, workdir=options.workdir) as replicas:
-        print(f"sdvt-replicas grpc={replicas.grpc} http={replicas.http} workdir={replicas.workdir}", flush=True)
+    tls = {"tls_cert": options.tls_cert, "tls_key": options.tls_key, "tls_client_ca": options.tls_client_ca}
+    with Replicas(options.n, options.server_args, workdir=options.workdir, **tls) as replicas:
+        print(
+            f"sdvt-replicas grpc={replicas.grpc} http={replicas.http} tls={'on' if replicas.tls else 'off'} "
+            f"workdir={replicas.workdir}",
+            flush=True,
+        )
         for slot, server in sorted(replicas.replicas.items()):
             print(f"  r{slot}: grpc={server.grpc} http={server.http} pid={server.proc.pid}", flush=True)
         stopped = []

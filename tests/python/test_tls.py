@@ -6,6 +6,7 @@ without a certificate (or with one from another CA) is refused."""
 from __future__ import annotations
 
 import asyncio
+import os
 import socket
 import ssl
 import subprocess
@@ -18,6 +19,8 @@ import sdvt_client
 from conftest import OBS_DIM, SERVER_BIN
 from sdvt_client import SdvtError
 from sdvt_client.aio import AsyncClient
+from sdvt_client.failover import REPLICATED_HEADER
+from sdvt_client.replicas import Replicas
 
 
 def openssl(*args: str) -> None:
@@ -153,3 +156,35 @@ def test_the_server_refuses_to_start_on_a_missing_certificate_naming_the_flag(tm
             timeout=60,
         )
         assert done.returncode != 0 and flag in done.stderr, done.stderr
+
+
+def test_the_replica_proxy_terminates_tls_and_routes_as_in_plain_text(checkpoint, pki, tmp_path):
+    """Replicas behind HAProxy with TLS on its frontends (and mutual TLS): TLS clients are served
+    on both ports with the proxy's mark, the session's steps go through, plain text and a client
+    trusting another CA are refused; under mutual TLS a client without a certificate is refused."""
+    cert, key = pki["server"]
+    ca = pki["ca"][0]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SDVT_")}
+    args = ["--model", f"m={checkpoint}"]
+    with Replicas(2, args, workdir=tmp_path / "tls", binary=SERVER_BIN, env=env, tls_cert=cert, tls_key=key) as r:
+        assert r.base.startswith("https://")
+        with sdvt_client.Client(r.grpc, tls=ca) as client:
+            assert one_step(client).shape == (2,)
+        answer = requests.get(f"{r.base}/v1/models", verify=str(ca), timeout=10)
+        assert answer.status_code == 200 and answer.headers.get(REPLICATED_HEADER) == "1"
+        with pytest.raises(SdvtError) as err, sdvt_client.Client(r.grpc, tls=False, timeout=2) as plain:
+            plain.list_models()
+        assert err.value.code == "UNAVAILABLE"
+        with pytest.raises(SdvtError), sdvt_client.Client(r.grpc, tls=pki["other_ca"][0], timeout=2) as stranger:
+            stranger.list_models()
+        with pytest.raises(requests.exceptions.ConnectionError):
+            requests.get(f"http://{r.http}/v1/models", timeout=5)
+    client_cert, client_key = pki["client"]
+    mutual = {"tls_cert": cert, "tls_key": key, "tls_client_ca": ca}
+    with Replicas(1, args, workdir=tmp_path / "mtls", binary=SERVER_BIN, env=env, **mutual) as r:
+        with sdvt_client.Client(r.grpc, tls=ca, client_cert=(client_cert, client_key)) as client:
+            assert one_step(client).shape == (2,)
+        with pytest.raises(SdvtError), sdvt_client.Client(r.grpc, tls=ca, timeout=2) as anonymous:
+            anonymous.list_models()
+    with pytest.raises(ValueError, match="tls_cert and tls_key together"):
+        Replicas(1, args, workdir=tmp_path / "half", tls_cert=cert)
