@@ -6,6 +6,7 @@ without a certificate (or with one from another CA) is refused."""
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import socket
 import ssl
@@ -188,3 +189,29 @@ def test_the_replica_proxy_terminates_tls_and_routes_as_in_plain_text(checkpoint
             anonymous.list_models()
     with pytest.raises(ValueError, match="tls_cert and tls_key together"):
         Replicas(1, args, workdir=tmp_path / "half", tls_cert=cert)
+
+
+def test_the_load_generator_measures_a_tls_server_against_a_plain_one(pki, tmp_path):
+    """`sdvt-loadgen --tls-cert/--tls-key/--tls-ca` (bench/serving/tls.sh): a second server with
+    TLS, reached over TLS, agrees with the plain one and is measured beside it; half the flags
+    are refused."""
+    loadgen = SERVER_BIN.with_name("sdvt-loadgen")
+    cert, key = pki["server"]
+    figures = tmp_path / "tls.json"
+    tls = ["--tls-cert", str(cert), "--tls-key", str(key), "--tls-ca", str(pki["ca"][0])]
+    quick = ["--sessions", "2", "--mode", "stream", "--rounds", "1", "--seconds", "0.3", "--latency-steps", "20"]
+    done = subprocess.run(
+        [str(loadgen), *tls, *quick, "--skip-raw", "--idle-sessions", "0", "--json", str(figures)],
+        capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "sdvt-server-tls at 127.0.0.1:" in done.stdout and "over TLS" in done.stdout
+    assert "agreement: the first omega_y of sdvt-server and sdvt-server-tls" in done.stdout
+    measured = json.loads(figures.read_text())
+    assert measured["targets"] == ["sdvt-server", "sdvt-server-tls"]
+    assert measured["sdvt-server-tls"]["throughput_stream_2"] > 0
+    assert "throughput_stream_2_vs_baseline" in measured["ratios"]
+    half = subprocess.run(
+        [str(loadgen), "--tls-cert", str(cert)], check=False, capture_output=True, text=True, timeout=30
+    )
+    assert half.returncode == 2 and "--tls-key" in half.stderr

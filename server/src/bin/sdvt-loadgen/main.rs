@@ -14,7 +14,10 @@
 //! figure is taken `--rounds` times, alternating between the two servers (and the raw forward
 //! right after each round at 256 sessions), and a ratio is the median of the rounds' ratios.
 //! Before measuring, both servers must give the same first-step omega_y (it carries no noise).
-//! `--json FILE` writes the figures.
+//! `--tls-cert C --tls-key K --tls-ca CA` measures, in the same alternating way, a second
+//! sdvt-server started on the same checkpoint with TLS (that certificate), reached over TLS
+//! trusting CA: the ratios are then what TLS costs (docs/serving.md, "Running it off
+//! loopback"). `--json FILE` writes the figures.
 //!
 //! `--soak SECONDS` replaces these measurements by steady streaming traffic beside idle
 //! sessions (see `soak`).
@@ -23,6 +26,9 @@ mod soak;
 
 use anyhow::{bail, Context};
 use clap::Parser;
+use rustls::pki_types::pem::PemObject;
+use rustls::pki_types::{CertificateDer, ServerName};
+use rustls::{ClientConfig, RootCertStore};
 use sdvt_core::checkpoint::{self, BenchmarkRecord, CheckpointInfo};
 use sdvt_core::protocol::{step, AgentState, DenseModel, StepModel, StepRequest};
 use sdvt_core::{BenchmarkSpec, Config, Dims, SdvtModel};
@@ -36,6 +42,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
+use tokio_rustls::TlsConnector;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 
@@ -110,6 +117,16 @@ struct Args {
     /// Write the figures as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Also start an sdvt-server with TLS on this certificate chain (PEM) and measure it as the
+    /// second server, reached over TLS: with --tls-key and --tls-ca.
+    #[arg(long, requires_all = ["tls_key", "tls_ca"], conflicts_with_all = ["baseline", "target", "soak"])]
+    tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// The CA the TLS client trusts (PEM).
+    #[arg(long, requires = "tls_cert")]
+    tls_ca: Option<PathBuf>,
     /// Only soak: --soak-sessions streaming sessions for this many seconds beside
     /// --idle-sessions idle ones; prints steps/s, p50/p99, RSS and errors per interval.
     #[arg(long, value_name = "SECONDS", conflicts_with = "baseline")]
@@ -179,9 +196,46 @@ fn start_server(checkpoint: &Path, extra: &[String]) -> anyhow::Result<(Spawned,
     Ok((spawned, grpc))
 }
 
-async fn connect(target: &str) -> anyhow::Result<Client> {
-    let channel = Channel::from_shared(format!("http://{target}"))?.tcp_nodelay(true).connect().await?;
+/// A connection to `target`, over TLS with `tls` (ALPN h2), else HTTP/2 in clear text.
+async fn connect(target: &str, tls: Option<&TlsConnector>) -> anyhow::Result<Client> {
+    let endpoint = Channel::from_shared(format!("http://{target}"))?.tcp_nodelay(true);
+    let channel = match tls {
+        None => endpoint.connect().await?,
+        Some(connector) => {
+            let (connector, addr) = (connector.clone(), target.to_owned());
+            let dial = tower::service_fn(move |_: http::Uri| {
+                let (connector, addr) = (connector.clone(), addr.clone());
+                async move {
+                    let tcp = tokio::net::TcpStream::connect(&addr).await?;
+                    tcp.set_nodelay(true)?;
+                    let host = addr.rsplit_once(':').map_or(addr.as_str(), |(host, _)| host).to_owned();
+                    let name = ServerName::try_from(host).map_err(std::io::Error::other)?;
+                    let stream = connector.connect(name, tcp).await?;
+                    Ok::<_, std::io::Error>(hyper_util::rt::TokioIo::new(stream))
+                }
+            });
+            endpoint.connect_with_connector(dial).await?
+        }
+    };
     Ok(PolicyServiceClient::new(channel))
+}
+
+/// A TLS client that trusts the CA in `ca` and offers HTTP/2.
+fn tls_connector(ca: &Path) -> anyhow::Result<TlsConnector> {
+    let mut roots = RootCertStore::empty();
+    let context = || format!("--tls-ca {}", ca.display());
+    for cert in CertificateDer::pem_file_iter(ca).with_context(context)? {
+        roots.add(cert.with_context(context)?).with_context(context)?;
+    }
+    // The server's provider (server/src/tls.rs says why ring).
+    #[allow(deprecated)]
+    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    let mut config = ClientConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()?
+        .with_root_certificates(roots)
+        .with_no_client_auth();
+    config.alpn_protocols = vec![b"h2".to_vec()];
+    Ok(TlsConnector::from(Arc::new(config)))
 }
 
 fn obs_for(t: u64) -> Vec<f32> {
@@ -503,12 +557,18 @@ struct Target {
 }
 
 impl Target {
-    async fn connect(label: &str, addr: &str, pid: Option<u32>, connections: usize) -> anyhow::Result<Self> {
+    async fn connect(
+        label: &str,
+        addr: &str,
+        pid: Option<u32>,
+        connections: usize,
+        tls: Option<&TlsConnector>,
+    ) -> anyhow::Result<Self> {
         let mut clients = Vec::new();
         for _ in 0..connections {
-            clients.push(connect(addr).await?);
+            clients.push(connect(addr, tls).await?);
         }
-        let control = connect(addr).await?;
+        let control = connect(addr, tls).await?;
         Ok(Self { label: label.to_owned(), pid, control, clients, figures: serde_json::Map::new() })
     }
 
@@ -604,7 +664,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
     let per_connection = args.sessions_per_connection.max(1);
     let most_sessions = args.sessions.iter().copied().chain(args.soak.map(|_| args.soak_sessions)).max();
     let connections = most_sessions.unwrap_or(1).div_ceil(per_connection).max(1);
-    let mut targets = vec![Target::connect(&args.label, &addr, pid, connections).await?];
+    let mut targets = vec![Target::connect(&args.label, &addr, pid, connections, None).await?];
     println!("sdvt-loadgen: {} at {addr} (pid {pid:?}), checkpoint {}", args.label, checkpoint.display());
     if let Some(seconds) = args.soak {
         let options = soak::SoakOptions {
@@ -620,9 +680,26 @@ async fn run(args: Args) -> anyhow::Result<()> {
         let _ = std::fs::remove_dir_all(&tmp);
         return Ok(());
     }
+    let mut spawned_tls = None;
     if let Some(baseline) = &args.baseline {
-        targets.push(Target::connect(&args.baseline_label, baseline, args.baseline_pid, connections).await?);
+        targets.push(Target::connect(&args.baseline_label, baseline, args.baseline_pid, connections, None).await?);
         println!("sdvt-loadgen: {} at {baseline} (pid {:?})", args.baseline_label, args.baseline_pid);
+    } else if let (Some(cert), Some(key), Some(ca)) = (&args.tls_cert, &args.tls_key, &args.tls_ca) {
+        let mut tls_args = server_args.clone();
+        tls_args.extend([
+            "--tls-cert".into(),
+            cert.display().to_string(),
+            "--tls-key".into(),
+            key.display().to_string(),
+        ]);
+        let (server, grpc) = start_server(&checkpoint, &tls_args)?;
+        let tls_pid = server.child.id();
+        spawned_tls = Some(server);
+        let label = format!("{}-tls", args.label);
+        targets.push(Target::connect(&label, &grpc, Some(tls_pid), connections, Some(&tls_connector(ca)?)).await?);
+        println!("sdvt-loadgen: {label} at {grpc} (pid {tls_pid}), over TLS");
+    }
+    if targets.len() == 2 {
         let (ours, theirs) = targets.split_at_mut(1);
         check_agreement(&mut ours[0], &mut theirs[0]).await?;
     }
@@ -738,7 +815,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
         out.insert("ratios".into(), serde_json::Value::Object(ratios));
         write_json(Some(path), &serde_json::Value::Object(out))?;
     }
-    drop(spawned);
+    drop((spawned, spawned_tls));
     let _ = std::fs::remove_dir_all(&tmp);
     Ok(())
 }
