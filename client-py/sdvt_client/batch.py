@@ -296,6 +296,18 @@ class SessionBatch(SessionBatchBase):
                 error = self._failure(failed, requests)
         return self._answers(requests, answered, time.perf_counter() - start, error)
 
+    def reopen(self, row: int, seed: int) -> Session:
+        """Close row `row`'s session and put a new one, seeded `seed`, in its place (under the
+        batch's routing key); the other rows are not touched."""
+        old = self.sessions[row]
+        old.close(best_effort=True)
+        request = pb.CreateSessionRequest(model=self.model.id, seed=int(seed), deterministic=old.deterministic)
+        reply = self.client._call("CreateSession", request, metadata=self.metadata)
+        self.sessions[row] = Session(
+            self.client, reply, key=self.key, seed=int(seed), deterministic=old.deterministic, streaming=False
+        )
+        return self.sessions[row]
+
     def close(self, *, best_effort: bool = False) -> None:
         """End the stream and close every session (their CloseSession calls go out together)."""
         stream, self._stream = self._stream, None

@@ -7,7 +7,8 @@
 
 runs exactly as Meta-World documents it. One session per sub-env, opened at each `init()` on the
 (task, variant) the sub-env holds then and seeded as `evaluate` seeds that instance
-(`session_seed(benchmark seed, task, variant, seed)`).
+(`session_seed(benchmark seed, task, variant, seed)`); the sessions of all sub-envs form one
+batch (`sdvt_client.batch`), so each action of the vector env is one round trip.
 
 The protocol (docs/design.md, "Step protocol"):
 - adaptation (`adapt_action`, `step`): every transition is encoded, so the belief after the
@@ -39,6 +40,7 @@ from typing import Any, Self
 
 import numpy as np
 
+from .batch import SessionBatch
 from .client import Client, ModelInfo, Session
 from .envs import NUM_VARIANTS, resolve_benchmark, task_variants
 from .seeds import session_seed
@@ -96,9 +98,11 @@ class InstanceNames:
 
 class MetaWorldAgent:
     """`metaworld.evaluation.MetaLearningAgent` on one served session per sub-env of `envs`
-    (see the module docstring). `client` or `server` (default: SDVT_SERVER) and `model` (may be
-    omitted when the server serves one) pick the agent; `seed` is the session seed index, as in
-    `evaluate`. `instances` names each sub-env's (task, variant) since the last `init()`, and
+    (see the module docstring), the sessions of all sub-envs stepped as one batch
+    (`sdvt_client.batch`: one round trip per `adapt_action` or `eval_action`). `client` or
+    `server` (default: SDVT_SERVER) and `model` (may be omitted when the server serves one) pick
+    the agent; `seed` is the session seed index, as in `evaluate`. `instances` names each
+    sub-env's (task, variant) since the last `init()`, `sessions` are their sessions, and
     `adaptation_returns[i]` lists sub-env i's adaptation episode returns since then."""
 
     def __init__(
@@ -110,7 +114,6 @@ class MetaWorldAgent:
         client: Client | None = None,
         seed: int = 0,
         deterministic: bool = False,
-        streaming: bool = True,
     ):
         self.envs = envs
         self.num_envs = int(envs.num_envs)
@@ -119,9 +122,9 @@ class MetaWorldAgent:
         self.info = self.client.model(model)
         if not self.info.benchmark.startswith("metaworld:"):
             raise ValueError(f"model {self.info.id} was trained on {self.info.benchmark}, not on Meta-World")
-        self.seed, self.deterministic, self.streaming = seed, deterministic, streaming
+        self.seed, self.deterministic = seed, deterministic
         self._names = InstanceNames(self.info)
-        self.sessions: list[Session | None] = [None] * self.num_envs
+        self.batch: SessionBatch | None = None
         self.instances: list[tuple[str, int]] = []
         self.adaptation_returns: list[list[float]] = [[] for _ in range(self.num_envs)]
         # Per sub-env: the reward of its last transition, not yet encoded (None: none pending),
@@ -131,22 +134,22 @@ class MetaWorldAgent:
         self._return = [0.0] * self.num_envs
         self._reset_since_act = [False] * self.num_envs
 
+    @property
+    def sessions(self) -> list[Session]:
+        return [] if self.batch is None else list(self.batch.sessions)
+
     # --- MetaLearningAgent ------------------------------------------------------------------
 
     def init(self) -> None:
         """New sessions on the (task, variant) each sub-env holds now (called by the harness
         after `sample_tasks`)."""
-        self._close_sessions()
-        self.instances = self._current_instances()
-        for i in range(self.num_envs):
-            self._open(i)
+        self._open()
         self.adaptation_returns = [[] for _ in range(self.num_envs)]
 
     def adapt_action(self, observations: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """The action for each sub-env's observation, encoding the transition `step` reported."""
         obs = self._check(observations)
-        actions = [self._adapting_step(i, obs[i]) for i in range(self.num_envs)]
-        return np.stack(actions).astype(np.float64), {}
+        return self._act(obs, acting=False).astype(np.float64), {}
 
     def step(self, timestep: Any) -> None:
         """The rewards and episode ends of the actions just taken (a `metaworld.evaluation.Timestep`)."""
@@ -165,10 +168,10 @@ class MetaWorldAgent:
     def eval_action(self, observations: np.ndarray) -> np.ndarray:
         """The action for each sub-env's observation from the belief the adaptation left."""
         obs = self._check(observations)
-        if any(self._reset_since_act) and self.instances:
+        if any(self._reset_since_act) and self.batch is not None:
             self._follow_task_changes()
-        actions = [self._acting_step(i, obs[i]) for i in range(self.num_envs)]
-        return np.stack(actions).astype(np.float64)
+        self._reset_since_act = [False] * self.num_envs
+        return self._act(obs, acting=True).astype(np.float64)
 
     def reset(self, env_mask: np.ndarray) -> None:
         """The sub-envs in `env_mask` were reset (their next observation starts an episode)."""
@@ -177,53 +180,50 @@ class MetaWorldAgent:
 
     # --- steps ------------------------------------------------------------------------------
 
-    def _adapting_step(self, i: int, obs: np.ndarray) -> np.ndarray:
-        return self._next_step(i, obs, acting=False)
-
-    def _acting_step(self, i: int, obs: np.ndarray) -> np.ndarray:
-        self._reset_since_act[i] = False
-        return self._next_step(i, obs, acting=True)
-
-    def _next_step(self, i: int, obs: np.ndarray, *, acting: bool) -> np.ndarray:
-        """Sub-env i's step on `obs`: the first, else the transition `step` reported (in
-        evaluation, the last adaptation transition), else an act-only step while acting."""
-        session = self.sessions[i] or self._open(i)
-        reward, self._reward[i] = self._reward[i], None
-        if session.next_seq == 0:
-            out = session.first(obs)
-        elif reward is not None:
-            out = session.rollout_end(obs, reward, None) if self._ended[i] else session.step(obs, reward)
-        elif acting:
-            out = session.act(obs)
-        else:
-            raise RuntimeError(f"sub-env {i}: adapt_action twice without step() between (the harness calls step)")
-        return out.action
+    def _act(self, obs: np.ndarray, *, acting: bool) -> np.ndarray:
+        """Every sub-env's step on its observation, in one batch step: the first, else the
+        transition `step` reported (in evaluation, the last adaptation transition), else an
+        act-only step while acting."""
+        if self.batch is None:
+            self._open()
+        assert self.batch is not None
+        rows: dict[int, tuple[str, tuple[Any, ...]]] = {}
+        for i, session in enumerate(self.batch.sessions):
+            reward, self._reward[i] = self._reward[i], None
+            if session.next_seq == 0:
+                rows[i] = ("first", (obs[i],))
+            elif reward is not None:
+                rows[i] = ("rollout_end", (obs[i], reward, None)) if self._ended[i] else ("step", (obs[i], reward))
+            elif acting:
+                rows[i] = ("act", (obs[i],))
+            else:
+                raise RuntimeError(f"sub-env {i}: adapt_action twice without step() between (the harness calls step)")
+        return self.batch.send_rows(rows).action
 
     # --- sessions and instances -------------------------------------------------------------
 
-    def _open(self, i: int) -> Session:
-        if not self.instances:
-            self.instances = self._current_instances()
-        task, variant = self.instances[i]
-        seed = session_seed(self.info.benchmark_seed, task, variant, self.seed)
-        session = self.client.create_session(
-            self.info.id, seed=seed, deterministic=self.deterministic, streaming=self.streaming
-        )
-        self.sessions[i] = session
-        self._reward[i], self._ended[i], self._return[i] = None, False, 0.0
-        return session
+    def _seed(self, instance: tuple[str, int]) -> int:
+        return session_seed(self.info.benchmark_seed, instance[0], instance[1], self.seed)
+
+    def _open(self) -> None:
+        """A batch of new sessions on the instances the sub-envs hold now."""
+        self._close_sessions()
+        self.instances = self._current_instances()
+        seeds = [self._seed(instance) for instance in self.instances]
+        self.batch = SessionBatch.create(self.client, seeds, self.info.id, deterministic=self.deterministic)
+        self._reward, self._ended = [None] * self.num_envs, [False] * self.num_envs
+        self._return = [0.0] * self.num_envs
 
     def _follow_task_changes(self) -> None:
         """A sub-env reset onto another task (plain `evaluation` with task sampling on reset)
-        starts a new session there."""
+        starts a new session there, in its row of the batch."""
+        assert self.batch is not None
         now = self._current_instances()
         for i, (held, current) in enumerate(zip(self.instances, now, strict=True)):
             if self._reset_since_act[i] and held != current:
                 self.instances[i] = current
-                old, self.sessions[i] = self.sessions[i], None
-                if old is not None:
-                    old.close(best_effort=True)
-                self._open(i)
+                self.batch.reopen(i, self._seed(current))
+                self._reward[i], self._ended[i], self._return[i] = None, False, 0.0
 
     def _current_instances(self) -> list[tuple[str, int]]:
         return self._names.of(self.envs)
@@ -239,10 +239,9 @@ class MetaWorldAgent:
         return obs
 
     def _close_sessions(self) -> None:
-        for session in self.sessions:
-            if session is not None:
-                session.close(best_effort=True)
-        self.sessions = [None] * self.num_envs
+        batch, self.batch = self.batch, None
+        if batch is not None:
+            batch.close(best_effort=True)
 
     def close(self) -> None:
         self._close_sessions()

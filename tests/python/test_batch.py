@@ -203,3 +203,20 @@ def test_the_asyncio_batch_answers_as_the_sync_one(server):
             with client.create_session(seed=seed) as session:
                 for t, alone in enumerate(play_alone(session, i, rounds)):
                     assert_same(answers[t], i, alone)
+
+
+def test_reopening_a_row_gives_it_a_new_session_and_leaves_the_others(server):
+    rng = np.random.default_rng(3)
+    obs = rng.normal(size=(3, OBS_DIM)).astype(np.float32)
+    with sc.Client(server.grpc) as client:
+        with client.create_session(seed=99) as alone:
+            fresh = alone.first(obs[1])
+        with SessionBatch.create(client, SEEDS[:3]) as batch:
+            batch.first(obs)
+            batch.step(obs, np.zeros(3))
+            old = batch.sessions[1]
+            new = batch.reopen(1, 99)
+            assert old.closed and batch.sessions[1] is new and new.seed == 99 and new.id != old.id
+            out = batch.send(["step", "first", "step"], obs, np.zeros(3))
+            np.testing.assert_array_equal(out.action[1], fresh.action)
+            assert out.steps.tolist() == [2, 0, 2] and [s.next_seq for s in batch.sessions] == [3, 1, 3]
