@@ -26,8 +26,8 @@ from typing import Any, Self
 import grpc
 
 from ._proto import policy_pb2 as pb
-from .batch import BatchResult, RowStep, SessionBatchBase, batch_sessions, check_seeds
-from .client import Connection, ModelInfo, SessionBase, StepResult, _StepTimeout, timeout_error
+from .batch import BatchResult, SessionBatchBase, batch_sessions, check_seeds
+from .client import Connection, ModelInfo, SessionBase, StepCall, StepResult, _StepTimeout, timeout_error
 from .envs import EnvLike
 from .errors import SdvtError, from_rpc_error
 from .failover import SESSION_KEY_HEADER, new_session_key, restore_key
@@ -138,7 +138,7 @@ class AsyncSessionBatch(SessionBatchBase):
             raise error
         return cls(client, sessions, key, sessions[0].model)
 
-    async def send_rows(self, rows: Mapping[int, RowStep]) -> BatchResult:
+    async def send_rows(self, rows: Mapping[int, StepCall]) -> BatchResult:
         """As `SessionBatch.send_rows`, awaited."""
         requests = self._requests(rows)
         answered: dict[str, pb.StepResponse] = {}

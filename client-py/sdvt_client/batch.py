@@ -36,6 +36,7 @@ from .client import (
     ModelInfo,
     Session,
     SessionBase,
+    StepCall,
     StepResult,
     _StepStream,
     _StepTimeout,
@@ -44,8 +45,15 @@ from .client import (
 from .errors import SdvtError, from_rpc_error
 from .failover import SESSION_KEY_HEADER, new_session_key
 
-# One row's step: the kind (a `SessionBase` method name) and that method's arguments.
-RowStep = tuple[str, tuple[Any, ...]]
+# The arrays a row of each kind of step takes, in the order of that session method's
+# arguments; a rollout end's `terminal_obs` may be absent (the row goes without s_H).
+_COLUMNS = {
+    "first": ("obs",),
+    "step": ("obs", "reward"),
+    "rollout_end": ("obs", "reward", "terminal_obs"),
+    "act": ("obs",),
+    "final": ("reward", "terminal_obs"),
+}
 
 
 @dataclass(frozen=True)
@@ -113,7 +121,7 @@ def _rows(values: Any, n: int, name: str) -> Any:
 class SessionBatchBase:
     """What the sync `SessionBatch` and the asyncio `AsyncSessionBatch` share: the sessions,
     the array calls, and turning rows into requests and answers back into rows. The subclass's
-    `_exchange(requests)` does the round trip."""
+    `send_rows` does the round trip."""
 
     def __init__(self, client: Any, sessions: Sequence[SessionBase], key: str, model: ModelInfo):
         self.client, self.sessions, self.key, self.model = client, list(sessions), key, model
@@ -172,32 +180,26 @@ class SessionBatchBase:
             _rows(terminal_obs, n, "terminal_obs"),
         )
         lost = np.zeros(n, bool) if missing is None else np.asarray(_rows(missing, n, "missing"), bool)
-        rows: dict[int, RowStep] = {}
+        columns = {"obs": obs, "reward": reward, "terminal_obs": terminal_obs}
+        rows: dict[int, StepCall] = {}
         for i, kind in enumerate(kinds):
             if kind is None:
                 continue
-            needs = {"first": (obs,), "act": (obs,), "step": (obs, reward),
-                     "rollout_end": (obs, reward), "final": (reward, terminal_obs)}.get(kind)  # fmt: skip
-            if needs is None:
+            names = _COLUMNS.get(kind)
+            if names is None:
                 raise ValueError(f"row {i}: unknown step kind {kind!r}: one of {', '.join(STEP_KINDS)}")
-            if any(values is None for values in needs):
-                raise ValueError(f"row {i}: a `{kind}` step needs {self._arguments(kind)}")
-            if kind in ("first", "act"):
-                rows[i] = (kind, (obs[i],))
-            elif kind == "step":
-                rows[i] = (kind, (obs[i], reward[i]))
-            elif kind == "rollout_end":
-                s_h = None if lost[i] or terminal_obs is None else terminal_obs[i]
-                rows[i] = (kind, (obs[i], reward[i], s_h))
-            else:
-                rows[i] = (kind, (reward[i], terminal_obs[i]))
+            args = []
+            for name in names:
+                values = columns[name]
+                if kind == "rollout_end" and name == "terminal_obs":
+                    args.append(None if lost[i] or values is None else values[i])
+                elif values is None:
+                    needed = [c for c in names if (kind, c) != ("rollout_end", "terminal_obs")]
+                    raise ValueError(f"row {i}: a `{kind}` step needs {' and '.join(needed)}")
+                else:
+                    args.append(values[i])
+            rows[i] = (kind, tuple(args))
         return self.send_rows(rows)
-
-    @staticmethod
-    def _arguments(kind: str) -> str:
-        return {"step": "obs and reward", "rollout_end": "obs and reward", "final": "reward and terminal_obs"}.get(
-            kind, "obs"
-        )
 
     def _uniform(self, kind: str, mask: Any) -> list[str | None]:
         n = len(self.sessions)
@@ -208,12 +210,12 @@ class SessionBatchBase:
             raise ValueError(f"mask of shape {chosen.shape} for a batch of {n} sessions")
         return [kind if m else None for m in chosen]
 
-    def send_rows(self, rows: Mapping[int, RowStep]) -> Any:
+    def send_rows(self, rows: Mapping[int, StepCall]) -> Any:
         raise NotImplementedError
 
     # --- rows to requests and back ------------------------------------------------------------
 
-    def _requests(self, rows: Mapping[int, RowStep]) -> list[tuple[int, pb.StepRequest]]:
+    def _requests(self, rows: Mapping[int, StepCall]) -> list[tuple[int, pb.StepRequest]]:
         return [(i, self.sessions[i]._request(step_fields(kind, *args))) for i, (kind, args) in sorted(rows.items())]
 
     def _answers(
@@ -281,7 +283,7 @@ class SessionBatch(SessionBatchBase):
             raise error
         return cls(client, sessions, key, sessions[0].model)
 
-    def send_rows(self, rows: Mapping[int, RowStep]) -> BatchResult:
+    def send_rows(self, rows: Mapping[int, StepCall]) -> BatchResult:
         """The steps of the rows in `rows` (row -> (kind, arguments of that session method)) in
         one round trip; the other rows are left as they are."""
         requests = self._requests(rows)

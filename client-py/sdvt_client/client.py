@@ -235,6 +235,8 @@ _STEP_FIELDS: dict[str, Callable[..., dict[str, Any]]] = {
     },
 }
 STEP_KINDS = tuple(_STEP_FIELDS)
+# A step as a call: the kind (the `SessionBase` method of that name) and that method's arguments.
+StepCall = tuple[str, tuple[Any, ...]]
 
 
 def step_fields(kind: str, *args: Any) -> dict[str, Any]:

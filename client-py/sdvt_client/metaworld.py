@@ -41,7 +41,7 @@ from typing import Any, Self
 import numpy as np
 
 from .batch import SessionBatch
-from .client import Client, ModelInfo, Session
+from .client import Client, ModelInfo, Session, StepCall
 from .envs import NUM_VARIANTS, resolve_benchmark, task_variants
 from .seeds import session_seed
 
@@ -187,7 +187,7 @@ class MetaWorldAgent:
         if self.batch is None:
             self._open()
         assert self.batch is not None
-        rows: dict[int, tuple[str, tuple[Any, ...]]] = {}
+        rows: dict[int, StepCall] = {}
         for i, session in enumerate(self.batch.sessions):
             reward, self._reward[i] = self._reward[i], None
             if session.next_seq == 0:

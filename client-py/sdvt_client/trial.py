@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .client import Session, StepResult
+from .client import Session, StepCall, StepResult
 from .mcap_log import McapRecorder
 
 
@@ -34,17 +34,12 @@ class TrialResult:
     latencies_s: list[float] = field(default_factory=list, repr=False)
 
 
-# A step the player asks for: the Session method (first, step, rollout_end or final) and its
-# arguments. The player never calls the session itself, so the same protocol logic drives a
-# sync session (`send`) or an asyncio one (`send_async`).
-Send = tuple[str, tuple[Any, ...]]
-
-
 class TrialPlayer:
     """One trial's side of the step protocol, fed one env step at a time, so that one loop can
     drive a single env (`run_trial`, `aio.rollout`) or every sub-env of a vector env
     (`rollout_vector`): `begin(s_0)`, then `observe(...)` per env step; each returns the step to
-    send (`send` or `send_async` sends it and records the reply); when `observe` returns None the
+    send, a `StepCall` (`send` or `send_async` sends it and records the reply; a batch sends it
+    and `received` records the reply); when `observe` returns None the
     rollout ended and another follows: reset the env and send `next_rollout(s'_0)`. `action` is
     what the env gets next; `done` once the final step is sent."""
 
@@ -66,19 +61,19 @@ class TrialPlayer:
         self.done = False
         self._reward, self._terminal = 0.0, np.zeros(0, np.float32)
 
-    def send(self, step: Send) -> None:
+    def send(self, step: StepCall) -> None:
         """Send `step` on a sync session and record its reply."""
         sent = time.perf_counter()
         result = getattr(self.session, step[0])(*step[1])
         self.received(step, result, time.perf_counter() - sent)
 
-    async def send_async(self, step: Send) -> None:
+    async def send_async(self, step: StepCall) -> None:
         """Send `step` on an asyncio session and record its reply."""
         sent = time.perf_counter()
         result = await getattr(self.session, step[0])(*step[1])
         self.received(step, result, time.perf_counter() - sent)
 
-    def received(self, step: Send, result: StepResult, seconds: float) -> None:
+    def received(self, step: StepCall, result: StepResult, seconds: float) -> None:
         """Record the reply `result` to `step`, answered after `seconds`."""
         self.out.server_s += seconds
         self.out.latencies_s.append(result.latency_s)
@@ -96,11 +91,11 @@ class TrialPlayer:
             if self.recorder is not None:
                 self.recorder.flush()
 
-    def begin(self, obs: Any) -> Send:
+    def begin(self, obs: Any) -> StepCall:
         """s_0 of the meta-episode."""
         return "first", (np.asarray(obs, dtype=np.float32),)
 
-    def observe(self, next_obs: Any, reward: float, terminated: bool, truncated: bool, info: dict) -> Send | None:
+    def observe(self, next_obs: Any, reward: float, terminated: bool, truncated: bool, info: dict) -> StepCall | None:
         """What the env returned for `action`: the step to send, or None when the rollout ended
         and another follows (reset the env, then `next_rollout`). The meta-episode's last
         transition goes as `final`."""
@@ -125,7 +120,7 @@ class TrialPlayer:
             return None
         return "final", (reward, terminal)
 
-    def next_rollout(self, reset_obs: Any) -> Send:
+    def next_rollout(self, reset_obs: Any) -> StepCall:
         """The rollout boundary after the env's reset: s'_0 with the ended rollout's r_H, s_H."""
         self.rollout, self.t, self.ret, self.succeeded = self.rollout + 1, 0, 0.0, False
         return "rollout_end", (np.asarray(reset_obs, dtype=np.float32), self._reward, self._terminal)

@@ -27,9 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from .batch import RowStep, SessionBatch
-from .client import Client
+from .batch import SessionBatch
+from .client import Client, StepCall
 from .envs import ActionMap, check_box_spaces, check_sizes, reset_seed
+from .metaworld import InstanceNames
 from .rollout import RolloutResult, rollout_result
 from .seeds import session_seed
 from .trial import TrialPlayer
@@ -70,12 +71,10 @@ class MetaWorldTasks:
     """The Meta-World task instances of a vector env's sub-envs, held still for one
     meta-episode: `start()` has every sub-env sample a task if none holds one yet, and turns off
     task sampling on reset where a sub-env holds a task (one that holds none must sample at the
-    first reset), `named()` names them after the first
-    reset and turns sampling off everywhere, `restore()` puts back what the env had."""
+    first reset), `named()` names them after the first reset and turns sampling off everywhere,
+    `restore()` puts back what the env had."""
 
     def __init__(self, vec_env: Any, model: Any):
-        from .metaworld import InstanceNames
-
         self.vec_env, self.names = vec_env, InstanceNames(model)
         # Meta-World envs without a task-select wrapper never sample.
         self.sampling: list[bool] | None = None
@@ -212,7 +211,7 @@ class VectorRounds:
             actions = np.stack([self.idle if p.done else self.to_env(p.action) for p in players])
             obs, rewards, terminated, truncated, infos = self._timed(self.vec_env.step, actions)
             ended = terminated | truncated
-            sends: dict[int, RowStep] = {}
+            sends: dict[int, StepCall] = {}
             next_rollout = []
             for i, player in enumerate(players):
                 if player.done:
@@ -244,7 +243,7 @@ class VectorRounds:
             self._send(batch, players, sends)
 
     @staticmethod
-    def _send(batch: SessionBatch, players: list[TrialPlayer], sends: Mapping[int, RowStep]) -> None:
+    def _send(batch: SessionBatch, players: list[TrialPlayer], sends: Mapping[int, StepCall]) -> None:
         out = batch.send_rows(sends)
         for i, step in sends.items():
             players[i].received(step, out.results[i], out.latency_s)
