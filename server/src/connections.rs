@@ -332,18 +332,20 @@ pub fn admit(listener: TcpListener, gate: Gate, port: Port) -> ReceiverStream<io
                 continue;
             }
             let _ = tcp.set_nodelay(true);
+            // The place is taken here, in accept order, not in the spawned task: tasks start in
+            // any order, and a flood's later sockets must not evict a client that came after them.
+            let (place, evicted, evicting) = gate.handshakes[port.index()].join();
+            if evicting {
+                METRICS.handshakes_evicted_total[port.index()].fetch_add(1, Ordering::Relaxed);
+                if gate.may_warn(port) {
+                    tracing::warn!(
+                        port = port.label(),
+                        "oldest unfinished handshake closed for a new connection (--max-handshakes)"
+                    );
+                }
+            }
             let (admitted, gate) = (admitted.clone(), gate.clone());
             tokio::spawn(async move {
-                let (place, evicted, evicting) = gate.handshakes[port.index()].join();
-                if evicting {
-                    METRICS.handshakes_evicted_total[port.index()].fetch_add(1, Ordering::Relaxed);
-                    if gate.may_warn(port) {
-                        tracing::warn!(
-                            port = port.label(),
-                            "oldest unfinished handshake closed for a new connection (--max-handshakes)"
-                        );
-                    }
-                }
                 let tls = gate.tls.as_ref().map(|acceptors| acceptors.for_port(port));
                 let finished = tokio::select! {
                     finished = tokio::time::timeout(gate.handshake_timeout, handshake(tcp, tls)) => finished,

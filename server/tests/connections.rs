@@ -142,13 +142,17 @@ fn a_trickled_body_gets_408_at_its_deadline_or_below_the_minimum_rate_and_the_co
     assert!(answer.starts_with("HTTP/1.1 408") && answer.contains("--body-deadline-ms"), "{answer}");
     assert!(answer.to_ascii_lowercase().contains("connection: close"), "{answer}");
     assert!(waited >= Duration::from_millis(1400) && waited < Duration::from_secs(4), "{waited:?}");
+    // Its answer is read before the server stops: either trickle may be the first to start.
+    let (answer, _) = below_rate.join().unwrap();
+    assert!(
+        answer.starts_with("HTTP/1.1 408") && answer.contains("--body-deadline-ms"),
+        "the deadline came first: {answer}"
+    );
     drop(server);
     let (_tmp, server) = serve(&["--min-body-rate", "1000"]);
     let (answer, waited) = trickle(server.http, Duration::from_millis(1500));
     assert!(answer.starts_with("HTTP/1.1 408") && answer.contains("--min-body-rate"), "{answer}");
     assert!(waited >= Duration::from_secs(5) && waited < Duration::from_secs(8), "a byte every 1.5 s: {waited:?}");
-    let (answer, _) = below_rate.join().unwrap();
-    assert!(answer.starts_with("HTTP/1.1 408"), "the first server's deadline came first: {answer}");
 }
 
 #[test]
