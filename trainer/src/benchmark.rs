@@ -4,17 +4,18 @@
 //! other; only this module names them all.
 
 use crate::env::EnvPool;
-use crate::metaworld::{self, MetaWorldPool};
+use crate::metaworld::{self, MetaWorldPool, PoolOptions};
 use crate::native::{self, NativePool, Split, WorldVersion};
 use sdvt_core::checkpoint::BenchmarkRecord;
 use sdvt_core::config::{BenchmarkName, BenchmarkSpec};
 
 /// A pool of `slots` environments for a recorded benchmark (as in run.json or a checkpoint
-/// manifest), so evaluation uses exactly the tasks and variants the model was trained on.
-pub fn pool_for(record: &BenchmarkRecord, slots: usize) -> anyhow::Result<Box<dyn EnvPool>> {
+/// manifest), so evaluation uses exactly the tasks and variants the model was trained on;
+/// `options` say where Meta-World's workers run (the native benchmark has none).
+pub fn pool_for(record: &BenchmarkRecord, slots: usize, options: &PoolOptions) -> anyhow::Result<Box<dyn EnvPool>> {
     Ok(match record.name.parse()? {
         BenchmarkName::Native => Box::new(NativePool::for_record(record, slots)?),
-        BenchmarkName::MetaWorld(set) => Box::new(MetaWorldPool::for_record(&set, record, slots)?),
+        BenchmarkName::MetaWorld(set) => Box::new(MetaWorldPool::for_record(&set, record, slots, options)?),
     })
 }
 

@@ -9,6 +9,7 @@ use crate::eval::{evaluate, write_eval, EvalOptions, EvalReport, EvalSetup, Task
 use crate::logging::{EventWriter, MetricsLog, Progress};
 use crate::maml::eval::evaluate_maml;
 use crate::maml::MamlTrainer;
+use crate::metaworld::PoolOptions;
 use crate::pearl::eval::evaluate_pearl;
 use crate::pearl::PearlTrainer;
 use crate::run_dir::{RunDir, RunInfo};
@@ -176,6 +177,8 @@ pub struct RunOptions {
     pub max_iterations: Option<u64>,
     /// Evaluate at the end (train and test splits, all variants).
     pub final_eval: bool,
+    /// Where the evaluations' Meta-World workers run (the training pool is the learner's own).
+    pub pool: PoolOptions,
 }
 
 fn iteration_scalars(stats: &IterationStats) -> Vec<(String, f64)> {
@@ -216,7 +219,7 @@ pub fn run_training(
 ) -> anyhow::Result<Option<EvalReport>> {
     let c = learner.config().clone();
     let total = learner.total_iterations();
-    let make_pool = |slots| pool_for(&info.benchmark, slots);
+    let make_pool = |slots| pool_for(&info.benchmark, slots, &options.pool);
     let mut events = EventWriter::create(&run.root)?;
     let mut metrics = MetricsLog::open(&run.root)?;
     metrics.forget_after(learner.counters().0)?;

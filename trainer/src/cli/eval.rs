@@ -2,13 +2,13 @@
 //! recorded benchmark; writes JSON, markdown and a composition heatmap (and with `--trace`
 //! every step as CSV).
 
+use super::pool_options;
 use crate::benchmark::{pool_for, recorded_num_variants};
 use crate::env::TaskSet;
 use crate::eval::v3::{evaluate_v3, V3Options};
 use crate::eval::{evaluate, write_eval, write_trace_csv, EvalOptions, EvalSetup, EvalTable};
 use crate::logging::Progress;
 use crate::maml::eval::evaluate_maml;
-use crate::metaworld;
 use crate::pearl::eval::evaluate_pearl;
 use clap::{Args, ValueEnum};
 use sdvt_core::baselines::BaselineModel;
@@ -101,8 +101,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         trace,
     } = args;
     tch::set_num_threads(threads);
-    metaworld::set_default_workers(workers.unwrap_or(0));
-    ray.apply();
+    let pool_options = pool_options(workers, &ray);
     let preset = checkpoint::preset_of(&checkpoint)?;
     if checkpoint::BASELINE_PRESETS.contains(&preset.as_str()) {
         anyhow::ensure!(
@@ -148,7 +147,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         preset: info.source.preset.clone(),
         frames: info.frames,
     };
-    let make_pool = |slots| pool_for(&benchmark, slots);
+    let make_pool = |slots| pool_for(&benchmark, slots, &pool_options);
     let model = match agent {
         Agent::Baseline(model) => {
             let report = match model.as_ref() {

@@ -10,6 +10,8 @@ use crate::benchmark::pool_for;
 use crate::env::EnvPool;
 use crate::eval::EvalReport;
 use crate::maml::MamlTrainer;
+use crate::metaworld::ray::RayPlacement;
+use crate::metaworld::PoolOptions;
 use crate::pearl::PearlTrainer;
 use crate::run::{Learner, RunOptions};
 use crate::run_dir::{RunDir, RunInfo};
@@ -105,17 +107,21 @@ pub struct RayFlags {
     pub cpus_per_actor: f64,
 }
 
-impl RayFlags {
-    /// Make new Meta-World pools place their workers as these flags say.
-    pub fn apply(&self) {
-        crate::metaworld::set_default_placement(self.ray_address.clone().map(|address| {
-            crate::metaworld::ray::RayPlacement {
-                address,
-                actors: self.env_actors,
-                envs_per_actor: self.envs_per_actor,
-                cpus_per_actor: self.cpus_per_actor,
-            }
-        }));
+/// The options every Meta-World pool of this command starts with: `workers` processes, or Ray
+/// actors placed as `ray` says.
+pub fn pool_options(workers: Option<usize>, ray: &RayFlags) -> PoolOptions {
+    let placement = ray.ray_address.clone().map(|address| RayPlacement {
+        address,
+        actors: ray.env_actors,
+        envs_per_actor: ray.envs_per_actor,
+        cpus_per_actor: ray.cpus_per_actor,
+    });
+    PoolOptions { workers, ray: placement, ..Default::default() }
+}
+
+impl RunFlags {
+    fn pool_options(&self) -> PoolOptions {
+        pool_options(self.workers, &self.ray)
     }
 }
 
@@ -125,6 +131,7 @@ fn run_options(flags: &RunFlags) -> RunOptions {
         interim_eval_variants: flags.interim_eval_variants,
         max_iterations: flags.max_iterations,
         final_eval: true,
+        pool: flags.pool_options(),
     }
 }
 
@@ -134,7 +141,7 @@ fn build_trainer(info: &RunInfo, flags: &RunFlags, pool: Option<Box<dyn EnvPool>
     tch::set_num_threads(flags.threads);
     let pool = match pool {
         Some(pool) => pool,
-        None => pool_for(&info.benchmark, info.config.num_processes)?,
+        None => pool_for(&info.benchmark, info.config.num_processes, &flags.pool_options())?,
     };
     let (c, device) = (&info.config, sdvt_core::device::parse_device(&flags.device)?);
     Ok(match info.source.preset.as_str() {

@@ -1,7 +1,6 @@
 //! `sdvt-train resume RUN_DIR`: continue a run exactly from its newest complete checkpoint.
 
 use super::{build_trainer, print_outcome, run_options, RunFlags};
-use crate::metaworld;
 use crate::run::run_training;
 use crate::run_dir::RunDir;
 use clap::Args;
@@ -16,8 +15,6 @@ pub struct ResumeArgs {
 
 pub fn run(args: ResumeArgs) -> anyhow::Result<()> {
     let (run, info) = RunDir::open(&args.run_dir)?;
-    metaworld::set_default_workers(args.run.workers.unwrap_or(0));
-    args.run.ray.apply();
     let mut trainer = build_trainer(&info, &args.run, None)?;
     let iteration = trainer.restore(&run)?;
     eprintln!("resuming {} at iteration {iteration} ({} frames)", args.run_dir.display(), trainer.counters().1);

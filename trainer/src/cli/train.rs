@@ -3,7 +3,7 @@
 use super::{build_trainer, print_outcome, run_options, RunFlags};
 use crate::benchmark::default_spec;
 use crate::env::{Benchmark, EnvPool};
-use crate::metaworld::{self, MetaWorldPool, PoolOptions};
+use crate::metaworld::{self, MetaWorldPool};
 use crate::native::{NativePool, Oracle, Split, World, WorldVersion};
 use crate::run::run_training;
 use crate::run_dir::{RunDir, RunInfo};
@@ -67,8 +67,6 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         METHOD_PRESETS.join(", ")
     );
     let name: BenchmarkName = args.benchmark.parse().with_context(|| format!("--benchmark {}", args.benchmark))?;
-    metaworld::set_default_workers(args.run.workers.unwrap_or(0));
-    args.run.ray.apply();
     let setup = match &name {
         BenchmarkName::MetaWorld(set) => metaworld_setup(&args, &name, set)?,
         BenchmarkName::Native => native_setup(&args)?,
@@ -113,7 +111,7 @@ fn metaworld_setup(args: &TrainArgs, name: &BenchmarkName, set: &MetaWorldSet) -
         config.max_episode_steps,
         metaworld::MAX_PATH_LENGTH
     );
-    let pool = MetaWorldPool::new(set, config.seed, config.num_processes, &PoolOptions::default())?;
+    let pool = MetaWorldPool::new(set, config.seed, config.num_processes, &args.run.pool_options())?;
     let benchmark = pool.benchmark().clone();
     Ok(Setup { config, source, benchmark, pool: Some(Box::new(pool)) })
 }

@@ -36,7 +36,6 @@ use std::collections::{BTreeMap, HashMap};
 use std::io::{BufReader, BufWriter};
 use std::path::PathBuf;
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
@@ -68,24 +67,11 @@ pub fn num_train_tasks(set: &MetaWorldSet) -> anyhow::Result<usize> {
     }
 }
 
-static WORKERS: AtomicUsize = AtomicUsize::new(0);
-
-/// The number of worker processes new pools start (0: min(slots, 10)).
-pub fn set_default_workers(workers: usize) {
-    WORKERS.store(workers, Ordering::Relaxed);
-}
-
-static PLACEMENT: Mutex<Option<ray::RayPlacement>> = Mutex::new(None);
-
-/// Where new pools put their workers: Ray actors on a cluster, or (None) local processes.
-pub fn set_default_placement(placement: Option<ray::RayPlacement>) {
-    *PLACEMENT.lock().unwrap() = placement;
-}
-
-/// How a pool starts its workers.
+/// How a pool starts its workers: a value the command line builds and hands down to every pool
+/// it starts (training, interim and final evaluations).
 #[derive(Debug, Clone, Default)]
 pub struct PoolOptions {
-    /// Worker processes (default: `set_default_workers`, else min(slots, 10)).
+    /// Worker processes, or Ray actors when the placement does not say (default: min(slots, 10)).
     pub workers: Option<usize>,
     /// The `sdvt-train` binary to start (default: this executable, or `$SDVT_TRAIN_BIN`).
     pub exe: Option<PathBuf>,
@@ -93,7 +79,7 @@ pub struct PoolOptions {
     pub env_cache: Option<usize>,
     /// v1 or v2 (default v2).
     pub reward_version: Option<String>,
-    /// Ray actors instead of processes (default: `set_default_placement`).
+    /// Ray actors instead of processes (default: local processes).
     pub ray: Option<ray::RayPlacement>,
 }
 
@@ -283,13 +269,9 @@ impl MetaWorldPool {
         num_train_tasks(set)?;
         let bench = set.short_name();
         anyhow::ensure!(slots >= 1, "a Meta-World pool needs at least one slot");
-        let placement = options.ray.clone().or_else(|| PLACEMENT.lock().unwrap().clone());
-        let requested = placement.as_ref().and_then(|p| p.actors_for(slots)).or(options.workers).unwrap_or_else(|| {
-            match WORKERS.load(Ordering::Relaxed) {
-                0 => DEFAULT_WORKERS,
-                n => n,
-            }
-        });
+        let placement = options.ray.clone();
+        let requested =
+            placement.as_ref().and_then(|p| p.actors_for(slots)).or(options.workers).unwrap_or(DEFAULT_WORKERS);
         let count = requested.clamp(1, slots);
         let exe = if placement.is_none() { Some(worker_exe(options)?) } else { None };
         if let Some(p) = &placement {
@@ -385,11 +367,14 @@ impl MetaWorldPool {
 
     /// A pool for a recorded benchmark (run.json or a checkpoint manifest): same seed and
     /// reward version; warns loudly when the installed versions differ from the recorded ones.
-    pub fn for_record(set: &MetaWorldSet, record: &BenchmarkRecord, slots: usize) -> anyhow::Result<Self> {
-        let options = PoolOptions {
-            reward_version: record.versions.get("metaworld_reward_version").cloned(),
-            ..Default::default()
-        };
+    pub fn for_record(
+        set: &MetaWorldSet,
+        record: &BenchmarkRecord,
+        slots: usize,
+        options: &PoolOptions,
+    ) -> anyhow::Result<Self> {
+        let options =
+            PoolOptions { reward_version: record.versions.get("metaworld_reward_version").cloned(), ..options.clone() };
         let pool = Self::new(set, record.seed, slots, &options)?;
         let ours = &pool.benchmark.record;
         anyhow::ensure!(

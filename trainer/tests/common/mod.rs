@@ -46,8 +46,13 @@ pub fn straight_and_resumed<L: Learner>(
     (first, then): (u64, u64),
     make: impl Fn(&RunInfo) -> L,
 ) -> (L, L, RunDir) {
-    let options =
-        |n| RunOptions { progress: false, interim_eval_variants: 2, max_iterations: Some(n), final_eval: false };
+    let options = |n| RunOptions {
+        progress: false,
+        interim_eval_variants: 2,
+        max_iterations: Some(n),
+        final_eval: false,
+        pool: Default::default(),
+    };
     let straight_dir = RunDir::create(&dir.join("straight"), info).unwrap();
     let mut straight = make(info);
     run_training(&mut straight, &straight_dir, info, &options(first + then)).unwrap();
