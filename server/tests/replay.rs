@@ -13,7 +13,7 @@ use sdvt_server::proto;
 use sdvt_server::service::belief;
 use sdvt_trainer::env::{EnvPool, TaskInstance};
 use sdvt_trainer::native::NativePool;
-use sdvt_trainer::rollout::{run_meta_episodes, Observer, Transition};
+use sdvt_trainer::rollout::MetaEpisodes;
 
 /// One recorded step: what the client would send, and what the trainer's agent answered.
 struct Recorded {
@@ -21,59 +21,43 @@ struct Recorded {
     outcome: StepOutcome,
 }
 
-struct Recorder {
-    obs_dim: usize,
-    steps: Vec<Recorded>,
-    pending: Option<(Vec<f32>, f32)>,
-}
+const HORIZON: usize = 12;
+const ROLLOUTS: usize = 3;
 
-impl Observer for Recorder {
-    fn start(&mut self, _model: &SdvtModel, _agents: &[AgentState], states: &[f32], outcomes: &[StepOutcome]) {
-        let request =
-            proto::StepRequest { obs: states[..self.obs_dim].to_vec(), episode_start: true, ..Default::default() };
-        self.steps.push(Recorded { request, outcome: outcomes[0].clone() });
-    }
-
-    fn transition(&mut self, _model: &SdvtModel, tr: &Transition, _encoded_rewards: &mut [f32]) {
-        self.pending = Some((tr.next_states[..self.obs_dim].to_vec(), tr.env_rewards[0]));
-    }
-
-    fn stepped(
-        &mut self,
-        _model: &SdvtModel,
-        tr: &Transition,
-        _agents: &[AgentState],
-        acted: &[f32],
-        outcomes: &[StepOutcome],
-    ) {
-        let (next, reward) = self.pending.take().expect("transition before stepped");
+/// Record one meta-episode of the trainer's rollout loop with the checkpoint's model: each
+/// step as the client would send it, with what the trainer's agent answered.
+fn record(model: &SdvtModel, pool: &mut NativePool, seed: u64, deterministic: bool) -> Vec<Recorded> {
+    let obs_dim = pool.benchmark().obs_dim;
+    let mut agents = vec![AgentState::new(model, seed, deterministic)];
+    let mut episodes = MetaEpisodes::start(model, pool, &mut agents, HORIZON, ROLLOUTS, false).expect("first step");
+    let first = proto::StepRequest {
+        obs: episodes.acted_states()[..obs_dim].to_vec(),
+        episode_start: true,
+        ..Default::default()
+    };
+    let mut steps = vec![Recorded { request: first, outcome: episodes.outcomes()[0].clone() }];
+    while !episodes.done() {
+        let tr = episodes.env_step().expect("environment step");
+        episodes.encode(&tr.env_rewards).expect("protocol step");
+        let (next, reward) = (tr.next_states[..obs_dim].to_vec(), Some(tr.env_rewards[0]));
         let request = if tr.last {
-            proto::StepRequest { reward: Some(reward), terminal_obs: next, r#final: true, ..Default::default() }
+            proto::StepRequest { reward, terminal_obs: next, r#final: true, ..Default::default() }
         } else if tr.rollout_end {
             proto::StepRequest {
-                obs: acted[..self.obs_dim].to_vec(),
-                reward: Some(reward),
+                obs: episodes.acted_states()[..obs_dim].to_vec(),
+                reward,
                 terminal_obs: next,
                 episode_start: true,
                 ..Default::default()
             }
         } else {
-            proto::StepRequest { obs: next, reward: Some(reward), ..Default::default() }
+            proto::StepRequest { obs: next, reward, ..Default::default() }
         };
-        self.steps.push(Recorded { request, outcome: outcomes[0].clone() });
+        steps.push(Recorded { request, outcome: episodes.outcomes()[0].clone() });
     }
-}
-
-const HORIZON: usize = 12;
-const ROLLOUTS: usize = 3;
-
-/// Record one meta-episode of the trainer's rollout loop with the checkpoint's model.
-fn record(model: &SdvtModel, pool: &mut NativePool, seed: u64, deterministic: bool) -> Vec<Recorded> {
-    let mut agents = vec![AgentState::new(model, seed, deterministic)];
-    let mut recorder = Recorder { obs_dim: pool.benchmark().obs_dim, steps: Vec::new(), pending: None };
-    run_meta_episodes(model, model, pool, &mut agents, HORIZON, ROLLOUTS, false, &mut recorder).expect("rollout");
+    drop(episodes);
     assert!(agents[0].finished);
-    recorder.steps
+    steps
 }
 
 fn check_outcome(response: &proto::StepResponse, expected: &StepOutcome, what: &str) {

@@ -1,6 +1,7 @@
 //! What one iteration collects: the policy's rollout storage and GAE with the reference's
 //! "proper time limits" masks (docs/method.md, "Rollout storage and GAE").
 
+use sdvt_core::protocol::StepOutcome;
 use tch::Tensor;
 
 /// Returns of one iteration by GAE, time-major over `slots` columns:
@@ -61,6 +62,30 @@ impl RolloutStorage {
 
     pub fn steps(&self) -> usize {
         self.rewards_raw.len() / self.slots
+    }
+
+    /// The policy's inputs at acting time: states (flag 0), beliefs, omegas, raw actions, values.
+    pub fn record_policy_inputs(&mut self, states: &[f32], outcomes: &[StepOutcome]) {
+        self.states.extend_from_slice(states);
+        for o in outcomes {
+            self.latents.extend(o.belief.mu.iter().chain(&o.belief.logvar));
+            self.omegas.extend_from_slice(&o.belief.omega);
+            self.actions.extend(o.action.as_deref().unwrap_or_default());
+            self.values.push(o.value.unwrap_or(0.0));
+        }
+    }
+
+    /// One step's rewards, raw and as the policy sees them, with its masks m and bm.
+    pub fn record_rewards(&mut self, raw: &[f32], normalised: &[f32], rollout_end: bool, last: bool) {
+        self.rewards_raw.extend_from_slice(raw);
+        self.rewards_normalised.extend_from_slice(normalised);
+        self.masks.extend(std::iter::repeat_n(if last { 0.0 } else { 1.0 }, self.slots));
+        self.bad_masks.extend(std::iter::repeat_n(if rollout_end { 0.0 } else { 1.0 }, self.slots));
+    }
+
+    /// After the last step: the bootstrap row of values (masked by m = 0 anyway).
+    pub fn close(&mut self) {
+        self.values.extend(std::iter::repeat_n(0.0, self.slots));
     }
 
     /// Rows of a flat buffer as a [N, width] tensor.

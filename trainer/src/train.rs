@@ -12,7 +12,7 @@
 use crate::adam::Adam;
 use crate::env::{EnvPool, TaskInstance};
 use crate::ppo::{ppo_update, EncoderSequences, PpoBatch, PpoStats};
-use crate::rollout::{run_meta_episodes, Observer, Transition};
+use crate::rollout::{MetaEpisodes, RolloutTally};
 use crate::storage::{gae_returns, RolloutStorage};
 use crate::vae_buffer::VaeBuffer;
 use crate::virtual_training::VirtualTasks;
@@ -21,7 +21,7 @@ use sdvt_core::device::Pass;
 use sdvt_core::losses::{vae_loss_with, VaeNoise};
 use sdvt_core::noise::NoiseStream;
 use sdvt_core::normaliser::RunningMeanStd;
-use sdvt_core::protocol::{AgentState, DenseModel, StepModel, StepOutcome};
+use sdvt_core::protocol::{AgentState, DenseModel, StepModel};
 use sdvt_core::{ParamGroup, SdvtModel};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -176,7 +176,7 @@ impl Trainer {
 
         // 1. Virtual or real: one draw for the whole iteration (the reference's flag).
         let wants_virtual = c.virtual_dist != VirtualDist::None && self.rng.uniform() < self.state.virtual_ratio as f32;
-        let virtual_tasks = match (wants_virtual, c.virtual_dist, &self.state.ldm_latents) {
+        let mut virtual_tasks = match (wants_virtual, c.virtual_dist, &self.state.ldm_latents) {
             (true, VirtualDist::Rms, _) => {
                 let seeds: Vec<u64> = (0..slots).map(|_| self.rng.next_u64()).collect();
                 let composition_mean = self.composition_mean();
@@ -198,21 +198,8 @@ impl Trainer {
             agents.push(AgentState::new(&self.model, self.rng.next_u64(), false));
         }
 
-        // 3. Collect one meta-episode per slot.
+        // 3. Collect one meta-episode per slot (Algorithm 1's inner loop over t).
         let clock = std::time::Instant::now();
-        let mut collector = Collector {
-            storage: RolloutStorage::new(slots),
-            vae_rows: vec![Vec::new(); slots],
-            normaliser: std::mem::take(&mut self.state.return_normaliser),
-            gamma: c.policy_gamma,
-            normalise_rewards: c.norm_rew_for_policy,
-            virtual_tasks,
-            rollout_returns: vec![0.0; slots],
-            rollout_success: vec![false; slots],
-            returns: Vec::new(),
-            final_success: Vec::new(),
-            env_rewards: Vec::new(),
-        };
         let (h, n_roll) = (c.max_episode_steps, c.max_rollouts_per_task);
         // On the CPU the protocol's forwards run on a dense copy of the acting networks
         // (docs/design.md, "Dense step"): no gradient is needed while collecting, and at P rows
@@ -222,20 +209,45 @@ impl Trainer {
             Some(dense) => dense,
             None => &self.model,
         };
-        let collected =
-            run_meta_episodes(&self.model, acting, self.envs.as_mut(), &mut agents, h, n_roll, true, &mut collector);
-        let Collector {
-            storage,
-            vae_rows,
-            normaliser,
-            virtual_tasks,
-            returns: rollout_returns,
-            final_success,
-            env_rewards,
-            ..
-        } = collector;
-        self.state.return_normaliser = normaliser;
-        collected?;
+        let mut storage = RolloutStorage::new(slots);
+        let mut vae_rows = vec![Vec::new(); slots];
+        let mut tally = RolloutTally::new(slots);
+        let mut env_rewards = Vec::new();
+        let normaliser = &mut self.state.return_normaliser;
+        let mut episodes = MetaEpisodes::start(acting, self.envs.as_mut(), &mut agents, h, n_roll, true)?;
+        storage.record_policy_inputs(episodes.acted_states(), episodes.outcomes());
+        while !episodes.done() {
+            // Act on b_t (the last protocol step's actions) and step the environments.
+            let tr = episodes.env_step()?;
+            // In a virtual iteration the encoder and the policy see r~_{t+1} from the decoder.
+            let rewards = match virtual_tasks.as_mut() {
+                Some(tasks) => tasks.imagined_rewards(&self.model, &tr),
+                None => tr.env_rewards.clone(),
+            };
+            // Store. The return statistics follow the real rewards, also in virtual iterations;
+            // the VAE learns from real transitions only.
+            normaliser.observe(&tr.env_rewards, c.policy_gamma, tr.last);
+            let seen: Vec<f32> =
+                rewards.iter().map(|&r| if c.norm_rew_for_policy { normaliser.normalise(r) } else { r }).collect();
+            storage.record_rewards(&rewards, &seen, tr.rollout_end, tr.last);
+            for (slot, rows) in vae_rows.iter_mut().enumerate() {
+                tr.push_vae_row(slot, rows);
+            }
+            tally.observe(&tr);
+            env_rewards.extend_from_slice(&tr.env_rewards);
+            // Encode: b_{t+1} from (a_t, r_{t+1}, s_{t+1}), and a_{t+1} unless the meta-episode ended.
+            episodes.encode(&rewards)?;
+            // z~ follows the encoder's new hidden state.
+            if let Some(tasks) = virtual_tasks.as_mut() {
+                tasks.advance(&self.model, &hidden_rows(episodes.agents()));
+            }
+            if tr.last {
+                storage.close();
+            } else {
+                storage.record_policy_inputs(episodes.acted_states(), episodes.outcomes());
+            }
+        }
+        drop(episodes);
         let collect_s = clock.elapsed().as_secs_f64();
         let is_virtual = virtual_tasks.is_some();
         let steps = storage.steps();
@@ -300,8 +312,8 @@ impl Trainer {
         stats.collect_s = collect_s;
         stats.policy_rewards = storage.rewards_raw.clone();
         stats.env_rewards = env_rewards;
-        stats.mean_return = mean(&rollout_returns);
-        stats.final_success = mean(&final_success);
+        stats.mean_return = tally.mean_return();
+        stats.final_success = tally.final_success();
 
         // 6. Frames (virtual ones count) and the virtual-ratio schedule.
         self.state.frames = frames_after;
@@ -351,108 +363,8 @@ impl Trainer {
     }
 }
 
-fn mean(values: &[f64]) -> f64 {
-    if values.is_empty() {
-        0.0
-    } else {
-        values.iter().sum::<f64>() / values.len() as f64
-    }
-}
-
-/// The training observer of one iteration: policy storage, VAE rows, reward normalisation,
-/// imaginary rewards, and episode statistics.
-struct Collector {
-    storage: RolloutStorage,
-    /// Per slot, rows (s_t, a_t, s_{t+1}, r_{t+1}) of real transitions.
-    vae_rows: Vec<Vec<f32>>,
-    normaliser: ReturnNormaliser,
-    gamma: f64,
-    normalise_rewards: bool,
-    virtual_tasks: Option<VirtualTasks>,
-    rollout_returns: Vec<f64>,
-    rollout_success: Vec<bool>,
-    returns: Vec<f64>,
-    final_success: Vec<f64>,
-    env_rewards: Vec<f32>,
-}
-
-impl Collector {
-    fn record_policy_inputs(&mut self, states: &[f32], outcomes: &[StepOutcome]) {
-        self.storage.states.extend_from_slice(states);
-        for o in outcomes {
-            self.storage.latents.extend(o.belief.mu.iter().chain(&o.belief.logvar));
-            self.storage.omegas.extend_from_slice(&o.belief.omega);
-            self.storage.actions.extend(o.action.as_deref().unwrap_or_default());
-            self.storage.values.push(o.value.unwrap_or(0.0));
-        }
-    }
-}
-
-fn rows_tensor(values: &[f32], rows: usize) -> Tensor {
-    Tensor::from_slice(values).reshape([rows as i64, (values.len() / rows.max(1)) as i64])
-}
-
-impl Observer for Collector {
-    fn start(&mut self, _model: &SdvtModel, _agents: &[AgentState], states: &[f32], outcomes: &[StepOutcome]) {
-        self.record_policy_inputs(states, outcomes);
-    }
-
-    fn transition(&mut self, model: &SdvtModel, tr: &Transition, encoded_rewards: &mut [f32]) {
-        let slots = tr.env_rewards.len();
-        if let Some(tasks) = self.virtual_tasks.as_mut() {
-            let imagined = tasks.rewards(
-                model,
-                &rows_tensor(tr.prev_states, slots),
-                &rows_tensor(tr.actions, slots),
-                &rows_tensor(tr.next_states, slots),
-            );
-            encoded_rewards.copy_from_slice(&imagined);
-        }
-        self.env_rewards.extend_from_slice(tr.env_rewards);
-        // The return statistics follow the real rewards, also in virtual iterations.
-        self.normaliser.observe(tr.env_rewards, self.gamma, tr.last);
-        for &r in encoded_rewards.iter() {
-            self.storage.rewards_raw.push(r);
-            self.storage.rewards_normalised.push(if self.normalise_rewards { self.normaliser.normalise(r) } else { r });
-        }
-        self.storage.masks.extend(std::iter::repeat_n(if tr.last { 0.0 } else { 1.0 }, slots));
-        self.storage.bad_masks.extend(std::iter::repeat_n(if tr.rollout_end { 0.0 } else { 1.0 }, slots));
-        let (s, a) = (tr.prev_states.len() / slots, tr.actions.len() / slots);
-        for slot in 0..slots {
-            let rows = &mut self.vae_rows[slot];
-            rows.extend_from_slice(&tr.prev_states[slot * s..(slot + 1) * s]);
-            rows.extend_from_slice(&tr.actions[slot * a..(slot + 1) * a]);
-            rows.extend_from_slice(&tr.next_states[slot * s..(slot + 1) * s]);
-            rows.push(tr.env_rewards[slot]);
-            self.rollout_returns[slot] += tr.env_rewards[slot] as f64;
-            self.rollout_success[slot] |= tr.success[slot];
-        }
-        if tr.rollout_end {
-            self.returns.extend(self.rollout_returns.iter().copied());
-            if tr.last {
-                self.final_success.extend(self.rollout_success.iter().map(|&s| if s { 1.0 } else { 0.0 }));
-            }
-            self.rollout_returns.iter_mut().for_each(|r| *r = 0.0);
-            self.rollout_success.iter_mut().for_each(|s| *s = false);
-        }
-    }
-
-    fn stepped(
-        &mut self,
-        model: &SdvtModel,
-        tr: &Transition,
-        agents: &[AgentState],
-        acted: &[f32],
-        outcomes: &[StepOutcome],
-    ) {
-        if let Some(tasks) = self.virtual_tasks.as_mut() {
-            let hidden: Vec<f32> = agents.iter().flat_map(|a| a.hidden.iter().copied()).collect();
-            tasks.advance(model, &rows_tensor(&hidden, agents.len()));
-        }
-        if tr.last {
-            self.storage.values.extend(std::iter::repeat_n(0.0, agents.len()));
-        } else {
-            self.record_policy_inputs(acted, outcomes);
-        }
-    }
+/// The encoder's hidden state of every agent as rows [P, hidden].
+fn hidden_rows(agents: &[AgentState]) -> Tensor {
+    let flat: Vec<f32> = agents.iter().flat_map(|a| a.hidden.iter().copied()).collect();
+    Tensor::from_slice(&flat).reshape([agents.len() as i64, -1])
 }

@@ -11,6 +11,7 @@
 //!   meta-episodes, fixed for the meta-episode (the reference discards this mixture;
 //!   docs/method.md, "Departures from the reference implementation", 6).
 
+use crate::rollout::Transition;
 use sdvt_core::decoder::Dropout;
 use sdvt_core::noise::NoiseStream;
 use sdvt_core::SdvtModel;
@@ -81,14 +82,11 @@ impl VirtualTasks {
         }
     }
 
-    /// r~_{t+1} for every slot, raw scale, clamped to [0, 10]; inputs [P, S], [P, A], [P, S].
-    pub fn rewards(
-        &mut self,
-        model: &SdvtModel,
-        prev_states: &Tensor,
-        actions: &Tensor,
-        next_states: &Tensor,
-    ) -> Vec<f32> {
+    /// r~_{t+1} for every slot of an environment step, raw scale, clamped to [0, 10], from the
+    /// rows (s_t, a_t, s_{t+1}) of the transition.
+    pub fn imagined_rewards(&mut self, model: &SdvtModel, tr: &Transition) -> Vec<f32> {
+        let rows = |values: &[f32]| Tensor::from_slice(values).reshape([tr.env_rewards.len() as i64, -1]);
+        let (prev_states, actions, next_states) = (rows(&tr.prev_states), rows(&tr.actions), rows(&tr.next_states));
         let decoder = model.reward_decoder.as_ref().expect("virtual training needs the reward decoder");
         let c = &model.config;
         let widths = [c.state_embedding_size, c.action_embedding_size, c.state_embedding_size];
@@ -101,7 +99,7 @@ impl VirtualTasks {
             .collect();
         let r = tch::no_grad(|| {
             let context = decoder.context(&self.latents);
-            let rewards = decoder.forward(&context, next_states, prev_states, actions, Dropout::Masks(&masks));
+            let rewards = decoder.forward(&context, &next_states, &prev_states, &actions, Dropout::Masks(&masks));
             rewards.clamp(0.0, c.imagined_reward_max)
         });
         Vec::<f32>::try_from(r.flatten(0, -1)).unwrap_or_default()

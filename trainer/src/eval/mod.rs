@@ -12,10 +12,10 @@
 pub mod v3;
 
 use crate::env::{Benchmark, EnvPool, TaskInstance, TaskSet};
-use crate::rollout::{run_meta_episodes, Observer, Transition};
+use crate::rollout::{MetaEpisodes, RolloutTally, Transition};
 use sdvt_core::baselines::{self, BaselineActor, BaselineContext};
 use sdvt_core::noise::session_seed;
-use sdvt_core::protocol::{AgentState, StepOutcome, StepRequest};
+use sdvt_core::protocol::{AgentState, StepRequest};
 use sdvt_core::SdvtModel;
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
@@ -163,75 +163,21 @@ pub struct TraceStep {
     pub success: bool,
 }
 
-#[derive(Default)]
-struct EvalObserver {
-    returns: Vec<Vec<f64>>,
-    success: Vec<Vec<bool>>,
-    current_return: Vec<f64>,
-    current_success: Vec<bool>,
-    final_omega: Vec<Vec<f32>>,
-    /// With tracing on: every step of every slot, with the task name left to the caller.
-    trace: Option<Vec<TraceStep>>,
-    /// H, to split the meta-episode's step index into (rollout, step).
-    horizon: usize,
-}
-
-impl Observer for EvalObserver {
-    fn start(&mut self, _model: &SdvtModel, agents: &[AgentState], _states: &[f32], _outcomes: &[StepOutcome]) {
-        let n = agents.len();
-        *self = Self {
-            returns: vec![Vec::new(); n],
-            success: vec![Vec::new(); n],
-            current_return: vec![0.0; n],
-            current_success: vec![false; n],
-            final_omega: vec![Vec::new(); n],
-            trace: self.trace.take().map(|_| Vec::new()),
-            horizon: self.horizon,
-        };
-    }
-
-    fn transition(&mut self, _model: &SdvtModel, tr: &Transition, _encoded_rewards: &mut [f32]) {
-        let slots = tr.env_rewards.len();
-        if let Some(trace) = &mut self.trace {
-            // The states carry the rollout-end flag as their last column: not part of the
-            // observation.
-            let (state_dim, action_dim) = (tr.prev_states.len() / slots, tr.actions.len() / slots);
-            let (rollout, step) = (self.returns[0].len(), tr.t - self.returns[0].len() * self.horizon);
-            for i in 0..slots {
-                trace.push(TraceStep {
-                    task: String::new(),
-                    variant: i as u32,
-                    rollout,
-                    step,
-                    obs: tr.prev_states[i * state_dim..(i + 1) * state_dim - 1].to_vec(),
-                    action: tr.actions[i * action_dim..(i + 1) * action_dim].to_vec(),
-                    reward: tr.env_rewards[i],
-                    success: tr.success[i],
-                });
-            }
-        }
-        for i in 0..slots {
-            self.current_return[i] += tr.env_rewards[i] as f64;
-            self.current_success[i] |= tr.success[i];
-            if tr.rollout_end {
-                self.returns[i].push(std::mem::take(&mut self.current_return[i]));
-                self.success[i].push(std::mem::take(&mut self.current_success[i]));
-            }
-        }
-    }
-
-    fn stepped(
-        &mut self,
-        _model: &SdvtModel,
-        tr: &Transition,
-        _agents: &[AgentState],
-        _acted: &[f32],
-        outcomes: &[StepOutcome],
-    ) {
-        if tr.last {
-            self.final_omega = outcomes.iter().map(|o| o.belief.omega.clone()).collect();
-        }
-    }
+/// The trace rows of one environment step of `task`'s variants (slot v is variant v).
+fn trace_steps<'a>(task: &'a str, tr: &'a Transition, horizon: usize) -> impl Iterator<Item = TraceStep> + 'a {
+    let slots = tr.env_rewards.len();
+    let (state_dim, action_dim) = (tr.prev_states.len() / slots, tr.actions.len() / slots);
+    (0..slots).map(move |i| TraceStep {
+        task: task.to_string(),
+        variant: i as u32,
+        rollout: tr.t / horizon,
+        step: tr.t % horizon,
+        // The states carry the rollout-end flag as their last column: not part of the observation.
+        obs: tr.prev_states[i * state_dim..(i + 1) * state_dim - 1].to_vec(),
+        action: tr.actions[i * action_dim..(i + 1) * action_dim].to_vec(),
+        reward: tr.env_rewards[i],
+        success: tr.success[i],
+    })
 }
 
 pub(crate) fn mean(values: impl Iterator<Item = f64>) -> f64 {
@@ -315,27 +261,25 @@ pub fn evaluate(
         let first = tasks.len();
         for task in benchmark.split_indices(split) {
             let mut agents = agents_for_task(model, pool.as_mut(), task, setup)?;
-            let mut observer = EvalObserver {
-                trace: options.trace.then(Vec::new),
-                horizon: c.max_episode_steps,
-                ..Default::default()
-            };
-            run_meta_episodes(
-                model,
-                model,
-                pool.as_mut(),
-                &mut agents,
-                c.max_episode_steps,
-                c.max_rollouts_per_task,
-                false,
-                &mut observer,
-            )?;
-            let episodes: Vec<EpisodeResult> = (0..setup.variants as usize)
+            let (h, n) = (c.max_episode_steps, setup.variants as usize);
+            let mut episodes =
+                MetaEpisodes::start(model, pool.as_mut(), &mut agents, h, c.max_rollouts_per_task, false)?;
+            let mut tally = RolloutTally::new(n);
+            while !episodes.done() {
+                let tr = episodes.env_step()?;
+                tally.observe(&tr);
+                if options.trace {
+                    trace.extend(trace_steps(&names[task], &tr, h));
+                }
+                episodes.encode(&tr.env_rewards)?;
+            }
+            let final_omega: Vec<Vec<f32>> = episodes.outcomes().iter().map(|o| o.belief.omega.clone()).collect();
+            let episodes: Vec<EpisodeResult> = (0..n)
                 .map(|i| EpisodeResult {
                     variant: i as u32,
-                    rollout_returns: observer.returns[i].clone(),
-                    rollout_success: observer.success[i].clone(),
-                    final_omega: observer.final_omega[i].clone(),
+                    rollout_returns: tally.returns[i].clone(),
+                    rollout_success: tally.success[i].clone(),
+                    final_omega: final_omega[i].clone(),
                 })
                 .collect();
             let k = model.encoder.num_subtasks;
@@ -344,10 +288,6 @@ pub fn evaluate(
                 TaskResult { task: names[task].clone(), split, scores: scores_of(&episodes), composition, episodes };
             on_task(&result);
             tasks.push(result);
-            for mut step in observer.trace.into_iter().flatten() {
-                step.task.clone_from(&names[task]);
-                trace.push(step);
-            }
         }
         split_means.push((split, split_scores(&tasks[first..])));
     }
