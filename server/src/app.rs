@@ -3,10 +3,10 @@
 //! SIGTERM, then stop accepting, let requests in progress finish (at most 10 s) and exit.
 
 use crate::auth::Auth;
-use crate::batcher::{BatchConfig, Engine};
 use crate::batching::BatchPolicy;
 use crate::config::Settings;
 use crate::connections::{self, Gate};
+use crate::engine::{BatchConfig, Engine};
 use crate::metrics::Port;
 use crate::models::Registry;
 use crate::pacing::BodyPace;

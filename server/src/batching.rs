@@ -1,6 +1,6 @@
 //! The batching policy, as pure functions of the queue, the clock and the settings (no
 //! channel, thread or clock of its own), so that every route is unit-tested here; the actor
-//! in [`crate::batcher`] only executes what it decides (docs/serving.md, "Determinism";
+//! in [`crate::engine`] only executes what it decides (docs/serving.md, "Determinism";
 //! docs/design.md, "Session protocol").
 //!
 //! A step takes one of three routes:
@@ -123,6 +123,21 @@ impl Recent {
     }
 }
 
+/// Split items into runs of equal keys (sorted by key, stable within a key): a batch's steps
+/// (or session creations) by model generation, one forward pass each.
+pub fn groups<T>(mut items: Vec<T>, key: impl Fn(&T) -> u64) -> Vec<(u64, Vec<T>)> {
+    items.sort_by_key(|item| key(item));
+    let mut out: Vec<(u64, Vec<T>)> = Vec::new();
+    for item in items {
+        let k = key(&item);
+        match out.last_mut() {
+            Some((last, group)) if *last == k => group.push(item),
+            _ => out.push((k, vec![item])),
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -231,5 +246,14 @@ mod tests {
         assert!(!BatchPolicy { dense_max_batch: 0, ..policy() }.dense_copy(tch::Device::Cpu));
         // CUDA: every step runs on libtorch, none inline.
         assert!(!policy().dense_copy(tch::Device::Cuda(0)));
+    }
+
+    #[test]
+    fn groups_are_runs_of_equal_keys_in_arrival_order_within_each() {
+        let items = vec![(3, 'a'), (1, 'b'), (3, 'c'), (2, 'd'), (1, 'e')];
+        let got = groups(items, |item| item.0);
+        let expected = vec![(1, vec![(1, 'b'), (1, 'e')]), (2, vec![(2, 'd')]), (3, vec![(3, 'a'), (3, 'c')])];
+        assert_eq!(got, expected);
+        assert!(groups(Vec::<u64>::new(), |&k| k).is_empty());
     }
 }

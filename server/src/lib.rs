@@ -4,8 +4,8 @@
 //! * [`config`]: the settings (defaults, the TOML file, `SDVT_*` variables and flags);
 //! * [`models`]: the model registry (reloadable generations);
 //! * [`sessions`]: the session store (TTL, tombstones, cap) and [`snapshot`]: snapshot bytes;
-//! * [`batching`]: the batching policy (pure) and [`batcher`]: the inference thread that
-//!   executes it (cross-session batching), and the replay thread;
+//! * [`batching`]: the batching policy (pure) and [`engine`]: the threads that execute it (the
+//!   inference actor batching across sessions, the forward pass, the replay thread);
 //! * [`validation`]: the step type both transports make, and the checks done before a step
 //!   is queued;
 //! * [`errors`]: the one error type, mapped to gRPC and HTTP;
@@ -15,10 +15,10 @@
 
 pub mod app;
 pub mod auth;
-pub mod batcher;
 pub mod batching;
 pub mod config;
 pub mod connections;
+pub mod engine;
 pub mod errors;
 pub mod grpc;
 pub mod logging;

@@ -8,11 +8,12 @@
 
 use crate::errors::{quoted, ApiError};
 use crate::proto;
-use sdvt_core::checkpoint::{CheckpointInfo, BASELINE_PRESETS};
+use sdvt_core::baselines::BaselineModel;
+use sdvt_core::checkpoint::{BaselineManifest, Checkpoint, CheckpointInfo, BASELINE_PRESETS};
 use sdvt_core::protocol::DenseModel;
 use sdvt_core::{Config, Dims};
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock, Weak};
 
@@ -46,7 +47,61 @@ pub struct ModelMeta {
     pub param_lens: Vec<usize>,
 }
 
+/// Keys of loaded generations, unique in this process.
+static NEXT_KEY: AtomicU64 = AtomicU64::new(1);
+
 impl ModelMeta {
+    /// An SDVT-family checkpoint as loaded as model `id` from `path`, with the dense copy of
+    /// its acting weights where the inference thread keeps one.
+    pub fn sdvt(id: &str, path: &Path, loaded: &Checkpoint, dense: Option<Arc<DenseModel>>) -> Arc<ModelMeta> {
+        let (manifest, encoder) = (&loaded.manifest, &loaded.model.encoder);
+        Arc::new(ModelMeta {
+            key: NEXT_KEY.fetch_add(1, Ordering::Relaxed),
+            id: id.to_owned(),
+            path: path.to_owned(),
+            sha256: loaded.sha256.clone(),
+            info: manifest.info.clone(),
+            config: manifest.config.clone(),
+            manifest_json: serde_json::to_string(manifest).unwrap_or_default(),
+            dims: loaded.model.dims,
+            hidden_size: encoder.hidden_size,
+            num_subtasks: encoder.num_subtasks,
+            latent_dim: encoder.latent_dim,
+            dense,
+            param_lens: Vec::new(),
+        })
+    }
+
+    /// A MAML or PEARL checkpoint as loaded as model `id` from `path` (no GRU, no subtasks;
+    /// MAML's θ lengths are kept to check snapshots against).
+    pub fn baseline(
+        id: &str,
+        path: &Path,
+        model: &BaselineModel,
+        manifest: &BaselineManifest,
+        sha256: String,
+    ) -> Arc<ModelMeta> {
+        let param_lens = match model {
+            BaselineModel::Maml(policy) => policy.params().iter().map(|p| p.numel()).collect(),
+            BaselineModel::Pearl(_) => Vec::new(),
+        };
+        Arc::new(ModelMeta {
+            key: NEXT_KEY.fetch_add(1, Ordering::Relaxed),
+            id: id.to_owned(),
+            path: path.to_owned(),
+            sha256,
+            info: manifest.info.clone(),
+            config: manifest.config.clone(),
+            manifest_json: serde_json::to_string(manifest).unwrap_or_default(),
+            dims: manifest.dims,
+            hidden_size: 0,
+            num_subtasks: 0,
+            latent_dim: model.actor().z_dim(),
+            dense: None,
+            param_lens,
+        })
+    }
+
     /// A MAML or PEARL checkpoint: its sessions are stepped by `sdvt_core::baselines`.
     pub fn is_baseline(&self) -> bool {
         BASELINE_PRESETS.contains(&self.info.source.preset.as_str())

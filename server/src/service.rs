@@ -1,7 +1,7 @@
 //! The serving API, independent of the transport: both gRPC and REST call these methods and
 //! only convert messages. Results are the wire messages of `proto/sdvt/v1/policy.proto`.
 
-use crate::batcher::{Engine, StepJob};
+use crate::engine::{Engine, StepJob};
 use crate::errors::{quoted, ApiError};
 use crate::metrics::METRICS;
 use crate::models::{model_info, Registry, SessionModel};

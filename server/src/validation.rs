@@ -2,7 +2,7 @@
 //! reaches (or delays) a batch: the session's epoch, in-flight flag and sequence number, then
 //! the step's fields through the core's `StepRequest::from_fields` and `AgentState::check`,
 //! then their ranges (docs/serving.md, "Numeric ranges"). A step that passes becomes a
-//! [`ValidStep`], which the batcher runs without checking it again. A step arrives as a
+//! [`ValidStep`], which the engine runs without checking it again. A step arrives as a
 //! [`Step`], the one type gRPC, REST and this check share (with [`integer`], how request bodies
 //! read their integer fields).
 
