@@ -65,12 +65,12 @@ paths:
   /metrics:
     get:
       operationId: metrics
-      summary: Prometheus metrics (text exposition format 0.0.4).
+      summary: Prometheus metrics (OpenMetrics text 1.0.0).
       responses:
         "200":
           description: Active sessions, steps, batch sizes, queue waits, latencies, errors by code.
           content:
-            text/plain:
+            application/openmetrics-text:
               schema: { type: string }
         "401": { $ref: "#/components/responses/Unauthenticated" }
   /v1/models:

@@ -78,7 +78,7 @@ impl Gate {
     }
 
     fn refuse(&self, port: Port) {
-        METRICS.connections_refused_total[port.index()].fetch_add(1, Ordering::Relaxed);
+        METRICS.connections_refused_total.inc(port);
         if self.may_warn(port) {
             tracing::warn!(
                 port = port.label(),
@@ -197,14 +197,14 @@ struct OpenGuard;
 
 impl OpenGuard {
     fn new() -> OpenGuard {
-        METRICS.connections_open.fetch_add(1, Ordering::Relaxed);
+        METRICS.connections_open.inc();
         OpenGuard
     }
 }
 
 impl Drop for OpenGuard {
     fn drop(&mut self) {
-        METRICS.connections_open.fetch_sub(1, Ordering::Relaxed);
+        METRICS.connections_open.dec();
     }
 }
 
@@ -318,7 +318,7 @@ pub fn admit(listener: TcpListener, gate: Gate, port: Port) -> ReceiverStream<io
             let tcp = match accepted {
                 Ok((tcp, _)) => tcp,
                 Err(e) => {
-                    METRICS.accept_errors_total[port.index()].fetch_add(1, Ordering::Relaxed);
+                    METRICS.accept_errors_total.inc(port);
                     if gate.may_warn(port) {
                         tracing::warn!(port = port.label(), error = %e, "accepting a connection failed");
                     }
@@ -336,7 +336,7 @@ pub fn admit(listener: TcpListener, gate: Gate, port: Port) -> ReceiverStream<io
             // any order, and a flood's later sockets must not evict a client that came after them.
             let (place, evicted, evicting) = gate.handshakes[port.index()].join();
             if evicting {
-                METRICS.handshakes_evicted_total[port.index()].fetch_add(1, Ordering::Relaxed);
+                METRICS.handshakes_evicted_total.inc(port);
                 if gate.may_warn(port) {
                     tracing::warn!(
                         port = port.label(),
@@ -362,7 +362,7 @@ pub fn admit(listener: TcpListener, gate: Gate, port: Port) -> ReceiverStream<io
                         let _ = admitted.send(Ok(conn)).await;
                     }
                     Ok(Err(HandshakeError::Tls(e))) => {
-                        METRICS.tls_failures_total[port.index()].fetch_add(1, Ordering::Relaxed);
+                        METRICS.tls_failures_total.inc(port);
                         if gate.may_warn(port) {
                             tracing::warn!(port = port.label(), error = %e, "TLS handshake failed");
                         }
@@ -370,7 +370,7 @@ pub fn admit(listener: TcpListener, gate: Gate, port: Port) -> ReceiverStream<io
                     // Closed by the client before its opening was whole.
                     Ok(Err(HandshakeError::Closed)) => {}
                     Err(_) => {
-                        METRICS.connections_timed_out_total[port.index()].fetch_add(1, Ordering::Relaxed);
+                        METRICS.connections_timed_out_total.inc(port);
                         if gate.may_warn(port) {
                             tracing::warn!(
                                 port = port.label(),

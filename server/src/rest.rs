@@ -31,7 +31,6 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::future::Future;
-use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
 use tower_http::timeout::{RequestBodyTimeoutLayer, TimeoutError};
@@ -344,7 +343,7 @@ async fn readyz(State(state): State<AppState>) -> Response {
 
 async fn metrics(State(state): State<AppState>) -> Response {
     let text = state.service.metrics_text();
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
+    ([(header::CONTENT_TYPE, crate::metrics::CONTENT_TYPE)], text).into_response()
 }
 
 async fn list_models(State(state): State<AppState>) -> Json<ModelsJson> {
@@ -586,7 +585,7 @@ pub async fn serve(
         tokio::spawn(async move {
             if let Err(error) = connection.await {
                 if error.downcast_ref::<hyper::Error>().is_some_and(hyper::Error::is_timeout) {
-                    METRICS.connections_timed_out_total[Port::Http.index()].fetch_add(1, Ordering::Relaxed);
+                    METRICS.connections_timed_out_total.inc(Port::Http);
                 }
             }
         });

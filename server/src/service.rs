@@ -3,7 +3,7 @@
 
 use crate::engine::{Engine, StepJob};
 use crate::errors::{quoted, ApiError};
-use crate::metrics::METRICS;
+use crate::metrics::{ObserveDuration, METRICS};
 use crate::models::{model_info, Registry, SessionModel};
 use crate::proto;
 use crate::sessions::{abort_step, lock, new_session_id, Session, SessionStore};
@@ -89,7 +89,7 @@ impl Service {
         };
         let id = session.id.clone();
         self.sessions.insert(session)?;
-        METRICS.sessions_created_total.fetch_add(1, Ordering::Relaxed);
+        METRICS.sessions_created_total.inc();
         Ok(proto::CreateSessionResponse { session_id: id, epoch: 1, prior: Some(belief(&prior)), model: Some(info) })
     }
 
@@ -210,13 +210,13 @@ impl Service {
             last_active: Instant::now(),
         };
         let epoch = self.sessions.restore(session)?;
-        METRICS.sessions_restored_total.fetch_add(1, Ordering::Relaxed);
+        METRICS.sessions_restored_total.inc();
         Ok(proto::RestoreSessionResponse { session_id: snap.session_id, epoch, next_seq: snap.next_seq })
     }
 
     pub fn close(&self, session_id: &str) -> Result<proto::CloseSessionResponse, ApiError> {
         let (steps, rollouts) = self.sessions.close(session_id)?;
-        METRICS.sessions_closed_total.fetch_add(1, Ordering::Relaxed);
+        METRICS.sessions_closed_total.inc();
         Ok(proto::CloseSessionResponse { steps, rollouts })
     }
 
@@ -235,7 +235,7 @@ impl Service {
         let meta = self.engine.load(&entry.id, entry.path.clone()).await?;
         tracing::info!(model = %entry.id, sha256 = %meta.sha256, "model reloaded");
         entry.swap(meta);
-        METRICS.model_reloads_total.fetch_add(1, Ordering::Relaxed);
+        METRICS.model_reloads_total.inc();
         Ok(entry.info())
     }
 

@@ -187,7 +187,7 @@ impl SessionStore {
                 if expired {
                     shard.remove(id);
                     self.live.fetch_sub(1, Ordering::Relaxed);
-                    METRICS.sessions_expired_total.fetch_add(1, Ordering::Relaxed);
+                    METRICS.sessions_expired_total.inc();
                     Err(not_found(id))
                 } else {
                     Ok(cell.clone())
@@ -236,7 +236,7 @@ impl SessionStore {
         }
         if expired > 0 {
             self.live.fetch_sub(expired, Ordering::Relaxed);
-            METRICS.sessions_expired_total.fetch_add(expired as u64, Ordering::Relaxed);
+            METRICS.sessions_expired_total.inc_by(expired as u64);
         }
         expired
     }

@@ -70,7 +70,7 @@ fn busy_sessions(client: &Client, stop: &Arc<AtomicBool>, done: &Arc<AtomicU64>)
 async fn steps_in_large_batches(server: &Server) -> f64 {
     let text = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
     let count = |le: &str| metric(&text, &format!("sdvt_batch_size_bucket{{le=\"{le}\"}}")).unwrap();
-    count("+Inf") - count("16")
+    count("+Inf") - count("16.0")
 }
 
 /// The measured session's meta-episode idle, then under load, on a server started with `extra`.

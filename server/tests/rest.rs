@@ -134,7 +134,7 @@ async fn every_rest_endpoint_works_over_http1() {
     assert!((sum - 1.0).abs() < 1e-4, "omega is a distribution: {sum}");
 
     let metrics = get("/metrics").await.unwrap();
-    assert!(metrics.headers()["content-type"].to_str().unwrap().starts_with("text/plain"));
+    assert!(metrics.headers()["content-type"].to_str().unwrap().starts_with("application/openmetrics-text"));
     let text = metrics.text().await.unwrap();
     for name in [
         "sdvt_active_sessions",

@@ -407,7 +407,7 @@ async fn steps_of_concurrent_sessions_share_batches() {
     let text = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
     let batches = metric(&text, "sdvt_batch_size_count").unwrap();
     let steps = metric(&text, "sdvt_batch_size_sum").unwrap();
-    let singles = metric(&text, "sdvt_batch_size_bucket{le=\"1\"}").unwrap();
+    let singles = metric(&text, "sdvt_batch_size_bucket{le=\"1.0\"}").unwrap();
     assert_eq!(steps, (32 * (H * N_ROLL + 1)) as f64);
     assert_eq!(metric(&text, "sdvt_steps_total"), Some(steps));
     assert!(batches < steps && singles < batches, "batches of more than one step: {batches} batches, {steps} steps");

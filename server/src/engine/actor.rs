@@ -7,7 +7,7 @@ use super::replay::{copy_model, ReplayJob};
 use super::{gone, BatchConfig, NewAgent, StepClock, StepJob};
 use crate::batching::{groups, Backend, Gathering, Plan, Recent};
 use crate::errors::ApiError;
-use crate::metrics::METRICS;
+use crate::metrics::{ObserveDuration, METRICS};
 use crate::models::ModelMeta;
 use crate::sessions::abort_step;
 use sdvt_core::baselines::{self, BaselineModel};

@@ -3,11 +3,10 @@
 
 use super::{StepJob, StepReply};
 use crate::errors::ApiError;
-use crate::metrics::METRICS;
+use crate::metrics::{ObserveDuration, METRICS};
 use crate::sessions::{abort_step, complete_step};
 use sdvt_core::baselines::{self, BaselineModel};
 use sdvt_core::protocol::{self, StepModel, StepOutcome};
-use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 /// Computes the outcomes of a group's steps, in order, stepping the jobs' copies of their
@@ -24,7 +23,7 @@ pub(super) fn step_jobs(run: &Forward, mut group: Vec<StepJob>, fail_on_obs: Opt
         let gone = job.reply.is_closed();
         if gone {
             abort_step(&job.session);
-            METRICS.steps_cancelled_total.fetch_add(1, Ordering::Relaxed);
+            METRICS.steps_cancelled_total.inc();
         }
         !gone
     });
@@ -40,7 +39,7 @@ pub(super) fn step_jobs(run: &Forward, mut group: Vec<StepJob>, fail_on_obs: Opt
             run(&mut group)
         });
         let Ok(result) = result else {
-            METRICS.forward_failures_total.fetch_add(1, Ordering::Relaxed);
+            METRICS.forward_failures_total.inc();
             for job in group.drain(..) {
                 abort_step(&job.session);
                 let _ = job.reply.send(Err(ApiError::internal(format!(
@@ -53,14 +52,14 @@ pub(super) fn step_jobs(run: &Forward, mut group: Vec<StepJob>, fail_on_obs: Opt
         match result {
             Ok(outcomes) => {
                 METRICS.forward.observe_duration(forward.elapsed());
-                METRICS.steps_total.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
+                METRICS.steps_total.inc_by(outcomes.len() as u64);
                 for (job, outcome) in group.drain(..).zip(outcomes) {
                     let StepJob { session, agent, baseline, seq, reply, .. } = job;
                     if !(outcome.is_finite() && agent.is_finite()) {
                         // Keep the session's previous state: it can retry or close.
                         abort_step(&session);
                         drop(session);
-                        METRICS.steps_non_finite_total.fetch_add(1, Ordering::Relaxed);
+                        METRICS.steps_non_finite_total.inc();
                         let _ = reply.send(Err(ApiError::non_finite(seq)));
                         continue;
                     }

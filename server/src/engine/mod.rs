@@ -27,7 +27,7 @@ mod replay;
 
 use crate::batching::{self, BatchPolicy};
 use crate::errors::ApiError;
-use crate::metrics::METRICS;
+use crate::metrics::{ObserveDuration, METRICS};
 use crate::models::ModelMeta;
 use crate::sessions::SessionCell;
 use crate::validation::ValidStep;

@@ -9,7 +9,6 @@ use crate::models::ModelMeta;
 use sdvt_core::protocol::{self, Belief, StepModel, StepRecord};
 use sdvt_core::SdvtModel;
 use std::collections::HashMap;
-use std::sync::atomic::Ordering;
 use std::sync::mpsc;
 use std::sync::{Arc, Weak};
 use tokio::sync::oneshot;
@@ -72,7 +71,7 @@ pub(super) fn replay_loop(rx: mpsc::Receiver<ReplayJob>, threads: i32) {
                 };
                 match result {
                     Ok(None) => {
-                        METRICS.compositions_cancelled_total.fetch_add(1, Ordering::Relaxed);
+                        METRICS.compositions_cancelled_total.inc();
                     }
                     Ok(Some(beliefs)) => {
                         let _ = job.reply.send(finite_beliefs(beliefs, job.field));
