@@ -65,8 +65,7 @@ pub struct PerPort([Counter; 2]);
 
 impl PerPort {
     fn register(registry: &mut Registry, name: &str, help: &str) -> PerPort {
-        let family = Family::<PortLabel, Counter>::default();
-        registry.register(name, help, family.clone());
+        let family: Family<PortLabel, Counter> = family(registry, name, help);
         PerPort(Port::ALL.map(|port| family.get_or_create(&PortLabel { port: port.label() }).clone()))
     }
 
@@ -132,107 +131,99 @@ pub struct Metrics {
     registry: Mutex<Registry>,
 }
 
+fn counter(registry: &mut Registry, name: &str, help: &str) -> Counter {
+    let counter = Counter::default();
+    registry.register(name, help, counter.clone());
+    counter
+}
+
+fn gauge(registry: &mut Registry, name: &str, help: &str) -> Gauge {
+    let gauge = Gauge::default();
+    registry.register(name, help, gauge.clone());
+    gauge
+}
+
+fn histogram(registry: &mut Registry, name: &str, help: &str, bounds: &[f64]) -> Histogram {
+    let histogram = Histogram::new(bounds.iter().copied());
+    registry.register(name, help, histogram.clone());
+    histogram
+}
+
+fn family<L, M>(registry: &mut Registry, name: &str, help: &str) -> Family<L, M>
+where
+    Family<L, M>: prometheus_client::registry::Metric + Clone + Default,
+{
+    let family = Family::<L, M>::default();
+    registry.register(name, help, family.clone());
+    family
+}
+
 impl Metrics {
     fn new() -> Self {
-        let mut registry = Registry::default();
-        let mut counter = |name: &str, help: &str| {
-            let counter = Counter::default();
-            registry.register(name, help, counter.clone());
-            counter
+        let r = &mut Registry::default();
+        let metrics = Self {
+            steps_total: counter(r, "sdvt_steps", "Steps answered"),
+            steps_non_finite_total: counter(
+                r,
+                "sdvt_steps_non_finite",
+                "Steps refused because the model's output was not finite (the session kept its state)",
+            ),
+            steps_cancelled_total: counter(
+                r,
+                "sdvt_steps_cancelled",
+                "Steps not computed because their client had gone (the session kept its state)",
+            ),
+            compositions_cancelled_total: counter(
+                r,
+                "sdvt_compositions_cancelled",
+                "Compositions not computed, or stopped, because their client had gone",
+            ),
+            forward_failures_total: counter(
+                r,
+                "sdvt_forward_failures",
+                "Forward passes that failed; their steps got INTERNAL and their sessions kept their state",
+            ),
+            sessions_created_total: counter(r, "sdvt_sessions_created", "Sessions created"),
+            sessions_restored_total: counter(r, "sdvt_sessions_restored", "Sessions restored"),
+            sessions_closed_total: counter(r, "sdvt_sessions_closed", "Sessions closed"),
+            sessions_expired_total: counter(r, "sdvt_sessions_expired", "Idle sessions expired"),
+            model_reloads_total: counter(r, "sdvt_model_reloads", "Successful model reloads"),
+            connections_open: gauge(
+                r,
+                "sdvt_connections_open",
+                "Connections open on both ports that finished their handshake",
+            ),
+            connections_refused_total: PerPort::register(
+                r,
+                "sdvt_connections_refused",
+                "Connections closed at once because their port held --max-connections",
+            ),
+            connections_timed_out_total: PerPort::register(
+                r,
+                "sdvt_connections_timed_out",
+                "Connections closed for sending too slowly (a handshake or a request head)",
+            ),
+            handshakes_evicted_total: PerPort::register(
+                r,
+                "sdvt_handshakes_evicted",
+                "Unfinished handshakes closed for newer connections (--max-handshakes)",
+            ),
+            tls_failures_total: PerPort::register(r, "sdvt_tls_failures", "Failed TLS handshakes"),
+            accept_errors_total: PerPort::register(r, "sdvt_accept_errors", "Failed accepts (e.g. out of descriptors)"),
+            batch_size: histogram(r, "sdvt_batch_size", "Steps per forward pass", &BATCH_BOUNDS),
+            queue_wait: histogram(r, "sdvt_queue_wait_seconds", "Time a step waited for its batch", &SECONDS_BOUNDS),
+            forward: histogram(r, "sdvt_forward_seconds", "Time of one batched forward pass", &SECONDS_BOUNDS),
+            step_latency: histogram(r, "sdvt_step_latency_seconds", "Server-side step latency", &SECONDS_BOUNDS),
+            errors: family(r, "sdvt_errors", "Errors answered, by code"),
+            active_sessions: gauge(r, "sdvt_active_sessions", "Open sessions"),
+            model_open_sessions: family(r, "sdvt_model_open_sessions", "Open sessions per model"),
+            model_info: family(r, "sdvt_model_info", "The checkpoint each model serves"),
+            registry: Mutex::new(std::mem::take(r)),
         };
-        let steps_total = counter("sdvt_steps", "Steps answered");
-        let steps_non_finite_total = counter(
-            "sdvt_steps_non_finite",
-            "Steps refused because the model's output was not finite (the session kept its state)",
-        );
-        let steps_cancelled_total = counter(
-            "sdvt_steps_cancelled",
-            "Steps not computed because their client had gone (the session kept its state)",
-        );
-        let compositions_cancelled_total = counter(
-            "sdvt_compositions_cancelled",
-            "Compositions not computed, or stopped, because their client had gone",
-        );
-        let forward_failures_total = counter(
-            "sdvt_forward_failures",
-            "Forward passes that failed; their steps got INTERNAL and their sessions kept their state",
-        );
-        let sessions_created_total = counter("sdvt_sessions_created", "Sessions created");
-        let sessions_restored_total = counter("sdvt_sessions_restored", "Sessions restored");
-        let sessions_closed_total = counter("sdvt_sessions_closed", "Sessions closed");
-        let sessions_expired_total = counter("sdvt_sessions_expired", "Idle sessions expired");
-        let model_reloads_total = counter("sdvt_model_reloads", "Successful model reloads");
-        let connections_open = Gauge::default();
-        registry.register(
-            "sdvt_connections_open",
-            "Connections open on both ports that finished their handshake",
-            connections_open.clone(),
-        );
-        let connections_refused_total = PerPort::register(
-            &mut registry,
-            "sdvt_connections_refused",
-            "Connections closed at once because their port held --max-connections",
-        );
-        let connections_timed_out_total = PerPort::register(
-            &mut registry,
-            "sdvt_connections_timed_out",
-            "Connections closed for sending too slowly (a handshake or a request head)",
-        );
-        let handshakes_evicted_total = PerPort::register(
-            &mut registry,
-            "sdvt_handshakes_evicted",
-            "Unfinished handshakes closed for newer connections (--max-handshakes)",
-        );
-        let tls_failures_total = PerPort::register(&mut registry, "sdvt_tls_failures", "Failed TLS handshakes");
-        let accept_errors_total =
-            PerPort::register(&mut registry, "sdvt_accept_errors", "Failed accepts (e.g. out of descriptors)");
-        let mut histogram = |name: &str, help: &str, bounds: &[f64]| {
-            let histogram = Histogram::new(bounds.iter().copied());
-            registry.register(name, help, histogram.clone());
-            histogram
-        };
-        let batch_size = histogram("sdvt_batch_size", "Steps per forward pass", &BATCH_BOUNDS);
-        let queue_wait = histogram("sdvt_queue_wait_seconds", "Time a step waited for its batch", &SECONDS_BOUNDS);
-        let forward = histogram("sdvt_forward_seconds", "Time of one batched forward pass", &SECONDS_BOUNDS);
-        let step_latency = histogram("sdvt_step_latency_seconds", "Server-side step latency", &SECONDS_BOUNDS);
-        let errors = Family::<CodeLabel, Counter>::default();
-        registry.register("sdvt_errors", "Errors answered, by code", errors.clone());
         for code in Code::ALL {
-            let _ = errors.get_or_create(&CodeLabel { code: code.metric_label() });
+            let _ = metrics.errors.get_or_create(&CodeLabel { code: code.metric_label() });
         }
-        let active_sessions = Gauge::default();
-        registry.register("sdvt_active_sessions", "Open sessions", active_sessions.clone());
-        let model_open_sessions = Family::<ModelLabel, Gauge>::default();
-        registry.register("sdvt_model_open_sessions", "Open sessions per model", model_open_sessions.clone());
-        let model_info = Family::<ModelInfoLabels, Gauge>::default();
-        registry.register("sdvt_model_info", "The checkpoint each model serves", model_info.clone());
-        Self {
-            steps_total,
-            steps_non_finite_total,
-            steps_cancelled_total,
-            compositions_cancelled_total,
-            forward_failures_total,
-            sessions_created_total,
-            sessions_restored_total,
-            sessions_closed_total,
-            sessions_expired_total,
-            model_reloads_total,
-            connections_open,
-            connections_refused_total,
-            connections_timed_out_total,
-            handshakes_evicted_total,
-            tls_failures_total,
-            accept_errors_total,
-            batch_size,
-            queue_wait,
-            forward,
-            step_latency,
-            errors,
-            active_sessions,
-            model_open_sessions,
-            model_info,
-            registry: Mutex::new(registry),
-        }
+        metrics
     }
 
     /// Count one error answered to a client.
