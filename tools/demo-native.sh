@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The native training demo (README, second command): set up, train an SDVT-LW agent on the native benchmark with the
+# The native training demo (README, "Commands"): set up, train an SDVT-LW agent on the native benchmark with the
 # `cpu` profile (B = 20M frames: about half an hour on one core here; README), evaluate it on the
 # train and test splits, and print the table and where the checkpoint, logs and composition
 # heatmap are. Extra arguments go to `sdvt-train` (e.g. `--set num_frames=1000000`).
