@@ -111,20 +111,41 @@ pub struct StepFields<'a> {
     pub terminal_obs_missing: bool,
 }
 
-/// A validated step. A rollout end whose terminal observation was missing carries s'_0 as
-/// `terminal_obs`.
+/// A validated step of one of the five kinds (docs/design.md, "Step protocol"), holding its
+/// vectors as `V`: [`StepRequest`] borrows them for one forward pass, [`OwnedStep`] owns them
+/// while the step waits for its batch. A rollout end whose terminal observation was missing
+/// carries s'_0 as `terminal_obs`.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum StepRequest<'a> {
-    First { obs: &'a [f32] },
-    Ordinary { obs: &'a [f32], reward: f32 },
-    RolloutEnd { obs: &'a [f32], reward: f32, terminal_obs: &'a [f32] },
-    Final { reward: f32, terminal_obs: &'a [f32] },
-    Act { obs: &'a [f32] },
+pub enum Step<V> {
+    First { obs: V },
+    Ordinary { obs: V, reward: f32 },
+    RolloutEnd { obs: V, reward: f32, terminal_obs: V },
+    Final { reward: f32, terminal_obs: V },
+    Act { obs: V },
 }
 
-/// The five kinds of step (docs/design.md, "Step protocol").
+/// A validated step borrowing its vectors.
+pub type StepRequest<'a> = Step<&'a [f32]>;
+
+/// A validated step owning its vectors.
+pub type OwnedStep = Step<Vec<f32>>;
+
+impl OwnedStep {
+    /// The step, borrowed for a forward pass.
+    pub fn as_request(&self) -> StepRequest<'_> {
+        match self {
+            Step::First { obs } => Step::First { obs },
+            Step::Ordinary { obs, reward } => Step::Ordinary { obs, reward: *reward },
+            Step::RolloutEnd { obs, reward, terminal_obs } => Step::RolloutEnd { obs, reward: *reward, terminal_obs },
+            Step::Final { reward, terminal_obs } => Step::Final { reward: *reward, terminal_obs },
+            Step::Act { obs } => Step::Act { obs },
+        }
+    }
+}
+
+/// The five kinds, while a step's flags are being classified.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StepKind {
+enum StepKind {
     First,
     Ordinary,
     RolloutEnd,
@@ -219,9 +240,8 @@ impl<'a> StepRequest<'a> {
         Ok(Self::of_kind(step_kind, obs_or_empty, reward, terminal))
     }
 
-    /// The step of `kind` from its parts (those the kind has none of are ignored): the inverse
-    /// of [`Self::parts`], for a caller that keeps a checked step's fields.
-    pub fn of_kind(kind: StepKind, obs: &'a [f32], reward: f32, terminal_obs: &'a [f32]) -> Self {
+    /// The step of `kind` from its parts (those the kind has none of are ignored).
+    fn of_kind(kind: StepKind, obs: &'a [f32], reward: f32, terminal_obs: &'a [f32]) -> Self {
         match kind {
             StepKind::First => StepRequest::First { obs },
             StepKind::Ordinary => StepRequest::Ordinary { obs, reward },
@@ -231,14 +251,16 @@ impl<'a> StepRequest<'a> {
         }
     }
 
-    /// The kind and the parts (empty or 0 where the kind has none): obs, reward, terminal obs.
-    pub fn parts(&self) -> (StepKind, &'a [f32], f32, &'a [f32]) {
+    /// The step with its vectors copied, to keep past this borrow.
+    pub fn to_owned_step(&self) -> OwnedStep {
         match *self {
-            StepRequest::First { obs } => (StepKind::First, obs, 0.0, &[]),
-            StepRequest::Ordinary { obs, reward } => (StepKind::Ordinary, obs, reward, &[]),
-            StepRequest::RolloutEnd { obs, reward, terminal_obs } => (StepKind::RolloutEnd, obs, reward, terminal_obs),
-            StepRequest::Final { reward, terminal_obs } => (StepKind::Final, &[], reward, terminal_obs),
-            StepRequest::Act { obs } => (StepKind::Act, obs, 0.0, &[]),
+            Step::First { obs } => Step::First { obs: obs.to_vec() },
+            Step::Ordinary { obs, reward } => Step::Ordinary { obs: obs.to_vec(), reward },
+            Step::RolloutEnd { obs, reward, terminal_obs } => {
+                Step::RolloutEnd { obs: obs.to_vec(), reward, terminal_obs: terminal_obs.to_vec() }
+            }
+            Step::Final { reward, terminal_obs } => Step::Final { reward, terminal_obs: terminal_obs.to_vec() },
+            Step::Act { obs } => Step::Act { obs: obs.to_vec() },
         }
     }
 
@@ -268,7 +290,7 @@ impl<'a> StepRequest<'a> {
     }
 
     /// The observation the policy acts on, if it acts.
-    pub(crate) fn acted_on(&self) -> Option<&'a [f32]> {
+    pub fn acted_on(&self) -> Option<&'a [f32]> {
         match *self {
             StepRequest::First { obs }
             | StepRequest::Ordinary { obs, .. }
@@ -425,14 +447,47 @@ pub struct StepShape {
     pub latent_dim: usize,
 }
 
+/// The groups of a packed input row, in order ([`StepShape::input_widths`]).
+mod input {
+    /// h_t before the step.
+    pub const HIDDEN: usize = 0;
+    /// a_{t-1}, the action the encoded transition carries.
+    pub const LAST_ACTION: usize = 1;
+    /// The encoded state with its rollout-end flag.
+    pub const ENCODED_STATE: usize = 2;
+    pub const REWARD: usize = 3;
+    /// Gumbel noise for y.
+    pub const GUMBEL: usize = 4;
+    /// Normal noise for z.
+    pub const LATENT_NOISE: usize = 5;
+    /// Normal noise for the action.
+    pub const ACTION_NOISE: usize = 6;
+    /// The state the policy acts on (flag 0).
+    pub const ACTED_STATE: usize = 7;
+}
+
+/// The groups of a packed output row, in order ([`StepShape::output_widths`]).
+mod output {
+    pub const HIDDEN: usize = 0;
+    pub const OMEGA: usize = 1;
+    pub const MU: usize = 2;
+    pub const LOGVAR: usize = 3;
+    pub const ACTION: usize = 4;
+    pub const ACTION_CLIPPED: usize = 5;
+    /// V(s, b), present when asked for.
+    pub const VALUE: usize = 6;
+}
+
 impl StepShape {
-    /// An input row: [h | a_{t-1} | encoded s (with its flag) | r | Gumbel | eps_z | eps_a | acted s].
+    /// An input row: [h | a_{t-1} | encoded s (with its flag) | r | Gumbel | eps_z | eps_a | acted s]
+    /// (the indices in [`input`]).
     fn input_widths(&self) -> [usize; 8] {
         let (a, s) = (self.action_dim, self.obs_dim + 1);
         [self.hidden_size, a, s, 1, self.num_subtasks, self.latent_dim, a, s]
     }
 
-    /// An output row: [h' | omega | mu | logvar | raw action | clipped action | value (if asked)].
+    /// An output row: [h' | omega | mu | logvar | raw action | clipped action | value (if asked)]
+    /// (the indices in [`output`]).
     fn output_widths(&self, with_value: bool) -> [usize; 7] {
         let (k, l, a) = (self.num_subtasks, self.latent_dim, self.action_dim);
         [self.hidden_size, k, l, l, a, a, usize::from(with_value)]
@@ -491,17 +546,21 @@ impl StepModel for SdvtModel {
         tch::no_grad(|| {
             let packed = Tensor::from_slice(&input.data).reshape([input.rows as i64, -1]).to(device);
             let sizes: Vec<i64> = input.shape.input_widths().iter().map(|&w| w as i64).collect();
-            let [hidden, last_action, next_state, reward, gumbel, latent_noise, action_noise, act_state]: [Tensor; 8] =
-                packed.split_with_sizes(sizes.as_slice(), 1).try_into().expect("eight input groups");
+            let groups = packed.split_with_sizes(sizes.as_slice(), 1);
+            let group = |g: usize| &groups[g];
             let hidden = select_rows(
                 &input.encodes,
-                || self.encoder.gru_step(&hidden, &last_action, &next_state, &reward),
-                || hidden.shallow_clone(),
+                || {
+                    let (last_action, state) = (group(input::LAST_ACTION), group(input::ENCODED_STATE));
+                    self.encoder.gru_step(group(input::HIDDEN), last_action, state, group(input::REWARD))
+                },
+                || group(input::HIDDEN).shallow_clone(),
             );
-            let posterior = self.encoder.heads(&hidden, &gumbel, &latent_noise);
+            let posterior = self.encoder.heads(&hidden, group(input::GUMBEL), group(input::LATENT_NOISE));
             let latent = Tensor::cat(&[&posterior.mu, &posterior.logvar], -1);
+            let act_state = group(input::ACTED_STATE);
             let policy_input =
-                crate::policy::PolicyInput { state: &act_state, latent: &latent, omega: &posterior.omega };
+                crate::policy::PolicyInput { state: act_state, latent: &latent, omega: &posterior.omega };
             let (mean, value) = if input.with_value {
                 let (mean, value) = self.policy.forward(&policy_input);
                 (mean, Some(value))
@@ -511,7 +570,7 @@ impl StepModel for SdvtModel {
             let action = select_rows(
                 &input.deterministic,
                 || mean.shallow_clone(),
-                || &mean + self.policy.std() * &action_noise,
+                || &mean + self.policy.std() * group(input::ACTION_NOISE),
             );
             let mut outputs = vec![
                 hidden,
@@ -591,20 +650,22 @@ impl StepModel for DenseModel {
         let (n, shape) = (input.rows, self.shape);
         let (hd, a) = (shape.hidden_size, shape.action_dim);
         let all = |_| true;
-        let mut hidden = input.group(0, all);
+        let mut hidden = input.group(input::HIDDEN, all);
         let encoding = |r: usize| input.encodes[r];
         if input.encodes.iter().any(|&e| e) {
-            let [h, action, state, reward] = [0, 1, 2, 3].map(|g| input.group(g, encoding));
+            let [h, action, state, reward] = [input::HIDDEN, input::LAST_ACTION, input::ENCODED_STATE, input::REWARD]
+                .map(|g| input.group(g, encoding));
             let next = self.encoder.gru_step(&h, &action, &state, &reward);
             let rows = (0..n).filter(|&r| encoding(r));
             for (r, h) in rows.zip(next.chunks_exact(hd)) {
                 hidden[r * hd..(r + 1) * hd].copy_from_slice(h);
             }
         }
-        let belief = self.encoder.heads(&hidden, &input.group(4, all));
+        let belief = self.encoder.heads(&hidden, &input.group(input::GUMBEL, all));
         let latent = concat_rows(n, &[&belief.mu, &belief.logvar]);
-        let (mean, value) = self.policy.forward(n, &input.group(7, all), &latent, &belief.omega, input.with_value);
-        let action_noise = input.group(6, all);
+        let (mean, value) =
+            self.policy.forward(n, &input.group(input::ACTED_STATE, all), &latent, &belief.omega, input.with_value);
+        let action_noise = input.group(input::ACTION_NOISE, all);
         let mut out = Vec::with_capacity(n * shape.output_widths(input.with_value).iter().sum::<usize>());
         let (k, l) = (shape.num_subtasks, shape.latent_dim);
         for r in 0..n {
@@ -691,11 +752,15 @@ pub fn step<M: StepModel + ?Sized>(
 
     let mut results = Vec::with_capacity(agents.len());
     for (i, ((agent, request), noise)) in agents.iter_mut().zip(requests).zip(noise).enumerate() {
-        let belief = Belief { omega: group(i, 1).to_vec(), mu: group(i, 2).to_vec(), logvar: group(i, 3).to_vec() };
+        let belief = Belief {
+            omega: group(i, output::OMEGA).to_vec(),
+            mu: group(i, output::MU).to_vec(),
+            logvar: group(i, output::LOGVAR).to_vec(),
+        };
         let acts = request.acted_on().is_some();
         // An act-only step has drawn its noise; nothing else of the agent moves.
         if !request.acts_only() {
-            agent.hidden.copy_from_slice(group(i, 0));
+            agent.hidden.copy_from_slice(group(i, output::HIDDEN));
             agent.belief = Some(belief.clone());
             agent.started = true;
             if request.encoded().is_some() {
@@ -705,16 +770,16 @@ pub fn step<M: StepModel + ?Sized>(
                 agent.rollouts += 1;
             }
             if acts {
-                agent.last_action.copy_from_slice(group(i, 4));
+                agent.last_action.copy_from_slice(group(i, output::ACTION));
             } else {
                 agent.finished = true;
             }
         }
         results.push(StepOutcome {
-            action: acts.then(|| group(i, 4).to_vec()),
-            action_clipped: acts.then(|| group(i, 5).to_vec()),
+            action: acts.then(|| group(i, output::ACTION).to_vec()),
+            action_clipped: acts.then(|| group(i, output::ACTION_CLIPPED).to_vec()),
             belief,
-            value: with_value.then(|| group(i, 6)[0]),
+            value: with_value.then(|| group(i, output::VALUE)[0]),
             noise,
         });
     }

@@ -8,7 +8,7 @@
 
 use crate::errors::ApiError;
 use crate::sessions::Session;
-use sdvt_core::protocol::{ProtocolError, StepFields, StepKind, StepRecord, StepRequest};
+use sdvt_core::protocol::{OwnedStep, ProtocolError, StepFields, StepRecord, StepRequest};
 use serde::Deserialize;
 
 /// The largest magnitudes a step may carry. Far above any simulator's observations and
@@ -150,23 +150,17 @@ pub fn integer<'de, D: serde::Deserializer<'de>, T: TryFrom<u64>>(deserializer: 
 /// model's width, its values finite and in range. Only `check_step` makes one, and the session
 /// is in flight until the step ends, so the agent it was checked against is the one it steps.
 #[derive(Debug, Clone, PartialEq)]
-pub struct ValidStep {
-    kind: StepKind,
-    /// Empty where the kind has none (`StepRequest::parts`).
-    obs: Vec<f32>,
-    reward: f32,
-    terminal_obs: Vec<f32>,
-}
+pub struct ValidStep(OwnedStep);
 
 impl ValidStep {
-    /// The core's request for this step (owned fields, borrowed for one forward pass).
+    /// The core's request for this step, borrowed for one forward pass.
     pub fn request(&self) -> StepRequest<'_> {
-        StepRequest::of_kind(self.kind, &self.obs, self.reward, &self.terminal_obs)
+        self.0.as_request()
     }
 
-    /// The first observation value (the forward-failure test hook keys on it).
+    /// The first value of the observation acted on (the forward-failure test hook keys on it).
     pub fn first_obs(&self) -> Option<f32> {
-        self.obs.first().copied()
+        self.request().acted_on().and_then(|obs| obs.first().copied())
     }
 }
 
@@ -219,8 +213,7 @@ pub fn check_step(session: &Session, step: Step, limits: &InputLimits) -> Result
         context.check(&request).map_err(|e| ApiError::protocol(&e, ""))?;
     }
     limits.check(step.obs.as_deref(), step.reward, step.terminal_obs.as_deref(), "")?;
-    let (kind, obs, reward, terminal_obs) = request.parts();
-    Ok(ValidStep { kind, obs: obs.to_vec(), reward, terminal_obs: terminal_obs.to_vec() })
+    Ok(ValidStep(request.to_owned_step()))
 }
 
 #[cfg(test)]
