@@ -40,7 +40,7 @@ def test_welch_and_the_t_interval_follow_their_formulas():
 
 def test_the_archived_v1_study_reports_the_papers_comparisons(tmp_path):
     cmd = [sys.executable, str(REPO / "bench" / "study.py"), "--out", str(tmp_path), "--report-only"]
-    cmd += ["--archive", str(REPO / "docs" / "results-native" / "full" / "runs")]
+    cmd += ["--archive", str(REPO / "results" / "native" / "full" / "runs")]
     subprocess.run(cmd, check=True, capture_output=True, timeout=300)
     text = (tmp_path / "full" / "results.md").read_text()
     for ours, theirs in study.COMPARISONS:
@@ -49,7 +49,7 @@ def test_the_archived_v1_study_reports_the_papers_comparisons(tmp_path):
     figures = tmp_path / "full" / "figures"
     assert (figures / "learning-curves.png").exists() and (figures / "composition-neighbours-sdvt-lw.png").exists()
     # The committed report is this one.
-    committed = (REPO / "docs" / "results-native" / "full" / "results.md").read_text()
+    committed = (REPO / "results" / "native" / "full" / "results.md").read_text()
 
     def body(report: str) -> str:
         return re.sub(r"wall time of this invocation: \d+ s", "", report.split("Frames per run")[1])
