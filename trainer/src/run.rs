@@ -12,7 +12,7 @@ use crate::maml::MamlTrainer;
 use crate::metaworld::PoolOptions;
 use crate::pearl::eval::evaluate_pearl;
 use crate::pearl::PearlTrainer;
-use crate::run_dir::{RunDir, RunInfo};
+use crate::run_dir::{Persist, RunDir, RunInfo};
 use crate::train::{IterationStats, Trainer};
 use sdvt_core::Config;
 use std::path::PathBuf;
@@ -27,14 +27,15 @@ pub struct IterationSummary {
 }
 
 /// The [`Learner`] methods every trainer answers the same way: its configuration (in the named
-/// model field), the counters of its `state`, its sizes and its pool's variants.
+/// model field), its counters, sizes and pool's variants, and saving and restoring through its
+/// [`Persist`] implementation.
 macro_rules! learner_counters {
     ($trainer:ident, $model:ident) => {
         fn config(&self) -> &Config {
             &self.$model.config
         }
         fn counters(&self) -> (u64, u64, f64) {
-            (self.state.iteration, self.state.frames, self.state.wall_time_s)
+            Persist::saved_progress(self)
         }
         fn set_wall_time_s(&mut self, seconds: f64) {
             self.state.wall_time_s = seconds;
@@ -47,6 +48,12 @@ macro_rules! learner_counters {
         }
         fn num_variants(&self) -> u32 {
             self.envs.benchmark().num_variants
+        }
+        fn save(&self, run: &RunDir, info: &RunInfo) -> anyhow::Result<PathBuf> {
+            run.save(self, info)
+        }
+        fn restore(&mut self, run: &RunDir) -> anyhow::Result<u64> {
+            run.restore(self)
         }
     };
 }
@@ -95,12 +102,6 @@ impl Learner for PearlTrainer {
     ) -> anyhow::Result<EvalReport> {
         evaluate_pearl(&self.agent, make_pool, setup, on_task)
     }
-    fn save(&self, run: &RunDir, info: &RunInfo) -> anyhow::Result<PathBuf> {
-        run.save_pearl(self, info)
-    }
-    fn restore(&mut self, run: &RunDir) -> anyhow::Result<u64> {
-        run.restore_pearl(self)
-    }
 }
 
 /// The evaluations during and after training: both splits, `variants` per task, stochastic
@@ -135,12 +136,6 @@ impl Learner for Trainer {
         let options = EvalOptions { setup: setup.clone(), trace: false };
         evaluate(&self.model, make_pool, &options, on_task)
     }
-    fn save(&self, run: &RunDir, info: &RunInfo) -> anyhow::Result<PathBuf> {
-        run.save(self, info)
-    }
-    fn restore(&mut self, run: &RunDir) -> anyhow::Result<u64> {
-        run.restore(self)
-    }
 }
 
 impl Learner for MamlTrainer {
@@ -160,12 +155,6 @@ impl Learner for MamlTrainer {
         on_task: &mut dyn FnMut(&TaskResult),
     ) -> anyhow::Result<EvalReport> {
         evaluate_maml(&self.policy, make_pool, setup, on_task)
-    }
-    fn save(&self, run: &RunDir, info: &RunInfo) -> anyhow::Result<PathBuf> {
-        run.save_maml(self, info)
-    }
-    fn restore(&mut self, run: &RunDir) -> anyhow::Result<u64> {
-        run.restore_maml(self)
     }
 }
 

@@ -12,14 +12,10 @@
 //! resume state first; `resume` takes the newest iteration that has both, so a run killed
 //! while saving continues from the previous complete checkpoint.
 
-use crate::maml::MamlTrainer;
-use crate::pearl::PearlTrainer;
-use crate::sampler::BaselineState;
-use crate::train::{TrainState, Trainer};
 use anyhow::Context;
-use sdvt_core::checkpoint::{self, BenchmarkRecord, CheckpointInfo};
-use sdvt_core::{maml, pearl};
+use sdvt_core::checkpoint::{BenchmarkRecord, CheckpointInfo};
 use sdvt_core::{Config, ConfigSource, Dims};
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::fs;
@@ -35,6 +31,32 @@ pub struct RunInfo {
     pub dims: Dims,
 }
 
+/// The resume state's tensors, beside `state.json`.
+const RESUME_TENSORS: &str = "tensors.safetensors";
+
+/// What one algorithm's learner saves at an iteration and restores from it: its servable
+/// checkpoint, its resume state (`state.json`) and the tensors resume needs besides the
+/// weights. [`RunDir`] owns the files and the order that makes saving atomic; the learner owns
+/// what is in them.
+pub trait Persist {
+    /// Everything besides tensors that resume restores (counters, RNG position, ...).
+    type State: Serialize + DeserializeOwned;
+    /// Keep only the newest resume state (for learners whose buffers make each one large;
+    /// older checkpoints stay, servable but not resumable).
+    const NEWEST_RESUME_ONLY: bool = false;
+    /// The iteration, frames and wall seconds the learner is at.
+    fn saved_progress(&self) -> (u64, u64, f64);
+    fn resume_state(&self) -> &Self::State;
+    /// Writes the servable checkpoint into `dir`; returns its sha256.
+    fn write_checkpoint(&self, info: &CheckpointInfo, dir: &Path) -> anyhow::Result<String>;
+    /// The resume state's tensors (optimiser moments, buffers); None writes no tensor file.
+    fn resume_tensors(&self) -> Option<Vec<(String, Tensor)>>;
+    /// Loads the weights of the checkpoint in `dir`; returns its sha256.
+    fn load_checkpoint(&mut self, dir: &Path) -> anyhow::Result<String>;
+    /// Takes the saved resume state and its tensors (none where none were written).
+    fn load_resume(&mut self, state: Self::State, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()>;
+}
+
 /// `state.json`: a trainer's state and the checkpoint it belongs to.
 #[derive(Debug, Serialize, Deserialize)]
 struct ResumeFile<S> {
@@ -42,8 +64,8 @@ struct ResumeFile<S> {
     checkpoint_sha256: String,
 }
 
-fn write_resume_file<S: Serialize + Clone>(dir: &Path, state: &S, sha: String) -> anyhow::Result<()> {
-    let resume = ResumeFile { state: state.clone(), checkpoint_sha256: sha };
+fn write_resume_file<S: Serialize>(dir: &Path, state: &S, sha: String) -> anyhow::Result<()> {
+    let resume = ResumeFile { state, checkpoint_sha256: sha };
     Ok(fs::write(dir.join("state.json"), serde_json::to_vec_pretty(&resume)?)?)
 }
 
@@ -93,68 +115,42 @@ impl RunDir {
         self.root.join("resume").join(iteration_name(iteration))
     }
 
-    /// Save the model and the resume state at the trainer's current iteration.
-    pub fn save(&self, trainer: &Trainer, info: &RunInfo) -> anyhow::Result<PathBuf> {
-        self.save_iteration(
-            trainer.state.iteration,
-            |staged| {
-                Ok(checkpoint::save(
-                    &trainer.model,
-                    &self.checkpoint_info(info, trainer.state.frames, trainer.state.wall_time_s),
-                    staged,
-                )?)
-            },
-            |dir, sha| {
-                let mut tensors = trainer.policy_optimiser.state("policy_optimiser");
-                if let Some(vae) = &trainer.vae_optimiser {
-                    tensors.extend(vae.state("vae_optimiser"));
-                }
-                tensors.extend(trainer.vae_buffer.state());
-                Tensor::write_safetensors(&tensors, dir.join("tensors.safetensors"))?;
-                write_resume_file(dir, &trainer.state, sha)
-            },
-        )
-    }
-
-    /// Save θ and MAML's resume state (no tensors besides θ: TRPO keeps no optimiser state).
-    pub fn save_maml(&self, trainer: &MamlTrainer, info: &RunInfo) -> anyhow::Result<PathBuf> {
-        let state = &trainer.state;
-        self.save_iteration(
-            state.iteration,
-            |staged| {
-                Ok(maml::save_checkpoint(
-                    &trainer.policy,
-                    &self.checkpoint_info(info, state.frames, state.wall_time_s),
-                    staged,
-                )?)
-            },
-            |dir, sha| write_resume_file(dir, state, sha),
-        )
-    }
-
-    /// Save the PEARL agent and its resume state (optimiser moments and every buffer). Only the
-    /// newest resume state is kept: the buffers make each one large (older checkpoints stay,
-    /// servable but not resumable).
-    pub fn save_pearl(&self, trainer: &PearlTrainer, info: &RunInfo) -> anyhow::Result<PathBuf> {
-        let state = &trainer.state;
+    /// Save `learner` at its current iteration: its checkpoint, then its resume state (and
+    /// with [`Persist::NEWEST_RESUME_ONLY`] the older resume states removed).
+    pub fn save<P: Persist>(&self, learner: &P, info: &RunInfo) -> anyhow::Result<PathBuf> {
+        let (iteration, frames, wall_time_s) = learner.saved_progress();
         let saved = self.save_iteration(
-            state.iteration,
-            |staged| {
-                Ok(pearl::save_checkpoint(
-                    &trainer.agent,
-                    &self.checkpoint_info(info, state.frames, state.wall_time_s),
-                    staged,
-                )?)
-            },
+            iteration,
+            |staged| learner.write_checkpoint(&self.checkpoint_info(info, frames, wall_time_s), staged),
             |dir, sha| {
-                Tensor::write_safetensors(&trainer.resume_tensors(), dir.join("tensors.safetensors"))?;
-                write_resume_file(dir, state, sha)
+                if let Some(tensors) = learner.resume_tensors() {
+                    Tensor::write_safetensors(&tensors, dir.join(RESUME_TENSORS))?;
+                }
+                write_resume_file(dir, learner.resume_state(), sha)
             },
         )?;
-        for older in self.complete_iterations().into_iter().filter(|&i| i < state.iteration) {
-            fs::remove_dir_all(self.resume_dir(older))?;
+        if P::NEWEST_RESUME_ONLY {
+            for older in self.complete_iterations().into_iter().filter(|&i| i < iteration) {
+                fs::remove_dir_all(self.resume_dir(older))?;
+            }
         }
         Ok(saved)
+    }
+
+    /// Restore `learner` (freshly built from run.json) from the newest complete iteration;
+    /// returns that iteration.
+    pub fn restore<P: Persist>(&self, learner: &mut P) -> anyhow::Result<u64> {
+        let (iteration, resume): (u64, ResumeFile<P::State>) = self.newest_resume()?;
+        let sha = learner.load_checkpoint(&self.checkpoint_dir(iteration))?;
+        self.ensure_same_checkpoint(iteration, &resume.checkpoint_sha256, &sha)?;
+        let tensors_path = self.resume_dir(iteration).join(RESUME_TENSORS);
+        let tensors: HashMap<String, Tensor> = if tensors_path.exists() {
+            Tensor::read_safetensors(&tensors_path)?.into_iter().collect()
+        } else {
+            HashMap::new()
+        };
+        learner.load_resume(resume.state, &tensors)?;
+        Ok(iteration)
     }
 
     fn checkpoint_info(&self, info: &RunInfo, frames: u64, wall_time_s: f64) -> CheckpointInfo {
@@ -242,60 +238,5 @@ impl RunDir {
             self.checkpoint_dir(iteration).display()
         );
         Ok(())
-    }
-
-    /// Restore MAML's `trainer` (freshly built from run.json) from the newest complete iteration.
-    pub fn restore_maml(&self, trainer: &mut MamlTrainer) -> anyhow::Result<u64> {
-        let (iteration, resume): (u64, ResumeFile<BaselineState>) = self.newest_resume()?;
-        let (loaded, _, sha) = maml::load_checkpoint(&self.checkpoint_dir(iteration), trainer.policy.device())?;
-        self.ensure_same_checkpoint(iteration, &resume.checkpoint_sha256, &sha)?;
-        trainer.policy.vs.copy(&loaded.vs)?;
-        trainer.rng = sdvt_core::noise::NoiseStream::from_position(resume.state.rng);
-        trainer.state = resume.state;
-        Ok(iteration)
-    }
-
-    /// Restore PEARL's `trainer` (freshly built from run.json) from the newest complete iteration.
-    pub fn restore_pearl(&self, trainer: &mut PearlTrainer) -> anyhow::Result<u64> {
-        let (iteration, resume): (u64, ResumeFile<BaselineState>) = self.newest_resume()?;
-        let (loaded, _, sha) = pearl::load_checkpoint(&self.checkpoint_dir(iteration), trainer.agent.device())?;
-        self.ensure_same_checkpoint(iteration, &resume.checkpoint_sha256, &sha)?;
-        trainer.agent.vs.copy(&loaded.vs)?;
-        let tensors: HashMap<String, Tensor> =
-            Tensor::read_safetensors(self.resume_dir(iteration).join("tensors.safetensors"))?.into_iter().collect();
-        trainer.load_resume_tensors(&tensors)?;
-        trainer.rng = sdvt_core::noise::NoiseStream::from_position(resume.state.rng);
-        trainer.state = resume.state;
-        Ok(iteration)
-    }
-
-    /// Restore `trainer` (freshly built from run.json) from the newest complete iteration.
-    pub fn restore(&self, trainer: &mut Trainer) -> anyhow::Result<u64> {
-        let (iteration, resume): (u64, ResumeFile<TrainState>) = self.newest_resume()?;
-        let loaded = checkpoint::load(&self.checkpoint_dir(iteration), trainer.model.device())?;
-        self.ensure_same_checkpoint(iteration, &resume.checkpoint_sha256, &loaded.sha256)?;
-        let resume_dir = self.resume_dir(iteration);
-        tch::no_grad(|| -> anyhow::Result<()> {
-            let target = trainer.model.vs.variables();
-            for (name, var) in loaded.model.vs.variables() {
-                let mut dst = target
-                    .get(&name)
-                    .ok_or_else(|| anyhow::anyhow!("checkpoint tensor {name} unknown"))?
-                    .shallow_clone();
-                dst.copy_(&var);
-            }
-            Ok(())
-        })?;
-        trainer.model.policy.set_normalisers(loaded.manifest.normalisers.clone());
-        let tensors: HashMap<String, Tensor> =
-            Tensor::read_safetensors(resume_dir.join("tensors.safetensors"))?.into_iter().collect();
-        trainer.policy_optimiser.load_state("policy_optimiser", &tensors)?;
-        if let Some(vae) = trainer.vae_optimiser.as_mut() {
-            vae.load_state("vae_optimiser", &tensors)?;
-        }
-        trainer.vae_buffer.load_state(&tensors)?;
-        trainer.rng = sdvt_core::noise::NoiseStream::from_position(resume.state.rng);
-        trainer.state = resume.state;
-        Ok(iteration)
     }
 }

@@ -13,9 +13,11 @@ use crate::adam::Adam;
 use crate::env::{EnvPool, TaskInstance};
 use crate::ppo::{ppo_update, EncoderSequences, PpoBatch, PpoStats};
 use crate::rollout::{MetaEpisodes, RolloutTally};
+use crate::run_dir::Persist;
 use crate::storage::{gae_returns, RolloutStorage};
 use crate::vae_buffer::VaeBuffer;
 use crate::virtual_training::VirtualTasks;
+use sdvt_core::checkpoint::{self, CheckpointInfo};
 use sdvt_core::config::VirtualDist;
 use sdvt_core::device::Pass;
 use sdvt_core::losses::{vae_loss_with, VaeNoise};
@@ -24,7 +26,8 @@ use sdvt_core::normaliser::RunningMeanStd;
 use sdvt_core::protocol::{AgentState, DenseModel, StepModel};
 use sdvt_core::{ParamGroup, SdvtModel};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
 use tch::Tensor;
 
 /// The reference's VecNormalize for rewards: a running discounted return per slot (reset at
@@ -360,6 +363,61 @@ impl Trainer {
             }
         }
         sums
+    }
+}
+
+/// What a run directory keeps of the SDVT family's learner: the model (with its normalisers) as
+/// the checkpoint; both optimisers' moments and the VAE buffer as resume tensors.
+impl Persist for Trainer {
+    type State = TrainState;
+
+    fn saved_progress(&self) -> (u64, u64, f64) {
+        (self.state.iteration, self.state.frames, self.state.wall_time_s)
+    }
+
+    fn resume_state(&self) -> &TrainState {
+        &self.state
+    }
+
+    fn write_checkpoint(&self, info: &CheckpointInfo, dir: &Path) -> anyhow::Result<String> {
+        Ok(checkpoint::save(&self.model, info, dir)?)
+    }
+
+    fn resume_tensors(&self) -> Option<Vec<(String, Tensor)>> {
+        let mut tensors = self.policy_optimiser.state("policy_optimiser");
+        if let Some(vae) = &self.vae_optimiser {
+            tensors.extend(vae.state("vae_optimiser"));
+        }
+        tensors.extend(self.vae_buffer.state());
+        Some(tensors)
+    }
+
+    fn load_checkpoint(&mut self, dir: &Path) -> anyhow::Result<String> {
+        let loaded = checkpoint::load(dir, self.model.device())?;
+        tch::no_grad(|| -> anyhow::Result<()> {
+            let target = self.model.vs.variables();
+            for (name, var) in loaded.model.vs.variables() {
+                let mut dst = target
+                    .get(&name)
+                    .ok_or_else(|| anyhow::anyhow!("checkpoint tensor {name} unknown"))?
+                    .shallow_clone();
+                dst.copy_(&var);
+            }
+            Ok(())
+        })?;
+        self.model.policy.set_normalisers(loaded.manifest.normalisers.clone());
+        Ok(loaded.sha256)
+    }
+
+    fn load_resume(&mut self, state: TrainState, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
+        self.policy_optimiser.load_state("policy_optimiser", tensors)?;
+        if let Some(vae) = self.vae_optimiser.as_mut() {
+            vae.load_state("vae_optimiser", tensors)?;
+        }
+        self.vae_buffer.load_state(tensors)?;
+        self.rng = NoiseStream::from_position(state.rng);
+        self.state = state;
+        Ok(())
     }
 }
 

@@ -14,10 +14,14 @@ pub mod trpo;
 
 use crate::env::{EnvPool, TaskInstance};
 use crate::eval::mean;
+use crate::run_dir::Persist;
 use crate::sampler::{collect, BaselineState, Collected};
+use sdvt_core::checkpoint::CheckpointInfo;
 use sdvt_core::maml::{adapt, detach_leaves, distribution, env_action, InnerBatch, MamlPolicy};
 use sdvt_core::noise::NoiseStream;
 use sdvt_core::Config;
+use std::collections::HashMap;
+use std::path::Path;
 use tch::Tensor;
 use trpo::{trpo_step, TaskBatches, TrpoStats};
 
@@ -65,6 +69,40 @@ pub struct MamlTrainer {
     /// refitted on every batch.
     pub state: BaselineState,
     pub rng: NoiseStream,
+}
+
+/// What a run directory keeps of MAML: θ as the checkpoint and the counters with the RNG
+/// position; no resume tensors (TRPO keeps no optimiser state).
+impl Persist for MamlTrainer {
+    type State = BaselineState;
+
+    fn saved_progress(&self) -> (u64, u64, f64) {
+        (self.state.iteration, self.state.frames, self.state.wall_time_s)
+    }
+
+    fn resume_state(&self) -> &BaselineState {
+        &self.state
+    }
+
+    fn write_checkpoint(&self, info: &CheckpointInfo, dir: &Path) -> anyhow::Result<String> {
+        Ok(sdvt_core::maml::save_checkpoint(&self.policy, info, dir)?)
+    }
+
+    fn resume_tensors(&self) -> Option<Vec<(String, Tensor)>> {
+        None
+    }
+
+    fn load_checkpoint(&mut self, dir: &Path) -> anyhow::Result<String> {
+        let (loaded, _, sha) = sdvt_core::maml::load_checkpoint(dir, self.policy.device())?;
+        self.policy.vs.copy(&loaded.vs)?;
+        Ok(sha)
+    }
+
+    fn load_resume(&mut self, state: BaselineState, _tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
+        self.rng = NoiseStream::from_position(state.rng);
+        self.state = state;
+        Ok(())
+    }
 }
 
 /// One episode per task instance, episode j acting with `params[policy_of[j]]`; the rows of a

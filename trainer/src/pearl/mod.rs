@@ -17,11 +17,14 @@ pub mod eval;
 
 use crate::adam::Adam;
 use crate::env::{EnvPool, TaskInstance};
+use crate::run_dir::Persist;
 use crate::sampler::{collect, BaselineState, Collected};
 use buffer::TransitionBuffer;
+use sdvt_core::checkpoint::CheckpointInfo;
 use sdvt_core::noise::NoiseStream;
 use sdvt_core::pearl::{PearlAgent, PearlGroup, Posterior};
 use std::collections::HashMap;
+use std::path::Path;
 use tch::{Kind, Tensor};
 
 /// The figures of one iteration (losses are means over its gradient steps).
@@ -86,6 +89,42 @@ pub struct PearlTrainer {
     pub replay: Vec<TransitionBuffer>,
     pub context: Vec<TransitionBuffer>,
     pub optimisers: Vec<(PearlGroup, Adam)>,
+}
+
+/// What a run directory keeps of PEARL: the agent as the checkpoint; the optimisers' moments
+/// and every buffer as resume tensors, for the newest iteration only (the buffers are large).
+impl Persist for PearlTrainer {
+    type State = BaselineState;
+    const NEWEST_RESUME_ONLY: bool = true;
+
+    fn saved_progress(&self) -> (u64, u64, f64) {
+        (self.state.iteration, self.state.frames, self.state.wall_time_s)
+    }
+
+    fn resume_state(&self) -> &BaselineState {
+        &self.state
+    }
+
+    fn write_checkpoint(&self, info: &CheckpointInfo, dir: &Path) -> anyhow::Result<String> {
+        Ok(sdvt_core::pearl::save_checkpoint(&self.agent, info, dir)?)
+    }
+
+    fn resume_tensors(&self) -> Option<Vec<(String, Tensor)>> {
+        Some(PearlTrainer::resume_tensors(self))
+    }
+
+    fn load_checkpoint(&mut self, dir: &Path) -> anyhow::Result<String> {
+        let (loaded, _, sha) = sdvt_core::pearl::load_checkpoint(dir, self.agent.device())?;
+        self.agent.vs.copy(&loaded.vs)?;
+        Ok(sha)
+    }
+
+    fn load_resume(&mut self, state: BaselineState, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
+        self.load_resume_tensors(tensors)?;
+        self.rng = NoiseStream::from_position(state.rng);
+        self.state = state;
+        Ok(())
+    }
 }
 
 /// The groups with an optimiser of their own (the two Q functions share one: Adam is per
