@@ -9,6 +9,10 @@ can show it did not slow anything down beyond the machine's noise.
 2. `native-bench`: both revisions' binaries in alternating rounds (before, after, before, ...);
    raw env steps/s, the SDVT trainer's, MAML's and PEARL's end-to-end frames/s and MAML's
    inner-step and TRPO-step times, medians and the ratio.
+3. With `--train PRESET BENCHMARK ITERATIONS` (repeatable): `sdvt-train` itself, any method on
+   any benchmark and profile, both revisions in alternating rounds; each round a fresh run of
+   ITERATIONS iterations whose `metrics.jsonl` gives every iteration's wall time and its parts
+   (collection, PPO, VAE); the first iteration (collection only) is left out.
 
 Run `python bench/revisions/run.py BEFORE [--after REV] --json FILE` after `. tools/env.sh`.
 Each revision is checked out under $SDVT_CACHE/revisions/<sha>/ and built into its own target
@@ -19,6 +23,7 @@ rebuilt). Extra arguments after `--` go to sdvt-loadgen (e.g. `-- --seconds 5 --
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import re
@@ -118,6 +123,53 @@ def native(before: Path, after: Path, rounds: int, seconds: float, iterations: i
     return figures
 
 
+TRAIN_PARTS = {"collect_s": "time/collect_s", "ppo_s": "time/ppo_s", "vae_s": "time/vae_s"}
+
+
+def train_once(binaries: Path, preset: str, benchmark: str, iterations: int, pin: list[str], sets: list[str]) -> dict:
+    """One fresh `sdvt-train` run: per-iteration medians of its wall time and parts."""
+    with tempfile.TemporaryDirectory(prefix="sdvt-revisions-train-") as work:
+        out = Path(work) / "run"
+        never = str(10**9)  # no interim evaluation or checkpoint inside the measured iterations
+        cmd = [*pin, str(binaries / "sdvt-train"), "--preset", preset, "--benchmark", benchmark, "--out", str(out)]
+        cmd += ["--max-iterations", str(iterations), "--no-progress"]
+        for key_value in ["precollect_len=0", f"eval_interval={never}", f"save_interval={never}", *sets]:
+            cmd += ["--set", key_value]
+        run(cmd, capture_output=True, text=True)
+        records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    walls = [b["wall_time_s"] - a["wall_time_s"] for a, b in itertools.pairwise(records)]
+    frames = records[1]["frames"] - records[0]["frames"]
+    timed = records[1:]
+    figures = {name: statistics.median(r[key] for r in timed) for name, key in TRAIN_PARTS.items()}
+    figures["iteration_s"] = statistics.median(walls)
+    figures["frames_per_s"] = frames / figures["iteration_s"]
+    return figures
+
+
+def train(before: Path, after: Path, specs: list[list[str]], rounds: int, cpu: int | None, sets: list[str]) -> dict:
+    pin = ["taskset", "-c", str(cpu)] if cpu is not None else []
+    results = {}
+    for preset, benchmark, iterations in specs:
+        # Meta-World's worker processes need every core; only the native benchmark is pinned.
+        spec_pin = pin if benchmark == "native" else []
+        samples: dict[str, list[dict]] = {"before": [], "after": []}
+        for _ in range(rounds):
+            for label, binaries in (("before", before), ("after", after)):
+                samples[label].append(train_once(binaries, preset, benchmark, int(iterations), spec_pin, sets))
+        figures = {}
+        for name in [*TRAIN_PARTS, "iteration_s", "frames_per_s"]:
+            b, a = [f[name] for f in samples["before"]], [f[name] for f in samples["after"]]
+            figures[name] = {
+                "before": b,
+                "after": a,
+                "median_before": statistics.median(b),
+                "median_after": statistics.median(a),
+                "median_ratio": statistics.median(x / y for x, y in zip(a, b)),
+            }
+        results[f"{preset}@{benchmark}"] = figures
+    return results
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("before", help="the revision measured as the baseline")
@@ -138,6 +190,17 @@ def main() -> None:
     parser.add_argument(
         "--build-only", action="store_true", help="build both revisions and stop (measure later, on quiet cores)"
     )
+    parser.add_argument(
+        "--train",
+        nargs=3,
+        action="append",
+        default=[],
+        metavar=("PRESET", "BENCHMARK", "ITERATIONS"),
+        help="also time sdvt-train on both revisions (repeatable), e.g. --train varibad native 8 "
+        "--train sdvt-lw metaworld:ML10 2",
+    )
+    parser.add_argument("--train-rounds", type=int, default=3)
+    parser.add_argument("--train-set", action="append", default=[], help="a --set for every --train run (repeatable)")
     parser.add_argument("--skip-serving", action="store_true")
     parser.add_argument("--skip-native", action="store_true")
     parser.add_argument("--json", type=Path, help="write every figure here")
@@ -152,12 +215,20 @@ def main() -> None:
         figures["native_bench"] = native(
             before, after, options.native_rounds, options.native_seconds, options.native_iterations, options.native_cpu
         )
+    if options.train:
+        figures["train"] = train(
+            before, after, options.train, options.train_rounds, options.native_cpu, options.train_set
+        )
     if not options.skip_serving:
         with tempfile.TemporaryDirectory(prefix="sdvt-revisions-") as work:
             figures["serving"] = serving(before, after, Path(work), options.before_arg, options.loadgen_args)
     for name, f in figures.get("native_bench", {}).items():
         print(f"native-bench {name}: before {f['median_before']:.4g}, after {f['median_after']:.4g}, "
               f"after/before {f['median_ratio']:.3f}")  # fmt: skip
+    for spec, parts in figures.get("train", {}).items():
+        for name, f in parts.items():
+            print(f"sdvt-train {spec} {name}: before {f['median_before']:.4g}, after {f['median_after']:.4g}, "
+                  f"after/before {f['median_ratio']:.3f}")  # fmt: skip
     if options.json:
         options.json.write_text(json.dumps(figures, indent=2))
         print(f"figures: {options.json}")

@@ -65,8 +65,7 @@ impl StateDecoder {
     pub fn forward(&self, latent: &Tensor, state: &Tensor, action: &Tensor, dropout: Dropout) -> Tensor {
         let s = dropout.apply(self.state_embedding.forward(state), 0);
         let a = dropout.apply(self.action_embedding.forward(action), 1);
-        let latent = latent.expand_as_leading(&s);
-        self.output.forward(&self.trunk.forward(&Tensor::cat(&[latent, s, a], -1)))
+        self.output.forward(&self.trunk.forward_concat(&[latent, &s, &a]))
     }
 }
 
@@ -140,31 +139,11 @@ impl RewardDecoder {
         let sn = dropout.apply(self.state_embedding.forward(next_state), 0);
         let a = dropout.apply(self.action_embedding.forward(action), 1);
         let sp = dropout.apply(self.state_embedding.forward(prev_state), 2);
-        let context = context.expand_as_leading(&sn);
-        self.output.forward(&self.trunk.forward(&Tensor::cat(&[context, sn, a, sp], -1)))
+        self.output.forward(&self.trunk.forward_concat(&[context, &sn, &a, &sp]))
     }
 
     /// The learned prior p(z | y) = N(mu_p(y), softplus(.)): (mu_p, var_p). GMVAE only.
     pub fn prior(&self, y: &Tensor) -> Option<(Tensor, Tensor)> {
         self.prior.as_ref().map(|(mu, var)| (mu.forward(y), var.forward(y).softplus()))
-    }
-}
-
-trait ExpandLeading {
-    /// Broadcast self [.., C] to the leading shape of `like`, keeping the last axis. Self's
-    /// leading shape must be broadcastable (e.g. [Ne, 1, B, L] against [Ne, Nd, B, .]).
-    fn expand_as_leading(&self, like: &Tensor) -> Tensor;
-}
-
-impl ExpandLeading for Tensor {
-    fn expand_as_leading(&self, like: &Tensor) -> Tensor {
-        let target = like.size();
-        let mine = self.size();
-        if mine[..mine.len() - 1] == target[..target.len() - 1] {
-            return self.shallow_clone();
-        }
-        let mut shape = target.clone();
-        *shape.last_mut().expect("feature axis") = *mine.last().expect("feature axis");
-        self.expand(shape.as_slice(), false)
     }
 }

@@ -43,8 +43,39 @@ impl Mlp {
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        let mut out = x.shallow_clone();
-        for layer in &self.layers {
+        self.forward_rest(x.shallow_clone(), 0)
+    }
+
+    /// `forward` of the concatenation of `parts` along the feature axis, without building it:
+    /// the first layer's product is a sum of one product per part (each with its own columns of
+    /// the weight), and a part that broadcasts over leading axes (a latent shared by every
+    /// decoded transition) is multiplied once, before the broadcast. Equal to `forward(cat)` up
+    /// to float rounding (docs/design.md, "Training passes").
+    pub fn forward_concat(&self, parts: &[&Tensor]) -> Tensor {
+        let Some(first) = self.layers.first() else {
+            return concat_broadcast(parts);
+        };
+        let mut column = 0;
+        let mut pre: Option<Tensor> = None;
+        for part in parts {
+            let width = *part.size().last().expect("feature axis");
+            let product = part.linear::<&Tensor>(&first.ws.narrow(1, column, width), None);
+            column += width;
+            pre = Some(match pre {
+                None => product,
+                Some(sum) => sum + product,
+            });
+        }
+        assert_eq!(column, first.ws.size()[1], "the parts' widths add up to the first layer's input");
+        let mut pre = pre.expect("at least one part");
+        if let Some(bias) = &first.bs {
+            pre += bias;
+        }
+        self.forward_rest(self.activation.apply(&pre), 1)
+    }
+
+    fn forward_rest(&self, mut out: Tensor, from: usize) -> Tensor {
+        for layer in &self.layers[from..] {
             out = self.activation.apply(&layer.forward(&out));
         }
         out
@@ -56,6 +87,27 @@ impl Mlp {
             normc_(layer, gain);
         }
     }
+}
+
+/// `parts` concatenated along the feature axis, each first broadcast over the leading axes of
+/// all of them (parts of equal rank).
+fn concat_broadcast(parts: &[&Tensor]) -> Tensor {
+    let mut leading = parts[0].size();
+    leading.pop();
+    for part in &parts[1..] {
+        for (axis, &n) in part.size()[..leading.len()].iter().enumerate() {
+            leading[axis] = leading[axis].max(n);
+        }
+    }
+    let expanded: Vec<Tensor> = parts
+        .iter()
+        .map(|part| {
+            let mut shape = leading.clone();
+            shape.push(*part.size().last().expect("feature axis"));
+            part.expand(shape.as_slice(), false)
+        })
+        .collect();
+    Tensor::cat(&expanded, -1)
 }
 
 /// A Linear followed by an activation: the embeddings of the encoder, decoders and policy.
@@ -92,4 +144,41 @@ pub fn normc_(layer: &nn::Linear, gain: f64) {
             let _ = bs.zero_();
         }
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Kind};
+
+    /// The split first layer against `forward` of the materialised concatenation: outputs and
+    /// every weight's gradient agree to float rounding, with a part that broadcasts.
+    #[test]
+    fn forward_concat_equals_forward_of_the_concatenation() {
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mlp = Mlp::new(vs.root() / "mlp", 7 + 5 + 3, &[16, 8], Activation::Relu);
+        let opts = (Kind::Float, Device::Cpu);
+        let latent = Tensor::randn([4, 1, 6, 7], opts);
+        let (s, a) = (Tensor::randn([4, 9, 6, 5], opts), Tensor::randn([4, 9, 6, 3], opts));
+        let gradients = |out: Tensor| {
+            for mut v in vs.trainable_variables() {
+                v.zero_grad();
+            }
+            (out.square() * Tensor::arange(8, opts)).sum(Kind::Float).backward();
+            vs.trainable_variables().iter().map(|v| v.grad().copy()).collect::<Vec<_>>()
+        };
+        let split = mlp.forward_concat(&[&latent, &s, &a]);
+        let cat =
+            mlp.forward(&Tensor::cat(&[latent.expand([4, 9, 6, 7], false), s.shallow_clone(), a.shallow_clone()], -1));
+        assert!(split.allclose(&cat, 1e-6, 1e-6, false));
+        for (g_split, g_cat) in gradients(split).iter().zip(gradients(cat)) {
+            let scale = g_cat.abs().max().double_value(&[]).max(1e-12);
+            assert!((g_split - &g_cat).abs().max().double_value(&[]) < 1e-5 * scale);
+        }
+        let bare = Mlp::new(vs.root() / "bare", 0, &[], Activation::Relu);
+        let joined = bare.forward_concat(&[&latent, &s]);
+        assert_eq!(joined.size(), [4, 9, 6, 12]);
+        assert!(joined.narrow(-1, 0, 7).equal(&latent.expand([4, 9, 6, 7], false)));
+    }
 }
