@@ -244,8 +244,12 @@ impl BaselineActor for MamlPolicy {
         if !context.completed.is_empty() {
             let c = &self.config;
             let batch = InnerBatch::new(episodes_of(&context.completed, self), c);
-            let adapted =
-                adapt(&self.detached_params(), &vec![&batch; c.maml_num_grad_updates], c.maml_inner_lr, false);
+            let adapted = adapt(
+                &self.detached_params(),
+                &vec![&batch; c.maml.maml_num_grad_updates],
+                c.maml.maml_inner_lr,
+                false,
+            );
             context.adapted = Some(Arc::new(adapted.iter().map(floats).collect()));
         }
         agent.belief = Some(prior(self));
@@ -256,7 +260,7 @@ impl BaselineActor for MamlPolicy {
         let device = self.device();
         let params = acting_params(self, context);
         let raw = floats(&distribution(&params, &obs.to_device(device)).sample(&noise.to_device(device)));
-        let clipped = raw.iter().map(|&a| env_action(a, self.config.maml_action_scale)).collect();
+        let clipped = raw.iter().map(|&a| env_action(a, self.config.maml.maml_action_scale)).collect();
         (raw, clipped)
     }
 
@@ -271,7 +275,7 @@ impl BaselineActor for PearlAgent {
     }
 
     fn z_dim(&self) -> usize {
-        self.config.pearl_latent_size
+        self.config.pearl.pearl_latent_size
     }
 
     fn equal_rollouts(&self) -> bool {
@@ -280,7 +284,7 @@ impl BaselineActor for PearlAgent {
 
     /// z drawn from the posterior of the transitions so far: L normals from the stream.
     fn start_rollout(&self, agent: &mut AgentState, context: &mut BaselineContext) -> Vec<f32> {
-        let l = self.config.pearl_latent_size;
+        let l = self.config.pearl.pearl_latent_size;
         let posterior = tch::no_grad(|| posterior_of(self, context));
         let noise: Vec<f32> = (0..l).map(|_| agent.noise.normal()).collect();
         let z = if agent.deterministic {
@@ -369,7 +373,7 @@ fn posterior_of(pearl: &PearlAgent, context: &BaselineContext) -> Posterior {
             rows.push(rollout.rewards[t]);
         }
     }
-    let l = pearl.config.pearl_latent_size as i64;
+    let l = pearl.config.pearl.pearl_latent_size as i64;
     if rows.is_empty() {
         return Posterior::prior(1, l, pearl.device());
     }

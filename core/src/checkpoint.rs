@@ -85,7 +85,7 @@ pub struct Manifest {
     #[serde(deserialize_with = "Config::deserialize_stored")]
     pub config: Config,
     pub dims: Dims,
-    /// K and L, for readers (they equal config.vae_mixture_num and config.latent_dim).
+    /// K and L, for readers (they equal config.vae.vae_mixture_num and config.vae.latent_dim).
     pub num_subtasks: usize,
     pub latent_dim: usize,
     pub normalisers: PolicyNormalisers,
@@ -137,8 +137,8 @@ pub fn save(model: &SdvtModel, info: &CheckpointInfo, dir: &Path) -> Result<Stri
             info: info.clone(),
             config: model.config.clone(),
             dims: model.dims,
-            num_subtasks: model.config.vae_mixture_num,
-            latent_dim: model.config.latent_dim,
+            num_subtasks: model.config.vae.vae_mixture_num,
+            latent_dim: model.config.vae.latent_dim,
             composition_mean: normalisers.prob.as_ref().map(|p| p.mean.clone()),
             normalisers,
             files,
@@ -211,6 +211,28 @@ pub(crate) struct VerifiedFiles {
     pub contents: HashMap<String, Vec<u8>>,
 }
 
+/// The sha256 that `hash_path` (a manifest.sha256) records, one line `<sha256>  manifest.json`.
+fn parse_hash_file(hash_path: &Path, bytes: Vec<u8>) -> Result<String, CheckpointError> {
+    let malformed = |reason: String| CheckpointError::Malformed { file: hash_path.to_path_buf(), reason };
+    let text = String::from_utf8(bytes).map_err(|_| malformed("not UTF-8".into()))?;
+    text.strip_suffix('\n')
+        .and_then(|line| line.strip_suffix(&format!("  {MANIFEST_FILE}")))
+        .filter(|h| h.len() == 64 && h.bytes().all(|b| b.is_ascii_hexdigit() && !b.is_ascii_uppercase()))
+        .map(str::to_owned)
+        .ok_or_else(|| malformed(format!("expected one line `<sha256>  {MANIFEST_FILE}`")))
+}
+
+/// The sha256 the checkpoint in `dir` records for itself, read without verifying anything
+/// else (loading verifies it against the manifest).
+pub fn recorded_sha256(dir: &Path) -> Result<String, CheckpointError> {
+    let hash_path = dir.join(MANIFEST_HASH_FILE);
+    let bytes = fs::read(&hash_path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => CheckpointError::Missing { file: hash_path.clone() },
+        _ => CheckpointError::Io { file: hash_path.clone(), source: e },
+    })?;
+    parse_hash_file(&hash_path, bytes)
+}
+
 /// Read and verify manifest.sha256 and manifest.json, and the hash and size of every file the
 /// manifest lists.
 pub(crate) fn verify_files(dir: &Path) -> Result<VerifiedFiles, CheckpointError> {
@@ -222,20 +244,11 @@ pub(crate) fn verify_files(dir: &Path) -> Result<VerifiedFiles, CheckpointError>
             _ => CheckpointError::Io { file: path.to_path_buf(), source: e },
         })
     };
-    let hash_text = String::from_utf8(read(&hash_path)?)
-        .map_err(|_| CheckpointError::Malformed { file: hash_path.clone(), reason: "not UTF-8".into() })?;
-    let expected = hash_text
-        .strip_suffix('\n')
-        .and_then(|line| line.strip_suffix(&format!("  {MANIFEST_FILE}")))
-        .filter(|h| h.len() == 64 && h.bytes().all(|b| b.is_ascii_hexdigit() && !b.is_ascii_uppercase()))
-        .ok_or_else(|| CheckpointError::Malformed {
-            file: hash_path.clone(),
-            reason: format!("expected one line `<sha256>  {MANIFEST_FILE}`"),
-        })?;
+    let expected = parse_hash_file(&hash_path, read(&hash_path)?)?;
     let manifest_bytes = read(&manifest_path)?;
     let actual = sha256_hex(&manifest_bytes);
     if actual != expected {
-        return Err(CheckpointError::HashMismatch { file: manifest_path, expected: expected.into(), actual });
+        return Err(CheckpointError::HashMismatch { file: manifest_path, expected, actual });
     }
     let envelope: Envelope = serde_json::from_slice(&manifest_bytes)
         .map_err(|e| CheckpointError::Malformed { file: manifest_path.clone(), reason: e.to_string() })?;
@@ -259,7 +272,7 @@ pub(crate) fn verify_files(dir: &Path) -> Result<VerifiedFiles, CheckpointError>
         }
         contents.insert(name.clone(), bytes);
     }
-    Ok(VerifiedFiles { envelope, manifest_bytes, sha256: expected.to_owned(), contents })
+    Ok(VerifiedFiles { envelope, manifest_bytes, sha256: expected, contents })
 }
 
 /// The method preset of a verified checkpoint, to pick its reader.

@@ -178,28 +178,46 @@ pub enum VirtualDist {
     None,
 }
 
-/// Every hyperparameter, under the reference's argument name. See `presets/common.toml` for
-/// the meaning and the paper's symbol of each key. Stored configurations are read with
+/// Every hyperparameter, under the reference's argument name (the TOML files and `--set` name
+/// them flat, as the reference does). See `presets/common.toml` for the meaning and the paper's
+/// symbol of each key. In code the keys sit in typed sections (docs/design.md, "Configuration"):
+/// the common keys at the top, then SDVT's context model, the policy and PPO, MAML and PEARL. A
+/// stored configuration (run.json, a checkpoint's manifest) holds the common keys and only the
+/// sections its algorithm reads ([`Config::resolve`] marks them); read one with
 /// [`Config::deserialize_stored`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct Config {
     pub seed: u64,
     pub max_episode_steps: usize,
     pub max_rollouts_per_task: usize,
     pub policy_gamma: f64,
+    pub policy_tau: f64,
+    pub policy_init_std: f64,
     pub num_processes: usize,
     pub num_frames: u64,
     pub eval_interval: usize,
     pub save_interval: usize,
     pub log_interval: usize,
 
+    #[serde(flatten, skip_serializing_if = "Section::is_unread")]
+    pub vae: Section<VaeConfig>,
+    #[serde(flatten, skip_serializing_if = "Section::is_unread")]
+    pub ppo: Section<PpoConfig>,
+    #[serde(flatten, skip_serializing_if = "Section::is_unread")]
+    pub maml: Section<MamlConfig>,
+    #[serde(flatten, skip_serializing_if = "Section::is_unread")]
+    pub pearl: Section<PearlConfig>,
+}
+
+/// SDVT's context model and its training: the method switches, the GMVAE / VAE loss and its
+/// updates, the encoder's and decoders' sizes, and virtual training. Read by every method of
+/// the SDVT family (RL2 reads the encoder's keys and the switches that turn the rest off).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VaeConfig {
     pub vae_mixture: bool,
     pub vae_extrapolate: bool,
     pub disable_decoder: bool,
     pub rlloss_through_encoder: bool,
-    pub pass_prob_to_policy: bool,
-
     pub lr_vae: f64,
     pub vae_subsample_elbos: usize,
     pub vae_subsample_decodes: usize,
@@ -219,7 +237,6 @@ pub struct Config {
     pub dropout_rate: f64,
     pub tbptt_stepsize: usize,
     pub precollect_len: u64,
-
     pub encoder_gru_hidden_size: usize,
     pub action_embedding_size: usize,
     pub state_embedding_size: usize,
@@ -228,31 +245,38 @@ pub struct Config {
     pub dispersion_layers: Vec<usize>,
     pub reward_decoder_layers: Vec<usize>,
     pub state_decoder_layers: Vec<usize>,
+    pub virtual_ratio: f64,
+    pub virtual_ratio_increment: f64,
+    pub virtual_dist: VirtualDist,
+    pub scale_virtual_ratio_to_run: bool,
+    pub imagined_reward_max: f64,
+}
+
+/// The SDVT family's policy network and its PPO updates (the GAE lambda and the initial action
+/// std are common keys: MAML reads them too).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PpoConfig {
+    pub pass_prob_to_policy: bool,
     pub policy_state_embedding_dim: usize,
     pub policy_latent_embedding_dim: usize,
     pub policy_prob_embedding_dim: usize,
     pub policy_layers: Vec<usize>,
-
     pub lr_policy: f64,
     pub policy_eps: f64,
     pub ppo_num_epochs: usize,
     pub ppo_num_minibatch: usize,
     pub ppo_clip_param: f64,
-    pub policy_tau: f64,
-    pub policy_init_std: f64,
     pub policy_min_std: f64,
     pub policy_max_std: f64,
     pub policy_entropy_coef: f64,
     pub policy_value_loss_coef: f64,
     pub policy_max_grad_norm: f64,
     pub norm_rew_for_policy: bool,
+}
 
-    pub virtual_ratio: f64,
-    pub virtual_ratio_increment: f64,
-    pub virtual_dist: VirtualDist,
-    pub scale_virtual_ratio_to_run: bool,
-    pub imagined_reward_max: f64,
-
+/// MAML-TRPO (preset `maml`; docs/method.md, "MAML").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MamlConfig {
     pub maml_hidden_sizes: Vec<usize>,
     pub maml_meta_batch_size: usize,
     pub maml_episodes_per_task: usize,
@@ -265,7 +289,11 @@ pub struct Config {
     pub maml_max_backtracks: usize,
     pub maml_center_adv: bool,
     pub maml_action_scale: f64,
+}
 
+/// PEARL (preset `pearl`; docs/method.md, "PEARL").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PearlConfig {
     pub pearl_latent_size: usize,
     pub pearl_encoder_hidden_sizes: Vec<usize>,
     pub pearl_net_hidden_sizes: Vec<usize>,
@@ -283,6 +311,61 @@ pub struct Config {
     pub pearl_kl_lambda: f64,
     pub pearl_soft_target_tau: f64,
     pub pearl_replay_buffer_size: usize,
+}
+
+/// One section of a [`Config`] and whether the run's algorithm reads it. It reads as its keys
+/// (`config.vae.latent_dim`); in a stored configuration an unread section is left out, and two
+/// unread sections are equal whatever their values.
+#[derive(Debug, Clone)]
+pub struct Section<T> {
+    keys: T,
+    read: bool,
+}
+
+impl<T> Section<T> {
+    fn is_unread(&self) -> bool {
+        !self.read
+    }
+}
+
+impl<T: PartialEq> PartialEq for Section<T> {
+    fn eq(&self, other: &Self) -> bool {
+        self.read == other.read && (!self.read || self.keys == other.keys)
+    }
+}
+
+impl<T> std::ops::Deref for Section<T> {
+    type Target = T;
+    fn deref(&self) -> &T {
+        &self.keys
+    }
+}
+
+impl<T> std::ops::DerefMut for Section<T> {
+    fn deref_mut(&mut self) -> &mut T {
+        &mut self.keys
+    }
+}
+
+impl<T: Serialize> Serialize for Section<T> {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        self.keys.serialize(serializer)
+    }
+}
+
+impl<'de, T: Deserialize<'de>> Deserialize<'de> for Section<T> {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        Ok(Section { keys: T::deserialize(deserializer)?, read: true })
+    }
+}
+
+/// Which sections an algorithm reads, by the preset that names it.
+fn sections_read_by(preset: &str) -> [bool; 4] {
+    match preset {
+        MAML_PRESET => [false, false, true, false],
+        PEARL_PRESET => [false, false, false, true],
+        _ => [true, true, false, false],
+    }
 }
 
 impl Default for Config {
@@ -308,17 +391,42 @@ const NUM_TRAIN_TASKS: &str = "num_train_tasks";
 
 impl Config {
     /// A stored configuration (a checkpoint manifest, run.json): a key written before it existed
-    /// takes its `common.toml` default; an unknown key is still refused. For
+    /// takes its `common.toml` default, and so do the keys of a section the file leaves out (one
+    /// its algorithm does not read); an unknown key is still refused. A section counts as read
+    /// when the file holds any of its keys, so a file written before the sections existed (every
+    /// key) reads as a configuration whose algorithm reads them all. For
     /// `#[serde(deserialize_with)]`.
     pub fn deserialize_stored<'de, D: serde::Deserializer<'de>>(stored: D) -> Result<Config, D::Error> {
         use serde::de::Error;
         let stored = serde_json::Map::<String, serde_json::Value>::deserialize(stored)?;
-        let mut merged = match serde_json::to_value(Config::default()).map_err(D::Error::custom)? {
-            serde_json::Value::Object(map) => map,
-            _ => return Err(D::Error::custom("a configuration serialises as a map")),
-        };
-        merged.extend(stored);
-        serde_json::from_value(serde_json::Value::Object(merged)).map_err(D::Error::custom)
+        let defaults = Config::default().to_table();
+        if let Some(unknown) = stored.keys().find(|key| !defaults.contains_key(*key)) {
+            return Err(D::Error::custom(format!("unknown configuration key `{unknown}`")));
+        }
+        let mut merged: serde_json::Map<_, _> = defaults.into_iter().collect();
+        merged.extend(stored.clone());
+        let mut config: Config = serde_json::from_value(serde_json::Value::Object(merged)).map_err(D::Error::custom)?;
+        let keys = Config::default().section_keys();
+        for (read, keys) in config.read_flags().into_iter().zip(keys) {
+            *read = keys.iter().any(|key| stored.contains_key(key));
+        }
+        Ok(config)
+    }
+
+    /// The sections' read flags, in declaration order (vae, ppo, maml, pearl).
+    fn read_flags(&mut self) -> [&mut bool; 4] {
+        [&mut self.vae.read, &mut self.ppo.read, &mut self.maml.read, &mut self.pearl.read]
+    }
+
+    /// Each section's keys, in the order of [`Config::read_flags`].
+    fn section_keys(&self) -> [Vec<String>; 4] {
+        fn keys(section: &impl Serialize) -> Vec<String> {
+            match serde_json::to_value(section) {
+                Ok(serde_json::Value::Object(map)) => map.into_iter().map(|(key, _)| key).collect(),
+                _ => Vec::new(),
+            }
+        }
+        [keys(&*self.vae), keys(&*self.ppo), keys(&*self.maml), keys(&*self.pearl)]
     }
 
     /// Resolve `preset < profile < benchmark < overrides`. `profile = None` takes the
@@ -373,10 +481,10 @@ impl Config {
             overlay(&mut table, &layer, "--set")?;
         }
 
-        let config: Config = Value::Table(table).try_into().map_err(|e: toml::de::Error| ConfigError::PresetFile {
-            file: "resolved configuration".into(),
-            reason: e.to_string(),
-        })?;
+        let mut config = Config::from_table(table)?;
+        for (read, reads) in config.read_flags().into_iter().zip(sections_read_by(preset)) {
+            *read = reads;
+        }
         config.validate()?;
         let source = ConfigSource {
             preset: preset.into(),
@@ -387,12 +495,27 @@ impl Config {
         Ok((config, source))
     }
 
+    /// The typed configuration of a resolved table. Each section is read on its own first, so
+    /// that a bad value's error names its key (serde loses the key inside a flattened section).
+    fn from_table(table: Table) -> Result<Config, ConfigError> {
+        let fail = |e: toml::de::Error| ConfigError::PresetFile {
+            file: "resolved configuration".into(),
+            reason: e.to_string(),
+        };
+        let value = Value::Table(table);
+        VaeConfig::deserialize(value.clone()).map_err(fail)?;
+        PpoConfig::deserialize(value.clone()).map_err(fail)?;
+        MamlConfig::deserialize(value.clone()).map_err(fail)?;
+        PearlConfig::deserialize(value.clone()).map_err(fail)?;
+        value.try_into().map_err(fail)
+    }
+
     /// Steps per process per iteration: one meta-episode (H x n_roll).
     pub fn policy_num_steps(&self) -> usize {
         self.max_episode_steps * self.max_rollouts_per_task
     }
 
-    /// Every key and its value, for logs and manifests.
+    /// Every key its algorithm reads and its value, for logs and manifests.
     pub fn to_table(&self) -> BTreeMap<String, serde_json::Value> {
         match serde_json::to_value(self) {
             Ok(serde_json::Value::Object(map)) => map.into_iter().collect(),
@@ -402,58 +525,61 @@ impl Config {
 
     fn validate(&self) -> Result<(), ConfigError> {
         let invalid = |key: &str, reason: &str| Err(ConfigError::Invalid { key: key.into(), reason: reason.into() });
-        if self.vae_mixture_num == 0 {
+        if self.vae.vae_mixture_num == 0 {
             return invalid("vae_mixture_num", "must be at least 1");
         }
-        if !self.vae_mixture && self.vae_mixture_num != 1 {
+        if !self.vae.vae_mixture && self.vae.vae_mixture_num != 1 {
             return invalid("vae_mixture_num", "must be 1 without a GMVAE (vae_mixture = false)");
         }
-        if self.vae_extrapolate && !self.vae_mixture {
+        if self.vae.vae_extrapolate && !self.vae.vae_mixture {
             return invalid("vae_extrapolate", "the dispersion MLP needs the GMVAE (vae_mixture = true)");
         }
-        if self.latent_dim == 0 {
+        if self.vae.latent_dim == 0 {
             return invalid("latent_dim", "must be at least 1");
         }
-        if !(0.0..1.0).contains(&self.dropout_rate) {
+        if !(0.0..1.0).contains(&self.vae.dropout_rate) {
             return invalid("dropout_rate", "must be in [0, 1)");
         }
-        if self.gumbel_temperature <= 0.0 {
+        if self.vae.gumbel_temperature <= 0.0 {
             return invalid("gumbel_temperature", "must be positive");
         }
-        if !(self.policy_min_std > 0.0 && self.policy_min_std < self.policy_max_std) {
+        if !(self.ppo.policy_min_std > 0.0 && self.ppo.policy_min_std < self.ppo.policy_max_std) {
             return invalid("policy_min_std", "must be positive and below policy_max_std");
         }
-        if self.policy_layers.is_empty() {
+        if self.ppo.policy_layers.is_empty() {
             return invalid("policy_layers", "needs at least one hidden layer");
         }
         if self.max_episode_steps == 0 || self.max_rollouts_per_task == 0 {
             return invalid("max_episode_steps", "H and n_roll must be positive");
         }
-        if self.tbptt_stepsize == 0 {
+        if self.vae.tbptt_stepsize == 0 {
             return invalid("tbptt_stepsize", "must be positive");
         }
-        if self.maml_hidden_sizes.is_empty() {
+        if self.maml.maml_hidden_sizes.is_empty() {
             return invalid("maml_hidden_sizes", "needs at least one hidden layer");
         }
-        if self.maml_meta_batch_size == 0 || self.maml_episodes_per_task == 0 {
+        if self.maml.maml_meta_batch_size == 0 || self.maml.maml_episodes_per_task == 0 {
             return invalid("maml_meta_batch_size", "tasks and episodes per task must be positive");
         }
-        if self.maml_max_kl.is_nan() || self.maml_max_kl <= 0.0 {
+        if self.maml.maml_max_kl.is_nan() || self.maml.maml_max_kl <= 0.0 {
             return invalid("maml_max_kl", "must be positive");
         }
-        if !(0.0..1.0).contains(&self.maml_backtrack_ratio) || self.maml_backtrack_ratio == 0.0 {
+        if !(0.0..1.0).contains(&self.maml.maml_backtrack_ratio) || self.maml.maml_backtrack_ratio == 0.0 {
             return invalid("maml_backtrack_ratio", "must be in (0, 1)");
         }
-        if self.pearl_latent_size == 0 || self.pearl_net_hidden_sizes.is_empty() {
+        if self.pearl.pearl_latent_size == 0 || self.pearl.pearl_net_hidden_sizes.is_empty() {
             return invalid("pearl_latent_size", "z and the SAC networks need a positive size");
         }
-        if self.pearl_num_train_tasks == 0 || self.pearl_meta_batch_size == 0 || self.pearl_batch_size == 0 {
+        if self.pearl.pearl_num_train_tasks == 0
+            || self.pearl.pearl_meta_batch_size == 0
+            || self.pearl.pearl_batch_size == 0
+        {
             return invalid("pearl_meta_batch_size", "instances and batches must be positive");
         }
-        if self.pearl_embedding_batch_size == 0 || self.pearl_replay_buffer_size == 0 {
+        if self.pearl.pearl_embedding_batch_size == 0 || self.pearl.pearl_replay_buffer_size == 0 {
             return invalid("pearl_embedding_batch_size", "context batches and buffers must be positive");
         }
-        if self.maml_action_scale.is_nan() || self.maml_action_scale <= 0.0 {
+        if self.maml.maml_action_scale.is_nan() || self.maml.maml_action_scale <= 0.0 {
             return invalid("maml_action_scale", "must be positive");
         }
         Ok(())

@@ -40,20 +40,20 @@ pub struct StateDecoder {
 
 impl StateDecoder {
     pub fn new(path: nn::Path, config: &Config, state_dim: usize, action_dim: usize) -> Self {
-        let input = config.latent_dim + config.state_embedding_size + config.action_embedding_size;
-        let trunk = Mlp::new(&path / "fc", input, &config.state_decoder_layers, Activation::Relu);
+        let input = config.vae.latent_dim + config.vae.state_embedding_size + config.vae.action_embedding_size;
+        let trunk = Mlp::new(&path / "fc", input, &config.vae.state_decoder_layers, Activation::Relu);
         let width = trunk.output_width(input);
         Self {
             state_embedding: Embedding::new(
                 &path / "state_embedding",
                 state_dim,
-                config.state_embedding_size,
+                config.vae.state_embedding_size,
                 Activation::Relu,
             ),
             action_embedding: Embedding::new(
                 &path / "action_embedding",
                 action_dim,
-                config.action_embedding_size,
+                config.vae.action_embedding_size,
                 Activation::Relu,
             ),
             trunk,
@@ -83,28 +83,28 @@ pub struct RewardDecoder {
 
 impl RewardDecoder {
     pub fn new(path: nn::Path, config: &Config, state_dim: usize, action_dim: usize) -> Self {
-        let (k, l, hd) = (config.vae_mixture_num, config.latent_dim, config.encoder_gru_hidden_size);
-        let dispersion = config.vae_extrapolate.then(|| {
-            let mlp = Mlp::new(&path / "dispersion", l, &config.dispersion_layers, Activation::Relu);
+        let (k, l, hd) = (config.vae.vae_mixture_num, config.vae.latent_dim, config.vae.encoder_gru_hidden_size);
+        let dispersion = config.vae.vae_extrapolate.then(|| {
+            let mlp = Mlp::new(&path / "dispersion", l, &config.vae.dispersion_layers, Activation::Relu);
             let width = mlp.output_width(l);
             (mlp, linear(&path / "dispersion_output", width, hd))
         });
-        let prior = config.vae_mixture.then(|| (linear(&path / "pzy_mu", k, l), linear(&path / "pzy_var", k, l)));
+        let prior = config.vae.vae_mixture.then(|| (linear(&path / "pzy_mu", k, l), linear(&path / "pzy_var", k, l)));
         let context = if dispersion.is_some() { hd } else { l };
-        let input = context + 2 * config.state_embedding_size + config.action_embedding_size;
-        let trunk = Mlp::new(&path / "fc", input, &config.reward_decoder_layers, Activation::Relu);
+        let input = context + 2 * config.vae.state_embedding_size + config.vae.action_embedding_size;
+        let trunk = Mlp::new(&path / "fc", input, &config.vae.reward_decoder_layers, Activation::Relu);
         let width = trunk.output_width(input);
         Self {
             state_embedding: Embedding::new(
                 &path / "state_embedding",
                 state_dim,
-                config.state_embedding_size,
+                config.vae.state_embedding_size,
                 Activation::Relu,
             ),
             action_embedding: Embedding::new(
                 &path / "action_embedding",
                 action_dim,
-                config.action_embedding_size,
+                config.vae.action_embedding_size,
                 Activation::Relu,
             ),
             dispersion,

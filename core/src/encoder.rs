@@ -61,17 +61,18 @@ pub struct Encoder {
 
 impl Encoder {
     pub fn new(path: nn::Path, config: &Config, state_dim: usize, action_dim: usize) -> Self {
-        let hd = config.encoder_gru_hidden_size;
-        let input = config.action_embedding_size + config.state_embedding_size + config.reward_embedding_size;
+        let hd = config.vae.encoder_gru_hidden_size;
+        let input =
+            config.vae.action_embedding_size + config.vae.state_embedding_size + config.vae.reward_embedding_size;
         let gru = &path / "gru";
         let orthogonal = nn::Init::Orthogonal { gain: 1.0 };
         let weight_ih = gru.var("weight_ih_l0", &[3 * hd as i64, input as i64], orthogonal);
         let weight_hh = gru.var("weight_hh_l0", &[3 * hd as i64, hd as i64], orthogonal);
         let bias_ih = gru.zeros("bias_ih_l0", &[3 * hd as i64]);
         let bias_hh = gru.zeros("bias_hh_l0", &[3 * hd as i64]);
-        let (k, l) = (config.vae_mixture_num, config.latent_dim);
-        let head = if config.vae_mixture {
-            let layers = &config.encoder_mixture_layers;
+        let (k, l) = (config.vae.vae_mixture_num, config.vae.latent_dim);
+        let head = if config.vae.vae_mixture {
+            let layers = &config.vae.encoder_mixture_layers;
             let qy = Mlp::new(&path / "qy", hd, layers, Activation::Relu);
             let qy_width = qy.output_width(hd);
             let qz = Mlp::new(&path / "qz", hd + k, layers, Activation::Relu);
@@ -82,7 +83,7 @@ impl Encoder {
                 mu: linear(&path / "qz_mu", qz_width, l),
                 var: linear(&path / "qz_var", qz_width, l),
                 qz,
-                temperature: config.gumbel_temperature,
+                temperature: config.vae.gumbel_temperature,
             }
         } else {
             LatentHead::Gaussian { mu: linear(&path / "fc_mu", hd, l), logvar: linear(&path / "fc_logvar", hd, l) }
@@ -91,19 +92,19 @@ impl Encoder {
             action_embedding: Embedding::new(
                 &path / "action_embedding",
                 action_dim,
-                config.action_embedding_size,
+                config.vae.action_embedding_size,
                 Activation::Relu,
             ),
             state_embedding: Embedding::new(
                 &path / "state_embedding",
                 state_dim,
-                config.state_embedding_size,
+                config.vae.state_embedding_size,
                 Activation::Relu,
             ),
             reward_embedding: Embedding::new(
                 &path / "reward_embedding",
                 1,
-                config.reward_embedding_size,
+                config.vae.reward_embedding_size,
                 Activation::Relu,
             ),
             weight_ih,

@@ -105,10 +105,10 @@ impl VaeNoise {
     /// Draw everything from a project stream, so an update is reproducible and independent
     /// of anything else running in the process.
     pub fn draw(config: &Config, steps: i64, batch: i64, device: Device, stream: &mut NoiseStream) -> Self {
-        let (k, l) = (config.vae_mixture_num as i64, config.latent_dim as i64);
-        let (ne, nd) = (config.vae_subsample_elbos as i64, config.vae_subsample_decodes as i64);
-        let (s_emb, a_emb) = (config.state_embedding_size as i64, config.action_embedding_size as i64);
-        let rate = config.dropout_rate;
+        let (k, l) = (config.vae.vae_mixture_num as i64, config.vae.latent_dim as i64);
+        let (ne, nd) = (config.vae.vae_subsample_elbos as i64, config.vae.vae_subsample_decodes as i64);
+        let (s_emb, a_emb) = (config.vae.state_embedding_size as i64, config.vae.action_embedding_size as i64);
+        let rate = config.vae.dropout_rate;
         let mut masks = |widths: &[i64]| -> Vec<Tensor> {
             if rate == 0.0 {
                 return Vec::new();
@@ -212,7 +212,7 @@ pub fn vae_loss_with(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, pass
     let encoder = &model.encoder;
     let b = batch.actions.size()[1];
     let h0 = Tensor::zeros([b, encoder.hidden_size as i64], (batch.actions.kind(), batch.actions.device()));
-    let tbptt = Some(config.tbptt_stepsize);
+    let tbptt = Some(config.vae.tbptt_stepsize);
     let (hs, gru) = gru_states(encoder, &batch.actions, &batch.next_states, &batch.rewards, tbptt, pass);
     let hidden = Tensor::cat(&[h0.unsqueeze(0), hs], 0); // [T+1, B, Hd], index 0 = prior
     let at_elbo = |x: &Tensor| gather_time(x, &noise.elbo_index);
@@ -240,7 +240,7 @@ pub fn vae_loss_with(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, pass
     let predicted_state =
         state_decoder.forward(&z_hat.unsqueeze(1), &prev, &action, VaeNoise::dropout(&noise.state_masks));
     let state_loss = state_reconstruction_loss(&predicted_state, &next);
-    let mut total = &reward_loss * config.rew_loss_coeff + &state_loss * config.state_loss_coeff;
+    let mut total = &reward_loss * config.vae.rew_loss_coeff + &state_loss * config.vae.state_loss_coeff;
 
     let (mut gaussian_kl_term, mut categorical_kl, mut occupancy, mut dispersion, mut kl_previous) =
         (None, None, None, None, None);
@@ -248,15 +248,15 @@ pub fn vae_loss_with(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, pass
         let (prior_mu, prior_var) = reward_decoder.prior(&post.y).expect("the GMVAE has a learned prior");
         let g = gaussian_kl_to_prior(&post.z, &post.mu, &post.var, &prior_mu, &prior_var);
         let c = categorical_kl_to_uniform(&post.logits);
-        total += &g * config.gauss_loss_coeff + &c * config.cat_loss_coeff;
-        if config.occ_loss_coeff != 0.0 {
+        total += &g * config.vae.gauss_loss_coeff + &c * config.vae.cat_loss_coeff;
+        if config.vae.occ_loss_coeff != 0.0 {
             let o = occupancy_loss(&post.y);
-            total += &o * config.occ_loss_coeff;
+            total += &o * config.vae.occ_loss_coeff;
             occupancy = Some(o);
         }
         if reward_decoder.has_dispersion() {
             let d = dispersion_loss(&context, &post.hidden);
-            total += &d * config.ext_loss_coeff;
+            total += &d * config.vae.ext_loss_coeff;
             dispersion = Some(d);
         }
         gaussian_kl_term = Some(g);
@@ -271,7 +271,7 @@ pub fn vae_loss_with(model: &SdvtModel, batch: &VaeBatch, noise: &VaeNoise, pass
         let prior_logvar = previous.logvar.zeros_like().where_self(&first, &previous.logvar);
         let kl = gaussian_kl(&post.mu, &post.logvar, &prior_mu, &prior_logvar);
         let k = kl.mean_dim(0, false, Kind::Float).sum(Kind::Float);
-        total += &k * config.kl_weight;
+        total += &k * config.vae.kl_weight;
         kl_previous = Some(k);
     }
     VaeLossTerms {

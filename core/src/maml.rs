@@ -46,7 +46,7 @@ impl MamlPolicy {
         let path = vs.root() / PREFIX;
         let (mut names, mut params) = (Vec::new(), Vec::new());
         let mut input = dims.obs_dim;
-        let widths: Vec<usize> = config.maml_hidden_sizes.iter().copied().chain([dims.action_dim]).collect();
+        let widths: Vec<usize> = config.maml.maml_hidden_sizes.iter().copied().chain([dims.action_dim]).collect();
         for (layer, &output) in widths.iter().enumerate() {
             let bound = (6.0 / (input + output) as f64).sqrt();
             let layer_path = &path / format!("l{layer}");
@@ -205,7 +205,7 @@ pub fn advantages(episodes: &Episodes, config: &Config) -> Tensor {
         let next = Tensor::cat(&[baseline.narrow(1, 1, t - 1), baseline.narrow(1, 0, 1).zeros_like()], 1);
         let deltas = &episodes.rewards + next * gamma - &baseline;
         let advantages = discounted(&deltas, gamma * config.policy_tau);
-        if config.maml_center_adv {
+        if config.maml.maml_center_adv {
             (&advantages - advantages.mean(None::<Kind>)) / (advantages.var(false) + 1e-8)
         } else {
             advantages
@@ -267,7 +267,9 @@ mod tests {
     use super::*;
 
     fn small_config() -> Config {
-        Config { maml_hidden_sizes: vec![5], policy_init_std: 0.7, ..Config::default() }
+        let mut config = Config { policy_init_std: 0.7, ..Config::default() };
+        config.maml.maml_hidden_sizes = vec![5];
+        config
     }
 
     fn episodes(seed: i64, e: i64, t: i64, dims: Dims) -> Episodes {
@@ -346,7 +348,7 @@ mod tests {
             CheckpointInfo { source, benchmark: Default::default(), frames: 5, wall_time_s: 0.0, git_commit: None };
         let sha = save_checkpoint(&policy, &info, &dir.join("maml")).unwrap();
         let (loaded, manifest, loaded_sha) = load_checkpoint(&dir.join("maml"), Device::Cpu).unwrap();
-        assert_eq!((sha, manifest.config.maml_hidden_sizes.clone()), (loaded_sha, vec![5]));
+        assert_eq!((sha, manifest.config.maml.maml_hidden_sizes.clone()), (loaded_sha, vec![5]));
         for (a, b) in policy.params().iter().zip(loaded.params()) {
             assert!(a.equal(&b));
         }
@@ -393,7 +395,8 @@ mod tests {
 
     #[test]
     fn advantages_with_lambda_one_are_returns_minus_the_baseline() {
-        let config = Config { maml_center_adv: false, policy_tau: 1.0, ..small_config() };
+        let mut config = Config { policy_tau: 1.0, ..small_config() };
+        config.maml.maml_center_adv = false;
         let ep = episodes(4, 3, 8, Dims { obs_dim: 2, action_dim: 1 });
         let returns = discounted(&ep.rewards, config.policy_gamma);
         let expected = &returns - linear_baseline(&ep.obs, &returns);

@@ -73,7 +73,7 @@ impl SdvtModel {
         let root = vs.root();
         let (s, a) = (dims.state_dim(), dims.action_dim);
         let encoder = Encoder::new(&root / ParamGroup::Encoder.prefix(), config, s, a);
-        let (reward_decoder, state_decoder) = if config.disable_decoder {
+        let (reward_decoder, state_decoder) = if config.vae.disable_decoder {
             (None, None)
         } else {
             (

@@ -146,8 +146,8 @@ impl PearlAgent {
         tch::manual_seed(init_seed as i64);
         let vs = nn::VarStore::new(device);
         let root = vs.root();
-        let (s, a, l) = (dims.obs_dim, dims.action_dim, config.pearl_latent_size);
-        let (enc, net) = (&config.pearl_encoder_hidden_sizes, &config.pearl_net_hidden_sizes);
+        let (s, a, l) = (dims.obs_dim, dims.action_dim, config.pearl.pearl_latent_size);
+        let (enc, net) = (&config.pearl.pearl_encoder_hidden_sizes, &config.pearl.pearl_net_hidden_sizes);
         let head = |group: PearlGroup, input, hidden: &[usize], output, heads| {
             Head::new(&root / group.prefix(), input, hidden, output, heads)
         };
@@ -189,7 +189,7 @@ impl PearlAgent {
     /// not included, as in PEARL. N = 0 gives the prior.
     pub fn posterior(&self, context: &Tensor) -> Posterior {
         let (tasks, n) = (context.size()[0], context.size()[1]);
-        let l = self.config.pearl_latent_size as i64;
+        let l = self.config.pearl.pearl_latent_size as i64;
         if n == 0 {
             return Posterior::prior(tasks, l, context.device());
         }
@@ -283,11 +283,11 @@ mod tests {
 
     #[test]
     fn one_factor_is_its_own_posterior_and_none_is_the_prior() {
-        let config =
-            Config { pearl_encoder_hidden_sizes: vec![8], pearl_net_hidden_sizes: vec![8], ..Config::default() };
+        let mut config = Config::default();
+        (config.pearl.pearl_encoder_hidden_sizes, config.pearl.pearl_net_hidden_sizes) = (vec![8], vec![8]);
         let dims = Dims { obs_dim: 3, action_dim: 2 };
         let agent = PearlAgent::new(&config, dims, Device::Cpu, 3);
-        let l = config.pearl_latent_size as i64;
+        let l = config.pearl.pearl_latent_size as i64;
         let context = Tensor::randn([2, 1, PearlAgent::context_width(dims) as i64], (Kind::Float, Device::Cpu));
         let q = agent.posterior(&context);
         let raw = agent.encoder.forward(&context).squeeze_dim(1);
@@ -299,12 +299,13 @@ mod tests {
 
     #[test]
     fn the_tanh_gaussian_log_density_matches_its_change_of_variables() {
-        let config = Config { pearl_net_hidden_sizes: vec![8], ..Config::default() };
+        let mut config = Config::default();
+        config.pearl.pearl_net_hidden_sizes = vec![8];
         let dims = Dims { obs_dim: 2, action_dim: 1 };
         let agent = PearlAgent::new(&config, dims, Device::Cpu, 4);
         let (obs, z) = (
             Tensor::randn([1, 2], (Kind::Float, Device::Cpu)),
-            Tensor::randn([1, config.pearl_latent_size as i64], (Kind::Float, Device::Cpu)),
+            Tensor::randn([1, config.pearl.pearl_latent_size as i64], (Kind::Float, Device::Cpu)),
         );
         let out = agent.act(&obs, &z, &Tensor::from_slice(&[0.3f32]).reshape([1, 1]));
         let (m, ls, u) = (

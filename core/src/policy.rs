@@ -60,19 +60,24 @@ pub struct Policy {
 
 impl Policy {
     pub fn new(path: nn::Path, config: &Config, state_dim: usize, action_dim: usize) -> Self {
-        let (k, l) = (config.vae_mixture_num, config.latent_dim);
-        let sees_prob = config.pass_prob_to_policy && config.vae_mixture && k > 1;
-        let state_features =
-            Embedding::new(&path / "state_features", state_dim, config.policy_state_embedding_dim, Activation::Tanh);
+        let (k, l) = (config.vae.vae_mixture_num, config.vae.latent_dim);
+        let sees_prob = config.ppo.pass_prob_to_policy && config.vae.vae_mixture && k > 1;
+        let state_features = Embedding::new(
+            &path / "state_features",
+            state_dim,
+            config.ppo.policy_state_embedding_dim,
+            Activation::Tanh,
+        );
         let latent_features =
-            Embedding::new(&path / "latent_features", 2 * l, config.policy_latent_embedding_dim, Activation::Tanh);
-        let prob_features = sees_prob
-            .then(|| Embedding::new(&path / "prob_features", k, config.policy_prob_embedding_dim, Activation::Tanh));
-        let input = config.policy_state_embedding_dim
-            + config.policy_latent_embedding_dim
-            + if sees_prob { config.policy_prob_embedding_dim } else { 0 };
-        let actor = Mlp::new(&path / "actor", input, &config.policy_layers, Activation::Tanh);
-        let critic = Mlp::new(&path / "critic", input, &config.policy_layers, Activation::Tanh);
+            Embedding::new(&path / "latent_features", 2 * l, config.ppo.policy_latent_embedding_dim, Activation::Tanh);
+        let prob_features = sees_prob.then(|| {
+            Embedding::new(&path / "prob_features", k, config.ppo.policy_prob_embedding_dim, Activation::Tanh)
+        });
+        let input = config.ppo.policy_state_embedding_dim
+            + config.ppo.policy_latent_embedding_dim
+            + if sees_prob { config.ppo.policy_prob_embedding_dim } else { 0 };
+        let actor = Mlp::new(&path / "actor", input, &config.ppo.policy_layers, Activation::Tanh);
+        let critic = Mlp::new(&path / "critic", input, &config.ppo.policy_layers, Activation::Tanh);
         actor.normc_(TANH_GAIN);
         critic.normc_(TANH_GAIN);
         let width = actor.output_width(input);
@@ -94,9 +99,9 @@ impl Policy {
             critic_head,
             mean_head,
             logstd,
-            min_std: config.policy_min_std,
-            max_std: config.policy_max_std,
-            through_encoder: config.rlloss_through_encoder,
+            min_std: config.ppo.policy_min_std,
+            max_std: config.ppo.policy_max_std,
+            through_encoder: config.vae.rlloss_through_encoder,
             normalisers: normalisers.clone(),
             cached: Vec::new(),
             device: path.device(),

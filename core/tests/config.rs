@@ -26,44 +26,59 @@ fn every_preset_resolves_on_every_benchmark_and_profile() {
 fn presets_carry_table_3_and_section_4_7_values() {
     let c = resolve("sdvt", None, "metaworld:ML10", &[]).unwrap();
     assert_eq!(
-        (c.vae_mixture_num, c.cat_loss_coeff, c.occ_loss_coeff, c.ext_loss_coeff, c.dropout_rate),
+        (c.vae.vae_mixture_num, c.vae.cat_loss_coeff, c.vae.occ_loss_coeff, c.vae.ext_loss_coeff, c.vae.dropout_rate),
         (10, 1.0, 1.0, 10.0, 0.7)
     );
     assert_eq!((c.max_episode_steps, c.max_rollouts_per_task, c.policy_num_steps()), (500, 10, 5000));
-    assert_eq!((c.lr_policy, c.policy_eps, c.ppo_clip_param, c.policy_tau, c.lr_vae), (7e-4, 1e-8, 0.1, 0.9, 1e-3));
-    assert_eq!((c.num_frames, c.num_processes, c.virtual_ratio_increment), (250_000_000, 10, 0.05));
+    assert_eq!(
+        (c.ppo.lr_policy, c.ppo.policy_eps, c.ppo.ppo_clip_param, c.policy_tau, c.vae.lr_vae),
+        (7e-4, 1e-8, 0.1, 0.9, 1e-3)
+    );
+    assert_eq!((c.num_frames, c.num_processes, c.vae.virtual_ratio_increment), (250_000_000, 10, 0.05));
     let lw = resolve("sdvt-lw", None, "metaworld:ML10", &[]).unwrap();
-    assert_eq!((lw.vae_mixture_num, lw.cat_loss_coeff, lw.occ_loss_coeff), (5, 0.5, 0.0));
+    assert_eq!((lw.vae.vae_mixture_num, lw.vae.cat_loss_coeff, lw.vae.occ_loss_coeff), (5, 0.5, 0.0));
     let sd = resolve("sd", None, "metaworld:ML10", &[]).unwrap();
     assert_eq!(
-        (sd.vae_extrapolate, sd.ext_loss_coeff, sd.virtual_ratio, sd.virtual_ratio_increment, sd.dropout_rate),
+        (
+            sd.vae.vae_extrapolate,
+            sd.vae.ext_loss_coeff,
+            sd.vae.virtual_ratio,
+            sd.vae.virtual_ratio_increment,
+            sd.vae.dropout_rate
+        ),
         (false, 0.0, 0.0, 0.0, 0.7)
     );
     let vb = resolve("varibad", None, "metaworld:ML10", &[]).unwrap();
-    assert_eq!((vb.vae_mixture, vb.vae_mixture_num, vb.kl_weight, vb.dropout_rate), (false, 1, 0.1, 0.0));
+    assert_eq!(
+        (vb.vae.vae_mixture, vb.vae.vae_mixture_num, vb.vae.kl_weight, vb.vae.dropout_rate),
+        (false, 1, 0.1, 0.0)
+    );
     assert_eq!(vb.policy_num_steps(), 5000, "VariBAD uses SDVT's policy_num_steps (fairness)");
     let ldm = resolve("ldm", None, "metaworld:ML10", &[]).unwrap();
-    assert_eq!((ldm.dropout_rate, ldm.virtual_ratio, ldm.virtual_dist), (0.7, 0.1, VirtualDist::Ldm));
+    assert_eq!((ldm.vae.dropout_rate, ldm.vae.virtual_ratio, ldm.vae.virtual_dist), (0.7, 0.1, VirtualDist::Ldm));
     let rl2 = resolve("rl2", None, "metaworld:ML10", &[]).unwrap();
-    assert!(rl2.disable_decoder && rl2.rlloss_through_encoder);
+    assert!(rl2.vae.disable_decoder && rl2.vae.rlloss_through_encoder);
 }
 
 #[test]
 fn precedence_is_preset_then_profile_then_benchmark_then_set() {
     // ML45 sets K = N_train for SDVT (benchmark over preset) and latent_dim 10 (benchmark over profile).
     let c = Config::resolve("sdvt", Some("cpu"), &bench("metaworld:ML45", 45), &[]).unwrap().0;
-    assert_eq!((c.vae_mixture_num, c.latent_dim, c.num_vae_updates, c.virtual_ratio_increment), (45, 10, 20, 0.025));
+    assert_eq!(
+        (c.vae.vae_mixture_num, c.vae.latent_dim, c.vae.num_vae_updates, c.vae.virtual_ratio_increment),
+        (45, 10, 20, 0.025)
+    );
     // ... but not for the -LW variant, whose K stays 5.
     let lw = Config::resolve("sdvt-lw", Some("paper"), &bench("metaworld:ML45", 45), &[]).unwrap().0;
-    assert_eq!(lw.vae_mixture_num, 5);
+    assert_eq!(lw.vae.vae_mixture_num, 5);
     // The native benchmark's K for SDVT is its number of training tasks; its default profile is cpu.
     let (n, source) = Config::resolve("sdvt", None, &bench("native", 7), &[]).unwrap();
-    assert_eq!((n.vae_mixture_num, n.max_episode_steps, n.max_rollouts_per_task), (7, 100, 4));
+    assert_eq!((n.vae.vae_mixture_num, n.max_episode_steps, n.max_rollouts_per_task), (7, 100, 4));
     assert_eq!(source.profile, "cpu");
     // `--set key=num_train_tasks` means N_train there too.
     let lw =
         Config::resolve("sdvt-lw", None, &bench("native", 7), &["vae_mixture_num=num_train_tasks".into()]).unwrap();
-    assert_eq!(lw.0.vae_mixture_num, 7);
+    assert_eq!(lw.0.vae.vae_mixture_num, 7);
     // The profile overrides the preset's defaults; --set overrides everything.
     let c = resolve(
         "sdvt",
@@ -72,11 +87,11 @@ fn precedence_is_preset_then_profile_then_benchmark_then_set() {
         &["latent_dim=3", "max_episode_steps=20", "encoder_mixture_layers=[32, 16]", "virtual_dist=none", "lr_vae=1"],
     )
     .unwrap();
-    assert_eq!((c.latent_dim, c.max_episode_steps, c.policy_num_steps()), (3, 20, 200));
-    assert_eq!(c.encoder_mixture_layers, vec![32, 16]);
-    assert_eq!(c.virtual_dist, VirtualDist::None);
-    assert_eq!(c.lr_vae, 1.0);
-    assert_eq!(c.encoder_gru_hidden_size, 64, "from the cpu profile");
+    assert_eq!((c.vae.latent_dim, c.max_episode_steps, c.policy_num_steps()), (3, 20, 200));
+    assert_eq!(c.vae.encoder_mixture_layers, vec![32, 16]);
+    assert_eq!(c.vae.virtual_dist, VirtualDist::None);
+    assert_eq!(c.vae.lr_vae, 1.0);
+    assert_eq!(c.vae.encoder_gru_hidden_size, 64, "from the cpu profile");
 }
 
 #[test]
@@ -141,12 +156,15 @@ fn benchmark_names_parse_into_their_kind_and_print_back() {
 fn the_maml_preset_carries_garages_maml_trpo_values() {
     for benchmark in ["native", "metaworld:ML10", "metaworld:ML1/reach"] {
         let c = resolve("maml", None, benchmark, &[]).unwrap();
-        assert_eq!(c.maml_hidden_sizes, vec![100, 100], "{benchmark}");
-        assert_eq!((c.maml_meta_batch_size, c.maml_episodes_per_task, c.maml_num_grad_updates), (20, 10, 1));
-        assert_eq!((c.maml_inner_lr, c.maml_max_kl, c.policy_gamma, c.policy_tau), (0.1, 0.01, 0.99, 1.0));
-        assert_eq!((c.maml_cg_iters, c.maml_max_backtracks, c.maml_backtrack_ratio), (10, 15, 0.8));
-        assert_eq!((c.maml_cg_damping, c.maml_action_scale, c.maml_center_adv), (1e-5, 10.0, true));
-        assert_eq!(c.virtual_dist, VirtualDist::None);
+        assert_eq!(c.maml.maml_hidden_sizes, vec![100, 100], "{benchmark}");
+        assert_eq!(
+            (c.maml.maml_meta_batch_size, c.maml.maml_episodes_per_task, c.maml.maml_num_grad_updates),
+            (20, 10, 1)
+        );
+        assert_eq!((c.maml.maml_inner_lr, c.maml.maml_max_kl, c.policy_gamma, c.policy_tau), (0.1, 0.01, 0.99, 1.0));
+        assert_eq!((c.maml.maml_cg_iters, c.maml.maml_max_backtracks, c.maml.maml_backtrack_ratio), (10, 15, 0.8));
+        assert_eq!((c.maml.maml_cg_damping, c.maml.maml_action_scale, c.maml.maml_center_adv), (1e-5, 10.0, true));
+        assert_eq!(c.vae.virtual_dist, VirtualDist::None);
     }
     let err = resolve("maml", None, "native", &["maml_backtrack_ratio=1.0"]).unwrap_err();
     assert_eq!(err.to_string(), "`maml_backtrack_ratio`: must be in (0, 1)");
@@ -164,25 +182,73 @@ fn a_stored_configuration_without_newer_keys_takes_their_defaults_and_unknown_ke
     let map = stored.as_object_mut().unwrap();
     map.retain(|k, _| !k.starts_with("maml_") && k != "imagined_reward_max");
     let read: Stored = serde_json::from_value(serde_json::json!({ "config": stored.clone() })).unwrap();
-    assert_eq!(read.config.maml_hidden_sizes, Config::default().maml_hidden_sizes);
-    assert_eq!(read.config.imagined_reward_max, 10.0);
-    assert_eq!(read.config.vae_mixture_num, 5, "stored keys win");
+    assert_eq!(read.config.maml.maml_hidden_sizes, Config::default().maml.maml_hidden_sizes);
+    assert_eq!(read.config.vae.imagined_reward_max, 10.0);
+    assert_eq!(read.config.vae.vae_mixture_num, 5, "stored keys win");
     stored.as_object_mut().unwrap().insert("no_such_key".into(), 1.into());
     let refused = serde_json::from_value::<Stored>(serde_json::json!({ "config": stored })).err().unwrap();
     assert!(refused.to_string().contains("no_such_key"), "{refused}");
 }
 
 #[test]
+fn a_stored_configuration_holds_the_common_keys_and_only_the_sections_its_algorithm_reads() {
+    let keys = |c: &Config| c.to_table().into_keys().collect::<std::collections::BTreeSet<_>>();
+    let read_back = |value: serde_json::Value| -> Config {
+        serde_json::from_value::<Stored>(serde_json::json!({ "config": value })).unwrap().config
+    };
+    let every_key = keys(&Config::default());
+    let common = ["seed", "max_episode_steps", "policy_gamma", "policy_tau", "num_processes", "num_frames"];
+    for preset in sdvt_core::config::METHOD_PRESETS {
+        let resolved = resolve(preset, None, "native", &[]).unwrap();
+        let stored = keys(&resolved);
+        let sdvt_family = !["maml", "pearl"].contains(&preset);
+        assert!(common.iter().all(|k| stored.contains(*k)), "{preset}: {stored:?}");
+        assert_eq!(stored.contains("latent_dim") && stored.contains("virtual_ratio"), sdvt_family, "{preset}: vae");
+        assert_eq!(stored.contains("lr_policy") && stored.contains("policy_layers"), sdvt_family, "{preset}: ppo");
+        assert_eq!(stored.iter().any(|k| k.starts_with("maml_")), preset == "maml", "{preset}: maml");
+        assert_eq!(stored.iter().any(|k| k.starts_with("pearl_")), preset == "pearl", "{preset}: pearl");
+        assert!(stored.is_subset(&every_key));
+        let again = read_back(serde_json::to_value(&resolved).unwrap());
+        assert_eq!(again, resolved, "{preset}: the stored form reads back as the same configuration");
+
+        // The same run's configuration as files were written before the sections: every key.
+        let mut old = serde_json::to_value(Config::default()).unwrap();
+        for (key, value) in resolved.to_table() {
+            old[key] = value;
+        }
+        let from_old = read_back(old);
+        assert_eq!(keys(&from_old), every_key, "{preset}: an old file reads as reading everything");
+        assert_eq!(
+            from_old.to_table().into_iter().filter(|(k, _)| stored.contains(k)).collect::<Vec<_>>(),
+            resolved.to_table().into_iter().collect::<Vec<_>>(),
+            "{preset}: same values"
+        );
+    }
+}
+
+#[test]
 fn the_pearl_preset_carries_garages_values_and_the_cpu_profile_shrinks_them() {
     let c = resolve("pearl", Some("paper"), "metaworld:ML10", &[]).unwrap();
-    assert_eq!((c.pearl_latent_size, c.pearl_num_train_tasks, c.pearl_meta_batch_size), (7, 10, 16));
-    assert_eq!((c.pearl_encoder_hidden_sizes.clone(), c.pearl_net_hidden_sizes.clone()), (vec![200; 3], vec![300; 3]));
-    assert_eq!((c.pearl_num_initial_steps, c.pearl_num_tasks_sample, c.pearl_num_steps_prior), (4000, 15, 750));
-    assert_eq!((c.pearl_num_extra_rl_steps_posterior, c.pearl_num_steps_per_epoch), (750, 4000));
-    assert_eq!((c.pearl_batch_size, c.pearl_embedding_batch_size, c.pearl_reward_scale), (256, 64, 10.0));
-    assert_eq!((c.pearl_lr, c.pearl_kl_lambda, c.pearl_soft_target_tau, c.policy_gamma), (3e-4, 0.1, 0.005, 0.99));
-    assert_eq!(resolve("pearl", Some("paper"), "metaworld:ML45", &[]).unwrap().pearl_num_train_tasks, 45);
-    assert_eq!(resolve("pearl", Some("paper"), "metaworld:ML1/reach", &[]).unwrap().pearl_num_train_tasks, 50);
+    assert_eq!((c.pearl.pearl_latent_size, c.pearl.pearl_num_train_tasks, c.pearl.pearl_meta_batch_size), (7, 10, 16));
+    assert_eq!(
+        (c.pearl.pearl_encoder_hidden_sizes.clone(), c.pearl.pearl_net_hidden_sizes.clone()),
+        (vec![200; 3], vec![300; 3])
+    );
+    assert_eq!(
+        (c.pearl.pearl_num_initial_steps, c.pearl.pearl_num_tasks_sample, c.pearl.pearl_num_steps_prior),
+        (4000, 15, 750)
+    );
+    assert_eq!((c.pearl.pearl_num_extra_rl_steps_posterior, c.pearl.pearl_num_steps_per_epoch), (750, 4000));
+    assert_eq!(
+        (c.pearl.pearl_batch_size, c.pearl.pearl_embedding_batch_size, c.pearl.pearl_reward_scale),
+        (256, 64, 10.0)
+    );
+    assert_eq!(
+        (c.pearl.pearl_lr, c.pearl.pearl_kl_lambda, c.pearl.pearl_soft_target_tau, c.policy_gamma),
+        (3e-4, 0.1, 0.005, 0.99)
+    );
+    assert_eq!(resolve("pearl", Some("paper"), "metaworld:ML45", &[]).unwrap().pearl.pearl_num_train_tasks, 45);
+    assert_eq!(resolve("pearl", Some("paper"), "metaworld:ML1/reach", &[]).unwrap().pearl.pearl_num_train_tasks, 50);
     let cpu = resolve("pearl", None, "native", &[]).unwrap();
-    assert_eq!((cpu.pearl_net_hidden_sizes.clone(), cpu.pearl_num_steps_per_epoch), (vec![128, 128], 200));
+    assert_eq!((cpu.pearl.pearl_net_hidden_sizes.clone(), cpu.pearl.pearl_num_steps_per_epoch), (vec![128, 128], 200));
 }

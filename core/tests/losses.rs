@@ -204,23 +204,23 @@ fn vae_loss_has_each_presets_terms_and_weights() {
         let m = model(preset, "cpu", &small);
         let batch = tiny_batch(9, 3);
         let noise = VaeNoise::draw(&m.config, 9, 3, Device::Cpu, &mut NoiseStream::new(5));
-        assert_eq!(noise.reward_masks.is_empty(), m.config.dropout_rate == 0.0);
+        assert_eq!(noise.reward_masks.is_empty(), m.config.vae.dropout_rate == 0.0);
         let terms = vae_loss(&m, &batch, &noise);
         let c = &m.config;
-        let mixture = c.vae_mixture;
+        let mixture = c.vae.vae_mixture;
         assert_eq!(terms.gaussian_kl.is_some(), mixture, "{preset}");
         assert_eq!(terms.categorical_kl.is_some(), mixture, "{preset}");
-        assert_eq!(terms.occupancy.is_some(), c.occ_loss_coeff != 0.0, "{preset}");
-        assert_eq!(terms.dispersion.is_some(), c.vae_extrapolate, "{preset}");
+        assert_eq!(terms.occupancy.is_some(), c.vae.occ_loss_coeff != 0.0, "{preset}");
+        assert_eq!(terms.dispersion.is_some(), c.vae.vae_extrapolate, "{preset}");
         assert_eq!(terms.kl_previous.is_some(), !mixture, "{preset}");
         let opt = |x: &Option<Tensor>| x.as_ref().map_or(0.0, scalar);
-        let expected = c.rew_loss_coeff * scalar(&terms.reward)
-            + c.state_loss_coeff * scalar(&terms.state)
-            + c.gauss_loss_coeff * opt(&terms.gaussian_kl)
-            + c.cat_loss_coeff * opt(&terms.categorical_kl)
-            + c.occ_loss_coeff * opt(&terms.occupancy)
-            + c.ext_loss_coeff * opt(&terms.dispersion)
-            + c.kl_weight * opt(&terms.kl_previous);
+        let expected = c.vae.rew_loss_coeff * scalar(&terms.reward)
+            + c.vae.state_loss_coeff * scalar(&terms.state)
+            + c.vae.gauss_loss_coeff * opt(&terms.gaussian_kl)
+            + c.vae.cat_loss_coeff * opt(&terms.categorical_kl)
+            + c.vae.occ_loss_coeff * opt(&terms.occupancy)
+            + c.vae.ext_loss_coeff * opt(&terms.dispersion)
+            + c.vae.kl_weight * opt(&terms.kl_previous);
         let total = scalar(&terms.total);
         assert!(total.is_finite());
         assert!((total - expected).abs() < 1e-3 * expected.abs().max(1.0), "{preset}: {total} vs {expected}");

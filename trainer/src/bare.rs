@@ -77,18 +77,18 @@ pub fn bare_timings(model: &SdvtModel, slots: usize, steps: usize, inference_ste
 
     // PPO passes.
     let rows = (slots * steps) as i64;
-    let per = (rows / c.ppo_num_minibatch.max(1) as i64).max(1);
+    let per = (rows / c.ppo.ppo_num_minibatch.max(1) as i64).max(1);
     let (states, latents, omegas) = (randn(&[per, s]), randn(&[per, 2 * l]), randn(&[per, k]).softmax(-1, Kind::Float));
     let start = Instant::now();
-    for _ in 0..c.ppo_num_epochs * c.ppo_num_minibatch {
+    for _ in 0..c.ppo.ppo_num_epochs * c.ppo.ppo_num_minibatch {
         let (mean, value) = model.policy.forward(&PolicyInput { state: &states, latent: &latents, omega: &omegas });
         (mean.square().mean(Kind::Float) + value.square().mean(Kind::Float)).backward();
     }
     let ppo_s = start.elapsed().as_secs_f64();
 
     // One VAE update's passes.
-    let (t, b) = (steps as i64, c.vae_batch_num_trajs as i64);
-    let (ne, nd) = (c.vae_subsample_elbos as i64, c.vae_subsample_decodes as i64);
+    let (t, b) = (steps as i64, c.vae.vae_batch_num_trajs as i64);
+    let (ne, nd) = (c.vae.vae_subsample_elbos as i64, c.vae.vae_subsample_decodes as i64);
     let start = Instant::now();
     let h0 = Tensor::zeros([b, hd], (Kind::Float, tch::Device::Cpu));
     let hs = model.encoder.gru_sequence(&randn(&[t, b, a]), &randn(&[t, b, s]), &randn(&[t, b, 1]), &h0, None);
@@ -163,8 +163,12 @@ pub struct PearlBareTimings {
 
 pub fn pearl_bare_timings(agent: &sdvt_core::pearl::PearlAgent, slots: usize) -> PearlBareTimings {
     let c = &agent.config;
-    let (s, a, l) = (agent.dims.obs_dim as i64, agent.dims.action_dim as i64, c.pearl_latent_size as i64);
-    let (t, b, n) = (c.pearl_meta_batch_size as i64, c.pearl_batch_size as i64, c.pearl_embedding_batch_size as i64);
+    let (s, a, l) = (agent.dims.obs_dim as i64, agent.dims.action_dim as i64, c.pearl.pearl_latent_size as i64);
+    let (t, b, n) = (
+        c.pearl.pearl_meta_batch_size as i64,
+        c.pearl.pearl_batch_size as i64,
+        c.pearl.pearl_embedding_batch_size as i64,
+    );
     let (obs, z, noise) = (randn(&[slots as i64, s]), randn(&[slots as i64, l]), randn(&[slots as i64, a]));
     let forward_per_step_s = mean_time(200, || {
         let _ = tch::no_grad(|| agent.act(&obs, &z, &noise).action);

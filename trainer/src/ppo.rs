@@ -75,7 +75,7 @@ fn latents_for(
                 &pick(&seq.rewards),
                 &gumbel,
                 &noise,
-                Some(config.tbptt_stepsize),
+                Some(config.vae.tbptt_stepsize),
                 pass,
             );
             let latents = Tensor::cat(&[post.mu.narrow(0, 0, steps), post.logvar.narrow(0, 0, steps)], -1);
@@ -132,11 +132,11 @@ pub fn ppo_update(
     // Old log-probs with the current weights and the new normaliser statistics (ratio 1 at first).
     let old_log_probs =
         tch::no_grad(|| model.policy.log_prob(&policy_pass.action_mean(&model.policy, &whole), &batch.actions));
-    let clip = config.ppo_clip_param;
+    let clip = config.ppo.ppo_clip_param;
     let mut stats = PpoStats::default();
     let mut updates = 0.0;
-    for _epoch in 0..config.ppo_num_epochs {
-        for (rows, slots) in minibatches(batch, config.ppo_num_minibatch, rng) {
+    for _epoch in 0..config.ppo.ppo_num_epochs {
+        for (rows, slots) in minibatches(batch, config.ppo.ppo_num_minibatch, rng) {
             let pick = |x: &Tensor| x.index_select(0, &rows);
             let (latents, gru) = latents_for(model, batch, &rows, &slots, &config, pass);
             let (states, omegas) = (pick(&batch.states), pick(&batch.omegas));
@@ -152,15 +152,15 @@ pub fn ppo_update(
             let huber = |v: &Tensor| v.smooth_l1_loss(&target, Reduction::None, 1.0);
             let value_loss = huber(&value).max_other(&huber(&clipped_value)).mean(Kind::Float) * 0.5;
             let entropy = model.policy.entropy();
-            let loss =
-                &value_loss * config.policy_value_loss_coef + &action_loss - &entropy * config.policy_entropy_coef;
+            let loss = &value_loss * config.ppo.policy_value_loss_coef + &action_loss
+                - &entropy * config.ppo.policy_entropy_coef;
             optimiser.zero_grad();
             loss.backward();
             policy_pass.backward(&model.policy);
             if let Some(tape) = gru {
                 tape.backward();
             }
-            optimiser.clip_grad_norm("", config.policy_max_grad_norm);
+            optimiser.clip_grad_norm("", config.ppo.policy_max_grad_norm);
             optimiser.step();
             stats.value_loss += value_loss.double_value(&[]);
             stats.action_loss += action_loss.double_value(&[]);

@@ -141,7 +141,11 @@ impl RunDir {
     /// returns that iteration.
     pub fn restore<P: Persist>(&self, learner: &mut P) -> anyhow::Result<u64> {
         let (iteration, resume): (u64, ResumeFile<P::State>) = self.newest_resume()?;
-        let sha = learner.load_checkpoint(&self.checkpoint_dir(iteration))?;
+        // Compared before any weight moves, so that a mismatch leaves the learner as it was.
+        let checkpoint_dir = self.checkpoint_dir(iteration);
+        let recorded = sdvt_core::checkpoint::recorded_sha256(&checkpoint_dir)?;
+        self.ensure_same_checkpoint(iteration, &resume.checkpoint_sha256, &recorded)?;
+        let sha = learner.load_checkpoint(&checkpoint_dir)?;
         self.ensure_same_checkpoint(iteration, &resume.checkpoint_sha256, &sha)?;
         let tensors_path = self.resume_dir(iteration).join(RESUME_TENSORS);
         let tensors: HashMap<String, Tensor> = if tensors_path.exists() {

@@ -25,6 +25,16 @@ impl BaselineState {
     pub fn start(rng: &NoiseStream) -> Self {
         Self { iteration: 0, frames: 0, rng: rng.position(), wall_time_s: 0.0 }
     }
+
+    /// The iteration, frames and wall seconds ([`crate::run_dir::Persist::saved_progress`]).
+    pub fn progress(&self) -> (u64, u64, f64) {
+        (self.iteration, self.frames, self.wall_time_s)
+    }
+
+    /// The trainer's stream where this state left it (for resume).
+    pub fn stream(&self) -> NoiseStream {
+        NoiseStream::from_position(self.rng)
+    }
 }
 
 /// Gives the actions of episodes `jobs` (a range of job indices, one wave's) from their

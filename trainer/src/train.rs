@@ -128,19 +128,22 @@ fn flat_variables(model: &SdvtModel, groups: &[ParamGroup]) -> Vec<(String, Tens
 impl Trainer {
     pub fn new(model: SdvtModel, envs: Box<dyn EnvPool>) -> Self {
         let c = model.config.clone();
-        let policy_groups: &[ParamGroup] =
-            if c.rlloss_through_encoder { &[ParamGroup::Policy, ParamGroup::Encoder] } else { &[ParamGroup::Policy] };
-        let policy_optimiser = Adam::new(flat_variables(&model, policy_groups), c.lr_policy, c.policy_eps);
-        let vae_optimiser = (!c.disable_decoder).then(|| {
+        let policy_groups: &[ParamGroup] = if c.vae.rlloss_through_encoder {
+            &[ParamGroup::Policy, ParamGroup::Encoder]
+        } else {
+            &[ParamGroup::Policy]
+        };
+        let policy_optimiser = Adam::new(flat_variables(&model, policy_groups), c.ppo.lr_policy, c.ppo.policy_eps);
+        let vae_optimiser = (!c.vae.disable_decoder).then(|| {
             let groups = [ParamGroup::Encoder, ParamGroup::RewardDecoder, ParamGroup::StateDecoder];
-            Adam::new(flat_variables(&model, &groups), c.lr_vae, 1e-8)
+            Adam::new(flat_variables(&model, &groups), c.vae.lr_vae, 1e-8)
         });
-        let vae_buffer = VaeBuffer::new(c.size_vae_buffer, model.dims.state_dim(), model.dims.action_dim);
+        let vae_buffer = VaeBuffer::new(c.vae.size_vae_buffer, model.dims.state_dim(), model.dims.action_dim);
         let rng = NoiseStream::new(c.seed ^ 0x5d17_7a11_0000_0001);
         let state = TrainState {
             iteration: 0,
             frames: 0,
-            virtual_ratio: c.virtual_ratio,
+            virtual_ratio: c.vae.virtual_ratio,
             rng: rng.position(),
             return_normaliser: ReturnNormaliser::new(),
             ldm_latents: None,
@@ -163,10 +166,10 @@ impl Trainer {
     /// reaches at 2.5e8 frames at this run's last frame.
     fn virtual_ratio_per_frame(&self) -> f64 {
         let c = &self.model.config;
-        if c.scale_virtual_ratio_to_run {
-            c.virtual_ratio_increment * 2.5 / c.num_frames as f64
+        if c.vae.scale_virtual_ratio_to_run {
+            c.vae.virtual_ratio_increment * 2.5 / c.num_frames as f64
         } else {
-            c.virtual_ratio_increment / 1e8
+            c.vae.virtual_ratio_increment / 1e8
         }
     }
 
@@ -178,8 +181,9 @@ impl Trainer {
         let variants = self.envs.benchmark().num_variants as usize;
 
         // 1. Virtual or real: one draw for the whole iteration (the reference's flag).
-        let wants_virtual = c.virtual_dist != VirtualDist::None && self.rng.uniform() < self.state.virtual_ratio as f32;
-        let mut virtual_tasks = match (wants_virtual, c.virtual_dist, &self.state.ldm_latents) {
+        let wants_virtual =
+            c.vae.virtual_dist != VirtualDist::None && self.rng.uniform() < self.state.virtual_ratio as f32;
+        let mut virtual_tasks = match (wants_virtual, c.vae.virtual_dist, &self.state.ldm_latents) {
             (true, VirtualDist::Rms, _) => {
                 let seeds: Vec<u64> = (0..slots).map(|_| self.rng.next_u64()).collect();
                 let composition_mean = self.composition_mean();
@@ -187,7 +191,7 @@ impl Trainer {
             }
             (true, VirtualDist::Ldm, Some(latents)) => {
                 let seeds: Vec<u64> = (0..slots).map(|_| self.rng.next_u64()).collect();
-                let earlier = Tensor::from_slice(latents).reshape([-1, c.latent_dim as i64]);
+                let earlier = Tensor::from_slice(latents).reshape([-1, c.vae.latent_dim as i64]);
                 Some(VirtualTasks::mixtures(&earlier, &seeds))
             }
             _ => None,
@@ -231,7 +235,7 @@ impl Trainer {
             // the VAE learns from real transitions only.
             normaliser.observe(&tr.env_rewards, c.policy_gamma, tr.last);
             let seen: Vec<f32> =
-                rewards.iter().map(|&r| if c.norm_rew_for_policy { normaliser.normalise(r) } else { r }).collect();
+                rewards.iter().map(|&r| if c.ppo.norm_rew_for_policy { normaliser.normalise(r) } else { r }).collect();
             storage.record_rewards(&rewards, &seen, tr.rollout_end, tr.last);
             for (slot, rows) in vae_rows.iter_mut().enumerate() {
                 tr.push_vae_row(slot, rows);
@@ -264,7 +268,7 @@ impl Trainer {
             for episode in &episodes {
                 self.vae_buffer.insert(episode.shallow_clone());
             }
-            if c.virtual_dist == VirtualDist::Ldm {
+            if c.vae.virtual_dist == VirtualDist::Ldm {
                 let latents: Vec<f32> =
                     agents.iter().flat_map(|a| a.belief.as_ref().map(|b| b.mu.clone()).unwrap_or_default()).collect();
                 self.state.ldm_latents = Some(latents);
@@ -274,8 +278,8 @@ impl Trainer {
         // 5. PPO, then the VAE steps, once there is something to learn from.
         let frames_after = self.state.frames + self.frames_per_iteration();
         let mut stats = IterationStats { iteration: self.state.iteration, is_virtual, ..Default::default() };
-        if self.state.iteration > 0 && frames_after >= c.precollect_len {
-            let rewards = if c.norm_rew_for_policy { &storage.rewards_normalised } else { &storage.rewards_raw };
+        if self.state.iteration > 0 && frames_after >= c.vae.precollect_len {
+            let rewards = if c.ppo.norm_rew_for_policy { &storage.rewards_normalised } else { &storage.rewards_raw };
             let returns = gae_returns(
                 rewards,
                 &storage.values,
@@ -286,7 +290,7 @@ impl Trainer {
                 c.policy_tau,
             );
             let (k, l) = (self.model.encoder.num_subtasks, self.model.encoder.latent_dim);
-            let sequences = c.rlloss_through_encoder.then(|| {
+            let sequences = c.vae.rlloss_through_encoder.then(|| {
                 let rows = Tensor::stack(&episodes, 1);
                 EncoderSequences {
                     actions: rows.narrow(-1, state_dim as i64, action_dim as i64),
@@ -343,11 +347,11 @@ impl Trainer {
         let mut sums: BTreeMap<String, f64> = BTreeMap::new();
         let Some(optimiser) = self.vae_optimiser.as_mut() else { return sums };
         let c = self.model.config.clone();
-        if self.vae_buffer.is_empty() || c.num_vae_updates == 0 {
+        if self.vae_buffer.is_empty() || c.vae.num_vae_updates == 0 {
             return sums;
         }
-        for _ in 0..c.num_vae_updates {
-            let batch = self.vae_buffer.sample(c.vae_batch_num_trajs, &mut self.rng);
+        for _ in 0..c.vae.num_vae_updates {
+            let batch = self.vae_buffer.sample(c.vae.vae_batch_num_trajs, &mut self.rng);
             let (steps, count) = (batch.actions.size()[0], batch.actions.size()[1]);
             // Gumbel and z noise, subsampling indices and dropout masks, from the trainer's stream.
             let noise = VaeNoise::draw(&c, steps, count, self.model.device(), &mut self.rng);
@@ -359,7 +363,7 @@ impl Trainer {
             }
             optimiser.step();
             for (name, value) in terms.scalars() {
-                *sums.entry(name.to_string()).or_default() += value / c.num_vae_updates as f64;
+                *sums.entry(name.to_string()).or_default() += value / c.vae.num_vae_updates as f64;
             }
         }
         sums

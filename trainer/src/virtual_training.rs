@@ -89,18 +89,19 @@ impl VirtualTasks {
         let (prev_states, actions, next_states) = (rows(&tr.prev_states), rows(&tr.actions), rows(&tr.next_states));
         let decoder = model.reward_decoder.as_ref().expect("virtual training needs the reward decoder");
         let c = &model.config;
-        let widths = [c.state_embedding_size, c.action_embedding_size, c.state_embedding_size];
+        let widths = [c.vae.state_embedding_size, c.vae.action_embedding_size, c.vae.state_embedding_size];
         let masks: Vec<Tensor> = widths
             .iter()
             .map(|&w| {
-                let flat: Vec<f32> = self.streams.iter_mut().flat_map(|s| s.dropout_mask(w, c.dropout_rate)).collect();
+                let flat: Vec<f32> =
+                    self.streams.iter_mut().flat_map(|s| s.dropout_mask(w, c.vae.dropout_rate)).collect();
                 Tensor::from_slice(&flat).reshape([self.streams.len() as i64, w as i64])
             })
             .collect();
         let r = tch::no_grad(|| {
             let context = decoder.context(&self.latents);
             let rewards = decoder.forward(&context, &next_states, &prev_states, &actions, Dropout::Masks(&masks));
-            rewards.clamp(0.0, c.imagined_reward_max)
+            rewards.clamp(0.0, c.vae.imagined_reward_max)
         });
         Vec::<f32>::try_from(r.flatten(0, -1)).unwrap_or_default()
     }

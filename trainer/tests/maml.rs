@@ -9,6 +9,7 @@ use sdvt_trainer::eval::EvalSetup;
 use sdvt_trainer::maml::eval::evaluate_maml;
 use sdvt_trainer::maml::MamlTrainer;
 use sdvt_trainer::native::NativePool;
+use sdvt_trainer::run::Learner;
 use sdvt_trainer::run_dir::RunInfo;
 use std::process::Command;
 use tch::{Device, Tensor};
@@ -61,7 +62,7 @@ fn only_the_outer_step_changes_theta_and_it_changes_every_tensor() {
     for ((name, a), b) in names.iter().zip(&before).zip(&after) {
         assert!(!a.equal(b), "{name} unchanged by an accepted TRPO step");
     }
-    assert!(stats.trpo.kl_after <= info.config.maml_max_kl);
+    assert!(stats.trpo.kl_after <= info.config.maml.maml_max_kl);
     assert!(stats.trpo.loss_after < stats.trpo.loss_before);
     // Collection and the inner steps alone (no outer step) leave θ alone: run the phases
     // through evaluation, which adapts between rollouts.
@@ -102,7 +103,8 @@ fn evaluation_adapts_between_rollouts_and_is_reproducible() {
     assert_ne!(a.tasks, run(&t.policy, 1).tasks, "another session seed index, other episodes");
 
     // The same θ without inner steps: the first rollout is the same, later ones differ.
-    let frozen_config = Config { maml_num_grad_updates: 0, ..info.config.clone() };
+    let mut frozen_config = info.config.clone();
+    frozen_config.maml.maml_num_grad_updates = 0;
     let frozen = MamlPolicy::new(&frozen_config, info.dims, Device::Cpu, 0);
     tch::no_grad(|| {
         for (dst, src) in frozen.params().iter().zip(t.policy.params()) {
@@ -123,7 +125,7 @@ fn evaluation_adapts_between_rollouts_and_is_reproducible() {
 #[test]
 fn resume_continues_exactly() {
     let dir = tempfile::tempdir().unwrap();
-    let (straight, resumed, _) = common::straight_and_resumed(dir.path(), &info(&[]), (2, 2), trainer);
+    let (straight, resumed, reopened) = common::straight_and_resumed(dir.path(), &info(&[]), (2, 2), trainer);
 
     assert_eq!((straight.state.iteration, straight.state.frames), (resumed.state.iteration, resumed.state.frames));
     assert_eq!(straight.state.rng, resumed.state.rng);
@@ -132,6 +134,18 @@ fn resume_continues_exactly() {
     {
         assert!(a.equal(b), "{name} differs after resume");
     }
+
+    // A resume state that names another checkpoint is refused before any weight moves.
+    let newest = *reopened.complete_iterations().last().unwrap();
+    let state_path = reopened.root.join("resume").join(format!("iter-{newest:06}")).join("state.json");
+    let mut state: serde_json::Value = serde_json::from_slice(&std::fs::read(&state_path).unwrap()).unwrap();
+    state["checkpoint_sha256"] = "0".repeat(64).into();
+    std::fs::write(&state_path, serde_json::to_vec(&state).unwrap()).unwrap();
+    let mut fresh = trainer(&info(&[]));
+    let before = weights(&fresh.policy);
+    let refused = fresh.restore(&reopened).unwrap_err();
+    assert!(refused.to_string().contains("belongs to another checkpoint"), "{refused}");
+    assert!(before.iter().zip(weights(&fresh.policy)).all(|(a, b)| a.equal(&b)), "the refused restore moved weights");
 }
 
 #[test]
@@ -155,6 +169,13 @@ fn the_command_line_trains_resumes_and_evaluates_maml() {
     assert!(final_md.contains("**test mean**"));
 
     let checkpoint = out.join("checkpoints").join("iter-000005");
+    // run.json and the manifest hold the common keys and MAML's, none of the SDVT family's.
+    for (file, pointer) in [(out.join("run.json"), "/config"), (checkpoint.join("manifest.json"), "/config")] {
+        let stored: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+        let config = stored.pointer(pointer).and_then(|c| c.as_object()).unwrap();
+        assert!(config.contains_key("maml_inner_lr") && config.contains_key("policy_tau"), "{file:?}");
+        assert!(!config.keys().any(|k| k == "latent_dim" || k == "lr_policy" || k.starts_with("pearl_")), "{file:?}");
+    }
     let eval = Command::new(bin)
         .args(["eval", "--variants", "2", "--split", "test", "--out"])
         .arg(dir.path().join("eval"))

@@ -85,7 +85,7 @@ fn the_first_iteration_fills_every_buffer_and_a_gradient_step_trains_every_netwo
     let v_before: Vec<Tensor> = t.agent.variables(PearlGroup::V).into_iter().map(|(_, v)| v.detach().copy()).collect();
     let buffers_before: Vec<usize> = t.replay.iter().map(|b| b.len()).collect();
     t.gradient_step();
-    let tau = info.config.pearl_soft_target_tau;
+    let tau = info.config.pearl.pearl_soft_target_tau;
     for ((old_target, (_, target)), (old_v, (_, v))) in before[&PearlGroup::TargetV]
         .iter()
         .zip(t.agent.variables(PearlGroup::TargetV))

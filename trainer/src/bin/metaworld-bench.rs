@@ -285,7 +285,7 @@ fn main() -> anyhow::Result<()> {
             ),
         ),
         ("PPO", ppo / n, bare.ppo_s, "bare policy forward+backward passes"),
-        ("VAE", vae / n, bare.vae_update_s * config.num_vae_updates as f64, "bare GRU and decoder passes"),
+        ("VAE", vae / n, bare.vae_update_s * config.vae.num_vae_updates as f64, "bare GRU and decoder passes"),
     ]);
     Ok(())
 }

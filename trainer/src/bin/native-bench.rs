@@ -210,12 +210,12 @@ fn pearl_end_to_end(version: WorldVersion, iterations: u64, raw_steps_per_s: f64
     println!(
         "PEARL end to end (cpu profile, {} instances sampled, {} gradient steps, one thread): {:.0} frames/s over \
          {iterations} iterations",
-        c.pearl_num_tasks_sample,
-        c.pearl_num_steps_per_epoch,
+        c.pearl.pearl_num_tasks_sample,
+        c.pearl.pearl_num_steps_per_epoch,
         frames * n / wall
     );
     let bare = sdvt_trainer::bare::pearl_bare_timings(&trainer.agent, c.num_processes);
-    let steps_per_episode_round = (frames / c.max_episode_steps as f64 / c.pearl_num_tasks_sample as f64).round();
+    let steps_per_episode_round = (frames / c.max_episode_steps as f64 / c.pearl.pearl_num_tasks_sample as f64).round();
     sdvt_trainer::bare::print_comparison(&[
         (
             "collection",
@@ -226,7 +226,7 @@ fn pearl_end_to_end(version: WorldVersion, iterations: u64, raw_steps_per_s: f64
         (
             "gradient steps",
             update / n,
-            bare.gradient_step_s * c.pearl_num_steps_per_epoch as f64,
+            bare.gradient_step_s * c.pearl.pearl_num_steps_per_epoch as f64,
             "bare forward and backward passes",
         ),
     ]);
@@ -258,16 +258,17 @@ fn maml_end_to_end(version: WorldVersion, iterations: u64, raw_steps_per_s: f64)
     println!(
         "MAML end to end (cpu profile, {} tasks x {} episodes per phase, {} slots, one thread): {:.0} frames/s over \
          {iterations} iterations",
-        c.maml_meta_batch_size,
-        c.maml_episodes_per_task,
+        c.maml.maml_meta_batch_size,
+        c.maml.maml_episodes_per_task,
         c.num_processes,
         frames * n / wall
     );
-    let rows = c.maml_episodes_per_task * c.max_episode_steps;
+    let rows = c.maml.maml_episodes_per_task * c.max_episode_steps;
     let bare = sdvt_trainer::bare::maml_bare_timings(&trainer.policy, c.num_processes, rows);
-    let env_steps_per_phase = (c.maml_meta_batch_size * c.maml_episodes_per_task) as f64 / c.num_processes as f64;
-    let waves = env_steps_per_phase.ceil() * c.max_episode_steps as f64 * (c.maml_num_grad_updates + 1) as f64;
-    let inner_steps = (c.maml_meta_batch_size * c.maml_num_grad_updates) as f64;
+    let env_steps_per_phase =
+        (c.maml.maml_meta_batch_size * c.maml.maml_episodes_per_task) as f64 / c.num_processes as f64;
+    let waves = env_steps_per_phase.ceil() * c.max_episode_steps as f64 * (c.maml.maml_num_grad_updates + 1) as f64;
+    let inner_steps = (c.maml.maml_meta_batch_size * c.maml.maml_num_grad_updates) as f64;
     sdvt_trainer::bare::print_comparison(&[
         (
             "collection",
@@ -279,7 +280,7 @@ fn maml_end_to_end(version: WorldVersion, iterations: u64, raw_steps_per_s: f64)
         (
             "TRPO step",
             update / n,
-            bare.gradient_per_task_s * c.maml_meta_batch_size as f64,
+            bare.gradient_per_task_s * c.maml.maml_meta_batch_size as f64,
             "one bare gradient per task",
         ),
     ]);
@@ -338,7 +339,7 @@ fn trainer_end_to_end(
             "raw env + bare forwards",
         ),
         ("PPO", ppo / n, bare.ppo_s, "bare policy forward+backward passes"),
-        ("VAE", vae / n, bare.vae_update_s * config.num_vae_updates as f64, "bare GRU and decoder passes"),
+        ("VAE", vae / n, bare.vae_update_s * config.vae.num_vae_updates as f64, "bare GRU and decoder passes"),
     ]);
     Ok(())
 }

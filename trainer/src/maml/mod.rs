@@ -77,7 +77,7 @@ impl Persist for MamlTrainer {
     type State = BaselineState;
 
     fn saved_progress(&self) -> (u64, u64, f64) {
-        (self.state.iteration, self.state.frames, self.state.wall_time_s)
+        self.state.progress()
     }
 
     fn resume_state(&self) -> &BaselineState {
@@ -99,7 +99,7 @@ impl Persist for MamlTrainer {
     }
 
     fn load_resume(&mut self, state: BaselineState, _tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
-        self.rng = NoiseStream::from_position(state.rng);
+        self.rng = state.stream();
         self.state = state;
         Ok(())
     }
@@ -128,7 +128,7 @@ pub(crate) fn collect_episodes(
         }
         Tensor::cat(&parts, 0)
     };
-    let scale = config.maml_action_scale;
+    let scale = config.maml.maml_action_scale;
     collect(envs, instances, streams, config.max_episode_steps, deterministic, &mut act, |a| env_action(a, scale))
 }
 
@@ -141,7 +141,10 @@ impl MamlTrainer {
     /// Environment steps per iteration: tasks x episodes x H x (inner steps + 1).
     pub fn frames_per_iteration(&self) -> u64 {
         let c = &self.policy.config;
-        (c.maml_meta_batch_size * c.maml_episodes_per_task * c.max_episode_steps * (c.maml_num_grad_updates + 1)) as u64
+        (c.maml.maml_meta_batch_size
+            * c.maml.maml_episodes_per_task
+            * c.max_episode_steps
+            * (c.maml.maml_num_grad_updates + 1)) as u64
     }
 
     pub fn total_iterations(&self) -> u64 {
@@ -153,7 +156,7 @@ impl MamlTrainer {
         let c = self.policy.config.clone();
         let n_train = self.envs.benchmark().record.train_tasks.len();
         let variants = self.envs.benchmark().num_variants as usize;
-        let (tasks, episodes) = (c.maml_meta_batch_size, c.maml_episodes_per_task);
+        let (tasks, episodes) = (c.maml.maml_meta_batch_size, c.maml.maml_episodes_per_task);
 
         // 1. Task instances.
         let instances: Vec<TaskInstance> = (0..tasks)
@@ -175,7 +178,7 @@ impl MamlTrainer {
             let clock = std::time::Instant::now();
             collected = collect_episodes(self.envs.as_mut(), &jobs, &policy_of, &acting, &mut streams, &c, false)?;
             collect_s += clock.elapsed().as_secs_f64();
-            if phase == c.maml_num_grad_updates {
+            if phase == c.maml.maml_num_grad_updates {
                 break;
             }
             let clock = std::time::Instant::now();
@@ -183,7 +186,7 @@ impl MamlTrainer {
                 batches.push(InnerBatch::new(collected.episodes(task * episodes..(task + 1) * episodes), &c));
                 // The acting parameters of the next phase: θ adapted on every batch so far.
                 let steps: Vec<&InnerBatch> = batches.iter().collect();
-                acting[task] = adapt(&detach_leaves(&theta), &steps, c.maml_inner_lr, false);
+                acting[task] = adapt(&detach_leaves(&theta), &steps, c.maml.maml_inner_lr, false);
             }
             adapt_s += clock.elapsed().as_secs_f64();
             first.get_or_insert(collected);

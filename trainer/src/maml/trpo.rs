@@ -36,7 +36,7 @@ impl TaskBatches {
 
     fn adapted(&self, params: &[Tensor], config: &Config, differentiable: bool) -> Vec<Tensor> {
         let pre: Vec<&InnerBatch> = self.pre.iter().collect();
-        adapt(params, &pre, config.maml_inner_lr, differentiable)
+        adapt(params, &pre, config.maml.maml_inner_lr, differentiable)
     }
 }
 
@@ -112,25 +112,25 @@ pub fn trpo_step(params: &[Tensor], tasks: &[TaskBatches], config: &Config) -> T
     let gradient = flat(&Tensor::run_backward(&[loss], params, true, false));
     // ∇KL stays in the graph, so H v is the gradient of ∇KL · v.
     let kl_gradient = flat(&Tensor::run_backward(&[kl], params, true, true));
-    let damping = config.maml_cg_damping;
+    let damping = config.maml.maml_cg_damping;
     let hessian_product =
         |v: &Tensor| flat(&Tensor::run_backward(&[kl_gradient.dot(v)], params, true, false)) + v * damping;
-    let direction = conjugate_gradient(hessian_product, &gradient, config.maml_cg_iters);
+    let direction = conjugate_gradient(hessian_product, &gradient, config.maml.maml_cg_iters);
     let curvature = dot(&direction, &hessian_product(&direction));
-    let mut scale = (2.0 * config.maml_max_kl / (curvature + 1e-8)).sqrt();
+    let mut scale = (2.0 * config.maml.maml_max_kl / (curvature + 1e-8)).sqrt();
     if !scale.is_finite() {
         scale = 1.0;
     }
     let step = direction * scale;
     let before = tch::no_grad(|| flat(params).copy());
     let mut stats = TrpoStats { loss_before, ..Default::default() };
-    for k in 0..config.maml_max_backtracks {
-        assign(params, &(&before - &step * config.maml_backtrack_ratio.powi(k as i32)));
+    for k in 0..config.maml.maml_max_backtracks {
+        assign(params, &(&before - &step * config.maml.maml_backtrack_ratio.powi(k as i32)));
         stats.backtracks = k + 1;
         let (loss, kl) = objectives(params, tasks, config, false);
         stats.loss_after = f64::try_from(loss).expect("a scalar");
         stats.kl_after = f64::try_from(kl).expect("a scalar");
-        if stats.loss_after < loss_before && stats.kl_after <= config.maml_max_kl {
+        if stats.loss_after < loss_before && stats.kl_after <= config.maml.maml_max_kl {
             stats.accepted = true;
             return stats;
         }

@@ -98,7 +98,7 @@ impl Persist for PearlTrainer {
     const NEWEST_RESUME_ONLY: bool = true;
 
     fn saved_progress(&self) -> (u64, u64, f64) {
-        (self.state.iteration, self.state.frames, self.state.wall_time_s)
+        self.state.progress()
     }
 
     fn resume_state(&self) -> &BaselineState {
@@ -121,7 +121,7 @@ impl Persist for PearlTrainer {
 
     fn load_resume(&mut self, state: BaselineState, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
         self.load_resume_tensors(tensors)?;
-        self.rng = NoiseStream::from_position(state.rng);
+        self.rng = state.stream();
         self.state = state;
         Ok(())
     }
@@ -139,17 +139,20 @@ impl PearlTrainer {
         let n_train = envs.benchmark().record.train_tasks.len();
         let variants = envs.benchmark().num_variants as usize;
         // Instances cycle through the train tasks, each with a variant drawn from the seed.
-        let instances = (0..c.pearl_num_train_tasks)
+        let instances = (0..c.pearl.pearl_num_train_tasks)
             .map(|i| TaskInstance { task: i % n_train, variant: rng.below(variants) as u32 })
             .collect();
         let width = Self::row_width_of(agent.dims);
-        let buffers =
-            || (0..c.pearl_num_train_tasks).map(|_| TransitionBuffer::new(width, c.pearl_replay_buffer_size)).collect();
+        let buffers = || {
+            (0..c.pearl.pearl_num_train_tasks)
+                .map(|_| TransitionBuffer::new(width, c.pearl.pearl_replay_buffer_size))
+                .collect()
+        };
         let optimisers = TRAINED
             .iter()
             .map(|groups| {
                 let vars = groups.iter().flat_map(|&g| agent.variables(g)).collect();
-                (groups[0], Adam::new(vars, c.pearl_lr, 1e-8))
+                (groups[0], Adam::new(vars, c.pearl.pearl_lr, 1e-8))
             })
             .collect();
         let state = BaselineState::start(&rng);
@@ -168,15 +171,15 @@ impl PearlTrainer {
     /// Environment steps of an iteration after the first.
     pub fn frames_per_iteration(&self) -> u64 {
         let c = &self.agent.config;
-        let episodes =
-            self.episodes_for(c.pearl_num_steps_prior) + self.episodes_for(c.pearl_num_extra_rl_steps_posterior);
-        (c.pearl_num_tasks_sample.min(c.pearl_num_train_tasks) * episodes * self.horizon()) as u64
+        let episodes = self.episodes_for(c.pearl.pearl_num_steps_prior)
+            + self.episodes_for(c.pearl.pearl_num_extra_rl_steps_posterior);
+        (c.pearl.pearl_num_tasks_sample.min(c.pearl.pearl_num_train_tasks) * episodes * self.horizon()) as u64
     }
 
     /// The first iteration's extra steps.
     fn initial_frames(&self) -> u64 {
         let c = &self.agent.config;
-        (c.pearl_num_train_tasks * self.episodes_for(c.pearl_num_initial_steps) * self.horizon()) as u64
+        (c.pearl.pearl_num_train_tasks * self.episodes_for(c.pearl.pearl_num_initial_steps) * self.horizon()) as u64
     }
 
     pub fn total_iterations(&self) -> u64 {
@@ -187,7 +190,7 @@ impl PearlTrainer {
     /// `pearl_embedding_batch_size` transitions of its context buffer.
     fn draw_z(&mut self, instances: &[usize], posterior: bool) -> Tensor {
         let c = &self.agent.config;
-        let l = c.pearl_latent_size as i64;
+        let l = c.pearl.pearl_latent_size as i64;
         let noise = self.rng.normal_tensor(&[instances.len() as i64, l]);
         let belief = if posterior {
             let context = self.context_batch(instances);
@@ -200,7 +203,7 @@ impl PearlTrainer {
 
     /// [T, N, S + A + 1] context transitions of the instances' context buffers.
     fn context_batch(&mut self, instances: &[usize]) -> Tensor {
-        let (n, width) = (self.agent.config.pearl_embedding_batch_size, self.context_width());
+        let (n, width) = (self.agent.config.pearl.pearl_embedding_batch_size, self.context_width());
         let mut rows = Vec::with_capacity(instances.len() * n * width);
         for &i in instances {
             let mut sampled = Vec::with_capacity(n * self.row_width());
@@ -259,25 +262,25 @@ impl PearlTrainer {
         // 1. The initial data, with z from the prior.
         if self.state.iteration == 0 {
             let all: Vec<usize> = (0..self.instances.len()).collect();
-            for _ in 0..self.episodes_for(c.pearl_num_initial_steps) {
+            for _ in 0..self.episodes_for(c.pearl.pearl_num_initial_steps) {
                 let z = self.draw_z(&all, false);
                 self.round(&all, &z, true)?;
             }
         }
         // 2. Sampled instances (distinct), prior then posterior episodes.
         let mut pool: Vec<usize> = (0..self.instances.len()).collect();
-        let sampled: Vec<usize> = (0..c.pearl_num_tasks_sample.min(pool.len()))
+        let sampled: Vec<usize> = (0..c.pearl.pearl_num_tasks_sample.min(pool.len()))
             .map(|_| pool.swap_remove(self.rng.below(pool.len())))
             .collect();
         for &i in &sampled {
             self.context[i].clear();
         }
         let (mut prior_returns, mut posterior_returns, mut posterior_success) = (Vec::new(), Vec::new(), Vec::new());
-        for _ in 0..self.episodes_for(c.pearl_num_steps_prior) {
+        for _ in 0..self.episodes_for(c.pearl.pearl_num_steps_prior) {
             let z = self.draw_z(&sampled, false);
             prior_returns.extend(self.round(&sampled, &z, true)?.returns);
         }
-        for episode in 0..self.episodes_for(c.pearl_num_extra_rl_steps_posterior) {
+        for episode in 0..self.episodes_for(c.pearl.pearl_num_extra_rl_steps_posterior) {
             let z = self.draw_z(&sampled, episode > 0);
             let collected = self.round(&sampled, &z, false)?;
             posterior_returns.extend(collected.returns);
@@ -290,8 +293,8 @@ impl PearlTrainer {
 
         // 3. Gradient steps.
         let clock = std::time::Instant::now();
-        let steps = c.pearl_num_steps_per_epoch.max(1) as f64;
-        for _ in 0..c.pearl_num_steps_per_epoch {
+        let steps = c.pearl.pearl_num_steps_per_epoch.max(1) as f64;
+        for _ in 0..c.pearl.pearl_num_steps_per_epoch {
             let losses = self.gradient_step();
             stats.q_loss += losses[0] / steps;
             stats.v_loss += losses[1] / steps;
@@ -314,8 +317,9 @@ impl PearlTrainer {
     /// through the Q loss and the KL. Returns [Q loss, V loss, policy loss, KL].
     pub fn gradient_step(&mut self) -> [f64; 4] {
         let c = self.agent.config.clone();
-        let (t, b) = (c.pearl_meta_batch_size, c.pearl_batch_size);
-        let (s, a, l) = (self.agent.dims.obs_dim as i64, self.agent.dims.action_dim as i64, c.pearl_latent_size as i64);
+        let (t, b) = (c.pearl.pearl_meta_batch_size, c.pearl.pearl_batch_size);
+        let (s, a, l) =
+            (self.agent.dims.obs_dim as i64, self.agent.dims.action_dim as i64, c.pearl.pearl_latent_size as i64);
         let tasks: Vec<usize> = (0..t).map(|_| self.rng.below(self.instances.len())).collect();
         let context = self.context_batch(&tasks);
         let mut rows = Vec::with_capacity(t * b * self.row_width());
@@ -338,12 +342,12 @@ impl PearlTrainer {
 
         // The encoder's KL and the Q losses.
         let kl = posterior.kl_to_prior().sum(Kind::Float);
-        let q_target = &rewards * c.pearl_reward_scale + target_v * c.policy_gamma;
+        let q_target = &rewards * c.pearl.pearl_reward_scale + target_v * c.policy_gamma;
         let q_loss = (&q1 - &q_target).square().mean(Kind::Float) + (&q2 - &q_target).square().mean(Kind::Float);
         for group in [PearlGroup::Encoder, PearlGroup::Q1] {
             self.optimiser(group).zero_grad();
         }
-        (&kl * c.pearl_kl_lambda + &q_loss).backward();
+        (&kl * c.pearl.pearl_kl_lambda + &q_loss).backward();
         for group in [PearlGroup::Q1, PearlGroup::Encoder] {
             self.optimiser(group).step();
         }
@@ -355,7 +359,7 @@ impl PearlTrainer {
         self.optimiser(PearlGroup::V).zero_grad();
         v_loss.backward();
         self.optimiser(PearlGroup::V).step();
-        self.agent.soft_update_target(c.pearl_soft_target_tau);
+        self.agent.soft_update_target(c.pearl.pearl_soft_target_tau);
 
         // The policy.
         let policy_loss = (&new.log_prob - &min_q).mean(Kind::Float);
