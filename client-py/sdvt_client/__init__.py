@@ -19,7 +19,8 @@ from .batch import BatchResult, BatchStepError, SessionBatch
 from .client import Belief, Client, ModelInfo, Session, StepResult
 from .composition import Composition, composition
 from .errors import SdvtError
-from .evaluate import EvalTable, evaluate
+from .eval_table import EvalTable
+from .evaluate import evaluate
 from .local_server import LocalServer
 from .mcap_log import McapRecorder, Recording, read_mcap
 from .rollout import RolloutResult, rollout

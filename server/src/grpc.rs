@@ -10,7 +10,7 @@ use crate::metrics::METRICS;
 use crate::pacing::{BodyPace, BodyTooSlow, PacedBody};
 use crate::proto::policy_service_server::{PolicyService, PolicyServiceServer};
 use crate::proto::{self, StepResponse};
-use crate::service::{self, Service, SESSION_KEY_HEADER};
+use crate::service::{Service, SESSION_KEY_HEADER};
 use crate::validation::Step;
 use futures_util::stream::{FuturesUnordered, Stream, StreamExt};
 use http::{HeaderValue, Request, Response};
@@ -79,7 +79,7 @@ impl GrpcApi {
             act_only: request.act_only,
             terminal_obs_missing: request.terminal_obs_missing,
         };
-        self.service.step(&request.session_id, step).await
+        Ok(self.service.step(&request.session_id, step).await?.into())
     }
 }
 
@@ -93,7 +93,7 @@ impl PolicyService for GrpcApi {
     ) -> Result<GrpcResponse<proto::CreateSessionResponse>, Status> {
         let r = request.into_inner();
         let created = self.service.create_session(&r.model, r.seed, r.deterministic).await.map_err(fail)?;
-        Ok(GrpcResponse::new(created))
+        Ok(GrpcResponse::new(created.into()))
     }
 
     async fn step(&self, request: GrpcRequest<proto::StepRequest>) -> Result<GrpcResponse<StepResponse>, Status> {
@@ -183,7 +183,7 @@ impl PolicyService for GrpcApi {
         &self,
         request: GrpcRequest<proto::GetSessionRequest>,
     ) -> Result<GrpcResponse<proto::SessionInfo>, Status> {
-        Ok(GrpcResponse::new(self.service.get_session(&request.into_inner().session_id).map_err(fail)?))
+        Ok(GrpcResponse::new(self.service.get_session(&request.into_inner().session_id).map_err(fail)?.into()))
     }
 
     async fn snapshot_session(
@@ -192,42 +192,42 @@ impl PolicyService for GrpcApi {
     ) -> Result<GrpcResponse<proto::SnapshotSessionResponse>, Status> {
         let key = request.metadata().get(SESSION_KEY_HEADER).and_then(|v| v.to_str().ok()).map(str::to_owned);
         let snapshot = self.service.snapshot(&request.into_inner().session_id, key.as_deref()).map_err(fail)?;
-        Ok(GrpcResponse::new(snapshot))
+        Ok(GrpcResponse::new(snapshot.into()))
     }
 
     async fn restore_session(
         &self,
         request: GrpcRequest<proto::RestoreSessionRequest>,
     ) -> Result<GrpcResponse<proto::RestoreSessionResponse>, Status> {
-        Ok(GrpcResponse::new(self.service.restore(&request.into_inner().snapshot).map_err(fail)?))
+        Ok(GrpcResponse::new(self.service.restore(&request.into_inner().snapshot).map_err(fail)?.into()))
     }
 
     async fn close_session(
         &self,
         request: GrpcRequest<proto::CloseSessionRequest>,
     ) -> Result<GrpcResponse<proto::CloseSessionResponse>, Status> {
-        Ok(GrpcResponse::new(self.service.close(&request.into_inner().session_id).map_err(fail)?))
+        Ok(GrpcResponse::new(self.service.close(&request.into_inner().session_id).map_err(fail)?.into()))
     }
 
     async fn list_models(
         &self,
         _request: GrpcRequest<proto::ListModelsRequest>,
     ) -> Result<GrpcResponse<proto::ListModelsResponse>, Status> {
-        Ok(GrpcResponse::new(self.service.list_models()))
+        Ok(GrpcResponse::new(self.service.list_models().into()))
     }
 
     async fn get_model(
         &self,
         request: GrpcRequest<proto::GetModelRequest>,
     ) -> Result<GrpcResponse<proto::ModelInfo>, Status> {
-        Ok(GrpcResponse::new(self.service.get_model(&request.into_inner().model).map_err(fail)?))
+        Ok(GrpcResponse::new(self.service.get_model(&request.into_inner().model).map_err(fail)?.into()))
     }
 
     async fn reload_model(
         &self,
         request: GrpcRequest<proto::ReloadModelRequest>,
     ) -> Result<GrpcResponse<proto::ModelInfo>, Status> {
-        Ok(GrpcResponse::new(self.service.reload_model(&request.into_inner().model).await.map_err(fail)?))
+        Ok(GrpcResponse::new(self.service.reload_model(&request.into_inner().model).await.map_err(fail)?.into()))
     }
 
     async fn compute_composition(
@@ -237,12 +237,7 @@ impl PolicyService for GrpcApi {
         let r = request.into_inner();
         let records = r.steps.into_iter().map(record).collect();
         let c = self.service.compose(&r.model, records, r.seed, r.top, "steps").await.map_err(fail)?;
-        Ok(GrpcResponse::new(proto::ComputeCompositionResponse {
-            beliefs: c.beliefs.iter().map(service::belief).collect(),
-            composition: c.composition,
-            top_subtasks: c.top.into_iter().map(|(index, weight)| proto::SubtaskWeight { index, weight }).collect(),
-            checkpoint_sha256: c.checkpoint_sha256,
-        }))
+        Ok(GrpcResponse::new(c.into()))
     }
 }
 

@@ -25,6 +25,7 @@ pub mod logging;
 pub mod metrics;
 pub mod models;
 pub mod pacing;
+pub mod replies;
 pub mod rest;
 pub mod service;
 pub mod sessions;

@@ -7,7 +7,7 @@
 //! that model or any other).
 
 use crate::errors::{quoted, ApiError};
-use crate::proto;
+use crate::replies::ModelReply;
 use sdvt_core::baselines::BaselineModel;
 use sdvt_core::checkpoint::{BaselineManifest, Checkpoint, CheckpointInfo, BASELINE_PRESETS};
 use sdvt_core::protocol::DenseModel;
@@ -166,7 +166,7 @@ impl ModelEntry {
         self.open_sessions.load(Ordering::Relaxed)
     }
 
-    pub fn info(&self) -> proto::ModelInfo {
+    pub fn info(&self) -> ModelReply {
         model_info(&self.current(), self.open_sessions())
     }
 }
@@ -228,26 +228,26 @@ impl Registry {
     }
 }
 
-pub fn model_info(meta: &ModelMeta, open_sessions: u64) -> proto::ModelInfo {
-    let m = meta;
-    proto::ModelInfo {
+pub fn model_info(meta: &ModelMeta, open_sessions: u64) -> ModelReply {
+    let (source, benchmark) = (&meta.info.source, &meta.info.benchmark);
+    ModelReply {
         id: meta.id.clone(),
         checkpoint_path: meta.path.display().to_string(),
         checkpoint_sha256: meta.sha256.clone(),
-        preset: m.info.source.preset.clone(),
-        profile: m.info.source.profile.clone(),
+        preset: source.preset.clone(),
+        profile: source.profile.clone(),
         obs_dim: meta.dims.obs_dim as u32,
         action_dim: meta.dims.action_dim as u32,
         num_subtasks: meta.num_subtasks as u32,
         latent_dim: meta.latent_dim as u32,
-        benchmark: m.info.benchmark.name.clone(),
-        benchmark_seed: m.info.benchmark.seed,
-        train_tasks: m.info.benchmark.train_tasks.clone(),
-        test_tasks: m.info.benchmark.test_tasks.clone(),
-        versions: m.info.benchmark.versions.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
-        frames: m.info.frames,
-        max_episode_steps: m.config.max_episode_steps as u32,
-        max_rollouts_per_task: m.config.max_rollouts_per_task as u32,
+        benchmark: benchmark.name.clone(),
+        benchmark_seed: benchmark.seed,
+        train_tasks: benchmark.train_tasks.clone(),
+        test_tasks: benchmark.test_tasks.clone(),
+        versions: benchmark.versions.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
+        frames: meta.info.frames,
+        max_episode_steps: meta.config.max_episode_steps as u32,
+        max_rollouts_per_task: meta.config.max_rollouts_per_task as u32,
         manifest_json: meta.manifest_json.clone(),
         open_sessions,
     }

@@ -9,7 +9,10 @@ use crate::errors::{quoted, ApiError, Code};
 use crate::logging;
 use crate::metrics::{Port, METRICS};
 use crate::pacing::{BodyPace, BodyTooSlow, PacedBody};
-use crate::proto;
+use crate::replies::{
+    Composition, ModelReply, ModelsReply, SessionClosed, SessionCreated, SessionRestored, SessionState, SnapshotTaken,
+    StepTaken,
+};
 use crate::service::{Service, SESSION_KEY_HEADER};
 use crate::validation::{integer, Step};
 use axum::body::{Body, Bytes};
@@ -29,7 +32,6 @@ use hyper_util::service::TowerToHyperService;
 use sdvt_core::protocol::StepRecord;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
 use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
@@ -169,147 +171,6 @@ pub struct CompositionBody {
 // ---- response bodies ----
 
 #[derive(Debug, Serialize)]
-pub struct BeliefJson {
-    pub omega_y: Vec<f32>,
-    pub mu_z: Vec<f32>,
-    pub logvar_z: Vec<f32>,
-}
-
-impl From<proto::Belief> for BeliefJson {
-    fn from(b: proto::Belief) -> Self {
-        Self { omega_y: b.omega_y, mu_z: b.mu_z, logvar_z: b.logvar_z }
-    }
-}
-
-fn belief(b: Option<proto::Belief>) -> Option<BeliefJson> {
-    b.map(BeliefJson::from)
-}
-
-#[derive(Debug, Serialize)]
-pub struct ModelJson {
-    pub id: String,
-    pub checkpoint_path: String,
-    pub checkpoint_sha256: String,
-    pub preset: String,
-    pub profile: String,
-    pub obs_dim: u32,
-    pub action_dim: u32,
-    pub num_subtasks: u32,
-    pub latent_dim: u32,
-    pub benchmark: String,
-    pub benchmark_seed: u64,
-    pub train_tasks: Vec<String>,
-    pub test_tasks: Vec<String>,
-    pub versions: BTreeMap<String, String>,
-    pub frames: u64,
-    pub max_episode_steps: u32,
-    pub max_rollouts_per_task: u32,
-    /// The checkpoint's manifest.json, as JSON.
-    pub manifest: serde_json::Value,
-    pub open_sessions: u64,
-}
-
-impl From<proto::ModelInfo> for ModelJson {
-    fn from(m: proto::ModelInfo) -> Self {
-        Self {
-            manifest: serde_json::from_str(&m.manifest_json).unwrap_or(serde_json::Value::Null),
-            id: m.id,
-            checkpoint_path: m.checkpoint_path,
-            checkpoint_sha256: m.checkpoint_sha256,
-            preset: m.preset,
-            profile: m.profile,
-            obs_dim: m.obs_dim,
-            action_dim: m.action_dim,
-            num_subtasks: m.num_subtasks,
-            latent_dim: m.latent_dim,
-            benchmark: m.benchmark,
-            benchmark_seed: m.benchmark_seed,
-            train_tasks: m.train_tasks,
-            test_tasks: m.test_tasks,
-            versions: m.versions.into_iter().collect(),
-            frames: m.frames,
-            max_episode_steps: m.max_episode_steps,
-            max_rollouts_per_task: m.max_rollouts_per_task,
-            open_sessions: m.open_sessions,
-        }
-    }
-}
-
-#[derive(Debug, Serialize)]
-pub struct CreateSessionJson {
-    pub session_id: String,
-    pub epoch: u64,
-    pub prior: Option<BeliefJson>,
-    pub model: Option<ModelJson>,
-}
-
-#[derive(Debug, Serialize)]
-pub struct StepJson {
-    pub session_id: String,
-    pub seq: u64,
-    pub action: Vec<f32>,
-    pub action_raw: Vec<f32>,
-    pub belief: Option<BeliefJson>,
-    pub steps: u64,
-    pub rollouts: u64,
-    pub finished: bool,
-}
-
-#[derive(Debug, Serialize)]
-pub struct SessionJson {
-    pub session_id: String,
-    pub model: String,
-    pub checkpoint_sha256: String,
-    pub epoch: u64,
-    pub next_seq: u64,
-    pub steps: u64,
-    pub rollouts: u64,
-    pub finished: bool,
-    pub deterministic: bool,
-    pub belief: Option<BeliefJson>,
-    pub idle_seconds: f64,
-}
-
-#[derive(Debug, Serialize)]
-pub struct SnapshotJson {
-    /// The snapshot bytes, base64 (standard alphabet, padded).
-    pub snapshot: String,
-    pub epoch: u64,
-}
-
-#[derive(Debug, Serialize)]
-pub struct RestoreJson {
-    pub session_id: String,
-    pub epoch: u64,
-    pub next_seq: u64,
-}
-
-#[derive(Debug, Serialize)]
-pub struct CloseJson {
-    pub steps: u64,
-    pub rollouts: u64,
-}
-
-#[derive(Debug, Serialize)]
-pub struct ModelsJson {
-    pub models: Vec<ModelJson>,
-}
-
-#[derive(Debug, Serialize)]
-pub struct SubtaskWeightJson {
-    pub index: u32,
-    pub weight: f32,
-}
-
-#[derive(Debug, Serialize)]
-pub struct CompositionJson {
-    pub beliefs: Vec<BeliefJson>,
-    pub composition: Vec<f32>,
-    pub top_subtasks: Vec<SubtaskWeightJson>,
-    pub checkpoint_sha256: String,
-}
-
-#[derive(Debug, Serialize)]
 pub struct StatusJson {
     pub status: &'static str,
 }
@@ -346,8 +207,8 @@ async fn metrics(State(state): State<AppState>) -> Response {
     ([(header::CONTENT_TYPE, crate::metrics::CONTENT_TYPE)], text).into_response()
 }
 
-async fn list_models(State(state): State<AppState>) -> Json<ModelsJson> {
-    Json(ModelsJson { models: state.service.list_models().models.into_iter().map(ModelJson::from).collect() })
+async fn list_models(State(state): State<AppState>) -> Json<ModelsReply> {
+    Json(state.service.list_models())
 }
 
 /// The 405 error: `method` is not taken on `path`; `hint` says what is.
@@ -373,11 +234,15 @@ fn model_segment_allows(segment: &str) -> &'static str {
 }
 
 /// `GET /v1/models/{id}`; `{id}:reload` is an action, for POST only.
-async fn get_model(State(state): State<AppState>, Segment(id): Segment, uri: Uri) -> Result<Json<ModelJson>, Response> {
+async fn get_model(
+    State(state): State<AppState>,
+    Segment(id): Segment,
+    uri: Uri,
+) -> Result<Json<ModelReply>, Response> {
     if model_segment_allows(&id) == "POST" {
         return Err(method_not_allowed(&Method::GET, uri.path(), "POST"));
     }
-    Ok(Json(state.service.get_model(&id).map_err(IntoResponse::into_response)?.into()))
+    Ok(Json(state.service.get_model(&id).map_err(IntoResponse::into_response)?))
 }
 
 /// `POST /v1/models/{id}:reload` (the `:reload` suffix is part of the path segment).
@@ -385,11 +250,9 @@ async fn model_action(
     State(state): State<AppState>,
     Segment(segment): Segment,
     uri: Uri,
-) -> Result<Json<ModelJson>, Response> {
+) -> Result<Json<ModelReply>, Response> {
     match segment.rsplit_once(':') {
-        Some((id, "reload")) => {
-            Ok(Json(state.service.reload_model(id).await.map_err(IntoResponse::into_response)?.into()))
-        }
+        Some((id, "reload")) => Ok(Json(state.service.reload_model(id).await.map_err(IntoResponse::into_response)?)),
         // A model itself takes only GET.
         None => Err(method_not_allowed(&Method::POST, uri.path(), model_segment_allows(&segment))),
         Some(_) => Err(ApiError::new(
@@ -412,81 +275,43 @@ async fn other_method(method: Method, uri: Uri) -> Response {
 async fn compositions(
     State(state): State<AppState>,
     JsonBody(body): JsonBody<CompositionBody>,
-) -> ApiResult<CompositionJson> {
-    let c = state.service.compose(&body.model, body.trajectory, body.seed, body.top, "trajectory").await?;
-    Ok(Json(CompositionJson {
-        beliefs: c.beliefs.iter().map(|b| crate::service::belief(b).into()).collect(),
-        composition: c.composition,
-        top_subtasks: c.top.into_iter().map(|(index, weight)| SubtaskWeightJson { index, weight }).collect(),
-        checkpoint_sha256: c.checkpoint_sha256,
-    }))
+) -> ApiResult<Composition> {
+    Ok(Json(state.service.compose(&body.model, body.trajectory, body.seed, body.top, "trajectory").await?))
 }
 
 async fn create_session(
     State(state): State<AppState>,
     JsonBody(body): JsonBody<CreateSessionBody>,
-) -> ApiResult<CreateSessionJson> {
-    let r = state.service.create_session(&body.model, body.seed, body.deterministic).await?;
-    Ok(Json(CreateSessionJson {
-        session_id: r.session_id,
-        epoch: r.epoch,
-        prior: belief(r.prior),
-        model: r.model.map(ModelJson::from),
-    }))
+) -> ApiResult<SessionCreated> {
+    Ok(Json(state.service.create_session(&body.model, body.seed, body.deterministic).await?))
 }
 
 async fn step(
     State(state): State<AppState>,
     Segment(id): Segment,
     JsonBody(step): JsonBody<Step>,
-) -> ApiResult<StepJson> {
-    let r = state.service.step(&id, step).await?;
-    Ok(Json(StepJson {
-        session_id: r.session_id,
-        seq: r.seq,
-        action: r.action,
-        action_raw: r.action_raw,
-        belief: belief(r.belief),
-        steps: r.steps,
-        rollouts: r.rollouts,
-        finished: r.finished,
-    }))
+) -> ApiResult<StepTaken> {
+    Ok(Json(state.service.step(&id, step).await?))
 }
 
-async fn get_session(State(state): State<AppState>, Segment(id): Segment) -> ApiResult<SessionJson> {
-    let s = state.service.get_session(&id)?;
-    Ok(Json(SessionJson {
-        session_id: s.session_id,
-        model: s.model,
-        checkpoint_sha256: s.checkpoint_sha256,
-        epoch: s.epoch,
-        next_seq: s.next_seq,
-        steps: s.steps,
-        rollouts: s.rollouts,
-        finished: s.finished,
-        deterministic: s.deterministic,
-        belief: belief(s.belief),
-        idle_seconds: s.idle_seconds,
-    }))
+async fn get_session(State(state): State<AppState>, Segment(id): Segment) -> ApiResult<SessionState> {
+    Ok(Json(state.service.get_session(&id)?))
 }
 
-async fn snapshot(State(state): State<AppState>, headers: HeaderMap, Segment(id): Segment) -> ApiResult<SnapshotJson> {
+async fn snapshot(State(state): State<AppState>, headers: HeaderMap, Segment(id): Segment) -> ApiResult<SnapshotTaken> {
     let key = headers.get(SESSION_KEY_HEADER).and_then(|v| v.to_str().ok());
-    let s = state.service.snapshot(&id, key)?;
-    Ok(Json(SnapshotJson { snapshot: base64::engine::general_purpose::STANDARD.encode(&s.snapshot), epoch: s.epoch }))
+    Ok(Json(state.service.snapshot(&id, key)?))
 }
 
-async fn restore(State(state): State<AppState>, JsonBody(body): JsonBody<RestoreBody>) -> ApiResult<RestoreJson> {
+async fn restore(State(state): State<AppState>, JsonBody(body): JsonBody<RestoreBody>) -> ApiResult<SessionRestored> {
     let bytes = base64::engine::general_purpose::STANDARD
         .decode(body.snapshot.trim())
         .map_err(|e| ApiError::invalid("snapshot", format!("`snapshot` is not base64: {e}")))?;
-    let r = state.service.restore(&bytes)?;
-    Ok(Json(RestoreJson { session_id: r.session_id, epoch: r.epoch, next_seq: r.next_seq }))
+    Ok(Json(state.service.restore(&bytes)?))
 }
 
-async fn close_session(State(state): State<AppState>, Segment(id): Segment) -> ApiResult<CloseJson> {
-    let r = state.service.close(&id)?;
-    Ok(Json(CloseJson { steps: r.steps, rollouts: r.rollouts }))
+async fn close_session(State(state): State<AppState>, Segment(id): Segment) -> ApiResult<SessionClosed> {
+    Ok(Json(state.service.close(&id)?))
 }
 
 async fn not_found(request: Request) -> ApiError {

@@ -1,15 +1,19 @@
-//! The serving API, independent of the transport: both gRPC and REST call these methods and
-//! only convert messages. Results are the wire messages of `proto/sdvt/v1/policy.proto`.
+//! The serving API, independent of the transport: both gRPC and REST call these methods. The
+//! answers are the transport-free shapes of `replies.rs`, which REST serialises and gRPC
+//! converts into its messages.
 
 use crate::engine::{Engine, StepJob};
 use crate::errors::{quoted, ApiError};
 use crate::metrics::{ObserveDuration, METRICS};
 use crate::models::{model_info, Registry, SessionModel};
-use crate::proto;
+use crate::replies::{
+    BeliefReply, Composition, ModelReply, ModelsReply, SessionClosed, SessionCreated, SessionRestored, SessionState,
+    SnapshotTaken, StepTaken, SubtaskWeight,
+};
 use crate::sessions::{abort_step, lock, new_session_id, Session, SessionStore};
 use crate::snapshot::{SnapshotKey, SnapshotV1};
 use crate::validation::{check_step, InputLimits, Step};
-use sdvt_core::protocol::{Belief, StepRecord};
+use sdvt_core::protocol::StepRecord;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
@@ -28,21 +32,6 @@ pub struct Service {
     pub limits: InputLimits,
     pub snapshot_key: SnapshotKey,
     ready: AtomicBool,
-}
-
-pub fn belief(b: &Belief) -> proto::Belief {
-    proto::Belief { omega_y: b.omega.clone(), mu_z: b.mu.clone(), logvar_z: b.logvar.clone() }
-}
-
-/// A composition computed from a recorded trajectory.
-pub struct Composition {
-    pub beliefs: Vec<Belief>,
-    pub composition: Vec<f32>,
-    /// (subtask index, weight), heaviest first.
-    pub top: Vec<(u32, f32)>,
-    /// The checkpoint whose weights computed it, so that a client can check it is the one
-    /// that played the trajectory.
-    pub checkpoint_sha256: String,
 }
 
 impl Service {
@@ -69,7 +58,7 @@ impl Service {
         model: &str,
         seed: u64,
         deterministic: bool,
-    ) -> Result<proto::CreateSessionResponse, ApiError> {
+    ) -> Result<SessionCreated, ApiError> {
         let entry = self.registry.get(model, "model")?;
         if !self.sessions.has_room() {
             return Err(self.sessions.full());
@@ -90,10 +79,10 @@ impl Service {
         let id = session.id.clone();
         self.sessions.insert(session)?;
         METRICS.sessions_created_total.inc();
-        Ok(proto::CreateSessionResponse { session_id: id, epoch: 1, prior: Some(belief(&prior)), model: Some(info) })
+        Ok(SessionCreated { session_id: id, epoch: 1, prior: BeliefReply::from(&prior), model: info })
     }
 
-    pub async fn step(&self, session_id: &str, step: Step) -> Result<proto::StepResponse, ApiError> {
+    pub async fn step(&self, session_id: &str, step: Step) -> Result<StepTaken, ApiError> {
         let received = Instant::now();
         let cell = self.sessions.get(session_id)?;
         let (reply, rx) = oneshot::channel();
@@ -121,22 +110,22 @@ impl Service {
         let reply = rx.await.map_err(|_| ApiError::unavailable())??;
         METRICS.step_latency.observe_duration(received.elapsed());
         let outcome = reply.outcome;
-        Ok(proto::StepResponse {
+        Ok(StepTaken {
             session_id: session_id.to_owned(),
             seq: reply.seq,
             action: outcome.action_clipped.unwrap_or_default(),
             action_raw: outcome.action.unwrap_or_default(),
-            belief: Some(belief(&outcome.belief)),
+            belief: BeliefReply::from(&outcome.belief),
             steps: reply.steps,
             rollouts: reply.rollouts,
             finished: reply.finished,
         })
     }
 
-    pub fn get_session(&self, session_id: &str) -> Result<proto::SessionInfo, ApiError> {
+    pub fn get_session(&self, session_id: &str) -> Result<SessionState, ApiError> {
         let cell = self.sessions.get(session_id)?;
         let s = lock(&cell);
-        Ok(proto::SessionInfo {
+        Ok(SessionState {
             session_id: s.id.clone(),
             model: s.model.meta.id.clone(),
             checkpoint_sha256: s.model.meta.sha256.clone(),
@@ -146,7 +135,7 @@ impl Service {
             rollouts: s.agent.rollouts,
             finished: s.agent.finished,
             deterministic: s.agent.deterministic,
-            belief: s.agent.belief.as_ref().map(belief),
+            belief: s.agent.belief.as_ref().map(BeliefReply::from),
             idle_seconds: s.last_active.elapsed().as_secs_f64(),
         })
     }
@@ -154,11 +143,7 @@ impl Service {
     /// The session's state after its last completed step (a step in flight is not in it, and
     /// the snapshot's next_seq says so).
     /// The session's snapshot, carrying `routing_key` (the caller's, for its restore).
-    pub fn snapshot(
-        &self,
-        session_id: &str,
-        routing_key: Option<&str>,
-    ) -> Result<proto::SnapshotSessionResponse, ApiError> {
+    pub fn snapshot(&self, session_id: &str, routing_key: Option<&str>) -> Result<SnapshotTaken, ApiError> {
         if routing_key.is_some_and(|key| key.len() > MAX_ROUTING_KEY_BYTES) {
             let message = format!("the routing key is longer than {MAX_ROUTING_KEY_BYTES} bytes");
             return Err(ApiError::invalid(SESSION_KEY_HEADER, message));
@@ -167,12 +152,12 @@ impl Service {
         let s = lock(&cell);
         let (agent, baseline) = (&s.agent, s.baseline.as_ref());
         let snapshot = SnapshotV1::capture(&s.id, &s.model.meta, agent, baseline, s.epoch, s.next_seq, routing_key);
-        Ok(proto::SnapshotSessionResponse { snapshot: snapshot.encode(&self.snapshot_key), epoch: s.epoch })
+        Ok(SnapshotTaken { snapshot: snapshot.encode(&self.snapshot_key), epoch: s.epoch })
     }
 
     /// Recreate a session from a snapshot under its id, at an epoch above both the snapshot's
     /// and that of any open session with the id (whose clients are then stale).
-    pub fn restore(&self, bytes: &[u8]) -> Result<proto::RestoreSessionResponse, ApiError> {
+    pub fn restore(&self, bytes: &[u8]) -> Result<SessionRestored, ApiError> {
         let snap = SnapshotV1::decode(bytes, &self.snapshot_key)?;
         if snap.session_id.is_empty() || snap.session_id.len() > 128 {
             return Err(ApiError::invalid("snapshot", "the snapshot's session id is malformed"));
@@ -211,25 +196,25 @@ impl Service {
         };
         let epoch = self.sessions.restore(session)?;
         METRICS.sessions_restored_total.inc();
-        Ok(proto::RestoreSessionResponse { session_id: snap.session_id, epoch, next_seq: snap.next_seq })
+        Ok(SessionRestored { session_id: snap.session_id, epoch, next_seq: snap.next_seq })
     }
 
-    pub fn close(&self, session_id: &str) -> Result<proto::CloseSessionResponse, ApiError> {
+    pub fn close(&self, session_id: &str) -> Result<SessionClosed, ApiError> {
         let (steps, rollouts) = self.sessions.close(session_id)?;
         METRICS.sessions_closed_total.inc();
-        Ok(proto::CloseSessionResponse { steps, rollouts })
+        Ok(SessionClosed { steps, rollouts })
     }
 
-    pub fn list_models(&self) -> proto::ListModelsResponse {
-        proto::ListModelsResponse { models: self.registry.entries().map(|e| e.info()).collect() }
+    pub fn list_models(&self) -> ModelsReply {
+        ModelsReply { models: self.registry.entries().map(|e| e.info()).collect() }
     }
 
-    pub fn get_model(&self, id: &str) -> Result<proto::ModelInfo, ApiError> {
+    pub fn get_model(&self, id: &str) -> Result<ModelReply, ApiError> {
         Ok(self.registry.get(id, "model")?.info())
     }
 
     /// Reload one model's checkpoint from its directory. Its open sessions keep their weights.
-    pub async fn reload_model(&self, id: &str) -> Result<proto::ModelInfo, ApiError> {
+    pub async fn reload_model(&self, id: &str) -> Result<ModelReply, ApiError> {
         let entry = self.registry.get(id, "model")?;
         let _guard = entry.reload_lock.lock().await;
         let meta = self.engine.load(&entry.id, entry.path.clone()).await?;
@@ -266,10 +251,12 @@ impl Service {
         let checkpoint_sha256 = generation.sha256.clone();
         let beliefs = self.engine.compose(generation, records, seed, field).await?;
         let composition = beliefs.last().map(|b| b.omega.clone()).unwrap_or_default();
-        let mut top_list: Vec<(u32, f32)> = composition.iter().enumerate().map(|(i, &w)| (i as u32, w)).collect();
-        top_list.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-        top_list.truncate(if top == 0 { DEFAULT_TOP } else { top } as usize);
-        Ok(Composition { beliefs, composition, top: top_list, checkpoint_sha256 })
+        let mut top_subtasks: Vec<SubtaskWeight> =
+            composition.iter().enumerate().map(|(i, &weight)| SubtaskWeight { index: i as u32, weight }).collect();
+        top_subtasks.sort_by(|a, b| b.weight.total_cmp(&a.weight).then(a.index.cmp(&b.index)));
+        top_subtasks.truncate(if top == 0 { DEFAULT_TOP } else { top } as usize);
+        let beliefs = beliefs.iter().map(BeliefReply::from).collect();
+        Ok(Composition { beliefs, composition, top_subtasks, checkpoint_sha256 })
     }
 
     /// The exposition text of /metrics.

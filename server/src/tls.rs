@@ -36,12 +36,27 @@ impl Acceptors {
     }
 }
 
+/// The crypto provider of the server and of its tools' clients: ring, which rustls 0.23.48
+/// deprecated for lacking post-quantum key exchange (classical X25519 and ECDHE remain); its
+/// alternative, aws-lc-rs, builds a C library of its own.
+pub fn provider() -> Arc<rustls::crypto::CryptoProvider> {
+    #[allow(deprecated)]
+    Arc::new(rustls::crypto::ring::default_provider())
+}
+
+/// The certificates of the PEM file `path` as trust roots; errors name `flag` and the file.
+pub fn read_roots(path: &Path, flag: &str) -> anyhow::Result<RootCertStore> {
+    let mut roots = RootCertStore::empty();
+    let context = || format!("{flag} {}", path.display());
+    for cert in CertificateDer::pem_file_iter(path).with_context(context)? {
+        roots.add(cert.with_context(context)?).with_context(context)?;
+    }
+    Ok(roots)
+}
+
 /// Reads the files and builds both ports' acceptors; errors name the file and the flag.
 pub fn acceptors(files: &TlsFiles) -> anyhow::Result<Acceptors> {
-    // ring, which rustls 0.23.48 deprecated for lacking post-quantum key exchange (classical
-    // X25519 and ECDHE remain): its alternative, aws-lc-rs, builds a C library of its own.
-    #[allow(deprecated)]
-    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    let provider = provider();
     let chain: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(files.cert)
         .and_then(|certs| certs.collect())
         .with_context(|| format!("--tls-cert {}", files.cert.display()))?;
@@ -52,13 +67,10 @@ pub fn acceptors(files: &TlsFiles) -> anyhow::Result<Acceptors> {
         .context("TLS protocol versions")?;
     let builder = match files.client_ca {
         Some(path) => {
-            let mut roots = RootCertStore::empty();
-            let context = || format!("--tls-client-ca {}", path.display());
-            for cert in CertificateDer::pem_file_iter(path).with_context(context)? {
-                roots.add(cert.with_context(context)?).with_context(context)?;
-            }
-            let verifier =
-                WebPkiClientVerifier::builder_with_provider(Arc::new(roots), provider).build().with_context(context)?;
+            let roots = read_roots(path, "--tls-client-ca")?;
+            let verifier = WebPkiClientVerifier::builder_with_provider(Arc::new(roots), provider)
+                .build()
+                .with_context(|| format!("--tls-client-ca {}", path.display()))?;
             builder.with_client_cert_verifier(verifier)
         }
         None => builder.with_no_client_auth(),

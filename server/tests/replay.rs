@@ -7,13 +7,18 @@ mod common;
 use common::{assert_belief, assert_close, Server};
 use sdvt_core::checkpoint;
 use sdvt_core::noise::session_seed;
-use sdvt_core::protocol::{AgentState, StepOutcome};
+use sdvt_core::protocol::{AgentState, Belief, StepOutcome};
 use sdvt_core::{BenchmarkSpec, Config, Dims, SdvtModel};
 use sdvt_server::proto;
-use sdvt_server::service::belief;
+use sdvt_server::replies::BeliefReply;
 use sdvt_trainer::env::{EnvPool, TaskInstance};
 use sdvt_trainer::native::NativePool;
 use sdvt_trainer::rollout::MetaEpisodes;
+
+/// The gRPC message of a belief, as the server sends it.
+fn belief(b: &Belief) -> proto::Belief {
+    BeliefReply::from(b).into()
+}
 
 /// One recorded step: what the client would send, and what the trainer's agent answered.
 struct Recorded {

@@ -36,7 +36,7 @@ with tempfile.TemporaryDirectory() as tmp:
         result = sdvt_client.rollout(gym.make("Pendulum-v1"), server=server.grpc, n_roll=2, horizon=10, mcap_path=log)
         recording = read_mcap(log)
         if sys.argv[3:] == ["pandas"]:
-            from sdvt_client.evaluate import EvalTable, TaskRow
+            from sdvt_client.eval_table import EvalTable, TaskRow
             row = TaskRow("t", "train", {"final_success": 0.5}, [], [], count=2, ci95={"final_success": (0.1, 0.9)})
             table = EvalTable("paper", "", "b", 0, "m", "0" * 64, "p", 0, {}, False, 0, 1, {}, [0, 1], [row])
             frame = table.to_pandas()

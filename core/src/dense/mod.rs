@@ -4,7 +4,7 @@
 //! Why: at a few rows a libtorch step is bound by its per-call overhead (about 3 µs per op, a
 //! hundred ops), not by the arithmetic. What: [`DenseEncoder`] and [`DensePolicy`] compute
 //! what [`crate::encoder::Encoder`] and [`crate::policy::Policy`] compute, on row-major
-//! slices; `protocol::DenseModel` runs the step protocol on them. It stays in `protocol.rs`,
+//! slices; `protocol::DenseModel` runs the step protocol on them. It stays in `protocol/models.rs`,
 //! beside the libtorch [`crate::protocol::StepModel`], because both write the same packed rows.
 //!
 //! * `linear`: the packed weights (a Linear layer, an MLP, an embedding) and slice helpers;

@@ -6,7 +6,8 @@
 //! reopened as a new session, so that one error does not end the run. At the end it checks
 //! that a sample of the idle sessions still exists and whether the RSS stayed flat.
 
-use super::{open_idle_sessions, percentile, rss_kib, Client, Streamer};
+use crate::traffic::{open_idle_sessions, percentile, rss_kib, Streamer};
+use crate::Client;
 use sdvt_server::proto::GetSessionRequest;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
