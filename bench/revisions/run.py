@@ -6,7 +6,8 @@ can show it did not slow anything down beyond the machine's noise.
    against the BEFORE revision's `sdvt-server` (`--baseline`), alternating round by round on
    the same untrained SDVT-LW `paper` checkpoint; every figure is a median over rounds and each
    ratio the median of the rounds' ratios (after / before).
-2. `native-bench`: both revisions' binaries in alternating rounds (before, after, before, ...);
+2. `native-bench`: both revisions' binaries in alternating rounds (before, after; after,
+   before; ...: `in_turn`);
    raw env steps/s, the SDVT trainer's, MAML's and PEARL's end-to-end frames/s and MAML's
    inner-step and TRPO-step times, medians and the ratio.
 3. With `--train PRESET BENCHMARK ITERATIONS` (repeatable): `sdvt-train` itself, any method on
@@ -98,11 +99,20 @@ def serving(before: Path, after: Path, work: Path, before_args: list[str], loadg
         server.wait(timeout=30)
 
 
+def in_turn(round_index: int, before: Path, after: Path) -> list[tuple[str, Path]]:
+    """Both revisions in the order of round `round_index`: before first in even rounds, after
+    first in odd ones. On this machine the first of back-to-back runs measures faster than the
+    next (whichever binary it is: docs/design.md, "Budgets"), so a fixed order would
+    favour one side; alternating it cancels that over an even number of rounds."""
+    pair = [("before", before), ("after", after)]
+    return pair if round_index % 2 == 0 else pair[::-1]
+
+
 def native(before: Path, after: Path, rounds: int, seconds: float, iterations: int, cpu: int | None) -> dict:
     samples: dict[str, dict[str, list[float]]] = {"before": {}, "after": {}}
     pin = ["taskset", "-c", str(cpu)] if cpu is not None else []
-    for _ in range(rounds):
-        for label, binaries in (("before", before), ("after", after)):
+    for round_index in range(rounds):
+        for label, binaries in in_turn(round_index, before, after):
             cmd = [*pin, str(binaries / "native-bench"), "--seconds", str(seconds), "--iterations", str(iterations)]
             text = run(cmd, capture_output=True, text=True).stdout
             for name, pattern in NATIVE_FIGURES.items():
@@ -110,17 +120,18 @@ def native(before: Path, after: Path, rounds: int, seconds: float, iterations: i
                 if not found:
                     raise RuntimeError(f"native-bench printed no {name}:\n{text}")
                 samples[label].setdefault(name, []).append(float(found.group(1)))
-    figures = {}
-    for name in NATIVE_FIGURES:
-        b, a = samples["before"][name], samples["after"][name]
-        figures[name] = {
-            "before": b,
-            "after": a,
-            "median_before": statistics.median(b),
-            "median_after": statistics.median(a),
-            "median_ratio": statistics.median(x / y for x, y in zip(a, b)),
-        }
-    return figures
+    return {name: compared(samples["before"][name], samples["after"][name]) for name in NATIVE_FIGURES}
+
+
+def compared(before: list[float], after: list[float]) -> dict:
+    """One figure's rounds on both revisions, their medians and the median of the rounds' ratios."""
+    return {
+        "before": before,
+        "after": after,
+        "median_before": statistics.median(before),
+        "median_after": statistics.median(after),
+        "median_ratio": statistics.median(a / b for a, b in zip(after, before)),
+    }
 
 
 TRAIN_PARTS = {"collect_s": "time/collect_s", "ppo_s": "time/ppo_s", "vae_s": "time/vae_s"}
@@ -153,20 +164,13 @@ def train(before: Path, after: Path, specs: list[list[str]], rounds: int, cpu: i
         # Meta-World's worker processes need every core; only the native benchmark is pinned.
         spec_pin = pin if benchmark == "native" else []
         samples: dict[str, list[dict]] = {"before": [], "after": []}
-        for _ in range(rounds):
-            for label, binaries in (("before", before), ("after", after)):
+        for round_index in range(rounds):
+            for label, binaries in in_turn(round_index, before, after):
                 samples[label].append(train_once(binaries, preset, benchmark, int(iterations), spec_pin, sets))
-        figures = {}
-        for name in [*TRAIN_PARTS, "iteration_s", "frames_per_s"]:
-            b, a = [f[name] for f in samples["before"]], [f[name] for f in samples["after"]]
-            figures[name] = {
-                "before": b,
-                "after": a,
-                "median_before": statistics.median(b),
-                "median_after": statistics.median(a),
-                "median_ratio": statistics.median(x / y for x, y in zip(a, b)),
-            }
-        results[f"{preset}@{benchmark}"] = figures
+        results[f"{preset}@{benchmark}"] = {
+            name: compared([f[name] for f in samples["before"]], [f[name] for f in samples["after"]])
+            for name in [*TRAIN_PARTS, "iteration_s", "frames_per_s"]
+        }
     return results
 
 

@@ -11,8 +11,9 @@
 //!
 //! `--target HOST:PORT --pid PID` measures another server instead. `--baseline HOST:PORT`
 //! measures a second server (the Python baseline of bench/serving) in the same run: every
-//! figure is taken `--rounds` times, alternating between the two servers (and the raw forward
-//! right after each round at 256 sessions), and a ratio is the median of the rounds' ratios.
+//! figure is taken `--rounds` times, alternating between the two servers with each round
+//! starting on the other (and the raw forward right after each round at 256 sessions), and a
+//! ratio is the median of the rounds' ratios.
 //! Before measuring, both servers must give the same first-step omega_y (it carries no noise).
 //! `--tls-cert C --tls-key K --tls-ca CA` measures, in the same alternating way, a second
 //! sdvt-server started on the same checkpoint with TLS (that certificate), reached over TLS
@@ -203,6 +204,13 @@ fn record_ratio(
     ratio
 }
 
+/// The order in which round `round` measures `n` servers: each round starts one server later,
+/// since on this machine the first of back-to-back measurements tends to come out faster
+/// (docs/design.md, "Budgets").
+fn in_turn(round: usize, n: usize) -> impl Iterator<Item = usize> {
+    (0..n).map(move |i| (i + round) % n)
+}
+
 fn median(values: &[f64]) -> f64 {
     let mut sorted = values.to_vec();
     sorted.sort_by(f64::total_cmp);
@@ -325,9 +333,9 @@ async fn run(args: Args) -> anyhow::Result<()> {
         let (name, streaming) = (mode.name(), mode == Mode::Stream);
         let mut p50s = vec![Vec::new(); targets.len()];
         let mut p99s = vec![Vec::new(); targets.len()];
-        for _ in 0..rounds {
-            for (k, target) in targets.iter_mut().enumerate() {
-                let (p50, p99) = latency(&mut target.control, streaming, args.latency_steps).await?;
+        for round in 0..rounds {
+            for k in in_turn(round, targets.len()) {
+                let (p50, p99) = latency(&mut targets[k].control, streaming, args.latency_steps).await?;
                 p50s[k].push(p50);
                 p99s[k].push(p99);
             }
@@ -368,9 +376,9 @@ async fn run(args: Args) -> anyhow::Result<()> {
             let mut p50s = vec![Vec::new(); targets.len()];
             let mut p99s = vec![Vec::new(); targets.len()];
             let mut raws = Vec::new();
-            for _ in 0..rounds {
-                for (k, target) in targets.iter().enumerate() {
-                    let measured = throughput(&target.clients[..used], n, mode, args.seconds).await?;
+            for round in 0..rounds {
+                for k in in_turn(round, targets.len()) {
+                    let measured = throughput(&targets[k].clients[..used], n, mode, args.seconds).await?;
                     rates[k].push(measured.rate);
                     if !measured.round_trips_ms.is_empty() {
                         p50s[k].push(percentile(&measured.round_trips_ms, 0.5));
