@@ -226,11 +226,15 @@ fn parse_hash_file(hash_path: &Path, bytes: Vec<u8>) -> Result<String, Checkpoin
 /// else (loading verifies it against the manifest).
 pub fn recorded_sha256(dir: &Path) -> Result<String, CheckpointError> {
     let hash_path = dir.join(MANIFEST_HASH_FILE);
-    let bytes = fs::read(&hash_path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => CheckpointError::Missing { file: hash_path.clone() },
-        _ => CheckpointError::Io { file: hash_path.clone(), source: e },
-    })?;
-    parse_hash_file(&hash_path, bytes)
+    parse_hash_file(&hash_path, read_file(&hash_path)?)
+}
+
+/// A checkpoint file's bytes; a missing file is `Missing`, any other failure `Io`.
+fn read_file(path: &Path) -> Result<Vec<u8>, CheckpointError> {
+    fs::read(path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => CheckpointError::Missing { file: path.to_path_buf() },
+        _ => CheckpointError::Io { file: path.to_path_buf(), source: e },
+    })
 }
 
 /// Read and verify manifest.sha256 and manifest.json, and the hash and size of every file the
@@ -238,14 +242,8 @@ pub fn recorded_sha256(dir: &Path) -> Result<String, CheckpointError> {
 pub(crate) fn verify_files(dir: &Path) -> Result<VerifiedFiles, CheckpointError> {
     let hash_path = dir.join(MANIFEST_HASH_FILE);
     let manifest_path = dir.join(MANIFEST_FILE);
-    let read = |path: &Path| -> Result<Vec<u8>, CheckpointError> {
-        fs::read(path).map_err(|e| match e.kind() {
-            std::io::ErrorKind::NotFound => CheckpointError::Missing { file: path.to_path_buf() },
-            _ => CheckpointError::Io { file: path.to_path_buf(), source: e },
-        })
-    };
-    let expected = parse_hash_file(&hash_path, read(&hash_path)?)?;
-    let manifest_bytes = read(&manifest_path)?;
+    let expected = parse_hash_file(&hash_path, read_file(&hash_path)?)?;
+    let manifest_bytes = read_file(&manifest_path)?;
     let actual = sha256_hex(&manifest_bytes);
     if actual != expected {
         return Err(CheckpointError::HashMismatch { file: manifest_path, expected, actual });
@@ -258,7 +256,7 @@ pub(crate) fn verify_files(dir: &Path) -> Result<VerifiedFiles, CheckpointError>
     let mut contents = HashMap::new();
     for (name, record) in &envelope.files {
         let path = dir.join(name);
-        let bytes = read(&path)?;
+        let bytes = read_file(&path)?;
         if bytes.len() as u64 != record.bytes {
             return Err(CheckpointError::SizeMismatch {
                 file: path,

@@ -399,14 +399,15 @@ impl Config {
     pub fn deserialize_stored<'de, D: serde::Deserializer<'de>>(stored: D) -> Result<Config, D::Error> {
         use serde::de::Error;
         let stored = serde_json::Map::<String, serde_json::Value>::deserialize(stored)?;
-        let defaults = Config::default().to_table();
+        let default = Config::default();
+        let defaults = default.to_table();
         if let Some(unknown) = stored.keys().find(|key| !defaults.contains_key(*key)) {
             return Err(D::Error::custom(format!("unknown configuration key `{unknown}`")));
         }
         let mut merged: serde_json::Map<_, _> = defaults.into_iter().collect();
         merged.extend(stored.clone());
         let mut config: Config = serde_json::from_value(serde_json::Value::Object(merged)).map_err(D::Error::custom)?;
-        let keys = Config::default().section_keys();
+        let keys = default.section_keys();
         for (read, keys) in config.read_flags().into_iter().zip(keys) {
             *read = keys.iter().any(|key| stored.contains_key(key));
         }
