@@ -51,8 +51,9 @@ pub trait Persist {
     fn write_checkpoint(&self, info: &CheckpointInfo, dir: &Path) -> anyhow::Result<String>;
     /// The resume state's tensors (optimiser moments, buffers); None writes no tensor file.
     fn resume_tensors(&self) -> Option<Vec<(String, Tensor)>>;
-    /// Loads the weights of the checkpoint in `dir`; returns its sha256.
-    fn load_checkpoint(&mut self, dir: &Path) -> anyhow::Result<String>;
+    /// Loads the weights of the checkpoint in `dir` (verified as it loads; [`RunDir::restore`]
+    /// has checked beforehand that it is the resume state's).
+    fn load_checkpoint(&mut self, dir: &Path) -> anyhow::Result<()>;
     /// Takes the saved resume state and its tensors (none where none were written).
     fn load_resume(&mut self, state: Self::State, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()>;
 }
@@ -141,12 +142,12 @@ impl RunDir {
     /// returns that iteration.
     pub fn restore<P: Persist>(&self, learner: &mut P) -> anyhow::Result<u64> {
         let (iteration, resume): (u64, ResumeFile<P::State>) = self.newest_resume()?;
-        // Compared before any weight moves, so that a mismatch leaves the learner as it was.
+        // Compared before any weight moves, so that a mismatch leaves the learner as it was;
+        // loading then verifies the manifest against this recorded hash.
         let checkpoint_dir = self.checkpoint_dir(iteration);
         let recorded = sdvt_core::checkpoint::recorded_sha256(&checkpoint_dir)?;
         self.ensure_same_checkpoint(iteration, &resume.checkpoint_sha256, &recorded)?;
-        let sha = learner.load_checkpoint(&checkpoint_dir)?;
-        self.ensure_same_checkpoint(iteration, &resume.checkpoint_sha256, &sha)?;
+        learner.load_checkpoint(&checkpoint_dir)?;
         let tensors_path = self.resume_dir(iteration).join(RESUME_TENSORS);
         let tensors: HashMap<String, Tensor> = if tensors_path.exists() {
             Tensor::read_safetensors(&tensors_path)?.into_iter().collect()

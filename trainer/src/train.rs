@@ -396,7 +396,7 @@ impl Persist for Trainer {
         Some(tensors)
     }
 
-    fn load_checkpoint(&mut self, dir: &Path) -> anyhow::Result<String> {
+    fn load_checkpoint(&mut self, dir: &Path) -> anyhow::Result<()> {
         let loaded = checkpoint::load(dir, self.model.device())?;
         tch::no_grad(|| -> anyhow::Result<()> {
             let target = self.model.vs.variables();
@@ -410,7 +410,7 @@ impl Persist for Trainer {
             Ok(())
         })?;
         self.model.policy.set_normalisers(loaded.manifest.normalisers.clone());
-        Ok(loaded.sha256)
+        Ok(())
     }
 
     fn load_resume(&mut self, state: TrainState, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {

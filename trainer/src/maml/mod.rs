@@ -92,10 +92,10 @@ impl Persist for MamlTrainer {
         None
     }
 
-    fn load_checkpoint(&mut self, dir: &Path) -> anyhow::Result<String> {
-        let (loaded, _, sha) = sdvt_core::maml::load_checkpoint(dir, self.policy.device())?;
+    fn load_checkpoint(&mut self, dir: &Path) -> anyhow::Result<()> {
+        let (loaded, ..) = sdvt_core::maml::load_checkpoint(dir, self.policy.device())?;
         self.policy.vs.copy(&loaded.vs)?;
-        Ok(sha)
+        Ok(())
     }
 
     fn load_resume(&mut self, state: BaselineState, _tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {

@@ -113,10 +113,10 @@ impl Persist for PearlTrainer {
         Some(PearlTrainer::resume_tensors(self))
     }
 
-    fn load_checkpoint(&mut self, dir: &Path) -> anyhow::Result<String> {
-        let (loaded, _, sha) = sdvt_core::pearl::load_checkpoint(dir, self.agent.device())?;
+    fn load_checkpoint(&mut self, dir: &Path) -> anyhow::Result<()> {
+        let (loaded, ..) = sdvt_core::pearl::load_checkpoint(dir, self.agent.device())?;
         self.agent.vs.copy(&loaded.vs)?;
-        Ok(sha)
+        Ok(())
     }
 
     fn load_resume(&mut self, state: BaselineState, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
